@@ -1,0 +1,1 @@
+"""Speed benchmarks behind ``bcr bench``; each module has ``main(quick=False)``."""

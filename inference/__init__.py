@@ -1,0 +1,1 @@
+"""Generic Bayesian filtering of slowly drifting parameters."""
