@@ -1,1 +1,24 @@
-"""Control side of bcr-torch."""
+"""bcr-torch: the Bayesian control rule for adaptive linear quadratic regulators.
+
+The control side: plants, the batched differentiable Riccati solver, controllers, the
+closed-loop simulator, metrics, the experiment runner, CLI and plots.
+"""
+
+from bcr_torch.errors import InputError, SolverError
+from bcr_torch.plants import LinearGaussianPlant, massless_particle, point_mass, random_plants
+from bcr_torch.riccati import DareSolution, DareStatus, lqr_gain, solve_dare
+from bcr_torch.stein import solve_stein
+
+__all__ = [
+    "DareSolution",
+    "DareStatus",
+    "InputError",
+    "LinearGaussianPlant",
+    "SolverError",
+    "lqr_gain",
+    "massless_particle",
+    "point_mass",
+    "random_plants",
+    "solve_dare",
+    "solve_stein",
+]

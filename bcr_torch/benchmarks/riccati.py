@@ -1,0 +1,96 @@
+"""``bcr bench riccati``: batched ``solve_dare`` against a loop of scipy solves, same run.
+
+Prints microseconds per solve, the speed-up, the largest relative error against scipy, the
+cost of a warm-started solve, and backward cost relative to forward.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from bcr_torch.benchmarks.timing import best_time
+from bcr_torch.riccati import solve_dare
+
+SIZES = [(4, 2), (2, 2), (12, 4)]
+BATCHES = [1, 64, 1024, 16384]
+SCIPY_SAMPLE = 128  # the scipy loop costs the same per solve at any batch size
+
+
+def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
+    """Random systems with spectral radius in [0.5, 1.2] and Q = I, R = I (float64)."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(batch, n, n, generator=g, dtype=torch.float64)
+    rho = torch.linalg.eigvals(A).abs().amax(-1)
+    target = 0.5 + 0.7 * torch.rand(batch, generator=g, dtype=torch.float64)
+    A = A * (target / rho)[:, None, None]
+    B = torch.randn(batch, n, m, generator=g, dtype=torch.float64)
+    return A, B, torch.eye(n, dtype=torch.float64), torch.eye(m, dtype=torch.float64)
+
+
+def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
+    A, B, Q, R = well_conditioned_systems(batch, n, m)
+    sol = solve_dare(A, B, Q, R)
+    fwd = best_time(lambda: solve_dare(A, B, Q, R), min_seconds)
+
+    k = min(batch, SCIPY_SAMPLE)
+    An, Bn, Qn, Rn = A[:k].numpy(), B[:k].numpy(), Q.numpy(), R.numpy()
+
+    def scipy_loop():
+        return [scipy.linalg.solve_discrete_are(An[i], Bn[i], Qn, Rn) for i in range(k)]
+
+    ref = np.stack(scipy_loop())
+    scipy_per = best_time(scipy_loop, min_seconds, repeats=3) / k
+    X = sol.X[:k].numpy()
+    rel = (np.linalg.norm(X - ref, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1))).max()
+
+    # Warm start as a controller uses it: the previous step's X for a slightly changed model.
+    A2 = A + 1e-3 * torch.randn(A.shape, generator=torch.Generator().manual_seed(1),
+                                dtype=A.dtype)
+    warm = best_time(lambda: solve_dare(A2, B, Q, R, X0=sol.X), min_seconds)
+
+    Ag, Bg = A.clone().requires_grad_(), B.clone().requires_grad_()
+
+    def forward():
+        s = solve_dare(Ag, Bg, Q, R)
+        return s.X.sum() + s.K.sum()
+
+    def forward_backward():
+        forward().backward()
+
+    fwd_graph = best_time(forward, min_seconds)
+    both = best_time(forward_backward, min_seconds)
+    return {
+        "fwd_us": 1e6 * fwd / batch,
+        "scipy_us": 1e6 * scipy_per,
+        "speedup": scipy_per * batch / fwd,
+        "rel_err": float(rel),
+        "warm_us": 1e6 * warm / batch,
+        "bwd_over_fwd": (both - fwd_graph) / fwd_graph,
+        "ok_frac": float(sol.ok.double().mean()),
+        "iters": float(sol.iterations.double().mean()),
+    }
+
+
+def main(quick: bool = False) -> None:
+    sizes = SIZES[:1] if quick else SIZES
+    batches = [1, 64, 1024] if quick else BATCHES
+    min_seconds = 0.05 if quick else 0.2
+    print(f"solve_dare vs scipy.linalg.solve_discrete_are loop, float64, "
+          f"torch threads={torch.get_num_threads()}")
+    print("systems: random A with spectral radius in [0.5, 1.2], random B, Q = I, R = I; "
+          f"scipy timed on up to {SCIPY_SAMPLE} of them")
+    header = (f"{'n':>3} {'m':>3} {'batch':>6} {'bcr us':>9} {'scipy us':>9} {'speedup':>8} "
+              f"{'max rel err':>12} {'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
+    print(header)
+    print("-" * len(header))
+    for n, m in sizes:
+        for batch in batches:
+            r = measure(n, m, batch, min_seconds)
+            print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>9.2f} {r['scipy_us']:>9.1f} "
+                  f"{r['speedup']:>7.1f}x {r['rel_err']:>12.2e} {r['warm_us']:>8.2f} "
+                  f"{r['bwd_over_fwd']:>8.2f} {r['iters']:>6.1f} {r['ok_frac']:>5.2f}",
+                  flush=True)
+    print("bcr us / warm us: microseconds per solve (cold doubling / warm-started Newton); "
+          "bwd/fwd: backward time over forward time")

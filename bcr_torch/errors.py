@@ -1,0 +1,14 @@
+"""Exceptions raised at the API boundary of ``bcr_torch``.
+
+They subclass builtins so ``except ValueError`` keeps working for users who do not know them.
+"""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """An argument has the wrong shape, value or property; the message names the argument."""
+
+
+class SolverError(RuntimeError):
+    """A solve failed for at least one batch element and the caller asked for ``throw=True``."""

@@ -1,0 +1,142 @@
+"""Batched linear-Gaussian plants ``x_{t+1} = F x_t + G u_t + xi_t``, ``xi ~ N(0, Omega_xi)``.
+
+The batch is the independent runs of an experiment. Noise is drawn only from an explicit
+``torch.Generator``, so one seed gives every controller in a comparison the same noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from bcr_torch.errors import InputError
+from bcr_torch.validation import (
+    broadcast_batch,
+    check_finite,
+    check_matrix,
+    check_psd,
+    check_tensor,
+)
+
+
+@dataclass(frozen=True)
+class LinearGaussianPlant:
+    """A batch of linear plants with Gaussian process noise.
+
+    Attributes:
+        F: `(*batch, n, n)` state matrix (a batch of runs, or shared when `(n, n)`).
+        G: `(*batch, n, m)` input matrix.
+        noise_cov: `(*batch, n, n)` Omega_xi, symmetric PSD; may be singular (the point
+            mass's is), in which case the noiseless directions are simulated exactly.
+    """
+
+    F: torch.Tensor
+    G: torch.Tensor
+    noise_cov: torch.Tensor
+
+    def __post_init__(self):
+        for name in ("F", "G", "noise_cov"):
+            check_tensor(getattr(self, name), name)
+        check_matrix(self.F, "F", None, None, ("n", "n"))
+        n = self.F.shape[-1]
+        if self.F.shape[-2] != n:
+            raise InputError(f"F must be square, shape (*batch, n, n), got {tuple(self.F.shape)}")
+        check_matrix(self.G, "G", n, None, ("n", "m"))
+        check_matrix(self.noise_cov, "noise_cov", n, n)
+        broadcast_batch({"F": self.F, "G": self.G, "noise_cov": self.noise_cov})
+        for name in ("F", "G", "noise_cov"):
+            check_finite(getattr(self, name), name)
+        check_psd(self.noise_cov, "noise_cov", strict=False)
+        if len({self.F.dtype, self.G.dtype, self.noise_cov.dtype}) > 1:
+            raise InputError("F, G and noise_cov must share one dtype, got "
+                             f"{self.F.dtype}, {self.G.dtype}, {self.noise_cov.dtype}")
+
+    @property
+    def state_dim(self) -> int:
+        return self.F.shape[-1]
+
+    @property
+    def control_dim(self) -> int:
+        return self.G.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return broadcast_batch({"F": self.F, "G": self.G, "noise_cov": self.noise_cov})
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.F.dtype
+
+    @property
+    def noise_factor(self) -> torch.Tensor:
+        """`(*batch, n, n)` S with ``S S^T = Omega_xi``, from an eigendecomposition so that a
+        singular covariance works (Cholesky would fail on it)."""
+        evals, evecs = torch.linalg.eigh(self.noise_cov)
+        return evecs * evals.clamp_min(0).sqrt()[..., None, :]
+
+    def mean_next(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Noise-free successor ``F x + G u``: x `(*batch, n)`, u `(*batch, m)` -> `(*batch, n)`."""
+        return (self.F @ x[..., None] + self.G @ u[..., None])[..., 0]
+
+    def sample_noise(self, batch_shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
+        """`(*batch_shape, n)` draws of xi from ``generator``."""
+        z = torch.randn(*batch_shape, self.state_dim, generator=generator, dtype=self.dtype)
+        return (self.noise_factor @ z[..., None])[..., 0]
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``F x + G u + noise``: all `(*batch, .)`; noise comes from :meth:`sample_noise`."""
+        return self.mean_next(x, u) + noise
+
+
+def point_mass(dt: float = 0.01, mass: float = 1.0, noise_scale: float = 0.25,
+               dtype: torch.dtype = torch.float64) -> LinearGaussianPlant:
+    """The paper's planar point mass (section 3.1): state (x, vx, y, vy), force input (fx, fy).
+
+    F = blockdiag([[1, dt], [0, 1]] * 2), G has dt/mass on the velocity rows, and
+    Omega_xi = sqrt(dt) * diag(0, noise_scale, 0, noise_scale) (singular: position rows are
+    noiseless), noise_scale = 1/4 as in the paper.
+    """
+    if dt <= 0:
+        raise InputError(f"dt must be positive, got {dt}")
+    if mass <= 0:
+        raise InputError(f"mass must be positive, got {mass}")
+    F = torch.tensor([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]], dtype=dtype)
+    G = torch.tensor([[0, 0], [dt / mass, 0], [0, 0], [0, dt / mass]], dtype=dtype)
+    noise = dt**0.5 * torch.diag(torch.tensor([0, noise_scale, 0, noise_scale], dtype=dtype))
+    return LinearGaussianPlant(F, G, noise)
+
+
+def random_plants(batch_shape: tuple[int, ...] | torch.Size, state_dim: int, control_dim: int,
+                  generator: torch.Generator, noise_cov: torch.Tensor | None = None,
+                  low: float = 0.0, high: float = 1.0,
+                  dtype: torch.dtype = torch.float64) -> LinearGaussianPlant:
+    """Plants whose F `(*batch_shape, n, n)` and G `(*batch_shape, n, m)` entries are
+    i.i.d. U[low, high] from ``generator`` (the paper's Table 2 uses U[0, 1]).
+
+    ``noise_cov`` `(n, n)` defaults to zero (noiseless dynamics).
+    """
+    if state_dim < 1 or control_dim < 1:
+        raise InputError(f"state_dim and control_dim must be >= 1, got {state_dim}, "
+                         f"{control_dim}")
+    if not high > low:
+        raise InputError(f"high must exceed low, got low={low}, high={high}")
+    shape = tuple(batch_shape)
+    F = low + (high - low) * torch.rand(*shape, state_dim, state_dim, generator=generator,
+                                        dtype=dtype)
+    G = low + (high - low) * torch.rand(*shape, state_dim, control_dim, generator=generator,
+                                        dtype=dtype)
+    if noise_cov is None:
+        noise_cov = torch.zeros(state_dim, state_dim, dtype=dtype)
+    return LinearGaussianPlant(F, G, noise_cov.to(dtype))
+
+
+def massless_particle(dim: int = 2, noise_std: float = 0.0,
+                      dtype: torch.dtype = torch.float64) -> LinearGaussianPlant:
+    """The paper's mass-less particle in the plane (section 3.2): F = G = I, x_{t+1} = x + u.
+
+    The paper's example is noiseless (the noise is on the cost observation); ``noise_std``
+    adds isotropic process noise if wanted.
+    """
+    eye = torch.eye(dim, dtype=dtype)
+    return LinearGaussianPlant(eye, eye.clone(), noise_std**2 * eye)

@@ -1,0 +1,350 @@
+"""Batched, differentiable solver of the discrete algebraic Riccati equation (DARE).
+
+    X = A^T X A - A^T X B (R + B^T X B)^{-1} B^T X A + Q,     K = (R + B^T X B)^{-1} B^T X A
+
+so that ``u = -K x`` is the LQR feedback. The forward solve is the structure-preserving doubling
+algorithm (SDA; Chu, Fan, Lin & Wang 2004), vectorised over the batch, optionally replaced by
+Newton-Hewer refinement from a warm start. Gradients come from the implicit function theorem
+(one Stein solve per backward), never from unrolling the iteration.
+
+Hand-written because no maintained library does this: scipy's ``solve_discrete_are`` loops in
+Python over a batch (about 0.3-0.5 ms per small solve) and is not differentiable.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import torch
+
+from bcr_torch.errors import InputError, SolverError
+from bcr_torch.stein import solve_stein
+from bcr_torch.validation import (
+    broadcast_batch,
+    check_finite,
+    check_matrix,
+    check_psd,
+    check_tensor,
+)
+
+
+class DareStatus(enum.IntEnum):
+    """Why an element of a batched solve is (not) ``ok``."""
+
+    OK = 0
+    NOT_CONVERGED = 1  # iteration budget spent
+    NON_FINITE = 2  # the iteration diverged (unstabilizable, or numerically broken)
+    NOT_STABILIZING = 3  # converged, but rho(A - B K) >= 1 (e.g. undetectable systems)
+    LARGE_RESIDUAL = 4  # converged, but the relative residual exceeds ``residual_tol``
+
+
+@dataclass(frozen=True)
+class DareSolution:
+    """Result of :func:`solve_dare` for a batch.
+
+    Attributes:
+        X: `(*batch, n, n)` stabilizing solution (meaningless where ``ok`` is False).
+        K: `(*batch, m, n)` LQR gain ``(R + B^T X B)^{-1} B^T X A``; ``u = -K x``.
+        ok: `(*batch)` bool, True where X is a verified stabilizing solution.
+        status: `(*batch)` int64 :class:`DareStatus` codes.
+        residual: `(*batch)` relative residual ``||DARE(X)|| / (||Q|| + ||A^T X A|| + ||X||)``.
+        iterations: `(*batch)` int64 doubling (or Newton) steps the element took.
+    """
+
+    X: torch.Tensor
+    K: torch.Tensor
+    ok: torch.Tensor
+    status: torch.Tensor
+    residual: torch.Tensor
+    iterations: torch.Tensor
+
+    @property
+    def num_failed(self) -> int:
+        return int((~self.ok).sum())
+
+
+def solve_dare(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    *,
+    X0: torch.Tensor | None = None,
+    K0: torch.Tensor | None = None,
+    max_iter: int = 100,
+    newton_iter: int = 8,
+    tol: float | None = None,
+    residual_tol: float | None = None,
+    validate: bool = True,
+    throw: bool = False,
+) -> DareSolution:
+    """Solve a batch of DAREs; failures are flagged per element, never silent.
+
+    Args:
+        A: `(*batch, n, n)` state matrix.
+        B: `(*batch, n, m)` input matrix.
+        Q: `(*batch, n, n)` symmetric positive semi-definite state cost.
+        R: `(*batch, m, m)` symmetric positive definite input cost.
+            Leading dims of A, B, Q, R broadcast like torch; all share one floating dtype
+            (float64 recommended; float32 works for well-conditioned problems).
+        X0: optional `(*batch, n, n)` warm start (e.g. the previous step's solution); it is
+            turned into a gain ``K0`` and refined by Newton-Hewer steps.
+        K0: optional `(*batch, m, n)` warm-start gain; used as is (takes precedence over X0).
+            Elements whose warm start is not stabilizing, or whose Newton steps do not
+            converge within ``newton_iter``, are re-solved from scratch by doubling.
+        max_iter: doubling steps at most (about 31 suffice within 1e-8 of the unit circle).
+        newton_iter: Newton-Hewer steps at most when warm-started.
+        tol: relative change of X that counts as converged (default ``eps ** 0.75``).
+        residual_tol: largest accepted relative residual (default ``sqrt(eps)``).
+        validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
+            dtypes are always checked; turn the rest off in hot loops with trusted inputs.
+        throw: raise :class:`SolverError` if any element is not ``ok``.
+
+    Returns:
+        :class:`DareSolution` with X `(*batch, n, n)`, K `(*batch, m, n)`, ok `(*batch)`.
+        ``X`` and ``K`` are differentiable in A, B, Q, R through the implicit adjoint; the
+        gradient contribution of elements that are not ``ok`` is zero.
+
+    Example:
+        >>> A = torch.tensor([[1.0, 0.1], [0.0, 1.0]], dtype=torch.float64)
+        >>> B = torch.tensor([[0.0], [0.1]], dtype=torch.float64)
+        >>> sol = solve_dare(A, B, torch.eye(2, dtype=A.dtype), torch.eye(1, dtype=A.dtype))
+        >>> bool(sol.ok)
+        True
+    """
+    A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0, validate)
+    n, m = B.shape[-2:]
+    eps = torch.finfo(A.dtype).eps
+    tol = eps**0.5 if tol is None else tol
+    residual_tol = eps**0.5 if residual_tol is None else residual_tol
+    # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
+    A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
+                  for t in (A, B, Q, R))
+    needs_grad = any(t.requires_grad for t in (A, B, Q, R))
+    if needs_grad:  # symmetrised so that the gradients in Q and R come out symmetric
+        Q, R = 0.5 * (Q + Q.mT), 0.5 * (R + R.mT)
+
+    with torch.no_grad():
+        Ad, Bd, Qd, Rd = A.detach(), B.detach(), Q.detach(), R.detach()
+        if K0 is None and X0 is not None:
+            K0 = _gain(Ad, Bd, Rd, X0.detach().expand(*batch, n, n).reshape(-1, n, n))[0]
+        if K0 is not None:
+            K0 = K0.detach().expand(*batch, m, n).reshape(-1, m, n)
+            X, iters, converged = _newton_hewer(Ad, Bd, Qd, Rd, K0, newton_iter, tol)
+            finite = torch.isfinite(X.square().sum((-2, -1)))
+            retry = ~converged
+            if bool(retry.any()):
+                X_s, it_s, conv_s, fin_s = _sda(Ad[retry], Bd[retry], Qd[retry], Rd[retry],
+                                                max_iter, tol)
+                X[retry], iters[retry], converged[retry], finite[retry] = X_s, it_s, conv_s, fin_s
+        else:
+            X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol)
+        K, residual, stable = _verify(Ad, Bd, Qd, Rd, X)
+
+    # Later codes win: a non-finite element is reported as such, not as "large residual".
+    status = torch.where(residual > residual_tol, int(DareStatus.LARGE_RESIDUAL), 0)
+    status = torch.where(stable, status, int(DareStatus.NOT_STABILIZING))
+    status = torch.where(converged, status, int(DareStatus.NOT_CONVERGED))
+    status = torch.where(finite, status, int(DareStatus.NON_FINITE))
+    ok = status == 0
+
+    if needs_grad:
+        X = _ImplicitDare.apply(A, B, Q, R, X, ok)
+        K = _gain(A, B, R, X)[0]
+
+    def unflat(t, *core):
+        return t.reshape((*batch, *core))
+
+    result = DareSolution(X=unflat(X, n, n), K=unflat(K, m, n), ok=unflat(ok),
+                          status=unflat(status), residual=unflat(residual),
+                          iterations=unflat(iters))
+    if throw and not bool(ok.all()):
+        counts = {s.name: int((status == s).sum()) for s in DareStatus if s != DareStatus.OK}
+        raise SolverError(f"solve_dare failed for {int((~ok).sum())} of {ok.numel()} "
+                          f"elements: {', '.join(f'{k}={v}' for k, v in counts.items() if v)}")
+    return result
+
+
+def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+    """Convenience: ``(K, ok)`` of :func:`solve_dare`; ``u = -K x``. Same arguments."""
+    sol = solve_dare(A, B, Q, R, **kwargs)
+    return sol.K, sol.ok
+
+
+# --------------------------------------------------------------------------- input checks
+def _check_inputs(A, B, Q, R, X0, K0, validate):
+    """Bring the arguments into one canonical form or raise naming the culprit."""
+    for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+        check_tensor(t, name)
+    check_matrix(A, "A", None, None, ("n", "n"))
+    n = A.shape[-1]
+    if A.shape[-2] != n:
+        raise InputError(f"A must be square, shape (*batch, n, n), got {tuple(A.shape)}")
+    check_matrix(B, "B", n, None, ("n", "m"))
+    m = B.shape[-1]
+    check_matrix(Q, "Q", n, n)
+    check_matrix(R, "R", m, m)
+    tensors = {"A": A, "B": B, "Q": Q, "R": R}
+    for name, t in (("X0", X0), ("K0", K0)):
+        if t is not None:
+            check_tensor(t, name)
+            check_matrix(t, name, *((n, n) if name == "X0" else (m, n)))
+            tensors[name] = t
+    dtypes = {t.dtype for t in tensors.values()}
+    if len(dtypes) > 1:
+        desc = ", ".join(f"{k} {v.dtype}" for k, v in tensors.items())
+        raise InputError(f"A, B, Q, R (and warm starts) must share one dtype, got {desc}")
+    batch = broadcast_batch(tensors)
+    if validate:
+        for name, t in tensors.items():
+            check_finite(t, name)
+        check_psd(Q, "Q", strict=False)
+        check_psd(R, "R", strict=True)
+    return A, B, Q, R, X0, K0, batch
+
+
+# --------------------------------------------------------------------------- algorithms
+def _gain(A, B, R, X):
+    """``K = (R + B^T X B)^{-1} B^T X A`` `(N, m, n)`, and ``B^T X A`` for reuse."""
+    BtX = B.mT @ X
+    BtXA = BtX @ A
+    return torch.linalg.solve(R + BtX @ B, BtXA), BtXA
+
+
+def _sda(A, B, Q, R, max_iter, tol):
+    """Structure-preserving doubling, vectorised; returns ``(X, iterations, converged, finite)``.
+
+    All arguments are flat, `(N, ., .)`. The iteration:
+    A_0 = A, G_0 = B R^-1 B^T, H_0 = Q;  W = I + G H;
+    A' = A W^-1 A,  G' = G + A W^-1 G A^T,  H' = H + A^T H W^-1 A;  H -> X quadratically.
+    A converged element is frozen by zeroing its A_k (then H and G stop moving, and A_k cannot
+    sink into slow denormals); a diverged one turns non-finite and stays so. Neither touches
+    the others, and freezing by a multiply is cheaper than compacting the batch, since at these
+    sizes every tensor op costs microseconds of dispatch whatever it computes.
+    """
+    n = A.shape[-1]
+    eye = torch.eye(n, dtype=A.dtype, device=A.device)
+    Ak, Hk = A, Q
+    Gk = B @ torch.linalg.solve(R, B.mT)
+    iters = torch.zeros(A.shape[0], dtype=torch.int64, device=A.device)
+    live = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
+    tol2 = tol * tol
+    for _ in range(max_iter):
+        # W = I + G H is built as its transpose I + H G (G, H symmetric) and the right-hand
+        # side [A, G] as [A^T; G]: both then are column-major views, LAPACK's own layout,
+        # which saves the transposing copies that dominate LU at these sizes.
+        W = torch.baddbmm(eye, Hk, Gk).mT
+        rhs = torch.cat([Ak.mT, Gk], dim=-2).mT
+        sol, _ = torch.linalg.solve_ex(W, rhs)
+        WA, WG = sol[..., :n], sol[..., n:]
+        dH = Ak.mT @ (Hk @ WA)
+        Hk = Hk + dH
+        iters += live
+        # nan compares False, so a diverged element stops being live here too.
+        live = dH.square().sum((-2, -1)) > tol2 * Hk.square().sum((-2, -1))
+        if not bool(live.any()):
+            break
+        Ak = Ak * live[:, None, None].to(Ak.dtype)
+        Gk = torch.baddbmm(Gk, Ak @ WG, Ak.mT)
+        Ak = Ak @ WA
+    X = 0.5 * Hk + 0.5 * Hk.mT
+    # An overflowing norm counts as divergence: entries beyond ~1e154 are garbage anyway.
+    finite = torch.isfinite(X.square().sum((-2, -1)))
+    return X, iters, ~live & finite, finite
+
+
+def _newton_hewer(A, B, Q, R, K, max_iter, tol):
+    """Newton-Hewer policy iteration from a gain K: `(X, iterations, converged)`.
+
+    Each step solves the Stein equation ``X = Acl^T X Acl + Q + K^T R K`` for the current
+    closed loop and improves K. Converges quadratically from a stabilizing K; an element whose
+    closed loop is not stable makes the Stein solve fail and is reported as not converged.
+    """
+    batch = A.shape[:-2]
+    X = torch.zeros_like(Q)
+    converged = torch.zeros(batch, dtype=torch.bool, device=A.device)
+    failed = torch.zeros_like(converged)
+    iters = torch.zeros(batch, dtype=torch.int64, device=A.device)
+    for _ in range(max_iter):
+        Acl = A - B @ K
+        X_new, stein_ok = solve_stein(Acl.mT, Q + K.mT @ R @ K, tol=tol)
+        active = ~converged & ~failed
+        failed = failed | (active & ~stein_ok)
+        active = active & stein_ok
+        small = (X_new - X).square().sum((-2, -1)) <= tol * tol * X_new.square().sum((-2, -1))
+        X = torch.where(active[..., None, None], X_new, X)
+        K = torch.where(active[..., None, None], _gain(A, B, R, X)[0], K)
+        iters = iters + active.long()
+        converged = converged | (active & small)
+        if bool((converged | failed).all()):
+            break
+    return X, iters, converged
+
+
+def _verify(A, B, Q, R, X):
+    """Gain, relative residual and closed-loop stability of a candidate X (flat, `(N, ., .)`).
+
+    Returns ``(K, residual, stable)``: K `(N, m, n)`; residual `(N)` is
+    ``||A^T X A - A^T X B K + Q - X||_F / (||Q|| + ||A^T X A|| + ||X||)`` (inf if non-finite);
+    stable `(N)` bool is ``rho(A - B K) < 1``.
+
+    Stability's fast path is a Lyapunov certificate: if ``X > 0`` and ``X - Acl^T X Acl > 0``
+    (both with a round-off margin, checked by one batched Cholesky) then ``rho(Acl) < 1``.
+    Where it is inconclusive (singular X, as for undetectable systems) the eigenvalues decide;
+    they cost ten times more, so they run only on those elements.
+    """
+    N, n = X.shape[0], X.shape[-1]
+    eps = torch.finfo(X.dtype).eps
+    K, BtXA = _gain(A, B, R, X)
+    XA = X @ A
+    AtXA = A.mT @ XA
+    res = AtXA - BtXA.mT @ K + Q - X
+    scale = (Q.square().sum((-2, -1)).sqrt() + AtXA.square().sum((-2, -1)).sqrt()
+             + X.square().sum((-2, -1)).sqrt())
+    residual = res.square().sum((-2, -1)).sqrt() / scale.clamp_min(torch.finfo(X.dtype).tiny)
+    finite = torch.isfinite(residual)
+    residual = torch.where(finite, residual, torch.inf)
+
+    Acl = A - B @ K
+    D = X - Acl.mT @ (XA - X @ B @ K)  # X - Acl^T X Acl
+    margin = (100 * n * eps) * X.abs().amax((-2, -1))
+    pair = torch.cat([X, 0.5 * (D + D.mT)]) - margin.repeat(2)[:, None, None] * torch.eye(
+        n, dtype=X.dtype, device=X.device)
+    pair = torch.where(torch.isfinite(pair), pair, 0.0)  # keep LAPACK away from nan
+    _, info = torch.linalg.cholesky_ex(pair)
+    stable = finite & (info[:N] == 0) & (info[N:] == 0)
+    unsure = finite & ~stable
+    if bool(unsure.any()):
+        rho = torch.linalg.eigvals(Acl[unsure]).abs().amax(-1)
+        stable[unsure] = rho < 1 - 10 * eps
+    return K, residual, stable
+
+
+class _ImplicitDare(torch.autograd.Function):
+    """Identity on a solved X whose backward is the implicit adjoint of the DARE.
+
+    With ``Acl = A - B K`` and ``Gbar = sym(dL/dX)``, solve ``S = Acl S Acl^T + Gbar``; then
+    ``dA = 2 X Acl S``, ``dB = -2 X Acl S K^T``, ``dQ = S``, ``dR = K S K^T`` (Q and R enter
+    symmetrised, so their gradients are symmetric). Elements not ``ok`` get zero gradients.
+    """
+
+    @staticmethod
+    def forward(ctx, A, B, Q, R, X, ok):
+        ctx.save_for_backward(A, B, R, X, ok)
+        return X.clone()
+
+    @staticmethod
+    def backward(ctx, grad_X):
+        A, B, R, X, ok = ctx.saved_tensors
+        K = _gain(A, B, R, X)[0]
+        Acl = A - B @ K
+        mask = ok[..., None, None]
+        Acl_safe = torch.where(mask, Acl, torch.zeros_like(Acl))
+        S, _ = solve_stein(Acl_safe, 0.5 * (grad_X + grad_X.mT))
+        S = torch.where(mask, S, torch.zeros_like(S))
+        XAS = X @ Acl_safe @ S
+        dA = 2 * XAS
+        dB = -2 * XAS @ K.mT
+        dR = K @ S @ K.mT
+        return dA, dB, S, dR, None, None

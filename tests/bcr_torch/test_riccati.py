@@ -1,0 +1,237 @@
+"""solve_dare: agreement with scipy, properties, flagged failures, gradients, bad input."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, solve_dare
+
+F64 = torch.float64
+
+
+def random_systems(batch, n, m, seed=0, dtype=F64):
+    """Random stabilizable (generic) systems with PD costs."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(*batch, n, n, generator=g, dtype=dtype)
+    B = torch.randn(*batch, n, m, generator=g, dtype=dtype)
+    Lq = torch.randn(*batch, n, n, generator=g, dtype=dtype)
+    Lr = torch.randn(*batch, m, m, generator=g, dtype=dtype)
+    Q = Lq @ Lq.mT / n + 0.1 * torch.eye(n, dtype=dtype)
+    R = Lr @ Lr.mT / m + 0.1 * torch.eye(m, dtype=dtype)
+    return A, B, Q, R
+
+
+def scipy_dare(A, B, Q, R):
+    flat = [t.reshape(-1, *t.shape[-2:]).numpy() for t in (A, B, Q, R)]
+    X = np.stack([scipy.linalg.solve_discrete_are(*args) for args in zip(*flat, strict=True)])
+    return torch.from_numpy(X).reshape(A.shape)
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+@pytest.mark.parametrize("n,m", [(1, 1), (2, 2), (4, 2), (6, 3)])
+def test_agrees_with_scipy(batch, n, m):
+    A, B, Q, R = random_systems(batch, n, m, seed=n * 10 + m)
+    sol = solve_dare(A, B, Q, R)
+    assert sol.X.shape == (*batch, n, n) and sol.K.shape == (*batch, m, n)
+    assert sol.ok.shape == batch and bool(sol.ok.all())
+    X_ref = scipy_dare(A, B, Q, R)
+    rel = torch.linalg.matrix_norm(sol.X - X_ref) / torch.linalg.matrix_norm(X_ref)
+    assert rel.max() < 1e-10
+    K_ref = torch.linalg.solve(R + B.mT @ X_ref @ B, B.mT @ X_ref @ A)
+    assert torch.allclose(sol.K, K_ref, rtol=1e-9, atol=1e-11)
+
+
+def test_properties_residual_and_closed_loop_stability():
+    A, B, Q, R = random_systems((20,), 4, 2, seed=3)
+    sol = solve_dare(A, B, Q, R)
+    X, K = sol.X, sol.K
+    res = A.mT @ X @ A - A.mT @ X @ B @ K + Q - X
+    assert torch.linalg.matrix_norm(res).max() < 1e-9 * torch.linalg.matrix_norm(X).max()
+    rho = torch.linalg.eigvals(A - B @ K).abs().amax(-1)
+    assert bool((rho < 1).all())
+    assert torch.allclose(X, X.mT)
+    assert bool((torch.linalg.eigvalsh(X) > 0).all())
+    assert bool((sol.residual < 1e-12).all())
+
+
+def test_broadcasting_shared_costs_and_batched_dynamics():
+    A, B, _, _ = random_systems((2, 3), 3, 1, seed=5)
+    Q, R = torch.eye(3, dtype=F64), torch.eye(1, dtype=F64)
+    sol = solve_dare(A, B[:1], Q, R)  # B broadcasts over the first batch dim
+    one = solve_dare(A[1, 2], B[0, 2], Q, R)
+    assert sol.X.shape == (2, 3, 3, 3)
+    assert torch.allclose(sol.X[1, 2], one.X, rtol=1e-12)
+
+
+def test_near_unit_circle_converges():
+    # Double integrator with a tiny input cost: closed-loop poles close to the unit circle.
+    dt = 1e-3
+    A = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=F64)
+    B = torch.tensor([[0.0], [dt]], dtype=F64)
+    sol = solve_dare(A, B, torch.diag(torch.tensor([1e-4, 0.0], dtype=F64)),
+                     torch.eye(1, dtype=F64))
+    assert bool(sol.ok)
+    X_ref = scipy_dare(A, B, torch.diag(torch.tensor([1e-4, 0.0], dtype=F64)),
+                       torch.eye(1, dtype=F64))
+    assert torch.allclose(sol.X, X_ref, rtol=1e-7)
+    assert int(sol.iterations) > 10
+
+
+def test_undetectable_system_is_flagged_not_silently_wrong():
+    # Stabilizing X is 3; doubling from Q = 0 finds the non-stabilizing X = 0.
+    one = torch.ones(1, 1, dtype=F64)
+    sol = solve_dare(2 * one, one, 0 * one, one)
+    if bool(sol.ok):
+        assert torch.allclose(sol.X, 3 * one)
+    else:
+        assert int(sol.status) == DareStatus.NOT_STABILIZING
+
+
+def test_unstabilizable_element_is_flagged_and_leaves_others_intact():
+    A, B, Q, R = random_systems((4,), 2, 1, seed=7)
+    good = solve_dare(A, B, Q, R)
+    A_bad, B_bad = A.clone(), B.clone()
+    A_bad[2] = torch.diag(torch.tensor([2.0, 0.5], dtype=F64))
+    B_bad[2] = torch.tensor([[0.0], [1.0]], dtype=F64)  # unstable mode is uncontrollable
+    sol = solve_dare(A_bad, B_bad, Q, R)
+    assert sol.ok.tolist() == [True, True, False, True]
+    assert sol.num_failed == 1
+    keep = torch.tensor([0, 1, 3])
+    assert torch.equal(sol.X[keep], good.X[keep])
+    with pytest.raises(SolverError, match="1 of 4"):
+        solve_dare(A_bad, B_bad, Q, R, throw=True)
+
+
+def test_not_converged_is_flagged():
+    A, B, Q, R = random_systems((3,), 4, 2, seed=2)
+    sol = solve_dare(A, B, Q, R, max_iter=1)
+    assert not bool(sol.ok.any())
+    assert bool((sol.status == DareStatus.NOT_CONVERGED).all())
+
+
+def test_warm_start_matches_cold_solve():
+    A, B, Q, R = random_systems((16,), 4, 2, seed=11)
+    cold = solve_dare(A, B, Q, R)
+    g = torch.Generator().manual_seed(0)
+    A2 = A + 1e-3 * torch.randn(A.shape, generator=g, dtype=F64)
+    ref = solve_dare(A2, B, Q, R)
+    warm = solve_dare(A2, B, Q, R, X0=cold.X)
+    assert bool(warm.ok.all())
+    assert torch.allclose(warm.X, ref.X, rtol=1e-8)
+    warm_k = solve_dare(A2, B, Q, R, K0=cold.K)
+    assert torch.allclose(warm_k.K, ref.K, rtol=1e-8, atol=1e-10)
+
+
+def test_warm_start_that_is_not_stabilizing_falls_back():
+    A, B, Q, R = random_systems((6,), 3, 1, seed=4)
+    ref = solve_dare(A, B, Q, R)
+    zero_gain = torch.zeros(6, 1, 3, dtype=F64)  # not stabilizing for unstable A
+    sol = solve_dare(A, B, Q, R, K0=zero_gain)
+    assert bool(sol.ok.all())
+    assert torch.allclose(sol.X, ref.X, rtol=1e-8)
+
+
+def test_float32_close_to_float64():
+    A, B, Q, R = random_systems((10,), 4, 2, seed=8)
+    A = 0.5 * A  # well-conditioned
+    s64 = solve_dare(A, B, Q, R)
+    s32 = solve_dare(*(t.float() for t in (A, B, Q, R)))
+    assert s32.X.dtype == torch.float32
+    assert bool(s32.ok.all())
+    rel = torch.linalg.matrix_norm(s32.X.double() - s64.X) / torch.linalg.matrix_norm(s64.X)
+    assert rel.max() < 1e-4
+
+
+def test_lqr_gain_convenience():
+    A, B, Q, R = random_systems((3,), 2, 1, seed=9)
+    K, ok = lqr_gain(A, B, Q, R)
+    assert torch.equal(K, solve_dare(A, B, Q, R).K) and bool(ok.all())
+
+
+def test_gradcheck_float64():
+    A, B, _, _ = random_systems((2,), 3, 2, seed=12)
+    A = (0.7 * A).requires_grad_()
+    B = B.requires_grad_()
+    g = torch.Generator().manual_seed(1)
+    Lq = torch.randn(2, 3, 3, generator=g, dtype=F64).requires_grad_()
+    Lr = torch.randn(2, 2, 2, generator=g, dtype=F64).requires_grad_()
+
+    def f(A, B, Lq, Lr):
+        Q = Lq @ Lq.mT + 0.5 * torch.eye(3, dtype=F64)
+        R = Lr @ Lr.mT + 0.5 * torch.eye(2, dtype=F64)
+        sol = solve_dare(A, B, Q, R)
+        return sol.X, sol.K
+
+    assert torch.autograd.gradcheck(f, (A, B, Lq, Lr))
+
+
+def test_gradients_match_scipy_finite_differences():
+    A, B, Q, R = random_systems((), 3, 1, seed=13)
+    A = A.requires_grad_()
+    W = torch.randn(3, 3, generator=torch.Generator().manual_seed(2), dtype=F64)
+    loss = (solve_dare(A, B, Q, R).X * W).sum()
+    (grad,) = torch.autograd.grad(loss, A)
+    h = 1e-6
+    fd = torch.zeros(3, 3, dtype=F64)
+    for i in range(3):
+        for j in range(3):
+            E = torch.zeros(3, 3, dtype=F64)
+            E[i, j] = h
+            up = (scipy_dare(A.detach() + E, B, Q, R) * W).sum()
+            down = (scipy_dare(A.detach() - E, B, Q, R) * W).sum()
+            fd[i, j] = (up - down) / (2 * h)
+    assert torch.allclose(grad, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_gradient_of_failed_element_is_zero_and_others_unaffected():
+    A, B, Q, R = random_systems((3,), 2, 1, seed=14)
+    A = A.clone()
+    A[1] = torch.diag(torch.tensor([2.0, 0.5], dtype=F64))
+    B = B.clone()
+    B[1] = torch.tensor([[0.0], [1.0]], dtype=F64)
+    A.requires_grad_()
+    sol = solve_dare(A, B, Q, R)
+    (grad,) = torch.autograd.grad(sol.X.sum(), A)
+    assert bool(torch.isfinite(grad).all())
+    assert torch.equal(grad[1], torch.zeros(2, 2, dtype=F64))
+    alone = A.detach()[0].clone().requires_grad_()
+    (g0,) = torch.autograd.grad(solve_dare(alone, B[0], Q[0], R[0]).X.sum(), alone)
+    assert torch.allclose(grad[0], g0, rtol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(A=torch.eye(2, 3, dtype=F64)), "A must be square"),
+        (dict(B=torch.ones(3, 1, dtype=F64)), r"B must have shape \(\*batch, 2, m\)"),
+        (dict(Q=torch.eye(3, dtype=F64)), r"Q must have shape \(\*batch, 2, 2\)"),
+        (dict(R=torch.eye(2, dtype=F64)), r"R must have shape \(\*batch, 1, 1\)"),
+        (dict(A=torch.ones(4, 2, 2, dtype=F64), B=torch.ones(3, 2, 1, dtype=F64)),
+         "batch shapes do not broadcast"),
+        (dict(A=torch.tensor([[1.0, float("nan")], [0.0, 1.0]], dtype=F64)), "A has non-finite"),
+        (dict(Q=torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=F64)), "Q must be symmetric"),
+        (dict(Q=-torch.eye(2, dtype=F64)), "Q must be positive semi-definite"),
+        (dict(R=torch.zeros(1, 1, dtype=F64)), "R must be positive definite"),
+        (dict(R=torch.eye(1, dtype=torch.float32)), "share one dtype"),
+    ],
+)
+def test_bad_input_names_the_argument(change, match):
+    args = dict(A=torch.eye(2, dtype=F64), B=torch.ones(2, 1, dtype=F64),
+                Q=torch.eye(2, dtype=F64), R=torch.eye(1, dtype=F64))
+    args.update(change)
+    with pytest.raises(InputError, match=match):
+        solve_dare(**args)
+
+
+def test_non_tensor_is_a_type_error():
+    with pytest.raises(TypeError, match="A must be a torch.Tensor"):
+        solve_dare(np.eye(2), torch.ones(2, 1), torch.eye(2), torch.eye(1))
+
+
+def test_symmetry_tolerance_scales_with_the_matrix():
+    # A large Q with round-off asymmetry of relative size 1e-15 is accepted.
+    Q = 1e6 * torch.eye(2, dtype=F64)
+    Q[0, 1] = 1e-9
+    sol = solve_dare(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), Q, torch.eye(2, dtype=F64))
+    assert bool(sol.ok)
