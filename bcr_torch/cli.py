@@ -1,47 +1,196 @@
-"""The ``bcr`` command line: benchmarks now; experiments and plots as they land.
+"""The ``bcr`` command line.
 
-Every user error exits with code 2 and one line on stderr naming the problem.
+    bcr list
+    bcr run NAME|PATH.toml [--runs N] [--steps T] [--seed S] [--backend B]
+            [--controllers ce,bcr] [--out DIR] [--set key=value ...] [--quiet]
+    bcr reproduce [--quick] [--out DIR] [--quiet]
+    bcr plot DIR
+    bcr bench riccati|inference|loop [--quick]
+
+Every user error exits with code 2 and one line on stderr naming the problem, never a
+traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
 import sys
+from pathlib import Path
 
 BENCHMARKS = {
     "riccati": "bcr_torch.benchmarks.riccati",
     "inference": "bcr_torch.benchmarks.inference",
     "loop": "bcr_torch.benchmarks.loop",
 }
+BACKEND_NAMES = ("kalman", "ukf", "pf", "svi")
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse that reports errors as one line with exit code 2 (no usage dump)."""
 
-    def error(self, message: str):  # noqa: D401 - argparse hook
+    def error(self, message: str):
         self.exit(2, f"bcr: error: {message}\n")
 
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bcr", description="Bayesian control rule for adaptive LQR.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sub.add_parser("list", help="the experiments, one line each")
+
+    run = sub.add_parser("run", help="run one experiment")
+    run.add_argument("experiment", help="experiment name (see `bcr list`) or a .toml path")
+    run.add_argument("--runs", type=int)
+    run.add_argument("--steps", type=int)
+    run.add_argument("--seed", type=int)
+    run.add_argument("--backend", help=f"inference backend: {', '.join(BACKEND_NAMES)}")
+    run.add_argument("--controllers", help="comma-separated controller keys, e.g. ce,bcr")
+    run.add_argument("--out", help="output folder (checkpoints, results, figures); resumable")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config field, e.g. --set posterior.alpha=0.1")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    rep = sub.add_parser("reproduce", help="all paper experiments beside the paper's numbers")
+    rep.add_argument("--quick", action="store_true", help="fewer runs and steps (minutes)")
+    rep.add_argument("--out", default="results/reproduce", help="output folder")
+    rep.add_argument("--quiet", action="store_true")
+
+    plot = sub.add_parser("plot", help="figures from a saved run folder")
+    plot.add_argument("folder")
+
     bench = sub.add_parser("bench", help="speed benchmarks (print a table)")
     bench.add_argument("which", choices=sorted(BENCHMARKS), help="which benchmark")
     bench.add_argument("--quick", action="store_true", help="fewer sizes and repeats")
     return parser
 
 
+def _overrides(args) -> list[str]:
+    over = list(args.set)
+    for name in ("runs", "steps", "seed"):
+        value = getattr(args, name)
+        if value is not None:
+            if value < 1 and name != "seed":
+                raise _UsageError(f"--{name} must be >= 1, got {value}")
+            over.append(f"{name}={value}")
+    if args.backend is not None:
+        if args.backend not in BACKEND_NAMES:
+            raise _UsageError(f"unknown backend {args.backend!r}; valid: "
+                              f"{', '.join(BACKEND_NAMES)}")
+        over.append(f'posterior.backend="{args.backend}"')
+    if args.controllers is not None:
+        keys = [k.strip() for k in args.controllers.split(",") if k.strip()]
+        over.append("controllers=" + json.dumps(keys))
+    return over
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _print_table(all_results: list[dict]) -> None:
+    print(f"{'experiment':<16} {'controller':<10} {'gain error (ours)':>22} "
+          f"{'paper':>16} {'cost':>12} {'failed':>7} {'diverged':>8}")
+    for res in all_results:
+        for key, r in res["controllers"].items():
+            g = r["gain_error"]
+            paper = res.get("paper", {}).get(key)
+            ptxt = f"{paper[0]:.3f} +- {paper[1]:.3f}" if paper else "-"
+            print(f"{res['experiment']:<16} {key:<10} "
+                  f"{g['mean']:>11.3f} +- {g['sem']:<8.3f} {ptxt:>16} "
+                  f"{r['cost']['mean']:>12.4g} {r['failed_solves']:>7} "
+                  f"{r['diverged_runs']:>8}")
+        ratio = _ratio(res)
+        if ratio:
+            print(f"{'':<16} {'ratio':<10} {ratio[0]:>11.2f}x{'':>10} {ratio[1]:>15}")
+
+
+def _ratio(res: dict):
+    c = res["controllers"]
+    base = "ce" if "ce" in c else "pi" if "pi" in c else None
+    if base is None or "bcr" not in c:
+        return None
+    ours = c[base]["gain_error"]["mean"] / c["bcr"]["gain_error"]["mean"]
+    paper = res.get("paper", {})
+    ptxt = f"{paper[base][0] / paper['bcr'][0]:.2f}x" if base in paper and "bcr" in paper \
+        else "-"
+    return ours, ptxt
+
+
+QUICK = ["runs=20"]
+QUICK_STEPS = {"pointmass": 1500, "random-plants": 300, "direct-massless": 1500,
+               "direct-random": 1500}
+REPRODUCE = ["pointmass", "random-plants", "direct-massless", "direct-random"]
+
+
+def _reproduce(args) -> int:
+    from bcr_torch.config import load_config
+    from bcr_torch.experiment import run_experiment
+    from bcr_torch.plots import plot_folder
+
+    all_results = []
+    for name in REPRODUCE:
+        over = [*QUICK, f"steps={QUICK_STEPS[name]}"] if args.quick else []
+        cfg = load_config(name, over)
+        folder = Path(args.out) / ("quick" if args.quick else "full") / name
+        all_results.append(run_experiment(cfg, folder, quiet=args.quiet))
+        plot_folder(folder)
+    print()
+    _print_table(all_results)
+    print(f"\nfigures and results.json in {Path(args.out) / ('quick' if args.quick else 'full')}")
+    return 0
+
+
+def _run(args) -> int:
+    from bcr_torch.experiment import run_experiment
+
+    from bcr_torch.config import load_config
+
+    cfg = load_config(args.experiment, _overrides(args))
+    res = run_experiment(cfg, args.out, quiet=args.quiet)
+    if args.out:
+        from bcr_torch.plots import plot_folder
+
+        plot_folder(args.out)
+    _print_table([res])
+    print(f"wall time {res['wall_seconds']:.1f} s" + (f"; results in {args.out}"
+                                                      if args.out else ""))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    if args.command == "bench":
-        import importlib
+    from bcr_torch.errors import InputError
+    from bcr_torch.simulate import Interrupted
 
+    try:
+        if args.command == "list":
+            from bcr_torch.config import list_experiments, load_config
+
+            for name in list_experiments():
+                print(f"{name:<16} {load_config(name).description}")
+            return 0
+        if args.command == "run":
+            return _run(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
+        if args.command == "plot":
+            from bcr_torch.plots import plot_folder
+
+            for path in plot_folder(args.folder):
+                print(path)
+            return 0
         module = importlib.import_module(BENCHMARKS[args.which])
         module.main(quick=args.quick)
         return 0
-    parser.error(f"unknown command {args.command!r}")
-    return 2
+    except (InputError, _UsageError, FileNotFoundError) as error:
+        print(f"bcr: error: {error}", file=sys.stderr)
+        return 2
+    except Interrupted as stop:
+        print(f"bcr: {stop}; run the same command again to resume", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,213 @@
+"""Experiment configs: TOML files in ``experiments/`` mapped onto typed dataclasses.
+
+Every field the paper leaves open is a field here, with its default and the reason in
+``docs/reproduction.md``. Unknown keys and values of the wrong type are errors that name the
+key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
+from bcr_torch.errors import InputError
+
+EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
+KINDS = ("indirect", "direct")
+PLANTS = ("point_mass", "random", "massless")
+CONTROLLER_KEYS = {"indirect": ("ce", "bcr", "oracle"), "direct": ("pi", "bcr", "oracle")}
+
+
+class ConfigError(InputError):
+    """A config file or override is malformed; the message names the key."""
+
+
+@dataclass
+class PlantConfig:
+    type: str = "point_mass"
+    dt: float = 0.01
+    mass: float = 1.0
+    noise_scale: float = 0.25  # Omega_xi = sqrt(dt) diag(0, s, 0, s) for the point mass
+    state_dim: int = 4  # random plants
+    control_dim: int = 2
+    low: float = 0.0
+    high: float = 1.0
+    noise_std: float = 0.0  # isotropic process noise of random / mass-less plants
+    point_mass_noise: bool = True  # random plants reuse the point mass's noise if 4 x 2
+
+
+@dataclass
+class CostConfig:
+    Q: list = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0], [0, 0, 1.0, 0],
+                                             [0, 0, 0, 0.01]])
+    R: list = field(default_factory=lambda: [[0.001, 0], [0, 0.001]])
+    random: bool = False  # Q, R ~ inverse Wishart(I, dof) per run instead (Table 3)
+    dof: int = 2
+
+
+@dataclass
+class TaskConfig:
+    trial_length: int = 100
+    start: str = "periphery"
+    start_radius: float = 0.5
+    cost_noise_std: float = 0.0
+    divergence_bound: float = 1e6
+
+
+@dataclass
+class BCRConfig:
+    max_resamples: int = 3
+    noise_floor: float = 1e-6
+
+
+@dataclass
+class PIConfig:
+    improve_every: int = 100
+    exploration_std: float = 0.2
+    rls_init: float = 100.0
+    initial_cost_ratio: float = 10.0  # stabilizing start: LQR gain for cost (I, r I); 0: L = 0
+
+
+@dataclass
+class ExperimentConfig:
+    name: str = "experiment"
+    description: str = ""
+    kind: str = "indirect"
+    runs: int = 100
+    steps: int = 5000
+    window: int = 3000
+    seed: int = 0
+    controllers: list = field(default_factory=lambda: ["ce", "bcr"])
+    checkpoint_every: int = 500
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    posterior: PosteriorSpec = field(default_factory=PosteriorSpec)
+    bcr: BCRConfig = field(default_factory=BCRConfig)
+    pi: PIConfig = field(default_factory=PIConfig)
+    paper: dict = field(default_factory=dict)  # {"ce": [mean, sem], ...}: the paper's numbers
+    paper_table: str = ""
+
+    def validate(self) -> ExperimentConfig:
+        _one_of("kind", self.kind, KINDS)
+        _one_of("plant.type", self.plant.type, PLANTS)
+        _one_of("posterior.drift", self.posterior.drift, DRIFTS)
+        from inference import BACKENDS
+
+        _one_of("posterior.backend", self.posterior.backend, tuple(BACKENDS))
+        for name in ("runs", "steps", "window", "checkpoint_every", "task.trial_length"):
+            value = _get(self, name)
+            if value < 1:
+                raise ConfigError(f"{name} must be >= 1, got {value}")
+        if self.window > self.steps:
+            raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
+        if not self.controllers:
+            raise ConfigError("controllers must name at least one controller")
+        for key in self.controllers:
+            _one_of("controllers", key, CONTROLLER_KEYS[self.kind])
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _one_of(name, value, options):
+    if value not in options:
+        raise ConfigError(f"{name} must be one of {', '.join(options)}; got {value!r}")
+
+
+def _get(obj, dotted):
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _check_type(name: str, value, hint):
+    """Raise naming ``name`` unless ``value`` fits the annotation ``hint`` (TOML types)."""
+    origin = typing.get_origin(hint)
+    options = typing.get_args(hint) if origin in (typing.Union, __import__("types").UnionType) \
+        else (hint,)
+    for option in options:
+        base = typing.get_origin(option) or option
+        if base is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if base is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if base in (str, bool, list, dict) and isinstance(value, base):
+            return value
+    names = " or ".join(getattr(o, "__name__", str(o)) for o in options)
+    raise ConfigError(f"{name} must be {names}, got {type(value).__name__} {value!r}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from nested dicts; unknown keys and wrong types raise."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"unknown config key {prefix}{unknown[0]}; valid keys: "
+                          f"{', '.join(sorted(fields))}")
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_dict(hint, value, f"{prefix}{key}.")
+        else:
+            kwargs[key] = _check_type(f"{prefix}{key}", value, hint)
+    return cls(**kwargs)
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """``"posterior.backend=ukf"`` -> (["posterior", "backend"], "ukf"); values parse as TOML
+    (numbers, booleans, lists, quoted strings) and fall back to a bare string."""
+    if "=" not in text:
+        raise ConfigError(f"--set expects key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfig:
+    """Load an experiment by name (``experiments/NAME.toml``) or path, apply ``key=value``
+    overrides, validate."""
+    path = Path(name_or_path)
+    if not path.suffix == ".toml":
+        path = EXPERIMENTS_DIR / f"{name_or_path}.toml"
+        if not path.exists():
+            raise ConfigError(f"unknown experiment {name_or_path!r}; valid: "
+                              f"{', '.join(list_experiments())}")
+    elif not path.exists():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"malformed TOML in {path}: {error}") from None
+    overridden = set()
+    for override in overrides:
+        keys, value = parse_override(override)
+        overridden.add(".".join(keys))
+        target = data
+        for key in keys[:-1]:
+            target = target.setdefault(key, {})
+            if not isinstance(target, dict):
+                raise ConfigError(f"--set {override}: {key} is not a table")
+        target[keys[-1]] = value
+    cfg = from_dict(ExperimentConfig, data)
+    if "steps" in overridden and "window" not in overridden:
+        # A shorter run keeps the same share of final steps in its summary window.
+        full = from_dict(ExperimentConfig, tomllib.loads(path.read_text()))
+        cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
+    return cfg.validate()
+
+
+def list_experiments() -> list[str]:
+    return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml"))

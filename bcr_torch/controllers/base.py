@@ -1,0 +1,76 @@
+"""The controller interface the simulator talks to.
+
+A controller acts with a linear feedback ``u = -L x`` (plus, for policy iteration, exploration
+noise) and learns from each transition. New controllers subclass :class:`Controller`; the
+simulator needs nothing else from them.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+
+from bcr_torch.tasks import LQTask
+
+
+class Controller(ABC):
+    """One controller driving a batch of B independent runs.
+
+    Lifecycle: ``start(task, generator)`` once, then per step ``act(x)`` and
+    ``observe(x, u, x_next, cost, alive)``. ``generator`` is the controller's own random
+    stream (posterior samples, exploration noise), separate from the plant's.
+
+    Attributes:
+        key: short name used in results (``ce``, ``bcr``, ``pi``, ``oracle``).
+        failed_solves: `(B,)` int64, steps on which no stabilizing gain could be computed for
+            the run (the previous gain was kept).
+    """
+
+    key: str = "controller"
+
+    def start(self, task: LQTask, generator: torch.Generator) -> None:
+        self.task = task
+        self.generator = generator
+        B, m, n = task.num_runs, task.control_dim, task.state_dim
+        self.gain = torch.zeros(B, m, n, dtype=task.dtype)
+        self.failed_solves = torch.zeros(B, dtype=torch.int64)
+        self._start()
+
+    def _start(self) -> None:  # noqa: B027 - optional hook
+        """Set up per-run state (posterior, estimators) after ``start``."""
+
+    @abstractmethod
+    def act(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x `(B, n)` -> (u `(B, m)`, executed gain L `(B, m, n)`)."""
+
+    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
+                cost: torch.Tensor, alive: torch.Tensor) -> None:  # noqa: B027 - optional
+        """Learn from a transition: x `(B, n)`, u `(B, m)`, x_next `(B, n)`, observed cost
+        `(B,)`; ``alive`` `(B,)` bool is False for runs that must not learn this step."""
+
+    def parameter_trace(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Posterior mean and std of the first parameter, `(B,)` each, for the figures."""
+        return None
+
+    # ----------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {"gain": self.gain.clone(), "failed_solves": self.failed_solves.clone(),
+                "generator": self.generator.get_state(), **self._extra_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.gain = state["gain"].clone()
+        self.failed_solves = state["failed_solves"].clone()
+        self.generator.set_state(state["generator"])
+        self._load_extra_state(state)
+
+    def _extra_state(self) -> dict:
+        return {}
+
+    def _load_extra_state(self, state: dict) -> None:  # noqa: B027 - optional hook
+        pass
+
+
+def feedback(gain: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``u = -L x``: gain `(B, m, n)`, x `(B, n)` -> `(B, m)`."""
+    return -(gain @ x[..., None])[..., 0]

@@ -1,0 +1,52 @@
+"""How a learning controller builds its posterior: backend, prior and drift, as plain data.
+
+The spec is a plain, picklable dataclass so an experiment config maps onto it one to one and a
+sweep can ship it to another process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from inference import Filter, RandomWalkDrift, RobbinsMonroDrift, make_filter
+
+DRIFTS = ("robbins_monro", "random_walk", "none")
+
+
+@dataclass
+class PosteriorSpec:
+    """Backend, Gaussian prior ``N(prior_mean, prior_std^2 I)`` and drift of the parameters.
+
+    Attributes:
+        backend: ``kalman``, ``ukf``, ``pf`` or ``svi`` (see ``inference.BACKENDS``).
+        prior_mean: scalar for every parameter, or a list of ``param_dim`` numbers.
+        prior_std: prior standard deviation of every parameter.
+        drift: ``robbins_monro`` (the paper's adaptive Omega), ``random_walk`` (fixed Omega)
+            or ``none`` (static parameters).
+        drift_std: standard deviation of the initial (or fixed) drift per step.
+        alpha: Robbins-Monro step size (the paper: 0.05).
+        options: keyword options of the backend (e.g. ``{"preset": "unweighted"}`` for the
+            UKF, ``{"num_particles": 1000}`` for the particle filter).
+    """
+
+    backend: str = "kalman"
+    prior_mean: float | list[float] = 0.0
+    prior_std: float = 1.0
+    drift: str = "robbins_monro"
+    drift_std: float = 1e-3
+    alpha: float = 0.05
+    options: dict = field(default_factory=dict)
+
+    def build(self, model, batch: int, dtype: torch.dtype) -> Filter:
+        """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``)."""
+        d = model.param_dim
+        mean = torch.as_tensor(self.prior_mean, dtype=dtype)
+        mean = mean.expand(d).clone() if mean.dim() == 0 else mean
+        cov = self.prior_std**2 * torch.eye(d, dtype=dtype)
+        omega = self.drift_std**2 * torch.eye(d, dtype=dtype)
+        drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),
+                 "random_walk": lambda: RandomWalkDrift(omega),
+                 "none": lambda: None}[self.drift]()
+        return make_filter(self.backend, model, mean, cov, drift, (batch,), **self.options)

@@ -1,0 +1,144 @@
+"""The paper's two inference problems as ``inference`` observation models.
+
+* indirect (section 3.1): theta = w, the row-major flatten of ``[F G]`` `(n, n+m)`; context
+  ``z = (x_t, u_t)`` `(*batch, n+m)`; observation ``x_{t+1}`` `(*batch, n)`; linear in w with
+  ``H(z) = kron(I_n, z^T)`` `(*batch, n, n(n+m))`, so the Kalman filter is exact.
+* direct (section 3.2): theta = unconstrained Cholesky parameters of the Q-function matrix
+  ``M = m^T m`` `(n+m, n+m)`; context ``(x_t, u_t, x_{t+1})`` `(*batch, 2n+m)`; observation the
+  cost ``c_t`` `(*batch, 1)`, predicted by ``z^T M z - z'^T M z'`` with
+  ``z' = (x_{t+1}, -L x_{t+1})``.
+
+Sign convention: ``L = M22^{-1} M21`` and the control is ``u = -L x``. The paper's eq. (4)
+writes ``L = -M22^{-1} M21`` next to ``u = -L x``, which contradicts its own intervention model
+``delta(u + M22^{-1} M21 x)``; we follow the intervention model.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from inference import CholeskyTransform, FunctionObservation, InferenceInputError, LinearObservation
+
+__all__ = [
+    "DirectCostObservation",
+    "direct_cost_observation_model",
+    "gain_from_q_matrix",
+    "indirect_observation_model",
+    "pack_dynamics",
+    "q_matrix",
+    "unpack_dynamics",
+]
+
+
+def _check_sizes(n: int, m: int) -> None:
+    for name, value in (("n", n), ("m", m)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise InferenceInputError(f"{name}: expected a positive int, got {value!r}")
+
+
+# ---------------------------------------------------------------------- indirect
+def unpack_dynamics(w: torch.Tensor, n: int, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """w `(*batch, n(n+m))` -> F `(*batch, n, n)`, G `(*batch, n, m)` (row-major ``[F G]``)."""
+    _check_sizes(n, m)
+    if w.shape[-1] != n * (n + m):
+        raise InferenceInputError(
+            f"w: expected shape (*batch, {n * (n + m)}), got {tuple(w.shape)}"
+        )
+    fg = w.reshape(*w.shape[:-1], n, n + m)
+    return fg[..., :n], fg[..., n:]
+
+
+def pack_dynamics(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """F `(*batch, n, n)`, G `(*batch, n, m)` -> w `(*batch, n(n+m))`."""
+    if f.shape[-1] != f.shape[-2] or g.shape[-2] != f.shape[-2]:
+        raise InferenceInputError(
+            f"F, G: expected shapes (*batch, n, n) and (*batch, n, m), "
+            f"got {tuple(f.shape)} and {tuple(g.shape)}"
+        )
+    batch = torch.broadcast_shapes(f.shape[:-2], g.shape[:-2])
+    fg = torch.cat([f.expand(*batch, *f.shape[-2:]), g.expand(*batch, *g.shape[-2:])], dim=-1)
+    return fg.reshape(*batch, -1)
+
+
+def _kron_identity(n: int):
+    def matrix_fn(z: torch.Tensor) -> torch.Tensor:
+        """z `(*batch, n+m)` -> H = kron(I_n, z^T) `(*batch, n, n(n+m))`."""
+        eye = torch.eye(n, dtype=z.dtype, device=z.device)
+        return (eye[:, :, None] * z[..., None, None, :]).reshape(*z.shape[:-1], n, -1)
+
+    return matrix_fn
+
+
+def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> LinearObservation:
+    """x_{t+1} ~ N([F G] z_t, noise_cov) as a linear model in w (paper eq. 3).
+
+    Args:
+        n, m: state and control sizes.
+        noise_cov: Omega_xi `(n, n)` or `(*batch, n, n)`, positive definite (regularise the
+            point mass's singular sqrt(dt) diag(0, 1/4, 0, 1/4), e.g. by a small diagonal).
+    """
+    _check_sizes(n, m)
+    return LinearObservation(
+        _kron_identity(n), noise_cov, param_dim=n * (n + m), obs_dim=n, context_dim=n + m
+    )
+
+
+# ---------------------------------------------------------------------- direct
+def gain_from_q_matrix(q: torch.Tensor, n: int) -> torch.Tensor:
+    """L = M22^{-1} M21 `(*batch, m, n)` from M `(*batch, n+m, n+m)`; the control is u = -L x."""
+    if q.dim() < 2 or q.shape[-1] != q.shape[-2] or not 0 < n < q.shape[-1]:
+        raise InferenceInputError(
+            f"M: expected shape (*batch, n+m, n+m) with n={n} < n+m, got {tuple(q.shape)}"
+        )
+    return torch.linalg.solve(q[..., n:, n:], q[..., n:, :n])
+
+
+def q_matrix(
+    f: torch.Tensor, g: torch.Tensor, q: torch.Tensor, r: torch.Tensor, v: torch.Tensor
+) -> torch.Tensor:
+    """[[Q + F^T V F, F^T V G], [G^T V F, R + G^T V G]] `(*batch, n+m, n+m)` for a plant."""
+    top = torch.cat([q + f.mT @ v @ f, f.mT @ v @ g], dim=-1)
+    bottom = torch.cat([g.mT @ v @ f, r + g.mT @ v @ g], dim=-1)
+    return torch.cat([top, bottom], dim=-2)
+
+
+class DirectCostObservation(FunctionObservation):
+    """c_t ~ N(z^T M z - z'^T M z', sigma^2) with M = m^T m from ``transform``.
+
+    Attributes:
+        n, m: state and control sizes; transform: the :class:`CholeskyTransform` of size n+m.
+    """
+
+    def __init__(self, n: int, m: int, sigma: float, positive: str = "exp"):
+        _check_sizes(n, m)
+        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+            raise InferenceInputError(f"sigma: expected a positive number, got {sigma!r}")
+        self.n, self.m = n, m
+        self.transform = CholeskyTransform(n + m, positive)
+        noise = torch.full((1, 1), float(sigma) ** 2, dtype=torch.float64)
+        super().__init__(
+            self._predict_cost, noise, self.transform.dim, obs_dim=1, context_dim=2 * n + m
+        )
+
+    def _predict_cost(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """theta `(*b, [P,] d)`, context `(*b, [1,] 2n+m)` -> c_hat `(*b, [P,] 1)`."""
+        n, k = self.n, self.n + self.m
+        q = self.transform.to_matrix(theta)
+        z, x_next = context[..., :k], context[..., k:]
+        batch = torch.broadcast_shapes(q.shape[:-2], context.shape[:-1])
+        q = q.expand(*batch, k, k)
+        z, x_next = z.expand(*batch, k), x_next.expand(*batch, n)
+        gain = gain_from_q_matrix(q, n)
+        z_next = torch.cat([x_next, -(gain @ x_next.unsqueeze(-1)).squeeze(-1)], dim=-1)
+        now = torch.einsum("...i,...ij,...j->...", z, q, z)
+        later = torch.einsum("...i,...ij,...j->...", z_next, q, z_next)
+        return (now - later).unsqueeze(-1)
+
+
+def direct_cost_observation_model(
+    n: int, m: int, sigma: float, positive: str = "exp"
+) -> DirectCostObservation:
+    """The direct (Q-function) cost model; sigma is the cost noise's standard deviation."""
+    return DirectCostObservation(n, m, sigma, positive)

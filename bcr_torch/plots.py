@@ -1,0 +1,166 @@
+"""Figure 1 of the paper, panels a-h, as PNGs from a saved run folder (``bcr plot DIR``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display needed
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bcr_torch.config import ExperimentConfig, from_dict  # noqa: E402
+
+COLORS = {"ce": "tab:blue", "bcr": "tab:red", "pi": "tab:green", "oracle": "black"}
+LABELS = {"ce": "certainty equivalent", "bcr": "Bayesian control rule",
+          "pi": "policy iteration", "oracle": "oracle"}
+
+
+def plot_folder(folder: str | Path) -> list[Path]:
+    """Write the figures that the traces in ``folder`` support; return their paths."""
+    folder = Path(folder)
+    config_file = folder / "config.json"
+    if not config_file.exists():
+        raise FileNotFoundError(f"{folder} has no config.json; is it a `bcr run --out` folder?")
+    cfg = from_dict(ExperimentConfig, json.loads(config_file.read_text())["config"])
+    traces = {p.stem.removeprefix("trace_"): dict(np.load(p))
+              for p in sorted(folder.glob("trace_*.npz"))}
+    if not traces:
+        raise FileNotFoundError(f"{folder} has no trace_*.npz files yet")
+    from bcr_torch.experiment import build_task
+
+    optimal = build_task(cfg).optimal.K.numpy()
+    written = []
+    if cfg.kind == "indirect":
+        written += _indirect_panels(folder, cfg, traces, optimal)
+    else:
+        written += _direct_panels(folder, cfg, traces)
+    written.append(_learning_curves(folder, cfg, traces))
+    return written
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _indirect_panels(folder, cfg, traces, optimal):
+    out = []
+    dt = cfg.plant.dt if cfg.plant.type == "point_mass" else 1.0
+    unit = "time [s]" if cfg.plant.type == "point_mass" else "time step"
+    bcr = traces.get("bcr")
+    if bcr is not None:
+        t = np.arange(len(bcr["param_mean"])) * dt
+        mean, std = bcr["param_mean"][:, 0], bcr["param_std"][:, 0]
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(t, mean, color="tab:red", label="posterior mean")
+        ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
+                        label="+- 2 std")
+        true_f = build_true_first(cfg)
+        if true_f is not None:
+            ax.axhline(true_f, color="black", lw=0.8, ls="--", label="true value")
+        ax.set(xlabel=unit, ylabel="estimate of F[0, 0]",
+               title="(a) estimate of the first entry of F, run 0")
+        ax.set_ylim(np.nanmin(mean[len(mean) // 20:]) - 0.5, np.nanmax(mean) + 0.5)
+        ax.legend(fontsize=8)
+        out.append(_save(fig, folder / "fig1a_parameter_estimate.png"))
+
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(t, bcr["gain_first"][:, 0], color="tab:red", lw=0.6, label="sampled L[0, 0]")
+        ax.axhline(optimal[0, 0, 0], color="black", lw=1, label="optimal L*[0, 0]")
+        lo, hi = np.percentile(bcr["gain_first"][:, 0], [2, 98])
+        ax.set_ylim(min(lo, optimal[0, 0, 0]) - 5, max(hi, optimal[0, 0, 0]) + 5)
+        ax.set(xlabel=unit, ylabel="gain", title="(b) sampled feedback gain, run 0")
+        ax.legend(fontsize=8)
+        out.append(_save(fig, folder / "fig1b_sampled_gain.png"))
+
+        out.append(_trajectory_panels(folder, cfg, bcr, "bcr", "fig1cd_trajectories.png",
+                                      "(c, d)"))
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for key, tr in traces.items():
+        t = np.arange(len(tr["gain_mean"])) * dt
+        axes[0].plot(t, tr["gain_mean"][:, 0, 0], color=COLORS.get(key), label=LABELS.get(key))
+        axes[1].semilogy(t, tr["gain_var"][:, 0, 0] + 1e-12, color=COLORS.get(key),
+                         label=LABELS.get(key))
+    axes[0].axhline(optimal[:, 0, 0].mean(), color="black", lw=0.8, ls="--",
+                    label="optimal (mean over runs)")
+    axes[0].set(xlabel=unit, ylabel="L[0, 0]", title="(e) mean executed gain over runs")
+    axes[1].set(xlabel=unit, ylabel="variance", title="(f) variance of executed gain over runs")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    out.append(_save(fig, folder / "fig1ef_gain_over_runs.png"))
+    return out
+
+
+def build_true_first(cfg):
+    if cfg.plant.type == "point_mass":
+        return 1.0  # F[0, 0] of the point mass
+    return None
+
+
+def _trial_slices(T: int, trial: int, count: int, last: bool):
+    trials = T // trial
+    chosen = range(max(trials - count, 0), trials) if last else range(min(count, trials))
+    return [slice(k * trial, (k + 1) * trial) for k in chosen]
+
+
+def _trajectory_panels(folder, cfg, tr, key, name, tag):
+    states = tr["states"][:, 0]  # run 0, (T, n)
+    trial = cfg.task.trial_length
+    planar = cfg.plant.type == "point_mass"
+    xi, yi = (0, 2) if planar else (0, 1)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for last, color, label in ((False, "tab:blue", "first 5 trials"),
+                               (True, "black", "last 5 trials")):
+        for i, sl in enumerate(_trial_slices(len(states), trial, 5, last)):
+            seg = states[sl]
+            axes[0].plot(seg[:, xi], seg[:, yi], color=color, lw=1,
+                         label=label if i == 0 else None)
+            if planar:
+                speed = np.hypot(seg[:, 1], seg[:, 3])
+            else:
+                speed = np.linalg.norm(np.diff(seg, axis=0), axis=-1)
+            axes[1].plot(np.arange(len(speed)), speed, color=color, lw=1,
+                         label=label if i == 0 else None)
+    axes[0].plot(0, 0, "k+", ms=12)
+    axes[0].set(xlabel="x", ylabel="y", title=f"{tag} trajectories, {LABELS[key]}, run 0")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    axes[1].set(xlabel="step within trial", ylabel="speed", title="speed profiles")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    return _save(fig, folder / name)
+
+
+def _direct_panels(folder, cfg, traces):
+    out = []
+    for key, tag in (("bcr", "(g)"), ("pi", "(h)")):
+        if key in traces:
+            out.append(_trajectory_panels(folder, cfg, traces[key], key,
+                                          f"fig1{tag[1]}_{key}_trajectories.png", tag))
+    return out
+
+
+def _learning_curves(folder, cfg, traces):
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for key, tr in traces.items():
+        err = tr["gain_error"]
+        mean = np.nanmean(err, axis=1)
+        axes[0].semilogy(mean, color=COLORS.get(key), label=LABELS.get(key))
+        trial = cfg.task.trial_length
+        T = (len(tr["cost"]) // trial) * trial
+        per_trial = np.nanmean(tr["cost"][:T].reshape(-1, trial, tr["cost"].shape[1]),
+                               axis=(1, 2))
+        axes[1].semilogy(np.arange(len(per_trial)), per_trial, color=COLORS.get(key),
+                         label=LABELS.get(key))
+    axes[0].axvspan(len(mean) - cfg.window, len(mean), color="0.9", label="summary window")
+    axes[0].set(xlabel="time step", ylabel="mean |L - L*|",
+                title=f"{cfg.name}: gain error (mean over runs)")
+    axes[1].set(xlabel="trial", ylabel="mean stage cost", title="cost per trial")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    return _save(fig, folder / "learning_curves.png")

@@ -1,0 +1,191 @@
+"""Closed-loop simulation of one controller on a batch of runs, with checkpoints.
+
+Common random numbers: the plant's noise, the cost noise and the trial starts come from one
+generator seeded by the experiment seed and are drawn in the same order whatever the
+controller does, so every controller in a comparison meets identical ("frozen") noise. The
+controller's own sampling has its own generator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+from dataclasses import dataclass
+
+import torch
+
+from bcr_torch.controllers.base import Controller
+from bcr_torch.tasks import LQTask
+
+# Offsets that separate the random streams of one experiment seed.
+PLANT_STREAM, CONTROLLER_STREAM = 0, 7919
+
+
+@dataclass
+class Trace:
+    """Per-step records of one controller, `(T, ...)` with T the number of steps.
+
+    Attributes:
+        gain_error: `(T, B)` mean over gain entries of ``|L_t - L*|``.
+        cost: `(T, B)` stage cost ``x'Qx + u'Ru`` (without observation noise).
+        gain_first: `(T, B)` the executed gain's first entry ``L_t[0, 0]``.
+        gain_mean, gain_var: `(T, m, n)` mean and variance of the executed gain over runs.
+        states: `(T, k, n)` trajectories of the first k runs (for the figures).
+        param_mean, param_std: `(T, B)` posterior mean and std of the first parameter
+            (NaN for controllers without a posterior).
+        failed_solves: `(T,)` cumulative count, over all runs, of steps without a stabilizing
+            gain up to each step.
+        diverged: `(B,)` bool, runs stopped because the state left ``divergence_bound``.
+    """
+
+    gain_error: torch.Tensor
+    cost: torch.Tensor
+    gain_first: torch.Tensor
+    gain_mean: torch.Tensor
+    gain_var: torch.Tensor
+    states: torch.Tensor
+    param_mean: torch.Tensor
+    param_std: torch.Tensor
+    failed_solves: torch.Tensor
+    diverged: torch.Tensor
+
+    @classmethod
+    def empty(cls, steps: int, task: LQTask, keep_states: int = 5) -> Trace:
+        B, m, n = task.num_runs, task.control_dim, task.state_dim
+        nan = float("nan")
+        f64 = torch.float64
+        return cls(
+            gain_error=torch.full((steps, B), nan, dtype=f64),
+            cost=torch.full((steps, B), nan, dtype=f64),
+            gain_first=torch.full((steps, B), nan, dtype=f64),
+            gain_mean=torch.full((steps, m, n), nan, dtype=f64),
+            gain_var=torch.full((steps, m, n), nan, dtype=f64),
+            states=torch.full((steps, min(keep_states, B), n), nan, dtype=f64),
+            param_mean=torch.full((steps, B), nan, dtype=f64),
+            param_std=torch.full((steps, B), nan, dtype=f64),
+            failed_solves=torch.zeros(steps, dtype=torch.int64),
+            diverged=torch.zeros(B, dtype=torch.bool),
+        )
+
+    def as_dict(self) -> dict[str, torch.Tensor]:
+        return dict(self.__dict__)
+
+
+class Interrupted(Exception):
+    """Raised after Ctrl-C once the checkpoint is safely written."""
+
+
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """Turn Ctrl-C into a flag checked between steps, so a checkpoint never holds half a step.
+
+    Yields a one-element list that becomes ``[True]`` once Ctrl-C was pressed. Outside the main
+    thread (where signals cannot be caught) it yields a flag that never flips.
+    """
+    flag = [False]
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        flag[0] = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
+             checkpoint_path: str | None = None, checkpoint_every: int = 500,
+             progress=None) -> Trace:
+    """Run ``controller`` on ``task`` for ``steps`` steps.
+
+    Args:
+        task: the plant, cost and trial structure for B runs.
+        controller: any :class:`Controller`.
+        steps: number of time steps T.
+        seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM``, the
+            controller ``seed + CONTROLLER_STREAM``.
+        checkpoint_path: if given, the full state is saved there every ``checkpoint_every``
+            steps and on Ctrl-C; if the file exists the run resumes from it and ends with the
+            same numbers as an uninterrupted run.
+        progress: optional callable ``progress(steps_done)`` (e.g. a tqdm ``update``).
+
+    Returns:
+        The :class:`Trace`. A run whose state diverges (non-finite or beyond
+        ``task.divergence_bound``) is flagged in ``trace.diverged``, stops learning and is
+        held at the origin; the other runs are untouched.
+    """
+    plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
+    ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
+    controller.start(task, ctrl_gen)
+    trace = Trace.empty(steps, task)
+    optimal = task.optimal.K
+    x = task.initial_states(plant_gen)
+    start = 0
+    if checkpoint_path and os.path.exists(checkpoint_path):
+        state = torch.load(checkpoint_path, weights_only=False)
+        start, x = state["t"], state["x"]
+        plant_gen.set_state(state["plant_generator"])
+        controller.load_state_dict(state["controller"])
+        trace = Trace(**state["trace"])
+        if progress:
+            progress(start)
+
+    def save(t):
+        if checkpoint_path:
+            tmp = checkpoint_path + ".tmp"
+            torch.save({"t": t, "x": x, "plant_generator": plant_gen.get_state(),
+                        "controller": controller.state_dict(), "trace": trace.as_dict()}, tmp)
+            os.replace(tmp, checkpoint_path)  # atomic: a crash never leaves half a file
+
+    B = task.num_runs
+    with _deferred_interrupt() as interrupted:
+        for t in range(start, steps):
+            u, gain = controller.act(x)
+            noise = task.plant.sample_noise((B,), plant_gen)
+            cost_noise = torch.randn(B, generator=plant_gen, dtype=task.dtype)
+            live = ~trace.diverged
+            u = torch.where(live[:, None], u, 0.0)
+            x_next = task.plant.step(x, u, noise)
+            cost = task.stage_cost(x, u)
+            fine = torch.isfinite(x_next).all(-1) & (x_next.norm(dim=-1) < task.divergence_bound)
+            alive = live & fine
+            controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
+            trace.diverged |= ~fine
+            _record(trace, t, gain, optimal, cost, x, controller)
+            if (t + 1) % task.trial_length == 0:
+                x = task.initial_states(plant_gen)
+            else:
+                x = x_next
+            x = torch.where(trace.diverged[:, None], 0.0, x)
+            if progress:
+                progress(1)
+            if interrupted[0]:
+                save(t + 1)
+                raise Interrupted(f"interrupted after step {t + 1} of {steps}"
+                                  + (f"; state saved to {checkpoint_path}"
+                                     if checkpoint_path else ""))
+            if checkpoint_path and (t + 1) % checkpoint_every == 0 and t + 1 < steps:
+                save(t + 1)
+    return trace
+
+
+def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:
+    live = ~trace.diverged
+    nan = torch.tensor(float("nan"), dtype=torch.float64)
+    err = (gain - optimal).abs().mean((-2, -1))
+    trace.gain_error[t] = torch.where(live, err, nan)
+    trace.cost[t] = torch.where(live, cost, nan)
+    trace.gain_first[t] = gain[:, 0, 0]
+    trace.gain_mean[t] = gain[live].mean(0) if bool(live.any()) else nan
+    trace.gain_var[t] = gain[live].var(0) if int(live.sum()) > 1 else nan
+    trace.states[t] = x[: trace.states.shape[1]]
+    params = controller.parameter_trace()
+    if params is not None:
+        trace.param_mean[t], trace.param_std[t] = params
+    trace.failed_solves[t] = int(controller.failed_solves.sum())

@@ -1,0 +1,50 @@
+"""Small batched linear-algebra helpers shared by the backends."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["symmetrize", "robust_cholesky", "is_positive_definite", "batched_mv"]
+
+
+def symmetrize(a: torch.Tensor) -> torch.Tensor:
+    """(A + A^T) / 2 for `(*batch, d, d)`; keeps round-off from breaking symmetry."""
+    return 0.5 * (a + a.transpose(-1, -2))
+
+
+def is_positive_definite(a: torch.Tensor) -> bool:
+    """True when every matrix of a symmetric `(*batch, d, d)` tensor is positive definite."""
+    if not bool(torch.isfinite(a).all()):
+        return False
+    if not torch.allclose(a, a.transpose(-1, -2), rtol=1e-5, atol=1e-8 * float(a.abs().max())):
+        return False
+    _, info = torch.linalg.cholesky_ex(a)
+    return bool((info == 0).all())
+
+
+def robust_cholesky(a: torch.Tensor, max_tries: int = 6) -> torch.Tensor:
+    """Lower Cholesky factor `(*batch, d, d)` of a symmetric PSD `(*batch, d, d)`.
+
+    Matrices that round-off made slightly indefinite get a growing diagonal jitter
+    (1e-12, 1e-10, ... times their mean diagonal); only those matrices are touched.
+    """
+    factor, info = torch.linalg.cholesky_ex(a)
+    if bool((info == 0).all()):
+        return factor
+    eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    scale = a.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(1e-300)[..., None, None]
+    jitter = 1e-12
+    for _ in range(max_tries):
+        bad = (info != 0)[..., None, None]
+        retry, retry_info = torch.linalg.cholesky_ex(a + jitter * scale * eye)
+        factor = torch.where(bad, retry, factor)
+        info = torch.where(info != 0, retry_info, info)
+        if bool((info == 0).all()):
+            return factor
+        jitter *= 100.0
+    return factor
+
+
+def batched_mv(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """A v for A `(*batch, n, d)` and v `(*batch, d)` -> `(*batch, n)`."""
+    return (a @ v.unsqueeze(-1)).squeeze(-1)

@@ -1,0 +1,360 @@
+"""The filter protocol and the one place where inputs are checked and canonicalised.
+
+Every backend subclasses :class:`Filter` and implements ``_initial_state`` and ``_step`` on
+canonical tensors only (like torchdiffeq's ``_check_inputs``): observations `(*batch, k)`,
+contexts `(*batch, c)`, the filter's dtype and device, no masks. ``update`` then applies the
+mask and commits. A step is computed functionally and committed at the end, so an error
+(always raised before anything is computed) leaves the state exactly as it was.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+
+from inference._linalg import is_positive_definite, robust_cholesky
+from inference.drift import Drift
+from inference.errors import InferenceInputError
+from inference.models import ObservationModel
+
+__all__ = ["Filter", "GaussianFilter"]
+
+State = dict[str, torch.Tensor]
+
+
+def _shape(x) -> str:
+    return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
+def _as_float_tensor(x, name: str, dtype: torch.dtype | None = None) -> torch.Tensor:
+    try:
+        x = torch.as_tensor(x)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise InferenceInputError(f"{name}: expected a tensor, got {type(x).__name__}") from error
+    if dtype is not None:
+        return x.to(dtype)
+    return x if x.is_floating_point() else x.to(torch.get_default_dtype())
+
+
+def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
+    try:
+        return torch.broadcast_shapes(shape, target) == target
+    except RuntimeError:
+        return False
+
+
+class Filter(ABC):
+    """Batched Bayesian filter of a drifting parameter ``theta`` `(*batch, d)`.
+
+    Args:
+        model: an :class:`~inference.models.ObservationModel` (d = ``model.param_dim``).
+        prior_mean: `(d,)` or `(*batch, d)`.
+        prior_cov: `(d, d)` or `(*batch, d, d)`, symmetric positive definite.
+        drift: a :class:`~inference.drift.Drift`, or None for a static parameter.
+        batch_shape: the runs; defaults to the broadcast of the priors' leading dims.
+
+    The dtype is the prior mean's (float64 unless a float32 prior is given).
+    """
+
+    name: str = "filter"
+
+    def __init__(
+        self,
+        model: ObservationModel,
+        prior_mean: torch.Tensor,
+        prior_cov: torch.Tensor,
+        drift: Drift | None = None,
+        batch_shape: torch.Size | tuple[int, ...] | None = None,
+    ):
+        if not isinstance(model, ObservationModel):
+            raise InferenceInputError(
+                f"model: expected an inference.ObservationModel, got {type(model).__name__}"
+            )
+        if drift is not None and not isinstance(drift, Drift):
+            raise InferenceInputError(
+                f"drift: expected an inference Drift or None, got {type(drift).__name__}"
+            )
+        d = model.param_dim
+        mean = _as_float_tensor(prior_mean, "prior_mean")
+        if mean.dim() < 1 or mean.shape[-1] != d:
+            raise InferenceInputError(
+                f"prior_mean: expected shape (d,) or (*batch, d) with d={d}, got {_shape(mean)}"
+            )
+        cov = _as_float_tensor(prior_cov, "prior_cov", mean.dtype).to(mean.device)
+        if cov.dim() < 2 or tuple(cov.shape[-2:]) != (d, d):
+            raise InferenceInputError(
+                f"prior_cov: expected shape (d, d) or (*batch, d, d) with d={d}, got {_shape(cov)}"
+            )
+        if not bool(torch.isfinite(mean).all()):
+            raise InferenceInputError("prior_mean: expected finite entries, got non-finite values")
+        if not is_positive_definite(cov):
+            raise InferenceInputError(
+                "prior_cov: expected a symmetric positive-definite matrix, got one that is not"
+            )
+        try:
+            implied = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        except RuntimeError as error:
+            raise InferenceInputError(
+                f"prior_mean/prior_cov: batch dims {tuple(mean.shape[:-1])} and "
+                f"{tuple(cov.shape[:-2])} do not broadcast"
+            ) from error
+        if batch_shape is None:
+            batch_shape = implied
+        batch_shape = torch.Size(batch_shape)
+        if not _broadcasts_to(implied, batch_shape):
+            raise InferenceInputError(
+                f"batch_shape: expected a shape the priors' batch dims {tuple(implied)} "
+                f"broadcast to, got {tuple(batch_shape)}"
+            )
+        noise_batch = model.noise_cov.shape[:-2]
+        if not _broadcasts_to(noise_batch, batch_shape):
+            raise InferenceInputError(
+                f"model.noise_cov: expected batch dims broadcastable to {tuple(batch_shape)}, "
+                f"got {tuple(noise_batch)}"
+            )
+        self.model = model
+        self.drift = drift
+        self.dtype = mean.dtype
+        self.device = mean.device
+        self._batch_shape = batch_shape
+        mean = mean.expand(*batch_shape, d).clone()
+        cov = cov.expand(*batch_shape, d, d).clone()
+        drift_state = {}
+        if drift is not None:
+            drift_state = drift.initial_state(batch_shape, d, self.dtype, self.device)
+            omega = drift.covariance(drift_state)
+            if not _broadcasts_to(omega.shape[:-2], batch_shape):
+                raise InferenceInputError(
+                    f"drift covariance: expected batch dims broadcastable to "
+                    f"{tuple(batch_shape)}, got {tuple(omega.shape[:-2])}"
+                )
+        self._state: State = {**self._initial_state(mean, cov), **drift_state}
+        # Per run: did the last unmasked update produce finite numbers (else it was rejected).
+        self.ok = torch.ones(batch_shape, dtype=torch.bool, device=self.device)
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def batch_shape(self) -> torch.Size:
+        """The independent runs."""
+        return self._batch_shape
+
+    @property
+    def param_dim(self) -> int:
+        """d, the size of theta."""
+        return self.model.param_dim
+
+    @property
+    @abstractmethod
+    def mean(self) -> torch.Tensor:
+        """Posterior mean `(*batch, d)`."""
+
+    @property
+    @abstractmethod
+    def covariance(self) -> torch.Tensor:
+        """Posterior covariance `(*batch, d, d)` (empirical where the posterior is not Gaussian)."""
+
+    def sample(
+        self,
+        generator: torch.Generator | None = None,
+        sample_shape: torch.Size | tuple[int, ...] = (),
+    ) -> torch.Tensor:
+        """Draw parameters from the posterior, `(*sample_shape, *batch, d)`.
+
+        Args:
+            generator: the only source of randomness (torch's default generator when None).
+            sample_shape: leading shape of the draws.
+        """
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise InferenceInputError(
+                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
+            )
+        return self._sample(generator, torch.Size(sample_shape))
+
+    def update(
+        self,
+        observation: torch.Tensor,
+        context: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        """Drift (predict) then condition on one observation per run.
+
+        Args:
+            observation: `(*batch, k)` (leading dims broadcast to ``batch_shape``).
+            context: `(*batch, c)`.
+            mask: `(*batch,)` bool or None; runs with False are left untouched (their
+                observation and context may then be non-finite).
+
+        Runs whose update produced non-finite numbers keep their old state and get
+        ``ok`` False; a bad argument raises :class:`InferenceInputError` and changes nothing.
+        """
+        observation, context, mask = self._check_inputs(observation, context, mask)
+        if mask is not None and not bool(mask.any()):
+            return
+        drift_state = {k: self._state[k] for k in self._drift_keys()}
+        drift_cov = None if self.drift is None else self.drift.covariance(drift_state)
+        with torch.no_grad():
+            new_state, mean_shift = self._step(self._state, observation, context, drift_cov)
+            if self.drift is not None:
+                new_state.update(self.drift.adapt(drift_state, mean_shift))
+            # A sum is non-finite iff some entry is (inf - inf is NaN); cheaper than isfinite.
+            total = sum(v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values())
+            finite = torch.isfinite(total)
+            keep = finite if mask is None else finite & mask
+            if bool(keep.all()):
+                self._state = {key: new_state[key] for key in self._state}
+            else:
+                self._state = {
+                    key: self._select(keep, new_state[key], old) for key, old in self._state.items()
+                }
+            self.ok = finite if mask is None else torch.where(mask, finite, self.ok)
+        self._after_commit()
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume bit-exactly (tensors cloned, generator state included)."""
+        return {
+            "backend": self.name,
+            "batch_shape": tuple(self._batch_shape),
+            "param_dim": self.param_dim,
+            "state": {key: value.clone() for key, value in self._state.items()},
+            "ok": self.ok.clone(),
+            "extra": self._extra_state(),
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restore a :meth:`state_dict`; checks backend, keys, shapes and dtypes first."""
+        if not isinstance(state_dict, dict) or state_dict.get("backend") != self.name:
+            got = state_dict.get("backend") if isinstance(state_dict, dict) else state_dict
+            raise InferenceInputError(
+                f"state_dict: expected a state_dict of a {self.name!r} filter, got {got!r}"
+            )
+        state = state_dict.get("state", {})
+        if set(state) != set(self._state):
+            raise InferenceInputError(
+                f"state_dict: expected state keys {sorted(self._state)}, got {sorted(state)}"
+            )
+        for key, value in state.items():
+            old = self._state[key]
+            if value.shape != old.shape or value.dtype != old.dtype:
+                raise InferenceInputError(
+                    f"state_dict['state'][{key!r}]: expected {tuple(old.shape)} {old.dtype}, "
+                    f"got {tuple(value.shape)} {value.dtype}"
+                )
+        self._state = {key: value.clone().to(self.device) for key, value in state.items()}
+        self.ok = state_dict["ok"].clone().to(self.device)
+        self._load_extra_state(state_dict.get("extra", {}))
+        self._after_commit()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(param_dim={self.param_dim}, "
+            f"batch_shape={tuple(self._batch_shape)}, dtype={self.dtype})"
+        )
+
+    # ------------------------------------------------------------------ backend hooks
+    @abstractmethod
+    def _initial_state(self, mean: torch.Tensor, cov: torch.Tensor) -> State:
+        """State from the prior: mean `(*batch, d)`, cov `(*batch, d, d)`."""
+
+    @abstractmethod
+    def _step(
+        self,
+        state: State,
+        observation: torch.Tensor,
+        context: torch.Tensor,
+        drift_cov: torch.Tensor | None,
+    ) -> tuple[State, torch.Tensor]:
+        """One predict-correct step on canonical inputs for every run.
+
+        Returns the new state (same keys as the backend's own state, drift keys excluded)
+        and the posterior mean change `(*batch, d)` used by an adaptive drift.
+        """
+
+    @abstractmethod
+    def _sample(self, generator: torch.Generator | None, sample_shape: torch.Size) -> torch.Tensor:
+        """`(*sample_shape, *batch, d)`."""
+
+    def _extra_state(self) -> dict:
+        return {}
+
+    def _load_extra_state(self, extra: dict) -> None:  # noqa: B027 - optional hook
+        """Restore what :meth:`_extra_state` saved."""
+
+    def _after_commit(self) -> None:  # noqa: B027 - optional hook
+        """Hook run after the state changed (e.g. to sync a Pyro param store)."""
+
+    # ------------------------------------------------------------------ helpers
+    def _drift_keys(self) -> list[str]:
+        return [key for key in self._state if key.startswith("drift_")]
+
+    def _select(self, keep: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+        extra = old.dim() - keep.dim()
+        return torch.where(keep.view(*keep.shape, *([1] * extra)), new, old)
+
+    def _check_inputs(self, observation, context, mask):
+        """Canonical observation `(*batch, k)`, context `(*batch, c)`, mask `(*batch,)` or None."""
+        batch, k, c = self._batch_shape, self.model.obs_dim, self.model.context_dim
+        observation = _as_float_tensor(observation, "observation")
+        context = _as_float_tensor(context, "context")
+        if observation.dim() < 1 or observation.shape[-1] != k or not _broadcasts_to(
+            observation.shape[:-1], batch
+        ):
+            raise InferenceInputError(
+                f"observation: expected shape (*batch, k) = {(*batch, k)}, "
+                f"got {_shape(observation)}"
+            )
+        if context.dim() < 1 or (c is not None and context.shape[-1] != c) or not _broadcasts_to(
+            context.shape[:-1], batch
+        ):
+            expected = (*batch, c if c is not None else "c")
+            raise InferenceInputError(
+                f"context: expected shape (*batch, c) = {expected}, got {_shape(context)}"
+            )
+        if mask is not None:
+            mask = torch.as_tensor(mask, device=self.device)
+            if mask.dtype != torch.bool or not _broadcasts_to(mask.shape, batch):
+                raise InferenceInputError(
+                    f"mask: expected a bool tensor of shape {tuple(batch)}, "
+                    f"got {mask.dtype} {_shape(mask)}"
+                )
+            mask = mask.expand(batch)
+        observation = observation.to(device=self.device, dtype=self.dtype).expand(*batch, k)
+        context = context.to(device=self.device, dtype=self.dtype).expand(*batch, context.shape[-1])
+        for name, value in (("observation", observation), ("context", context)):
+            finite = torch.isfinite(value).all(-1)
+            bad = ~finite if mask is None else ~finite & mask
+            if bool(bad.any()):
+                raise InferenceInputError(
+                    f"{name}: expected finite values for every unmasked run, got non-finite "
+                    f"values in {int(bad.sum())} run(s)"
+                )
+        if mask is not None and not bool(mask.all()):
+            # Masked-out runs may carry NaN/inf; zero them so no kernel ever sees them.
+            observation = torch.where(mask[..., None], observation, 0.0)
+            context = torch.where(mask[..., None], context, 0.0)
+        elif mask is not None:
+            mask = None
+        return observation, context, mask
+
+
+class GaussianFilter(Filter):
+    """Shared state of the Gaussian backends: ``mean`` `(*batch, d)`, ``cov`` `(*batch, d, d)`."""
+
+    def _initial_state(self, mean, cov):
+        return {"mean": mean, "cov": cov}
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return self._state["mean"]
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        return self._state["cov"]
+
+    def _sample(self, generator, sample_shape):
+        mean = self._state["mean"]
+        tril = robust_cholesky(self._state["cov"])
+        noise = torch.randn(
+            *sample_shape, *mean.shape, generator=generator, dtype=self.dtype, device=self.device
+        )
+        return mean + (tril @ noise.unsqueeze(-1)).squeeze(-1)

@@ -1,0 +1,13 @@
+"""Exceptions raised at the boundary of the ``inference`` package."""
+
+from __future__ import annotations
+
+__all__ = ["InferenceInputError"]
+
+
+class InferenceInputError(ValueError):
+    """Bad input to a filter, model, drift or transform.
+
+    The message names the argument, the expected shape or property, and what was received.
+    A filter that raises this leaves its state exactly as it was before the call.
+    """

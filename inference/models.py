@@ -1,0 +1,253 @@
+"""Observation models: what a filter needs to know about ``y ~ N(h(theta, context), R)``.
+
+Shapes (see ``docs/inference.md``): ``theta`` is `(*batch, d)` or `(*batch, P, d)` with ``P``
+particles or sigma points; ``context`` is `(*batch, c)` with the same ``*batch`` (the model
+inserts the ``P`` dimension itself); predictions are `(*batch, [P,] k)`. Every model is also a
+Pyro model (``observe`` and ``pyro_model``), which is how the particle filter and SVI evaluate
+the likelihood and how a user brings a likelihood of their own (override ``observe``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+
+from inference._linalg import is_positive_definite
+from inference.errors import InferenceInputError
+
+__all__ = ["ObservationModel", "LinearObservation", "FunctionObservation"]
+
+
+def _check_positive_int(value: int, name: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise InferenceInputError(f"{name}: expected a positive int, got {value!r}")
+    return value
+
+
+def _has_particle_dim(theta: torch.Tensor, context: torch.Tensor) -> bool:
+    """theta `(*batch, P, d)` against context `(*batch, c)`: one more dim means particles."""
+    return theta.dim() == context.dim() + 1
+
+
+class ObservationModel:
+    """Base class: Gaussian observation ``y = h(theta, context) + xi``, ``xi ~ N(0, noise_cov)``.
+
+    Args:
+        noise_cov: `(k, k)` or `(*batch, k, k)`, symmetric positive definite.
+        param_dim: d, the size of theta.
+        obs_dim: k, the size of an observation.
+        context_dim: c, the size of a context vector, or None to accept any.
+
+    Subclasses implement :meth:`predict`; :meth:`jacobian` has an autograd default.
+    """
+
+    def __init__(
+        self,
+        noise_cov: torch.Tensor,
+        param_dim: int,
+        obs_dim: int,
+        context_dim: int | None = None,
+    ):
+        self.param_dim = _check_positive_int(param_dim, "param_dim")
+        self.obs_dim = _check_positive_int(obs_dim, "obs_dim")
+        if context_dim is not None:
+            context_dim = _check_positive_int(context_dim, "context_dim")
+        self.context_dim = context_dim
+        noise_cov = torch.as_tensor(noise_cov)
+        if not noise_cov.is_floating_point():
+            noise_cov = noise_cov.to(torch.get_default_dtype())
+        k = self.obs_dim
+        if noise_cov.dim() < 2 or tuple(noise_cov.shape[-2:]) != (k, k):
+            raise InferenceInputError(
+                f"noise_cov: expected shape (k, k) or (*batch, k, k) with k={k}, "
+                f"got {tuple(noise_cov.shape)}"
+            )
+        if not is_positive_definite(noise_cov):
+            raise InferenceInputError(
+                "noise_cov: expected a symmetric positive-definite matrix, got one that is not "
+                "(regularise singular noise, e.g. add a small diagonal)"
+            )
+        self.noise_cov = noise_cov
+        self._noise_tril = torch.linalg.cholesky(noise_cov)
+
+    # ------------------------------------------------------------------ deterministic part
+    def predict(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """Mean observation h(theta, context).
+
+        Args:
+            theta: `(*batch, d)` or `(*batch, P, d)`.
+            context: `(*batch, c)`.
+
+        Returns:
+            `(*batch, k)` or `(*batch, P, k)`.
+        """
+        raise NotImplementedError
+
+    def jacobian(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """dh/dtheta `(*batch, [P,] k, d)` for theta `(*batch, [P,] d)`, context `(*batch, c)`.
+
+        Default: k reverse-mode passes (every output row depends only on its own theta row).
+        """
+        with torch.enable_grad():
+            theta = theta.detach().requires_grad_(True)
+            pred = self.predict(theta, context)
+            rows = [
+                torch.autograd.grad(pred[..., i].sum(), theta, retain_graph=i + 1 < self.obs_dim)[0]
+                for i in range(self.obs_dim)
+            ]
+        return torch.stack(rows, dim=-2)
+
+    def noise_scale_tril(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        """Lower Cholesky factor of ``noise_cov``, `(k, k)` or `(*batch, k, k)`."""
+        return self._noise_tril.to(dtype=dtype, device=device)
+
+    def noise_covariance(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        """``noise_cov`` cast to dtype/device, `(k, k)` or `(*batch, k, k)`."""
+        return self.noise_cov.to(dtype=dtype, device=device)
+
+    # ------------------------------------------------------------------ Pyro statements
+    def observation_distribution(self, theta: torch.Tensor, context: torch.Tensor):
+        """``MultivariateNormal`` over y with batch shape `(*batch, [P])`, event `(k,)`."""
+        pred = self.predict(theta, context)
+        tril = self.noise_scale_tril(pred.dtype, pred.device)
+        if _has_particle_dim(theta, context) and tril.dim() > 2:
+            tril = tril.unsqueeze(-3)
+        return dist.MultivariateNormal(pred, scale_tril=tril, validate_args=False)
+
+    def observe(
+        self,
+        theta: torch.Tensor,
+        context: torch.Tensor,
+        observation: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Pyro statement ``pyro.sample("obs", N(h(theta, context), R), obs=observation)``.
+
+        Override this to bring a non-Gaussian likelihood to the particle filter.
+
+        Args:
+            theta: `(*batch, [P,] d)`; context: `(*batch, c)`;
+            observation: `(*batch, k)` or `(*batch, [P,] k)` or None.
+        """
+        if observation is not None and _has_particle_dim(theta, context):
+            if observation.dim() == context.dim():
+                observation = observation.unsqueeze(-2)
+        return pyro.sample("obs", self.observation_distribution(theta, context), obs=observation)
+
+    def log_likelihood(
+        self, observation: torch.Tensor, theta: torch.Tensor, context: torch.Tensor
+    ) -> torch.Tensor:
+        """log p(observation | theta, context), `(*batch, [P])`, read from a trace of ``observe``.
+
+        Args:
+            observation: `(*batch, k)`; theta: `(*batch, [P,] d)`; context: `(*batch, c)`.
+        """
+        trace = poutine.trace(self.observe).get_trace(theta, context, observation)
+        site = trace.nodes["obs"]
+        return site["fn"].log_prob(site["value"])
+
+    def pyro_model(
+        self,
+        observation: torch.Tensor | None,
+        context: torch.Tensor,
+        prior_loc: torch.Tensor,
+        prior_scale_tril: torch.Tensor,
+        drift_scale_tril: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """One filtering step as a Pyro model over a flat batch of B runs.
+
+        ``theta ~ N(prior_loc, prior_scale_tril prior_scale_tril^T)`` (site "theta"), then
+        optionally a random-walk drift (site "theta_drifted"), then the observation ("obs"),
+        all inside ``pyro.plate("runs", B)``.
+
+        Args:
+            observation: `(B, k)` or None; context: `(B, c)`;
+            prior_loc: `(B, d)`; prior_scale_tril: `(B, d, d)`;
+            drift_scale_tril: `(B, d, d)` or None.
+
+        Returns:
+            theta after the drift, `(B, d)`.
+        """
+        with pyro.plate("runs", prior_loc.shape[0]):
+            prior = dist.MultivariateNormal(prior_loc, scale_tril=prior_scale_tril)
+            theta = pyro.sample("theta", prior)
+            if drift_scale_tril is not None:
+                theta = pyro.sample(
+                    "theta_drifted", dist.MultivariateNormal(theta, scale_tril=drift_scale_tril)
+                )
+            self.observe(theta, context, observation)
+        return theta
+
+
+class LinearObservation(ObservationModel):
+    """``y = H(context) theta + xi``: the model for which exact Kalman filtering is possible.
+
+    Args:
+        matrix_fn: context `(*batch, c)` -> H `(*batch, k, d)`.
+        noise_cov: `(k, k)` or `(*batch, k, k)`, positive definite.
+        param_dim: d.
+        obs_dim: k; defaults to the size of ``noise_cov``.
+        context_dim: c, or None to accept any.
+    """
+
+    def __init__(
+        self,
+        matrix_fn: Callable[[torch.Tensor], torch.Tensor],
+        noise_cov: torch.Tensor,
+        param_dim: int,
+        obs_dim: int | None = None,
+        context_dim: int | None = None,
+    ):
+        if not callable(matrix_fn):
+            raise InferenceInputError(f"matrix_fn: expected a callable, got {type(matrix_fn)!r}")
+        noise_cov = torch.as_tensor(noise_cov)
+        if obs_dim is None:
+            obs_dim = int(noise_cov.shape[-1]) if noise_cov.dim() >= 2 else 0
+        super().__init__(noise_cov, param_dim, obs_dim, context_dim)
+        self.matrix_fn = matrix_fn
+
+    def matrix(self, context: torch.Tensor) -> torch.Tensor:
+        """H `(*batch, k, d)` for context `(*batch, c)`."""
+        return self.matrix_fn(context)
+
+    def predict(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        h = self.matrix(context)
+        if _has_particle_dim(theta, context):
+            return theta @ h.transpose(-1, -2)  # (*b, P, d) @ (*b, d, k)
+        return (h @ theta.unsqueeze(-1)).squeeze(-1)
+
+    def jacobian(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        h = self.matrix(context)
+        if _has_particle_dim(theta, context):
+            h = h.unsqueeze(-3)
+        return h.expand(*theta.shape[:-1], self.obs_dim, self.param_dim)
+
+
+class FunctionObservation(ObservationModel):
+    """``y = fn(theta, context) + xi`` for a batched torch function ``fn``.
+
+    ``fn`` receives theta `(*batch, d)` with context `(*batch, c)`, or theta `(*batch, P, d)`
+    with context `(*batch, 1, c)`, must broadcast like torch, and return `(*batch, [P,] k)`.
+    Differentiable ``fn`` gives SVI its gradients.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        noise_cov: torch.Tensor,
+        param_dim: int,
+        obs_dim: int,
+        context_dim: int | None = None,
+    ):
+        if not callable(fn):
+            raise InferenceInputError(f"fn: expected a callable, got {type(fn)!r}")
+        super().__init__(noise_cov, param_dim, obs_dim, context_dim)
+        self.fn = fn
+
+    def predict(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        if _has_particle_dim(theta, context):
+            context = context.unsqueeze(-2)
+        return self.fn(theta, context)

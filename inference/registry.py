@@ -1,0 +1,26 @@
+"""Named backends, like torchdiffeq's ``SOLVERS`` dict."""
+
+from __future__ import annotations
+
+from inference.base import Filter
+from inference.errors import InferenceInputError
+from inference.kalman import KalmanFilter
+from inference.particle import ParticleFilter
+from inference.svi import SVIFilter
+from inference.ukf import UnscentedKalmanFilter
+
+__all__ = ["BACKENDS", "make_filter"]
+
+BACKENDS: dict[str, type[Filter]] = {
+    "kalman": KalmanFilter,
+    "ukf": UnscentedKalmanFilter,
+    "pf": ParticleFilter,
+    "svi": SVIFilter,
+}
+
+
+def make_filter(name: str, model, prior_mean, prior_cov, drift=None, batch_shape=None, **options):
+    """Build the backend called ``name`` (one of :data:`BACKENDS`) with its options."""
+    if name not in BACKENDS:
+        raise InferenceInputError(f"name: expected one of {sorted(BACKENDS)}, got {name!r}")
+    return BACKENDS[name](model, prior_mean, prior_cov, drift, batch_shape, **options)

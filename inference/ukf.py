@@ -1,0 +1,107 @@
+"""Unscented Kalman filter with scaled sigma points (Julier 2002; Wan & van der Merwe 2000)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from inference._linalg import batched_mv, robust_cholesky, symmetrize
+from inference.base import GaussianFilter
+from inference.errors import InferenceInputError
+
+__all__ = ["UnscentedKalmanFilter", "SIGMA_POINT_PRESETS"]
+
+#: name -> (alpha, beta, kappa), with lambda = alpha^2 (d + kappa) - d.
+SIGMA_POINT_PRESETS: dict[str, tuple[float, float, float]] = {
+    # Equal weights 1/(2d+1) for mean and covariance (lambda = 1/2): the paper's "un-weighted
+    # average over sigma points", which it found robust on the direct (cost) model.
+    "unweighted": (1.0, 0.0, 0.5),
+    # Third-degree spherical-radial cubature rule (lambda = 0, centre weight 0).
+    "cubature": (1.0, 0.0, 0.0),
+    # The common textbook default; its centre weight is about -1e6 for d ~ 10.
+    "standard": (1e-3, 2.0, 0.0),
+}
+
+
+def sigma_point_weights(
+    d: int, alpha: float, beta: float, kappa: float
+) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """Spread sqrt(d + lambda) and mean/covariance weights, each `(2d + 1,)` (float64)."""
+    lam = alpha**2 * (d + kappa) - d
+    if d + lam <= 0:
+        raise InferenceInputError(
+            f"alpha/kappa: expected d + lambda > 0, got d + lambda = {d + lam} (d={d})"
+        )
+    w = torch.full((2 * d + 1,), 1.0 / (2.0 * (d + lam)), dtype=torch.float64)
+    wm, wc = w.clone(), w.clone()
+    wm[0] = lam / (d + lam)
+    wc[0] = lam / (d + lam) + (1.0 - alpha**2 + beta)
+    return math.sqrt(d + lam), wm, wc
+
+
+class UnscentedKalmanFilter(GaussianFilter):
+    """UKF over theta with an additive-noise observation model.
+
+    Backend options:
+        preset: "unweighted" (default; equal weights, the paper's choice), "cubature" or
+            "standard"; see :data:`SIGMA_POINT_PRESETS`.
+        alpha, beta, kappa: override the preset's values.
+
+    On a :class:`~inference.models.LinearObservation` the update equals the Kalman update to
+    round-off for any valid weights (tested to 1e-8).
+    """
+
+    name = "ukf"
+
+    def __init__(
+        self,
+        model,
+        prior_mean,
+        prior_cov,
+        drift=None,
+        batch_shape=None,
+        preset: str = "unweighted",
+        alpha: float | None = None,
+        beta: float | None = None,
+        kappa: float | None = None,
+    ):
+        if preset not in SIGMA_POINT_PRESETS:
+            raise InferenceInputError(
+                f"preset: expected one of {sorted(SIGMA_POINT_PRESETS)}, got {preset!r}"
+            )
+        a, b, k = SIGMA_POINT_PRESETS[preset]
+        self.preset = preset
+        self.alpha = a if alpha is None else float(alpha)
+        self.beta = b if beta is None else float(beta)
+        self.kappa = k if kappa is None else float(kappa)
+        super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+        spread, wm, wc = sigma_point_weights(self.param_dim, self.alpha, self.beta, self.kappa)
+        self._spread = spread
+        self._wm = wm.to(device=self.device, dtype=self.dtype)
+        self._wc = wc.to(device=self.device, dtype=self.dtype)
+
+    def sigma_points(self, mean: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        """Sigma points `(*batch, 2d + 1, d)` of N(mean `(*batch, d)`, cov `(*batch, d, d)`)."""
+        offsets = self._spread * robust_cholesky(cov).transpose(-1, -2)  # row i = column i of L
+        centre = mean.unsqueeze(-2)
+        return torch.cat([centre, centre + offsets, centre - offsets], dim=-2)
+
+    def _step(self, state, observation, context, drift_cov):
+        mean, cov = state["mean"], state["cov"]
+        if drift_cov is not None:
+            cov = cov + drift_cov
+        points = self.sigma_points(mean, cov)  # (*b, S, d)
+        predicted = self.model.predict(points, context)  # (*b, S, k)
+        y_mean = torch.einsum("s,...sk->...k", self._wm, predicted)
+        dy = predicted - y_mean.unsqueeze(-2)
+        dx = points - mean.unsqueeze(-2)
+        weighted_dy = dy * self._wc[:, None]
+        r = self.model.noise_covariance(self.dtype, self.device)
+        p_yy = symmetrize(dy.transpose(-1, -2) @ weighted_dy + r)  # (*b, k, k)
+        p_xy = dx.transpose(-1, -2) @ weighted_dy  # (*b, d, k)
+        chol = torch.linalg.cholesky(p_yy)
+        gain = torch.cholesky_solve(p_xy.transpose(-1, -2), chol).transpose(-1, -2)
+        shift = batched_mv(gain, observation - y_mean)
+        new_cov = cov - gain @ p_yy @ gain.transpose(-1, -2)
+        return {"mean": mean + shift, "cov": symmetrize(new_cov)}, shift

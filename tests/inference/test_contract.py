@@ -1,0 +1,158 @@
+"""The protocol every backend must satisfy, over batch shapes and dtypes (one shared class)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from inference import BACKENDS, InferenceInputError, RobbinsMonroDrift, make_filter
+from tests.inference.helpers import random_linear_problem
+
+D, K = 3, 2
+SMALL_OPTIONS = {"kalman": {}, "ukf": {}, "pf": {"num_particles": 64}, "svi": {"num_samples": 4}}
+
+
+@pytest.fixture(params=sorted(BACKENDS))
+def backend(request):
+    return request.param
+
+
+@pytest.fixture(params=[(), (3,), (2, 3)], ids=["batch()", "batch(3)", "batch(2,3)"])
+def batch(request):
+    return request.param
+
+
+@pytest.fixture(params=[torch.float64, torch.float32], ids=["f64", "f32"])
+def dtype(request):
+    return request.param
+
+
+class TestFilterContract:
+    """Shapes, masks, validation, checkpointing and determinism for every backend."""
+
+    def build(self, backend, batch, dtype, drift=True):
+        model, contexts, observations = random_linear_problem(D, K, 4, batch, dtype=dtype)
+        rm = RobbinsMonroDrift(1e-3 * torch.eye(D, dtype=dtype), alpha=0.05) if drift else None
+        f = make_filter(
+            backend,
+            model,
+            torch.zeros(D, dtype=dtype),
+            torch.eye(D, dtype=dtype),
+            drift=rm,
+            batch_shape=batch,
+            **SMALL_OPTIONS[backend],
+        )
+        return f, contexts, observations
+
+    def test_shapes(self, backend, batch, dtype):
+        f, z, y = self.build(backend, batch, dtype)
+        f.update(y[0], z[0])
+        assert f.batch_shape == torch.Size(batch) and f.param_dim == D
+        assert f.mean.shape == (*batch, D) and f.mean.dtype == dtype
+        assert f.covariance.shape == (*batch, D, D)
+        gen = torch.Generator().manual_seed(0)
+        assert f.sample(gen).shape == (*batch, D)
+        assert f.sample(gen, (5,)).shape == (5, *batch, D)
+        assert f.sample(gen, (2, 4)).shape == (2, 4, *batch, D)
+        cov = f.covariance.to(torch.float64)
+        assert torch.allclose(cov, cov.mT)
+        assert bool((torch.linalg.eigvalsh(cov) > 0).all())
+
+    def test_mask_leaves_runs_untouched(self, backend, batch, dtype):
+        if not batch:
+            pytest.skip("needs at least two runs")
+        f, z, y = self.build(backend, batch, dtype)
+        f.update(y[0], z[0])
+        before = f.state_dict()
+        mask = torch.zeros(batch, dtype=torch.bool)
+        mask.view(-1)[0] = True
+        y_bad = y[1].clone()
+        y_bad.view(-1, K)[1:] = float("nan")  # masked-out runs may carry garbage
+        f.load_state_dict(before)
+        mean_before = f.mean.clone()
+        f.update(y_bad, z[1], mask=mask)
+        for key, old in before["state"].items():
+            assert torch.equal(f.state_dict()["state"][key][~mask], old[~mask]), key
+        assert not torch.equal(f.mean[mask], mean_before[mask])
+        assert bool(f.ok.all())
+
+    @pytest.mark.parametrize(
+        "bad",
+        ["obs_shape", "ctx_shape", "obs_nan", "ctx_inf", "mask_dtype", "mask_shape"],
+    )
+    def test_bad_input_raises_and_keeps_state(self, backend, batch, dtype, bad):
+        f, z, y = self.build(backend, batch, dtype)
+        f.update(y[0], z[0])
+        before = f.state_dict()
+        obs, ctx, mask = y[1].clone(), z[1].clone(), None
+        if bad == "obs_shape":
+            obs = torch.zeros(*batch, K + 1, dtype=dtype)
+        elif bad == "ctx_shape":
+            ctx = torch.zeros(*batch, 1, dtype=dtype)
+        elif bad == "obs_nan":
+            obs.view(-1)[0] = float("nan")
+        elif bad == "ctx_inf":
+            ctx.view(-1)[0] = float("inf")
+        elif bad == "mask_dtype":
+            mask = torch.ones(batch, dtype=torch.int64)
+        else:
+            mask = torch.ones(*batch, 7, dtype=torch.bool)
+        name = {"obs": "observation", "ctx": "context", "mas": "mask"}[bad[:3]]
+        with pytest.raises(InferenceInputError, match=name):
+            f.update(obs, ctx, mask)
+        after = f.state_dict()
+        for key, value in before["state"].items():
+            assert torch.equal(after["state"][key], value)
+        assert _same_extra(before["extra"], after["extra"])
+
+    def test_bad_prior_raises(self, backend, batch, dtype):
+        f, _, _ = self.build(backend, batch, dtype)
+        not_pd = -torch.eye(D, dtype=dtype)
+        with pytest.raises(InferenceInputError, match="prior_cov"):
+            make_filter(backend, f.model, torch.zeros(D, dtype=dtype), not_pd)
+        with pytest.raises(InferenceInputError, match="prior_mean"):
+            make_filter(backend, f.model, torch.zeros(D + 1, dtype=dtype), torch.eye(D))
+
+    def test_state_dict_round_trip_is_exact(self, backend, batch, dtype):
+        f, z, y = self.build(backend, batch, dtype)
+        f.update(y[0], z[0])
+        checkpoint = f.state_dict()
+        f.update(y[1], z[1])
+        f.update(y[2], z[2])
+        expected_mean, expected_cov = f.mean.clone(), f.covariance.clone()
+        g, _, _ = self.build(backend, batch, dtype)
+        g.load_state_dict(checkpoint)
+        g.update(y[1], z[1])
+        g.update(y[2], z[2])
+        assert torch.equal(g.mean, expected_mean)
+        assert torch.equal(g.covariance, expected_cov)
+        with pytest.raises(InferenceInputError, match="state_dict"):
+            g.load_state_dict({"backend": "nope"})
+
+    def test_determinism_with_fixed_generator(self, backend, batch, dtype):
+        runs = []
+        for _ in range(2):
+            f, z, y = self.build(backend, batch, dtype)
+            for t in range(3):
+                f.update(y[t], z[t])
+            runs.append((f.mean, f.sample(torch.Generator().manual_seed(5), (3,))))
+        assert torch.equal(runs[0][0], runs[1][0])
+        assert torch.equal(runs[0][1], runs[1][1])
+
+
+def _same_extra(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_make_filter_lists_valid_names():
+    model, _, _ = random_linear_problem(D, K, 1)
+    with pytest.raises(InferenceInputError, match="kalman"):
+        make_filter("nope", model, torch.zeros(D), torch.eye(D))
+
+
+def test_kalman_rejects_nonlinear_model():
+    from inference import FunctionObservation, KalmanFilter
+
+    model = FunctionObservation(lambda th, z: th[..., :1] ** 2, torch.eye(1), 2, 1)
+    with pytest.raises(InferenceInputError, match="LinearObservation"):
+        KalmanFilter(model, torch.zeros(2), torch.eye(2))

@@ -1,0 +1,115 @@
+"""Linear-Gaussian agreement with the exact (Kalman) posterior. Seeds, sizes, tolerances fixed."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import inference as inf
+from tests.inference.helpers import random_linear_problem
+
+RUNS = 8
+
+
+def _run(name, d, k, steps, noise, drift=False, **options):
+    model, z, y = random_linear_problem(d, k, steps, (RUNS,), noise=noise, seed=1)
+    make = lambda n, **o: inf.make_filter(  # noqa: E731
+        n,
+        model,
+        torch.zeros(d, dtype=torch.float64),
+        torch.eye(d, dtype=torch.float64),
+        drift=inf.RobbinsMonroDrift(1e-4 * torch.eye(d, dtype=torch.float64)) if drift else None,
+        batch_shape=(RUNS,),
+        **o,
+    )
+    exact, approx = make("kalman"), make(name, **options)
+    for t in range(steps):
+        exact.update(y[t], z[t])
+        approx.update(y[t], z[t])
+    return exact, approx
+
+
+@pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
+@pytest.mark.parametrize("preset", ["unweighted", "cubature"])
+@pytest.mark.parametrize("drift", [False, True])
+def test_ukf_equals_kalman(d, k, preset, drift):
+    exact, ukf = _run("ukf", d, k, 300, 0.5, drift=drift, preset=preset)
+    assert torch.allclose(ukf.mean, exact.mean, atol=1e-8, rtol=0)
+    assert torch.allclose(ukf.covariance, exact.covariance, atol=1e-8, rtol=0)
+
+
+def test_ukf_standard_preset_equals_kalman_loosely():
+    # alpha = 1e-3 puts weight ~ -1e6 on the centre point: round-off grows accordingly.
+    exact, ukf = _run("ukf", 3, 1, 300, 0.5, preset="standard")
+    assert torch.allclose(ukf.mean, exact.mean, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
+@pytest.mark.parametrize("drift", [False, True])
+def test_svi_matches_kalman(d, k, drift):
+    # One natural-gradient step with rho = 1 and antithetic draws is exact on a linear model.
+    exact, svi = _run("svi", d, k, 300, 0.5, drift=drift, num_steps=1)
+    assert torch.allclose(svi.mean, exact.mean, atol=1e-8, rtol=0)
+    assert torch.allclose(svi.covariance, exact.covariance, atol=1e-8, rtol=0)
+
+
+def test_svi_with_damped_steps_stays_close():
+    exact, svi = _run("svi", 3, 1, 300, 0.5, num_steps=3, step_size=0.7)
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    assert ((svi.mean - exact.mean).abs() / sd).max() < 0.05
+    ratio = svi.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
+    assert bool(((ratio - 1).abs() < 0.05).all())
+
+
+def test_particle_filter_matches_kalman_d3():
+    exact, pf = _run("pf", 3, 1, 300, 0.5, num_particles=2000, seed=3)
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    z_score = (pf.mean - exact.mean).abs() / sd
+    # Pure Monte Carlo error would be ~ sd / sqrt(ESS) ~ 0.03 sd; repeated resampling and the
+    # Liu-West jitter add to it (measured: ~0.08 sd on average, 0.34 sd at worst).
+    assert float(z_score.mean()) < 0.2
+    assert float(z_score.max()) < 1.0
+    rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
+        exact.covariance
+    )
+    assert float(rel.mean()) < 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    reason="1000-2000 particles do not cover a 24-d posterior (see docs)", strict=False
+)
+def test_particle_filter_matches_kalman_d24():
+    exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=2000)
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    assert float(((pf.mean - exact.mean).abs() / sd).mean()) < 0.5
+
+
+def test_kalman_stays_symmetric_psd_long_run():
+    steps = 10_000
+    model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
+    f = inf.KalmanFilter(
+        model,
+        torch.zeros(3, dtype=torch.float64),
+        torch.eye(3, dtype=torch.float64),
+        drift=inf.RandomWalkDrift(1e-8 * torch.eye(3, dtype=torch.float64)),
+        batch_shape=(4,),
+    )
+    for t in range(steps):
+        f.update(y[t], z[t])
+    cov = f.covariance
+    assert torch.equal(cov, cov.mT)
+    assert bool((torch.linalg.eigvalsh(cov) > 0).all())
+
+
+@pytest.mark.slow
+def test_kalman_stays_symmetric_psd_1e5_steps():
+    steps = 100_000
+    model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
+    f = inf.KalmanFilter(
+        model, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    )
+    for t in range(steps):
+        f.update(y[t], z[t])
+    assert torch.equal(f.covariance, f.covariance.mT)
+    assert bool((torch.linalg.eigvalsh(f.covariance) > 0).all())
