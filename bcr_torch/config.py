@@ -8,6 +8,7 @@ key, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -56,6 +57,7 @@ class TaskConfig:
     start_radius: float = 0.5
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
+    reset_bound: float = math.inf  # end a trial early once |x| exceeds this
 
 
 @dataclass

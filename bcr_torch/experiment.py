@@ -58,7 +58,7 @@ def build_task(cfg: ExperimentConfig) -> LQTask:
         R = R if R.shape == (m, m) else _bad_cost("cost.R", R, m)
     t = cfg.task
     return LQTask(plant, Q, R, cfg.runs, t.trial_length, t.start, t.start_radius,
-                  t.cost_noise_std, t.divergence_bound)
+                  t.cost_noise_std, t.divergence_bound, t.reset_bound)
 
 
 def _bad_cost(name, value, size):

@@ -158,10 +158,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
             trace.diverged |= ~fine
             _record(trace, t, gain, optimal, cost, x, controller)
+            # Fresh starts are drawn every step, used or not, so that the random stream does
+            # not depend on which runs end a trial early.
+            fresh = task.initial_states(plant_gen)
+            restart = x_next.norm(dim=-1) > task.reset_bound
             if (t + 1) % task.trial_length == 0:
-                x = task.initial_states(plant_gen)
-            else:
-                x = x_next
+                restart = torch.ones_like(restart)
+            x = torch.where(restart[:, None], fresh, x_next)
             x = torch.where(trace.diverged[:, None], 0.0, x)
             if progress:
                 progress(1)

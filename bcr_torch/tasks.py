@@ -32,6 +32,9 @@ class LQTask:
             radius ``start_radius``).
         start_radius: distance of the start from the origin (the target).
         cost_noise_std: std of the noise on the observed cost (the direct case's sigma).
+        reset_bound: a trial whose state norm exceeds this ends early and the next one
+            starts (an experimenter stopping a movement that went off the screen); the
+            transition is still observed. Infinite by default.
         divergence_bound: a run whose state norm exceeds this is stopped and flagged.
     """
 
@@ -44,6 +47,7 @@ class LQTask:
     start_radius: float = 1.0
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
+    reset_bound: float = math.inf
     _optimal: DareSolution | None = field(default=None, repr=False)
 
     def __post_init__(self):

@@ -97,8 +97,8 @@ def main(quick: bool = False) -> None:
     # The point-mass posterior's tiny position variances produce subnormal floats, which are
     # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.
     torch.set_flush_denormal(True)
-    steps = 30 if quick else 200
-    direct_steps = 20 if quick else 60
+    steps = 30 if quick else 60
+    direct_steps = 20 if quick else 40
     particles = 1000
     rows = []
     gen = torch.Generator().manual_seed(0)
@@ -113,7 +113,7 @@ def main(quick: bool = False) -> None:
         f, ms = _run(name, model, mean, cov, data, **options)
         rows.append(("point mass (d=24)", name, ms, *_compare(f, reference)))
     model, mean, cov, data = _direct_data(direct_steps, gen)
-    ref_particles = 4000 if quick else 20000
+    ref_particles = 4000 if quick else 10000
     reference, _ = _run("pf", model, mean, cov, data, num_particles=ref_particles, seed=1)
     for name, options in [
         ("ukf", {"preset": "unweighted"}),

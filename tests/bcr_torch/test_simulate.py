@@ -1,0 +1,66 @@
+"""Closed-loop simulation: frozen noise, per-run divergence, exact resume from checkpoints."""
+
+import pytest
+import torch
+
+from bcr_torch import LinearGaussianPlant
+from bcr_torch.controllers import BayesianControlRule, Oracle, PosteriorSpec
+from bcr_torch.simulate import simulate
+from bcr_torch.tasks import LQTask
+
+F64 = torch.float64
+
+
+def test_oracle_has_zero_gain_error_and_identical_noise(scalar_task):
+    a = simulate(scalar_task, Oracle(), 40, seed=3)
+    b = simulate(scalar_task, Oracle(), 40, seed=3)
+    assert torch.equal(a.cost, b.cost)
+    assert float(a.gain_error.abs().max()) == 0.0
+    c = simulate(scalar_task, Oracle(), 40, seed=4)
+    assert not torch.equal(a.cost, c.cost)
+
+
+def test_learning_controller_meets_the_same_starts(scalar_task):
+    # The plant's stream must not depend on the controller: the first state of every trial is
+    # the same for the oracle and for BCR.
+    oracle = simulate(scalar_task, Oracle(), 60, seed=1)
+    bcr = simulate(scalar_task, BayesianControlRule(PosteriorSpec(drift="none")), 60, seed=1)
+    starts = torch.arange(0, 60, scalar_task.trial_length)
+    assert torch.equal(oracle.states[starts], bcr.states[starts])
+
+
+def test_divergent_run_is_flagged_and_others_are_untouched():
+    F = torch.tensor([1.0, 1.0, 3.0], dtype=F64)[:, None, None]
+    G = torch.tensor([1.0, 1.0, 0.0], dtype=F64)[:, None, None]  # run 2: unstable, no input
+    plant = LinearGaussianPlant(F, G, 0.01 * torch.eye(1, dtype=F64))
+    eye = torch.eye(1, dtype=F64)
+    task = LQTask(plant, eye, eye, num_runs=3, trial_length=1000, divergence_bound=1e3)
+    task._optimal = type(task.optimal)(**{**task.optimal.__dict__,
+                                          "K": torch.zeros(3, 1, 1, dtype=F64)})
+    trace = simulate(task, Oracle(), 30, seed=0)
+    assert trace.diverged.tolist() == [False, False, True]
+    assert bool(torch.isfinite(trace.cost[:, :2]).all())
+    assert bool(torch.isnan(trace.cost[-1, 2]))
+
+
+def test_resume_from_checkpoint_is_exact(scalar_task, tmp_path):
+    spec = PosteriorSpec(backend="kalman", drift="robbins_monro", drift_std=1e-2)
+    full = simulate(scalar_task, BayesianControlRule(spec), 50, seed=7)
+
+    ckpt = str(tmp_path / "ckpt.pt")
+    calls = {"n": 0}
+
+    def crash_after_25(k):
+        calls["n"] += k
+        if calls["n"] == 25:
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        simulate(scalar_task, BayesianControlRule(spec), 50, seed=7, checkpoint_path=ckpt,
+                 checkpoint_every=10, progress=crash_after_25)
+    resumed = simulate(scalar_task, BayesianControlRule(spec), 50, seed=7,
+                       checkpoint_path=ckpt, checkpoint_every=10)
+    for name, value in full.as_dict().items():
+        assert torch.equal(value.nan_to_num(-1.0) if value.is_floating_point() else value,
+                           getattr(resumed, name).nan_to_num(-1.0)
+                           if value.is_floating_point() else getattr(resumed, name)), name
