@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -36,6 +37,10 @@ class _Parser(argparse.ArgumentParser):
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bcr", description="Bayesian control rule for adaptive LQR.")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: $BCR_NUM_THREADS or 1; the "
+                             "batched small-matrix work here gains nothing from more, and "
+                             "several threads fighting for two cores are many times slower)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sub.add_parser("list", help="the experiments, one line each")
@@ -143,9 +148,8 @@ def _reproduce(args) -> int:
 
 
 def _run(args) -> int:
-    from bcr_torch.experiment import run_experiment
-
     from bcr_torch.config import load_config
+    from bcr_torch.experiment import run_experiment
 
     cfg = load_config(args.experiment, _overrides(args))
     res = run_experiment(cfg, args.out, quiet=args.quiet)
@@ -162,6 +166,12 @@ def _run(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    threads = args.threads or int(os.environ.get("BCR_NUM_THREADS", "1"))
+    if threads < 1:
+        parser.error(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
     from bcr_torch.errors import InputError
     from bcr_torch.simulate import Interrupted
 

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
 from bcr_torch.errors import InputError

@@ -24,7 +24,7 @@ from bcr_torch.controllers import (
     Oracle,
     PolicyIteration,
 )
-from bcr_torch.plants import LinearGaussianPlant, massless_particle, point_mass, random_plants
+from bcr_torch.plants import massless_particle, point_mass, random_plants
 from bcr_torch.simulate import Trace, simulate
 from bcr_torch.tasks import LQTask
 

@@ -54,8 +54,9 @@ def _indirect_panels(folder, cfg, traces, optimal):
     unit = "time [s]" if cfg.plant.type == "point_mass" else "time step"
     bcr = traces.get("bcr")
     if bcr is not None:
-        t = np.arange(len(bcr["param_mean"])) * dt
-        mean, std = bcr["param_mean"][:, 0], bcr["param_std"][:, 0]
+        early = min(len(bcr["param_mean"]), 1500)  # learning happens early: show it
+        t = np.arange(early) * dt
+        mean, std = bcr["param_mean"][:early, 0], bcr["param_std"][:early, 0]
         fig, ax = plt.subplots(figsize=(6, 3.5))
         ax.plot(t, mean, color="tab:red", label="posterior mean")
         ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
@@ -64,17 +65,19 @@ def _indirect_panels(folder, cfg, traces, optimal):
         if true_f is not None:
             ax.axhline(true_f, color="black", lw=0.8, ls="--", label="true value")
         ax.set(xlabel=unit, ylabel="estimate of F[0, 0]",
-               title="(a) estimate of the first entry of F, run 0")
+               title=f"(a) estimate of F[0, 0], run 0, first {early} steps")
         ax.set_ylim(np.nanmin(mean[len(mean) // 20:]) - 0.5, np.nanmax(mean) + 0.5)
         ax.legend(fontsize=8)
         out.append(_save(fig, folder / "fig1a_parameter_estimate.png"))
 
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot(t, bcr["gain_first"][:, 0], color="tab:red", lw=0.6, label="sampled L[0, 0]")
+        sampled = bcr["gain_first"][:early, 0]
+        ax.plot(t, sampled, color="tab:red", lw=0.6, label="sampled L[0, 0]")
         ax.axhline(optimal[0, 0, 0], color="black", lw=1, label="optimal L*[0, 0]")
-        lo, hi = np.percentile(bcr["gain_first"][:, 0], [2, 98])
+        lo, hi = np.percentile(sampled, [2, 98])
         ax.set_ylim(min(lo, optimal[0, 0, 0]) - 5, max(hi, optimal[0, 0, 0]) + 5)
-        ax.set(xlabel=unit, ylabel="gain", title="(b) sampled feedback gain, run 0")
+        ax.set(xlabel=unit, ylabel="gain",
+               title=f"(b) sampled feedback gain, run 0, first {early} steps")
         ax.legend(fontsize=8)
         out.append(_save(fig, folder / "fig1b_sampled_gain.png"))
 

@@ -85,6 +85,18 @@ def _deferred_interrupt():
     thread (where signals cannot be caught) it yields a flag that never flips.
     """
     flag = [False]
+    # Long runs breed denormal numbers (covariance entries of very well-known parameters,
+    # converged doubling terms); denormal arithmetic is 10-100x slower on CPUs and carries
+    # no information at these scales, so flush it to zero while simulating.
+    flush = torch.set_flush_denormal(True)
+    try:
+        yield from _signals(flag)
+    finally:
+        if flush:
+            torch.set_flush_denormal(False)
+
+
+def _signals(flag):
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return

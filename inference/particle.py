@@ -1,4 +1,4 @@
-"""Batched particle filter with systematic resampling and Liu-West rejuvenation.
+"""Batched particle filter: adaptive likelihood tempering, systematic resampling, Liu-West moves.
 
 Hand-written because Pyro's ``SMCFilter`` keeps one weight vector (it cannot batch
 independent runs) and its systematic resampler can return index N in float32.
@@ -30,6 +30,12 @@ def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.T
     return torch.searchsorted(cdf, positions).clamp_(max=num - 1)
 
 
+def _weighted_mean(particles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Mean `(*b, d)` of particles `(*b, P, d)` with weights `(*b, P)`."""
+    w = weights.to(particles.dtype)
+    return (w.unsqueeze(-2) @ particles).squeeze(-2)
+
+
 def _weighted_moments(
     particles: torch.Tensor, weights: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,24 +48,40 @@ def _weighted_moments(
 
 
 class ParticleFilter(Filter):
-    """Sequential importance resampling over theta, vectorised over runs.
+    """Sequential Monte Carlo over theta, vectorised over runs, with adaptive tempering.
 
     State: particles `(*batch, P, d)` and float64 log-weights `(*batch, P)`. Each update:
-    drift (every particle takes a random-walk step ``N(0, Omega)``), reweight by the model's
-    log-likelihood, and, in runs whose effective sample size fell below
-    ``ess_threshold * P``, systematic resampling followed by Liu-West rejuvenation: each
-    resampled particle is shrunk towards the weighted mean, ``a x + (1 - a) mean``, and jittered
-    with ``N(0, (1 - a^2) C)``, C the weighted covariance, which keeps the cloud's mean and
-    covariance and restores particle diversity (without it a static parameter degenerates to a
-    handful of distinct values). ``a = (3 delta - 1) / (2 delta)`` (Liu & West 2001).
+
+    1. drift: every particle takes a random-walk step ``N(0, Omega)``;
+    2. tempered reweighting: the likelihood ``p(y | theta)`` is applied in powers
+       ``phi_1 + phi_2 + ... = 1``, each chosen per run (log-space bisection) so that the
+       effective sample size after the stage is ``ess_threshold * P``; a run whose whole
+       remaining likelihood keeps ESS above that takes it in one stage;
+    3. after every intermediate stage (and after the last one if ESS fell below the
+       threshold): systematic resampling, then Liu-West rejuvenation, each particle shrunk
+       towards the weighted mean, ``a x + (1 - a) mean``, and jittered with
+       ``N(0, (1 - a^2) C)``, C the weighted covariance of the cloud before resampling, so
+       the cloud keeps its mean and covariance and regains distinct values. The likelihood is
+       re-evaluated at the moved particles before the next stage.
+
+    Without tempering one informative observation of a 24-d parameter leaves an ESS of about
+    one particle, and a static parameter then degenerates to a handful of values (a plain
+    bootstrap filter stalls). ``a = (3 delta - 1) / (2 delta)`` (Liu & West 2001).
 
     Backend options:
         num_particles: P (default 1000).
-        ess_threshold: resample when ESS < ess_threshold * P (default 0.5).
-        discount: Liu-West delta in (1/3, 1] (default 0.8, measured best of 0.8-0.99 on a
-            linear-Gaussian check); 1 disables rejuvenation.
+        ess_threshold: target ESS fraction of a tempering stage and the resampling trigger
+            (default 0.5).
+        discount: Liu-West delta in (1/3, 1] (default 0.8); 1 disables rejuvenation.
+        tempering: split an informative likelihood into stages (default True); False is the
+            classic one-stage SIR filter with Liu-West moves.
+        max_stages: cap on the tempering stages per update (default 100); the last one takes
+            whatever likelihood is left.
         seed / generator: the filter's own random stream (initial draw, drift noise,
             resampling, jitter); saved in ``state_dict``.
+
+    Gaussian draws for the drift and the jitter are made in float32 and promoted (torch's
+    float64 normal sampler is ~5x slower on CPU and these perturbations need no more bits).
     """
 
     name = "pf"
@@ -74,15 +96,19 @@ class ParticleFilter(Filter):
         num_particles: int = 1000,
         ess_threshold: float = 0.5,
         discount: float = 0.8,
+        tempering: bool = True,
+        max_stages: int = 100,
         seed: int = 0,
         generator: torch.Generator | None = None,
     ):
         if not isinstance(num_particles, int) or num_particles < 2:
             raise InferenceInputError(f"num_particles: expected an int >= 2, got {num_particles!r}")
-        if not 0.0 <= float(ess_threshold) <= 1.0:
-            raise InferenceInputError(f"ess_threshold: expected in [0, 1], got {ess_threshold!r}")
+        if not 0.0 < float(ess_threshold) < 1.0:
+            raise InferenceInputError(f"ess_threshold: expected in (0, 1), got {ess_threshold!r}")
         if not 1.0 / 3.0 < float(discount) <= 1.0:
             raise InferenceInputError(f"discount: expected in (1/3, 1], got {discount!r}")
+        if not isinstance(max_stages, int) or max_stages < 1:
+            raise InferenceInputError(f"max_stages: expected an int >= 1, got {max_stages!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise InferenceInputError(
                 f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
@@ -90,17 +116,25 @@ class ParticleFilter(Filter):
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
         self.discount = float(discount)
+        self.tempering = bool(tempering)
+        self.max_stages = max_stages
         self.shrinkage = (3.0 * self.discount - 1.0) / (2.0 * self.discount)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+        #: tempering stages used by each run in the last update, `(*batch,)` int64.
+        self.last_stages = None
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
 
     # ------------------------------------------------------------------ state
     def _randn(self, *shape: int) -> torch.Tensor:
-        return torch.randn(*shape, generator=self.generator, dtype=self.dtype).to(self.device)
+        noise = torch.randn(*shape, generator=self.generator, dtype=torch.float32)
+        return noise.to(device=self.device, dtype=self.dtype)
 
     def _initial_state(self, mean, cov):
         tril = torch.linalg.cholesky(cov)
-        noise = self._randn(*mean.shape[:-1], self.num_particles, mean.shape[-1])
+        noise = torch.randn(
+            *mean.shape[:-1], self.num_particles, mean.shape[-1], generator=self.generator,
+            dtype=self.dtype,
+        ).to(self.device)
         particles = mean.unsqueeze(-2) + noise @ tril.transpose(-1, -2)
         log_weights = torch.full(
             particles.shape[:-1], -math.log(self.num_particles), dtype=torch.float64,
@@ -125,7 +159,7 @@ class ParticleFilter(Filter):
 
     @property
     def mean(self) -> torch.Tensor:
-        return _weighted_moments(self.particles, self.weights)[0]
+        return _weighted_mean(self.particles, self.weights)
 
     @property
     def covariance(self) -> torch.Tensor:
@@ -144,27 +178,52 @@ class ParticleFilter(Filter):
         if drift_cov is not None:
             tril = robust_cholesky(drift_cov.expand(*batch, d, d))
             particles = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
-        old_mean = _weighted_moments(particles, log_weights.exp())[0]
-        log_lik = self.model.log_likelihood(observation, particles, context).to(torch.float64)
-        log_weights = torch.log_softmax(log_weights + log_lik, dim=-1)
-        weights = log_weights.exp()
-        mean, cov = _weighted_moments(particles, weights)
-        ess = 1.0 / (weights**2).sum(-1)
-        resample = ess < self.ess_threshold * num  # (*batch,)
-        if bool(resample.any()):
-            uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
-            ancestors = systematic_resample(weights, uniform.to(self.device))
-            chosen = torch.gather(particles, -2, ancestors.unsqueeze(-1).expand(*batch, num, d))
-            if self.discount < 1.0:
-                a = self.shrinkage
-                jitter_tril = math.sqrt(1.0 - a * a) * robust_cholesky(cov)
-                jitter = self._randn(*batch, num, d) @ jitter_tril.transpose(-1, -2)
-                chosen = a * chosen + (1.0 - a) * mean.unsqueeze(-2) + jitter
-            particles = torch.where(resample[..., None, None], chosen, particles)
-            uniform_log_w = torch.full_like(log_weights, -math.log(num))
-            log_weights = torch.where(resample[..., None], uniform_log_w, log_weights)
+        old_mean = _weighted_mean(particles, log_weights.exp())
+        threshold = self.ess_threshold * num
+        remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
+        stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        for stage in range(self.max_stages):
+            log_lik = self.model.log_likelihood(observation, particles, context)
+            log_lik = log_lik.to(torch.float64)
+            active = remaining > 0
+            if self.tempering and stage + 1 < self.max_stages:
+                power = _tempering_increment(log_weights, log_lik, remaining, threshold)
+            else:
+                power = remaining
+            log_weights = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
+            remaining = torch.where(power >= remaining, 0.0, remaining - power)
+            stages = stages + active.to(torch.int64)
+            ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
+            resample = active & ((remaining > 0) | (ess < threshold))
+            if bool(resample.any()):
+                particles, log_weights = self._resample_move(particles, log_weights, resample)
+            if not bool((remaining > 0).any()):
+                break
+        self.last_stages = stages
+        mean = _weighted_mean(particles, log_weights.exp())
         # The adaptive drift's "K nu" is approximated by the change of the posterior mean.
         return {"particles": particles, "log_weights": log_weights}, mean - old_mean
+
+    def _resample_move(self, particles, log_weights, resample):
+        """Systematic resampling plus Liu-West jitter in the runs where ``resample`` `(*b,)`."""
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        weights = log_weights.exp()
+        uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
+        ancestors = systematic_resample(weights, uniform.to(self.device))
+        chosen = torch.gather(particles, -2, ancestors.unsqueeze(-1).expand(*batch, num, d))
+        if self.discount < 1.0:
+            mean, cov = _weighted_moments(particles, weights)
+            a = self.shrinkage
+            jitter_tril = math.sqrt(1.0 - a * a) * robust_cholesky(cov)
+            centre = ((1.0 - a) * mean).unsqueeze(-2)
+            chosen = torch.baddbmm(
+                (a * chosen + centre).reshape(-1, num, d),
+                self._randn(*batch, num, d).reshape(-1, num, d),
+                jitter_tril.transpose(-1, -2).reshape(-1, d, d),
+            ).reshape(*batch, num, d)
+        particles = torch.where(resample[..., None, None], chosen, particles)
+        uniform_log_w = torch.full_like(log_weights, -math.log(num))
+        return particles, torch.where(resample[..., None], uniform_log_w, log_weights)
 
     def _sample(self, generator, sample_shape):
         batch, (num, d) = self._batch_shape, self.particles.shape[-2:]
@@ -175,3 +234,39 @@ class ParticleFilter(Filter):
         draws = torch.gather(flat_particles, 1, index.unsqueeze(-1).expand(-1, count, d))
         draws = draws.transpose(0, 1).reshape(*sample_shape, *batch, d)  # (count, B, d)
         return draws
+
+
+def _log_ess(log_weights: torch.Tensor, log_lik: torch.Tensor, power: torch.Tensor):
+    """log ESS `(*b,)` of weights prop. to exp(log_weights + power log_lik), `(*b, P)`."""
+    a = log_weights + power.unsqueeze(-1) * log_lik
+    return 2.0 * torch.logsumexp(a, dim=-1) - torch.logsumexp(2.0 * a, dim=-1)
+
+
+def _tempering_increment(
+    log_weights: torch.Tensor,
+    log_lik: torch.Tensor,
+    remaining: torch.Tensor,
+    threshold: float,
+    iterations: int = 14,
+    smallest: float = 1e-12,
+) -> torch.Tensor:
+    """Per run, the largest power in (0, remaining] keeping ESS >= threshold, `(*b,)` float64.
+
+    Bisection on log(power) between ``smallest * remaining`` and ``remaining`` (ESS falls
+    monotonically with the power); the lower end of the final bracket is returned, so a
+    stage never overshoots the threshold by more than the bracket's ratio
+    (``(1/smallest)^(2^-iterations)``, 1.002 by default). Runs with nothing left get 0.
+    """
+    log_threshold = math.log(threshold)
+    log_lik = torch.where(torch.isfinite(log_lik), log_lik, torch.finfo(log_lik.dtype).min / 4)
+    done = _log_ess(log_weights, log_lik, remaining) >= log_threshold
+    safe = remaining.clamp_min(1e-300)
+    low = safe.log() + math.log(smallest)
+    high = safe.log()
+    for _ in range(iterations):
+        mid = 0.5 * (low + high)
+        ok = _log_ess(log_weights, log_lik, mid.exp()) >= log_threshold
+        low = torch.where(ok, mid, low)
+        high = torch.where(ok, high, mid)
+    power = torch.where(done, remaining, low.exp())
+    return torch.where(remaining > 0, power, 0.0)

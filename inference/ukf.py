@@ -100,7 +100,10 @@ class UnscentedKalmanFilter(GaussianFilter):
         r = self.model.noise_covariance(self.dtype, self.device)
         p_yy = symmetrize(dy.transpose(-1, -2) @ weighted_dy + r)  # (*b, k, k)
         p_xy = dx.transpose(-1, -2) @ weighted_dy  # (*b, d, k)
-        chol = torch.linalg.cholesky(p_yy)
+        chol, info = torch.linalg.cholesky_ex(p_yy)
+        # A run whose predicted spread is not finite/PD gets NaN here, so the shared commit
+        # rejects that run's update (``ok`` False) and the other runs go on untouched.
+        chol = torch.where((info == 0)[..., None, None], chol, torch.nan)
         gain = torch.cholesky_solve(p_xy.transpose(-1, -2), chol).transpose(-1, -2)
         shift = batched_mv(gain, observation - y_mean)
         new_cov = cov - gain @ p_yy @ gain.transpose(-1, -2)

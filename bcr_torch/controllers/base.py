@@ -44,8 +44,8 @@ class Controller(ABC):
     def act(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x `(B, n)` -> (u `(B, m)`, executed gain L `(B, m, n)`)."""
 
-    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
-                cost: torch.Tensor, alive: torch.Tensor) -> None:  # noqa: B027 - optional
+    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,  # noqa: B027
+                cost: torch.Tensor, alive: torch.Tensor) -> None:
         """Learn from a transition: x `(B, n)`, u `(B, m)`, x_next `(B, n)`, observed cost
         `(B,)`; ``alive`` `(B,)` bool is False for runs that must not learn this step."""
 

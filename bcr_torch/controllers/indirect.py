@@ -44,7 +44,9 @@ class IndirectController(Controller):
     def _gains(self, w: torch.Tensor):
         """LQR solution for the dynamics w `(B, d)` of every run."""
         F, G = unpack_dynamics(w, self.task.state_dim, self.task.control_dim)
-        return solve_dare(F, G, self.task.Q, self.task.R, validate=False)
+        # 50 doubling steps cover closed loops within 1e-12 of the unit circle; more would only
+        # prolong the failure of unstabilizable models (the prior mean G = 0 is one).
+        return solve_dare(F, G, self.task.Q, self.task.R, validate=False, max_iter=50)
 
     def parameter_trace(self):
         return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()

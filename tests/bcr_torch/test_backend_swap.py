@@ -1,0 +1,26 @@
+"""Every inference backend drives the same controller; swapping is one argument."""
+
+import pytest
+import torch
+
+from bcr_torch.controllers import BayesianControlRule, PosteriorSpec
+from bcr_torch.simulate import simulate
+
+
+def test_ukf_driven_bcr_reproduces_the_kalman_driven_run(scalar_task):
+    kalman = simulate(scalar_task, BayesianControlRule(PosteriorSpec(backend="kalman")), 80, 5)
+    ukf = simulate(scalar_task, BayesianControlRule(PosteriorSpec(backend="ukf")), 80, 5)
+    assert torch.allclose(kalman.gain_first, ukf.gain_first, rtol=1e-6, atol=1e-8)
+    assert torch.allclose(kalman.cost, ukf.cost, rtol=1e-6, atol=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, options", [("pf", {"num_particles": 300}), ("svi", {})])
+def test_other_backends_learn_the_gain(scalar_task, backend, options):
+    spec = PosteriorSpec(backend=backend, drift="none", options=options)
+    trace = simulate(scalar_task, BayesianControlRule(spec), 150, seed=0)
+    kalman = simulate(scalar_task, BayesianControlRule(PosteriorSpec(drift="none")), 150, 0)
+    late, ref = trace.gain_error[-50:].nanmean(), kalman.gain_error[-50:].nanmean()
+    early = trace.gain_error[:10].nanmean()
+    assert late < 0.3 * early
+    assert late < 1.5 * ref + 0.02  # the issue's "within 1.5x of Kalman", with a floor

@@ -1,0 +1,58 @@
+"""The ``bcr`` CLI as a user meets it: listing, a tiny run with results, resume, bad input."""
+
+import json
+
+import pytest
+
+from bcr_torch.cli import main
+
+
+def test_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "pointmass" in out and "direct-random" in out
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["run", "nope"], "unknown experiment 'nope'"),
+    (["run", "pointmass", "--backend", "foo"], "unknown backend 'foo'; valid: kalman"),
+    (["run", "pointmass", "--controllers", "ce,xx"], "controllers must be one of"),
+    (["run", "pointmass", "--runs", "0"], "--runs must be >= 1"),
+    (["run", "pointmass", "--set", "nonsense=1"], "unknown config key nonsense"),
+    (["run", "pointmass", "--steps", "x"], "invalid int value"),
+])
+def test_bad_input_exits_2_with_one_line(argv, match, capsys):
+    with pytest.raises(SystemExit) as stop:
+        code = main(argv)
+        raise SystemExit(code)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
+
+
+def test_tiny_run_writes_results_and_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["run", "random-plants", "--runs", "3", "--steps", "30", "--out", str(out),
+            "--quiet", "--controllers", "ce,bcr,oracle"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["experiment"] == "random-plants"
+    assert set(res["controllers"]) == {"ce", "bcr", "oracle"}
+    for key in ("gain_error", "cost"):
+        assert set(res["controllers"]["bcr"][key]) == {"mean", "sem"}
+    assert "failed_solves" in res["controllers"]["ce"] and "wall_seconds" in res
+    assert res["paper"]["bcr"] == [0.111, 0.001]
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["seed"] == 0 and "torch" in config["versions"]
+    assert (out / "trace_bcr.npz").exists() and (out / "learning_curves.png").exists()
+    first = capsys.readouterr().out
+    # Same command again: finished controllers are loaded, the numbers are the same.
+    assert main(argv) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["controllers"] == res["controllers"]
+    assert "random-plants" in first
+
+
+def test_plot_without_results_is_a_clean_error(tmp_path, capsys):
+    assert main(["plot", str(tmp_path)]) == 2
+    assert "no config.json" in capsys.readouterr().err

@@ -1,0 +1,53 @@
+"""Experiment configs: every shipped config loads; bad keys, types and values are named."""
+
+import pytest
+
+from bcr_torch.config import ConfigError, list_experiments, load_config, parse_override
+
+
+def test_all_paper_experiments_ship_and_load():
+    names = list_experiments()
+    assert {"pointmass", "random-plants", "direct-massless", "direct-random"} <= set(names)
+    for name in names:
+        cfg = load_config(name)
+        assert cfg.name == name and cfg.window <= cfg.steps
+
+
+def test_overrides_apply_and_parse_as_toml():
+    cfg = load_config("pointmass", ["runs=7", 'posterior.backend="ukf"', "posterior.alpha=0.1",
+                                    "controllers=[\"bcr\"]"])
+    assert cfg.runs == 7 and cfg.posterior.backend == "ukf" and cfg.posterior.alpha == 0.1
+    assert cfg.controllers == ["bcr"]
+    assert parse_override("posterior.backend=pf") == (["posterior", "backend"], "pf")
+
+
+def test_shorter_run_keeps_the_share_of_the_summary_window():
+    cfg = load_config("pointmass", ["steps=500"])
+    assert cfg.window == 300  # 3000 of 5000 steps in the full config
+
+
+@pytest.mark.parametrize("override, match", [
+    (["bogus=1"], "unknown config key bogus"),
+    (["posterior.bogus=1"], "unknown config key posterior.bogus"),
+    (["runs=\"many\""], "runs must be int"),
+    (["runs=0"], "runs must be >= 1"),
+    (["posterior.backend=\"kalmann\""], "posterior.backend must be one of"),
+    (["controllers=[\"pi\"]"], "controllers must be one of ce, bcr, oracle"),
+    (["window=99999"], "window"),
+    (["runs"], "--set expects key=value"),
+])
+def test_bad_overrides_are_named(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config("pointmass", override)
+
+
+def test_unknown_experiment_lists_the_valid_ones():
+    with pytest.raises(ConfigError, match="unknown experiment 'nope'; valid: .*pointmass"):
+        load_config("nope")
+
+
+def test_malformed_toml(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("runs = = 3\n")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_config(str(bad))
