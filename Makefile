@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint install bench clean
+.PHONY: test demo reproduce lint install bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,10 +22,15 @@ test: lint
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/bcr bench riccati
+	$(BIN)/bcr reproduce --quick
+
+reproduce: $(STAMP)
+	$(BIN)/bcr reproduce
 
 bench: $(STAMP)
 	$(BIN)/bcr bench riccati
+	$(BIN)/bcr bench inference
+	$(BIN)/bcr bench loop
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -96,14 +96,14 @@ class _UsageError(Exception):
 
 def _print_table(all_results: list[dict]) -> None:
     print(f"{'experiment':<16} {'controller':<10} {'gain error (ours)':>22} "
-          f"{'paper':>16} {'cost':>12} {'failed':>7} {'diverged':>8}")
+          f"{'paper':>16} {'median':>8} {'cost':>12} {'failed':>7} {'diverged':>8}")
     for res in all_results:
         for key, r in res["controllers"].items():
             g = r["gain_error"]
             paper = res.get("paper", {}).get(key)
             ptxt = f"{paper[0]:.3f} +- {paper[1]:.3f}" if paper else "-"
             print(f"{res['experiment']:<16} {key:<10} "
-                  f"{g['mean']:>11.3f} +- {g['sem']:<8.3f} {ptxt:>16} "
+                  f"{g['mean']:>11.3f} +- {g['sem']:<8.3f} {ptxt:>16} {g['median']:>8.3f} "
                   f"{r['cost']['mean']:>12.4g} {r['failed_solves']:>7} "
                   f"{r['diverged_runs']:>8}")
         ratio = _ratio(res)

@@ -33,7 +33,8 @@ class PlantConfig:
     type: str = "point_mass"
     dt: float = 0.01
     mass: float = 1.0
-    noise_scale: float = 0.25  # Omega_xi = sqrt(dt) diag(0, s, 0, s) for the point mass
+    noise_scale: float = 0.25  # the s in the point mass's N[0, sqrt(dt) diag(0, s, 0, s)]
+    noise_reading: str = "covariance"  # or "std": see bcr_torch.plants.point_mass
     state_dim: int = 4  # random plants
     control_dim: int = 2
     low: float = 0.0
@@ -98,6 +99,7 @@ class ExperimentConfig:
     def validate(self) -> ExperimentConfig:
         _one_of("kind", self.kind, KINDS)
         _one_of("plant.type", self.plant.type, PLANTS)
+        _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
         _one_of("posterior.drift", self.posterior.drift, DRIFTS)
         from inference import BACKENDS
 

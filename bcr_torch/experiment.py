@@ -37,11 +37,11 @@ def build_task(cfg: ExperimentConfig) -> LQTask:
     p, dtype = cfg.plant, torch.float64
     gen = torch.Generator().manual_seed(cfg.seed + TASK_STREAM)
     if p.type == "point_mass":
-        plant = point_mass(p.dt, p.mass, p.noise_scale)
+        plant = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading)
     elif p.type == "random":
         noise = None
         if p.point_mass_noise and (p.state_dim, p.control_dim) == (4, 2):
-            noise = point_mass(p.dt, p.mass, p.noise_scale).noise_cov
+            noise = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading).noise_cov
         elif p.noise_std > 0:
             noise = p.noise_std**2 * torch.eye(p.state_dim, dtype=dtype)
         plant = random_plants((cfg.runs,), p.state_dim, p.control_dim, gen, noise, p.low, p.high)
@@ -108,7 +108,9 @@ def summarise(trace: Trace, window: int) -> dict:
         k = per_run.numel()
         mean = float(per_run.mean()) if k else math.nan
         sem = float(per_run.std() / math.sqrt(k)) if k > 1 else math.nan
-        return {"mean": mean, "sem": sem}
+        # The median shows when a mean is carried by a few runs gone astray.
+        median = float(per_run.median()) if k else math.nan
+        return {"mean": mean, "sem": sem, "median": median}
 
     return {"gain_error": stat(trace.gain_error), "cost": stat(trace.cost),
             "failed_solves": int(trace.failed_solves[-1]),

@@ -90,21 +90,32 @@ class LinearGaussianPlant:
 
 
 def point_mass(dt: float = 0.01, mass: float = 1.0, noise_scale: float = 0.25,
+               noise_reading: str = "covariance",
                dtype: torch.dtype = torch.float64) -> LinearGaussianPlant:
     """The paper's planar point mass (section 3.1): state (x, vx, y, vy), force input (fx, fy).
 
-    F = blockdiag([[1, dt], [0, 1]] * 2), G has dt/mass on the velocity rows, and
-    Omega_xi = sqrt(dt) * diag(0, noise_scale, 0, noise_scale) (singular: position rows are
-    noiseless), noise_scale = 1/4 as in the paper.
+    F = blockdiag([[1, dt], [0, 1]] * 2), G has dt/mass on the velocity rows. The paper writes
+    the noise as ``xi ~ N[0, sqrt(dt) diag(0, 1/4, 0, 1/4)]`` (``noise_scale`` = 1/4), which
+    reads two ways:
+
+    * ``"covariance"`` (literal): Omega_xi = sqrt(dt) diag(0, s, 0, s);
+    * ``"std"`` (Euler-Maruyama: sqrt(dt) scales the random variable, so the variance of a
+      force noise grows like dt): Omega_xi = dt diag(0, s, 0, s).
+
+    Either way Omega_xi is singular: the position rows are noiseless.
     """
     if dt <= 0:
         raise InputError(f"dt must be positive, got {dt}")
     if mass <= 0:
         raise InputError(f"mass must be positive, got {mass}")
+    readings = {"covariance": dt**0.5, "std": dt}
+    if noise_reading not in readings:
+        raise InputError(f"noise_reading must be one of {', '.join(readings)}, "
+                         f"got {noise_reading!r}")
     F = torch.tensor([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]], dtype=dtype)
     G = torch.tensor([[0, 0], [dt / mass, 0], [0, 0], [0, dt / mass]], dtype=dtype)
-    noise = dt**0.5 * torch.diag(torch.tensor([0, noise_scale, 0, noise_scale], dtype=dtype))
-    return LinearGaussianPlant(F, G, noise)
+    diag = torch.tensor([0, noise_scale, 0, noise_scale], dtype=dtype)
+    return LinearGaussianPlant(F, G, readings[noise_reading] * torch.diag(diag))
 
 
 def random_plants(batch_shape: tuple[int, ...] | torch.Size, state_dim: int, control_dim: int,

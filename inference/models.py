@@ -149,6 +149,18 @@ class ObservationModel:
         site = trace.nodes["obs"]
         return site["fn"].log_prob(site["value"])
 
+    def quadratic_log_likelihood(
+        self, observation: torch.Tensor, context: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(A, b)`` with ``log p(y | theta) = -theta^T A theta / 2 + b^T theta + const``, or None.
+
+        A model whose log-likelihood is a quadratic form in theta declares it here (A
+        `(*batch, d, d)`, b `(*batch, d)`); the particle filter then accumulates these exact
+        sufficient statistics and uses the full-history posterior as the target of its MCMC
+        moves. The default (None) means "not available".
+        """
+        return None
+
     def pyro_model(
         self,
         observation: torch.Tensor | None,
@@ -218,6 +230,16 @@ class LinearObservation(ObservationModel):
         if _has_particle_dim(theta, context):
             return theta @ h.transpose(-1, -2)  # (*b, P, d) @ (*b, d, k)
         return (h @ theta.unsqueeze(-1)).squeeze(-1)
+
+    def quadratic_log_likelihood(self, observation, context):
+        """``A = H^T R^-1 H`` `(*batch, d, d)`, ``b = H^T R^-1 y`` `(*batch, d)`."""
+        h = self.matrix(context)
+        tril = self.noise_scale_tril(h.dtype, h.device)
+        whitened = torch.linalg.solve_triangular(tril, h, upper=False)  # L^-1 H
+        white_y = torch.linalg.solve_triangular(tril, observation.unsqueeze(-1), upper=False)
+        a = whitened.transpose(-1, -2) @ whitened
+        b = (whitened.transpose(-1, -2) @ white_y).squeeze(-1)
+        return 0.5 * (a + a.transpose(-1, -2)), b
 
     def jacobian(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         h = self.matrix(context)

@@ -16,6 +16,16 @@ from inference.errors import InferenceInputError
 
 __all__ = ["ParticleFilter", "systematic_resample"]
 
+_MOVES = ("auto", "liu-west", "mh")
+
+
+def _has_quadratic_likelihood(model) -> bool:
+    """Does ``model`` override ``quadratic_log_likelihood`` (exact sufficient statistics)?"""
+    from inference.models import ObservationModel
+
+    own = type(model).quadratic_log_likelihood
+    return own is not ObservationModel.quadratic_log_likelihood
+
 
 def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
     """Ancestor indices `(*batch, P)` for normalised float64 weights `(*batch, P)`.
@@ -98,6 +108,8 @@ class ParticleFilter(Filter):
         discount: float = 0.8,
         tempering: bool = True,
         max_stages: int = 100,
+        move: str = "auto",
+        mh_steps: int = 2,
         seed: int = 0,
         generator: torch.Generator | None = None,
     ):
@@ -109,10 +121,22 @@ class ParticleFilter(Filter):
             raise InferenceInputError(f"discount: expected in (1/3, 1], got {discount!r}")
         if not isinstance(max_stages, int) or max_stages < 1:
             raise InferenceInputError(f"max_stages: expected an int >= 1, got {max_stages!r}")
+        if move not in _MOVES:
+            raise InferenceInputError(f"move: expected one of {list(_MOVES)}, got {move!r}")
+        if not isinstance(mh_steps, int) or mh_steps < 1:
+            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {mh_steps!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise InferenceInputError(
                 f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
             )
+        exact_available = drift is None and _has_quadratic_likelihood(model)
+        if move == "mh" and not exact_available:
+            raise InferenceInputError(
+                "move: 'mh' needs a static parameter (drift=None) and a model with "
+                "quadratic_log_likelihood (e.g. LinearObservation); use 'liu-west' or 'auto'"
+            )
+        self.move = "mh" if move == "mh" or (move == "auto" and exact_available) else "liu-west"
+        self.mh_steps = mh_steps
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
         self.discount = float(discount)
@@ -140,7 +164,13 @@ class ParticleFilter(Filter):
             particles.shape[:-1], -math.log(self.num_particles), dtype=torch.float64,
             device=self.device,
         )
-        return {"particles": particles, "log_weights": log_weights}
+        state = {"particles": particles, "log_weights": log_weights}
+        if self.move == "mh":
+            # Accumulated log-posterior -theta^T A theta / 2 + b^T theta, started at the prior.
+            precision = torch.cholesky_inverse(tril)
+            state["stat_a"] = precision
+            state["stat_b"] = (precision @ mean.unsqueeze(-1)).squeeze(-1)
+        return state
 
     @property
     def particles(self) -> torch.Tensor:
@@ -180,6 +210,11 @@ class ParticleFilter(Filter):
             particles = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
         old_mean = _weighted_mean(particles, log_weights.exp())
         threshold = self.ess_threshold * num
+        target = None
+        if self.move == "mh":
+            a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
+            a_t, b_t = a_t.expand(*batch, d, d), b_t.expand(*batch, d)
+            target = (state["stat_a"], state["stat_b"], a_t, b_t)
         remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         for stage in range(self.max_stages):
@@ -196,22 +231,37 @@ class ParticleFilter(Filter):
             ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
             resample = active & ((remaining > 0) | (ess < threshold))
             if bool(resample.any()):
-                particles, log_weights = self._resample_move(particles, log_weights, resample)
+                particles, log_weights = self._resample_move(
+                    particles, log_weights, resample, target, 1.0 - remaining
+                )
             if not bool((remaining > 0).any()):
                 break
         self.last_stages = stages
         mean = _weighted_mean(particles, log_weights.exp())
         # The adaptive drift's "K nu" is approximated by the change of the posterior mean.
-        return {"particles": particles, "log_weights": log_weights}, mean - old_mean
+        new_state = {"particles": particles, "log_weights": log_weights}
+        if target is not None:
+            new_state["stat_a"] = state["stat_a"] + a_t
+            new_state["stat_b"] = state["stat_b"] + b_t
+        return new_state, mean - old_mean
 
-    def _resample_move(self, particles, log_weights, resample):
-        """Systematic resampling plus Liu-West jitter in the runs where ``resample`` `(*b,)`."""
+    def _resample_move(self, particles, log_weights, resample, target=None, power=None):
+        """Systematic resampling, then a move, in the runs where ``resample`` `(*b,)`.
+
+        The move is Liu-West jitter, or (``target`` given) ``mh_steps`` Metropolis-Hastings
+        steps with an independent Gaussian proposal fitted to the weighted cloud, leaving the
+        tempered posterior ``-theta^T (A + power A_t) theta / 2 + (b + power b_t)^T theta``
+        invariant.
+        """
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         weights = log_weights.exp()
         uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
         ancestors = systematic_resample(weights, uniform.to(self.device))
         chosen = torch.gather(particles, -2, ancestors.unsqueeze(-1).expand(*batch, num, d))
-        if self.discount < 1.0:
+        if target is not None:
+            mean, cov = _weighted_moments(particles, weights)
+            chosen = self._mh_move(chosen, mean, robust_cholesky(cov), target, power)
+        elif self.discount < 1.0:
             mean, cov = _weighted_moments(particles, weights)
             a = self.shrinkage
             jitter_tril = math.sqrt(1.0 - a * a) * robust_cholesky(cov)
@@ -224,6 +274,36 @@ class ParticleFilter(Filter):
         particles = torch.where(resample[..., None, None], chosen, particles)
         uniform_log_w = torch.full_like(log_weights, -math.log(num))
         return particles, torch.where(resample[..., None], uniform_log_w, log_weights)
+
+    def _mh_move(self, particles, mean, tril, target, power):
+        """Independence Metropolis-Hastings with proposal N(mean, tril tril^T), `(*b, P, d)`."""
+        stat_a, stat_b, a_t, b_t = target
+        p = power.to(particles.dtype)[..., None]
+        prec = stat_a + p.unsqueeze(-1) * a_t  # (*b, d, d)
+        lin = stat_b + p * b_t  # (*b, d)
+
+        def log_target(theta):
+            return -0.5 * ((theta @ prec) * theta).sum(-1) + (theta @ lin.unsqueeze(-1)).squeeze(-1)
+
+        def whiten(theta):  # L^-1 (theta - mean) for every particle
+            centred = (theta - mean.unsqueeze(-2)).transpose(-1, -2)
+            return torch.linalg.solve_triangular(tril, centred, upper=False).transpose(-1, -2)
+
+        current_log_pi = log_target(particles)
+        current_log_q = -0.5 * whiten(particles).pow(2).sum(-1)
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        for _ in range(self.mh_steps):
+            noise = self._randn(*batch, num, d)
+            proposal = mean.unsqueeze(-2) + noise @ tril.transpose(-1, -2)
+            proposal_log_pi = log_target(proposal)
+            proposal_log_q = -0.5 * noise.pow(2).sum(-1)
+            log_ratio = (proposal_log_pi - current_log_pi) - (proposal_log_q - current_log_q)
+            uniform = torch.rand(*batch, num, generator=self.generator, dtype=torch.float64)
+            accept = uniform.to(self.device).log() < log_ratio.to(torch.float64)
+            particles = torch.where(accept[..., None], proposal, particles)
+            current_log_pi = torch.where(accept, proposal_log_pi, current_log_pi)
+            current_log_q = torch.where(accept, proposal_log_q, current_log_q)
+        return particles
 
     def _sample(self, generator, sample_shape):
         batch, (num, d) = self._batch_shape, self.particles.shape[-2:]

@@ -39,7 +39,7 @@ def test_tiny_run_writes_results_and_resumes(tmp_path, capsys):
     assert res["experiment"] == "random-plants"
     assert set(res["controllers"]) == {"ce", "bcr", "oracle"}
     for key in ("gain_error", "cost"):
-        assert set(res["controllers"]["bcr"][key]) == {"mean", "sem"}
+        assert {"mean", "sem"} <= set(res["controllers"]["bcr"][key])
     assert "failed_solves" in res["controllers"]["ce"] and "wall_seconds" in res
     assert res["paper"]["bcr"] == [0.111, 0.001]
     config = json.loads((out / "config.json").read_text())

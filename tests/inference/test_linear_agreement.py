@@ -76,13 +76,34 @@ def test_particle_filter_matches_kalman_d3():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="1000-2000 particles do not cover a 24-d posterior (see docs)", strict=False
-)
 def test_particle_filter_matches_kalman_d24():
-    exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=2000)
+    # Tempering + resample-move with exact (sufficient-statistic) MH moves, 1000 particles.
+    exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=1000)
+    assert pf.move == "mh"
     sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    assert float(((pf.mean - exact.mean).abs() / sd).mean()) < 0.5
+    z_score = (pf.mean - exact.mean).abs() / sd
+    # Monte Carlo s.e. ~ sd / sqrt(ESS) ~ 0.04 sd (ESS ~ 700); measured mean 0.04, max 0.17.
+    assert float(z_score.mean()) < 0.12
+    assert float(z_score.max()) < 0.5
+    # Variances: measured 0.83-1.12 of the exact ones (mean 0.96).
+    ratio = pf.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
+    assert abs(float(ratio.mean()) - 1) < 0.1
+    assert bool(((ratio - 1).abs() < 0.25).all())
+    # Whole matrix: the Monte Carlo floor of a 24-d sample covariance with ESS ~ 700 is
+    # ~ sqrt(d / ESS) ~ 0.19 in relative Frobenius norm; measured 0.16-0.22.
+    rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
+        exact.covariance
+    )
+    assert float(rel.max()) < 0.3
+
+
+@pytest.mark.slow
+def test_particle_filter_liu_west_d24_collapses():
+    # Documents why the exact move matters: Liu-West alone loses ~0.06 of log-variance per
+    # dimension and tempering stage in 24 d (measured var ratio ~0.24 after 300 steps).
+    exact, pf = _run("pf", 24, 4, 100, 1.0, num_particles=1000, move="liu-west")
+    sd2 = exact.covariance.diagonal(dim1=-2, dim2=-1)
+    assert float((pf.covariance.diagonal(dim1=-2, dim2=-1) / sd2).mean()) < 0.6
 
 
 def test_kalman_stays_symmetric_psd_long_run():
