@@ -135,7 +135,8 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
     axes[0].set_aspect("equal", adjustable="datalim")
     axes[1].set(xlabel="step within trial", ylabel="speed", title="speed profiles")
     for ax in axes:
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # a run shorter than one trial has no lines
+            ax.legend(fontsize=8)
     return _save(fig, folder / name)
 
 

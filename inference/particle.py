@@ -231,7 +231,7 @@ class ParticleFilter(Filter):
             ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
             resample = active & ((remaining > 0) | (ess < threshold))
             if bool(resample.any()):
-                particles, log_weights = self._resample_move(
+                particles, log_weights = self._resample_move_subset(
                     particles, log_weights, resample, target, 1.0 - remaining
                 )
             if not bool((remaining > 0).any()):
@@ -244,6 +244,31 @@ class ParticleFilter(Filter):
             new_state["stat_a"] = state["stat_a"] + a_t
             new_state["stat_b"] = state["stat_b"] + b_t
         return new_state, mean - old_mean
+
+    def _resample_move_subset(self, particles, log_weights, resample, target, power):
+        """:meth:`_resample_move` computed only on the runs that resample (often a few)."""
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        if bool(resample.all()):
+            return self._resample_move(particles, log_weights, resample, target, power)
+        flat = resample.reshape(-1)
+        rows = flat.nonzero().squeeze(-1)
+        flat_particles = particles.reshape(-1, num, d)
+        flat_log_w = log_weights.reshape(-1, num)
+
+        def pick(x, trailing):
+            return None if x is None else x.reshape(-1, *trailing)[rows]
+
+        sub_target = None
+        if target is not None:
+            sub_target = tuple(pick(x, x.shape[len(batch):]) for x in target)
+        sub_power = None if power is None else pick(power, ())
+        moved, moved_log_w = self._resample_move(
+            flat_particles[rows], flat_log_w[rows], torch.ones_like(rows, dtype=torch.bool),
+            sub_target, sub_power,
+        )
+        flat_particles = flat_particles.index_copy(0, rows, moved)
+        flat_log_w = flat_log_w.index_copy(0, rows, moved_log_w)
+        return flat_particles.reshape(particles.shape), flat_log_w.reshape(log_weights.shape)
 
     def _resample_move(self, particles, log_weights, resample, target=None, power=None):
         """Systematic resampling, then a move, in the runs where ``resample`` `(*b,)`.
