@@ -19,9 +19,10 @@ from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
 from bcr_torch.errors import InputError
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
-KINDS = ("indirect", "direct")
-PLANTS = ("point_mass", "random", "massless")
-CONTROLLER_KEYS = {"indirect": ("ce", "bcr", "oracle"), "direct": ("pi", "bcr", "oracle")}
+KINDS = ("indirect", "direct", "nonlinear")
+PLANTS = ("point_mass", "random", "massless", "pendulum", "cartpole")
+CONTROLLER_KEYS = {"indirect": ("ce", "bcr", "oracle"), "direct": ("pi", "bcr", "oracle"),
+                   "nonlinear": ("ce", "bcr", "oracle")}
 
 
 class ConfigError(InputError):
@@ -41,6 +42,8 @@ class PlantConfig:
     high: float = 1.0
     noise_std: float = 0.0  # isotropic process noise of random / mass-less plants
     point_mass_noise: bool = True  # random plants reuse the point mass's noise if 4 x 2
+    u_max: float = 5.0  # nonlinear plants: input limit
+    prior_log_std: float = 0.3  # nonlinear plants: spread of log theta around nominal
 
 
 @dataclass
@@ -99,6 +102,9 @@ class ExperimentConfig:
     def validate(self) -> ExperimentConfig:
         _one_of("kind", self.kind, KINDS)
         _one_of("plant.type", self.plant.type, PLANTS)
+        nonlinear = self.plant.type in ("pendulum", "cartpole")
+        if nonlinear != (self.kind == "nonlinear"):
+            raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r}")
         _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
         _one_of("posterior.drift", self.posterior.drift, DRIFTS)
         from inference import BACKENDS

@@ -24,6 +24,8 @@ from bcr_torch.controllers import (
     Oracle,
     PolicyIteration,
 )
+from bcr_torch.controllers.nonlinear import LinearizedLQR
+from bcr_torch.nonlinear import make_nonlinear_plant
 from bcr_torch.plants import massless_particle, point_mass, random_plants
 from bcr_torch.simulate import Trace, simulate
 from bcr_torch.tasks import LQTask
@@ -38,6 +40,9 @@ def build_task(cfg: ExperimentConfig) -> LQTask:
     gen = torch.Generator().manual_seed(cfg.seed + TASK_STREAM)
     if p.type == "point_mass":
         plant = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading)
+    elif p.type in ("pendulum", "cartpole"):
+        plant = make_nonlinear_plant(p.type, cfg.runs, gen, p.dt, p.u_max, p.noise_std,
+                                     p.prior_log_std)
     elif p.type == "random":
         noise = None
         if p.point_mass_noise and (p.state_dim, p.control_dim) == (4, 2):
@@ -87,6 +92,8 @@ def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torc
 
 
 def build_controller(key: str, cfg: ExperimentConfig) -> Controller:
+    if cfg.kind == "nonlinear":
+        return LinearizedLQR(key, cfg.posterior)
     if key == "oracle":
         return Oracle()
     if cfg.kind == "indirect":

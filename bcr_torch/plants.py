@@ -75,6 +75,10 @@ class LinearGaussianPlant:
         evals, evecs = torch.linalg.eigh(self.noise_cov)
         return evecs * evals.clamp_min(0).sqrt()[..., None, :]
 
+    def linearization(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(F, G)``: a linear plant is its own linearisation."""
+        return self.F, self.G
+
     def mean_next(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Noise-free successor ``F x + G u``: x `(*batch, n)`, u `(*batch, m)` -> `(*batch, n)`."""
         return (self.F @ x[..., None] + self.G @ u[..., None])[..., 0]

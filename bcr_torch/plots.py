@@ -35,8 +35,13 @@ def plot_folder(folder: str | Path) -> list[Path]:
     written = []
     if cfg.kind == "indirect":
         written += _indirect_panels(folder, cfg, traces, optimal)
-    else:
+    elif cfg.kind == "direct":
         written += _direct_panels(folder, cfg, traces)
+    else:
+        for key in ("ce", "bcr"):
+            if key in traces:
+                written.append(_trajectory_panels(folder, cfg, traces[key], key,
+                                                  f"{key}_trajectories.png", cfg.name))
     written.append(_learning_curves(folder, cfg, traces))
     return written
 
@@ -116,7 +121,10 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
     states = tr["states"][:, 0]  # run 0, (T, n)
     trial = cfg.task.trial_length
     planar = cfg.plant.type == "point_mass"
-    xi, yi = (0, 2) if planar else (0, 1)
+    xi, yi = (0, 2) if planar or cfg.plant.type == "cartpole" else (0, 1)
+    names = {"pendulum": ("angle", "angular velocity"), "cartpole": ("cart position",
+                                                                      "pole angle")}
+    xlabel, ylabel = names.get(cfg.plant.type, ("x", "y"))
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for last, color, label in ((False, "tab:blue", "first 5 trials"),
                                (True, "black", "last 5 trials")):
@@ -131,7 +139,8 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
             axes[1].plot(np.arange(len(speed)), speed, color=color, lw=1,
                          label=label if i == 0 else None)
     axes[0].plot(0, 0, "k+", ms=12)
-    axes[0].set(xlabel="x", ylabel="y", title=f"{tag} trajectories, {LABELS[key]}, run 0")
+    axes[0].set(xlabel=xlabel, ylabel=ylabel,
+                title=f"{tag} trajectories, {LABELS[key]}, run 0")
     axes[0].set_aspect("equal", adjustable="datalim")
     axes[1].set(xlabel="step within trial", ylabel="speed", title="speed profiles")
     for ax in axes:

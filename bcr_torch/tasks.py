@@ -75,11 +75,12 @@ class LQTask:
 
     @property
     def optimal(self) -> DareSolution:
-        """The DARE solution of the true plant per run (``K`` `(B, m, n)` is L*)."""
+        """The DARE solution of the true plant per run (``K`` `(B, m, n)` is L*); for a
+        nonlinear plant, of its linearisation at the target."""
         if self._optimal is None:
+            F, G = self.plant.linearization()
             B = self.num_runs
-            F = self.plant.F.expand(B, *self.plant.F.shape[-2:])
-            G = self.plant.G.expand(B, *self.plant.G.shape[-2:])
+            F, G = F.expand(B, *F.shape[-2:]), G.expand(B, *G.shape[-2:])
             self._optimal = solve_dare(F, G, self.Q, self.R)
         return self._optimal
 

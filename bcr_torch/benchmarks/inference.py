@@ -1,8 +1,9 @@
 """``bcr bench inference``: per-update time for 100 runs and posterior error, per backend.
 
 Two problems: the point mass (indirect, d = 24, linear; reference = the exact Kalman filter)
-and the mass-less particle (direct, d = 10, nonlinear cost model; reference = a particle
-filter with many more particles). Error = mean over runs and coordinates of
+and the mass-less particle (direct, d = 10, nonlinear cost model; reference = an adaptively
+tempered particle filter with 10-20x more particles, checked against Pyro NUTS in
+``tests/inference/test_direct_problem.py -m slow``). Error = mean over runs and coordinates of
 |mean - reference mean| / reference posterior sd; sd ratio = mean of backend sd / reference sd.
 """
 
@@ -113,7 +114,7 @@ def main(quick: bool = False) -> None:
         f, ms = _run(name, model, mean, cov, data, **options)
         rows.append(("point mass (d=24)", name, ms, *_compare(f, reference)))
     model, mean, cov, data = _direct_data(direct_steps, gen)
-    ref_particles = 4000 if quick else 10000
+    ref_particles = 10000 if quick else 20000
     reference, _ = _run("pf", model, mean, cov, data, num_particles=ref_particles, seed=1)
     for name, options in [
         ("ukf", {"preset": "unweighted"}),
@@ -126,7 +127,7 @@ def main(quick: bool = False) -> None:
     print(f"point mass: {steps} updates, reference = exact Kalman filter")
     print(
         f"direct: {direct_steps} updates, "
-        f"reference = particle filter with {ref_particles} particles"
+        f"reference = tempered particle filter with {ref_particles} particles"
     )
     print(f"{'problem':<18} {'backend':<7} {'ms/update':>10} {'error (sd)':>11} {'sd ratio':>9}")
     for problem, name, ms, error, ratio in rows:

@@ -1,0 +1,79 @@
+"""Controllers for nonlinear plants: LQR on the linearisation of a parameter at the target.
+
+The parameter comes from the true plant (``oracle``), the posterior mean (``ce``) or one
+posterior sample per run and step (``bcr``, the Bayesian control rule). The filter runs on
+``phi = log(theta)`` with the nonlinear likelihood ``x_{t+1} ~ N(f(x_t, u_t; exp(phi)),
+Omega_xi)``; the UKF and the particle filter handle it as they are.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.riccati import solve_dare
+from inference import FunctionObservation
+
+MODES = ("oracle", "ce", "bcr")
+
+
+class LinearizedLQR(Controller):
+    """``u = clip(-L(theta) x)`` with L the LQR gain of the linearisation for theta.
+
+    Args:
+        mode: ``oracle`` (true theta), ``ce`` (posterior mean) or ``bcr`` (posterior sample).
+        posterior: backend, prior (over log theta) and drift; unused by the oracle.
+    """
+
+    def __init__(self, mode: str, posterior: PosteriorSpec | None = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if mode != "oracle" and posterior is None:
+            raise ValueError(f"mode {mode!r} needs a posterior")
+        self.key = mode
+        self.mode = mode
+        self.posterior = posterior
+
+    def _start(self):
+        plant = self.task.plant
+        n, m = plant.state_dim, plant.control_dim
+        self.filter = None
+        if self.mode != "oracle":
+            def predict(phi, context):
+                return plant.dynamics(context[..., :n], context[..., n:], torch.exp(phi))
+
+            model = FunctionObservation(predict, plant.noise_cov, plant.param_dim, n,
+                                        context_dim=n + m)
+            self.filter = self.posterior.build(model, self.task.num_runs, self.task.dtype)
+
+    def _theta(self) -> torch.Tensor:
+        if self.mode == "oracle":
+            return self.task.plant.theta
+        if self.mode == "ce":
+            return torch.exp(self.filter.mean)
+        return torch.exp(self.filter.sample(self.generator))
+
+    def act(self, x):
+        plant = self.task.plant
+        A, B = plant.linearization(self._theta())
+        sol = solve_dare(A, B, self.task.Q, self.task.R, validate=False, max_iter=50)
+        self.gain = torch.where(sol.ok[:, None, None], sol.K, self.gain)
+        self.failed_solves += (~sol.ok).long()
+        return plant.clip(feedback(self.gain, x)), self.gain
+
+    def observe(self, x, u, x_next, cost, alive):
+        if self.filter is not None:
+            self.filter.update(x_next, torch.cat([x, u], dim=-1), mask=alive)
+
+    def parameter_trace(self):
+        if self.filter is None:
+            return None
+        return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
+
+    def _extra_state(self):
+        return {"filter": self.filter.state_dict()} if self.filter is not None else {}
+
+    def _load_extra_state(self, state):
+        if self.filter is not None:
+            self.filter.load_state_dict(state["filter"])
