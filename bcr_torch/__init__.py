@@ -5,20 +5,27 @@ closed-loop simulator, metrics, the experiment runner, CLI and plots.
 """
 
 from bcr_torch.errors import InputError, SolverError
+from bcr_torch.nonlinear import NonlinearPlant
 from bcr_torch.plants import LinearGaussianPlant, massless_particle, point_mass, random_plants
 from bcr_torch.riccati import DareSolution, DareStatus, lqr_gain, solve_dare
+from bcr_torch.simulate import Trace, simulate
 from bcr_torch.stein import solve_stein
+from bcr_torch.tasks import LQTask
 
 __all__ = [
     "DareSolution",
     "DareStatus",
     "InputError",
+    "LQTask",
     "LinearGaussianPlant",
+    "NonlinearPlant",
     "SolverError",
+    "Trace",
     "lqr_gain",
     "massless_particle",
     "point_mass",
     "random_plants",
     "solve_dare",
+    "simulate",
     "solve_stein",
 ]

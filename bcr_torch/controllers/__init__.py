@@ -1,9 +1,11 @@
-"""Controllers: certainty equivalence, the Bayesian control rule (indirect and direct),
-Bradtke's policy iteration, and an oracle. All share :class:`Controller`."""
+"""Controllers: certainty equivalence, the Bayesian control rule (indirect, direct and on
+linearised nonlinear plants), Bradtke's policy iteration, and an oracle. All share
+:class:`Controller`."""
 
-from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.direct import DirectBayesianControlRule, Oracle, PolicyIteration
 from bcr_torch.controllers.indirect import BayesianControlRule, CertaintyEquivalent
+from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.controllers.posterior import PosteriorSpec
 
 __all__ = [
@@ -11,8 +13,10 @@ __all__ = [
     "CertaintyEquivalent",
     "Controller",
     "DirectBayesianControlRule",
+    "LinearizedLQR",
     "Oracle",
     "PolicyIteration",
+    "PosteriorController",
     "PosteriorSpec",
     "feedback",
 ]

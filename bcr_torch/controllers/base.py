@@ -71,6 +71,25 @@ class Controller(ABC):
         pass
 
 
+class PosteriorController(Controller):
+    """A controller that learns through an ``inference`` filter held in ``self.filter``
+    (None for one that does not learn): figures and checkpoints come from the filter."""
+
+    filter = None
+
+    def parameter_trace(self):
+        if self.filter is None:
+            return None
+        return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
+
+    def _extra_state(self):
+        return {"filter": self.filter.state_dict()} if self.filter is not None else {}
+
+    def _load_extra_state(self, state):
+        if self.filter is not None:
+            self.filter.load_state_dict(state["filter"])
+
+
 def feedback(gain: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``u = -L x``: gain `(B, m, n)`, x `(B, n)` -> `(B, m)`."""
     return -(gain @ x[..., None])[..., 0]

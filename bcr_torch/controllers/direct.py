@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import torch
 
-from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.observation_models import direct_cost_observation_model, gain_from_q_matrix
 from bcr_torch.riccati import solve_dare
 
 
-class DirectBayesianControlRule(Controller):
+class DirectBayesianControlRule(PosteriorController):
     """BCR over the unconstrained Cholesky parameters of M (10 numbers for n = m = 2).
 
     The diagonal of m is positive by construction (exp), so no update is ever discarded.
@@ -48,15 +48,6 @@ class DirectBayesianControlRule(Controller):
 
     def observe(self, x, u, x_next, cost, alive):
         self.filter.update(cost[:, None], torch.cat([x, u, x_next], dim=-1), mask=alive)
-
-    def parameter_trace(self):
-        return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
-
-    def _extra_state(self):
-        return {"filter": self.filter.state_dict()}
-
-    def _load_extra_state(self, state):
-        self.filter.load_state_dict(state["filter"])
 
 
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import torch
 
-from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.observation_models import indirect_observation_model, unpack_dynamics
 from bcr_torch.riccati import solve_dare
 
 
-class IndirectController(Controller):
+class IndirectController(PosteriorController):
     """Shared learning part: a filter over w `(B, n(n+m))`.
 
     Args:
@@ -47,15 +47,6 @@ class IndirectController(Controller):
         # 50 doubling steps cover closed loops within 1e-12 of the unit circle; more would only
         # prolong the failure of unstabilizable models (the prior mean G = 0 is one).
         return solve_dare(F, G, self.task.Q, self.task.R, validate=False, max_iter=50)
-
-    def parameter_trace(self):
-        return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
-
-    def _extra_state(self):
-        return {"filter": self.filter.state_dict()}
-
-    def _load_extra_state(self, state):
-        self.filter.load_state_dict(state["filter"])
 
 
 class CertaintyEquivalent(IndirectController):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.riccati import solve_dare
 from inference import FunctionObservation
@@ -18,7 +18,7 @@ from inference import FunctionObservation
 MODES = ("oracle", "ce", "bcr")
 
 
-class LinearizedLQR(Controller):
+class LinearizedLQR(PosteriorController):
     """``u = clip(-L(theta) x)`` with L the LQR gain of the linearisation for theta.
 
     Args:
@@ -65,15 +65,3 @@ class LinearizedLQR(Controller):
     def observe(self, x, u, x_next, cost, alive):
         if self.filter is not None:
             self.filter.update(x_next, torch.cat([x, u], dim=-1), mask=alive)
-
-    def parameter_trace(self):
-        if self.filter is None:
-            return None
-        return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
-
-    def _extra_state(self):
-        return {"filter": self.filter.state_dict()} if self.filter is not None else {}
-
-    def _load_extra_state(self, state):
-        if self.filter is not None:
-            self.filter.load_state_dict(state["filter"])
