@@ -15,9 +15,10 @@ __all__ = ["KalmanFilter"]
 class KalmanFilter(GaussianFilter):
     """Exact posterior of a random-walk parameter under a linear-Gaussian observation.
 
-    The covariance update is in Joseph form, ``P = (I - K H) P (I - K H)^T + K R K^T``, then
-    symmetrised: it stays symmetric positive semi-definite over long runs (tested over 10^5
-    steps). Same constructor and protocol as every :class:`~inference.base.Filter`; ``model``
+    The covariance update is the symmetric downdate ``P - W^T W`` with ``W = L^-1 H P``,
+    ``S = L L^T`` (equal to ``P - K S K^T``), then symmetrised: it stays symmetric positive
+    definite over long runs (tested over 10^4 steps by default, 10^5 with ``-m slow``).
+    Same constructor and protocol as every :class:`~inference.base.Filter`; ``model``
     must be a :class:`~inference.models.LinearObservation`.
     """
 
@@ -37,16 +38,15 @@ class KalmanFilter(GaussianFilter):
             cov = cov + drift_cov
         h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
         r = self.model.noise_covariance(self.dtype, self.device)
-        h_t = h.transpose(-1, -2).contiguous()  # batched matmul is slow on transposed views
         hp = h @ cov  # (*b, k, d); P is symmetric so (P H^T)^T = H P
-        innovation_cov = symmetrize(h @ hp.transpose(-1, -2) + r)  # (*b, k, k)
-        s_inv = torch.cholesky_inverse(torch.linalg.cholesky(innovation_cov))
-        gain = hp.transpose(-1, -2) @ s_inv  # (*b, d, k) = P H^T S^-1
-        gain_t = gain.transpose(-1, -2).contiguous()
         innovation = observation - batched_mv(h, mean)
-        shift = batched_mv(gain, innovation)
-        # Joseph form (I - K H) P (I - K H)^T + K R K^T, multiplied through the thin
-        # (d, k) factors so no d x d x d product is needed.
-        a_p = cov - gain @ hp  # (I - K H) P
-        new_cov = a_p - (a_p @ h_t) @ gain_t + (gain @ r) @ gain_t
+        chol = torch.linalg.cholesky(hp @ h.transpose(-1, -2) + r)  # S = L L^T, (*b, k, k)
+        # One triangular solve gives the whitened gain factor W = L^-1 H P and the whitened
+        # innovation; then K nu = W^T L^-1 nu and K S K^T = W^T W (a symmetric rank-k downdate,
+        # no d x d x d product, four batched matmuls in all).
+        rhs = torch.cat([hp, innovation.unsqueeze(-1)], dim=-1)  # (*b, k, d + 1)
+        solved = torch.linalg.solve_triangular(chol, rhs, upper=False)
+        white, white_nu = solved[..., :-1], solved[..., -1:]
+        shift = (white_nu.transpose(-1, -2) @ white).squeeze(-2)
+        new_cov = cov - white.transpose(-1, -2) @ white
         return {"mean": mean + shift, "cov": symmetrize(new_cov)}, shift

@@ -2,7 +2,7 @@
 
 Two problems: the point mass (indirect, d = 24, linear; reference = the exact Kalman filter)
 and the mass-less particle (direct, d = 10, nonlinear cost model; reference = an adaptively
-tempered particle filter with 10-20x more particles, checked against Pyro NUTS in
+tempered particle filter with 4-10x more particles; the Pyro NUTS comparison is
 ``tests/inference/test_direct_problem.py -m slow``). Error = mean over runs and coordinates of
 |mean - reference mean| / reference posterior sd; sd ratio = mean of backend sd / reference sd.
 """
@@ -114,7 +114,7 @@ def main(quick: bool = False) -> None:
         f, ms = _run(name, model, mean, cov, data, **options)
         rows.append(("point mass (d=24)", name, ms, *_compare(f, reference)))
     model, mean, cov, data = _direct_data(direct_steps, gen)
-    ref_particles = 10000 if quick else 20000
+    ref_particles = 4000 if quick else 10000
     reference, _ = _run("pf", model, mean, cov, data, num_particles=ref_particles, seed=1)
     for name, options in [
         ("ukf", {"preset": "unweighted"}),

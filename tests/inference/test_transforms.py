@@ -1,0 +1,56 @@
+"""CholeskyTransform: round trip, positive diagonal, M = m^T m positive definite."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from inference import CholeskyTransform, InferenceInputError
+
+
+@pytest.mark.parametrize("positive", ["exp", "softplus"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_round_trip_and_positive_diagonal(positive, dtype):
+    t = CholeskyTransform(4, positive)
+    assert t.dim == 10 and CholeskyTransform.size_for_dim(10) == 4
+    theta = 3.0 * torch.randn(5, 2, 10, generator=torch.Generator().manual_seed(0)).to(dtype)
+    m = t.to_factor(theta)
+    assert m.shape == (5, 2, 4, 4) and m.dtype == dtype
+    assert torch.equal(m, m.triu())
+    assert bool((m.diagonal(dim1=-2, dim2=-1) > 0).all())
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
+    assert torch.allclose(t.from_factor(m), theta, atol=tol, rtol=tol)
+    assert torch.allclose(t.to_factor(t.from_factor(m)), m, atol=tol, rtol=tol)
+
+
+@pytest.mark.parametrize("positive", ["exp", "softplus"])
+def test_matrix_is_symmetric_positive_definite(positive):
+    t = CholeskyTransform(3, positive)
+    theta = 1.5 * torch.randn(
+        200, 6, generator=torch.Generator().manual_seed(1), dtype=torch.float64
+    )
+    big = t.to_matrix(theta)
+    m = t.to_factor(theta)
+    assert torch.allclose(big, m.mT @ m)
+    assert torch.allclose(big, big.mT)
+    assert bool((torch.linalg.eigvalsh(big) > 0).all())
+
+
+def test_ordering_is_triu_indices():
+    t = CholeskyTransform(2, "exp")
+    m = t.to_factor(torch.tensor([0.0, 5.0, 1.0], dtype=torch.float64))
+    assert torch.allclose(m, torch.tensor([[1.0, 5.0], [0.0, torch.e]], dtype=torch.float64))
+
+
+def test_bad_inputs_raise_named_errors():
+    with pytest.raises(InferenceInputError, match="positive"):
+        CholeskyTransform(2, "square")
+    with pytest.raises(InferenceInputError, match="k"):
+        CholeskyTransform(0)
+    t = CholeskyTransform(2)
+    with pytest.raises(InferenceInputError, match="theta"):
+        t.to_factor(torch.zeros(4))
+    with pytest.raises(InferenceInputError, match="m"):
+        t.from_factor(-torch.eye(2))
+    with pytest.raises(InferenceInputError, match="dim"):
+        CholeskyTransform.size_for_dim(4)
