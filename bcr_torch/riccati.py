@@ -95,7 +95,9 @@ def solve_dare(
             converge within ``newton_iter``, are re-solved from scratch by doubling.
         max_iter: doubling steps at most (about 31 suffice within 1e-8 of the unit circle).
         newton_iter: Newton-Hewer steps at most when warm-started.
-        tol: relative change of X that counts as converged (default ``eps ** 0.75``).
+        tol: relative change of X that counts as converged (default ``sqrt(eps)``: doubling
+            converges quadratically, so the iterate after such a change is accurate to
+            round-off; measured against scipy: relative error ~1e-14).
         residual_tol: largest accepted relative residual (default ``sqrt(eps)``).
         validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
             dtypes are always checked; turn the rest off in hot loops with trusted inputs.
