@@ -56,3 +56,30 @@ def test_tiny_run_writes_results_and_resumes(tmp_path, capsys):
 def test_plot_without_results_is_a_clean_error(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    common = ["-m", "bcr_torch.cli", "run", "random-plants", "--runs", "3", "--steps", "1200",
+              "--controllers", "bcr", "--quiet", "--set", "checkpoint_every=20"]
+    ref_dir, run_dir = tmp_path / "ref", tmp_path / "run"
+    subprocess.run([sys.executable, *common, "--out", str(ref_dir)], check=True,
+                   capture_output=True)
+    proc = subprocess.Popen([sys.executable, *common, "--out", str(run_dir)],
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (run_dir / "checkpoint_bcr.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "run the same command again to resume" in err
+    subprocess.run([sys.executable, *common, "--out", str(run_dir)], check=True,
+                   capture_output=True)
+    ref = json.loads((ref_dir / "results.json").read_text())["controllers"]
+    got = json.loads((run_dir / "results.json").read_text())["controllers"]
+    assert got == ref
