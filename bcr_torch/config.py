@@ -107,9 +107,10 @@ class ExperimentConfig:
             raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r}")
         _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
         _one_of("posterior.drift", self.posterior.drift, DRIFTS)
-        from inference import BACKENDS
-
-        _one_of("posterior.backend", self.posterior.backend, tuple(BACKENDS))
+        try:
+            self.posterior.backend_options()
+        except InputError as error:
+            raise ConfigError(str(error)) from None
         for name in ("runs", "steps", "window", "checkpoint_every", "task.trial_length"):
             value = _get(self, name)
             if value < 1:

@@ -6,13 +6,17 @@ sweep can ship it to another process.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 
 import torch
 
-from inference import Filter, RandomWalkDrift, RobbinsMonroDrift, make_filter
+from bcr_torch.errors import InputError
+from inference import BACKENDS, Filter, RandomWalkDrift, RobbinsMonroDrift, make_filter
 
 DRIFTS = ("robbins_monro", "random_walk", "none")
+# Constructor arguments every backend shares; the rest are its options.
+_FILTER_ARGS = ("self", "model", "prior_mean", "prior_cov", "drift", "batch_shape")
 
 
 @dataclass
@@ -27,8 +31,10 @@ class PosteriorSpec:
             or ``none`` (static parameters).
         drift_std: standard deviation of the initial (or fixed) drift per step.
         alpha: Robbins-Monro step size (the paper: 0.05).
-        options: keyword options of the backend (e.g. ``{"preset": "unweighted"}`` for the
-            UKF, ``{"num_particles": 1000}`` for the particle filter).
+        options: keyword options of the backends, either one table per backend
+            (``{"ukf": {"preset": "unweighted"}, "pf": {"num_particles": 1000}}``: switching
+            ``backend`` picks that backend's table, so ``--backend`` is one flag) or a flat
+            table for ``backend`` alone (``{"preset": "unweighted"}``).
     """
 
     backend: str = "kalman"
@@ -38,6 +44,22 @@ class PosteriorSpec:
     drift_std: float = 1e-3
     alpha: float = 0.05
     options: dict = field(default_factory=dict)
+
+    def backend_options(self) -> dict:
+        """The options for ``backend``, checked against its constructor's parameters."""
+        if self.backend not in BACKENDS:
+            raise InputError(f"posterior.backend must be one of {', '.join(BACKENDS)}; "
+                             f"got {self.backend!r}")
+        options = self.options
+        if options and set(options) <= set(BACKENDS):
+            options = options.get(self.backend, {})
+        params = inspect.signature(BACKENDS[self.backend].__init__).parameters
+        valid = [p for p in params if p not in _FILTER_ARGS]
+        for name in options:
+            if name not in valid:
+                raise InputError(f"posterior.options: backend {self.backend!r} has no option "
+                                 f"{name!r}; valid: {', '.join(valid)}")
+        return dict(options)
 
     def build(self, model, batch: int, dtype: torch.dtype) -> Filter:
         """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``)."""
@@ -49,4 +71,5 @@ class PosteriorSpec:
         drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),
                  "random_walk": lambda: RandomWalkDrift(omega),
                  "none": lambda: None}[self.drift]()
-        return make_filter(self.backend, model, mean, cov, drift, (batch,), **self.options)
+        return make_filter(self.backend, model, mean, cov, drift, (batch,),
+                           **self.backend_options())

@@ -51,3 +51,11 @@ def test_malformed_toml(tmp_path):
     bad.write_text("runs = = 3\n")
     with pytest.raises(ConfigError, match="malformed TOML"):
         load_config(str(bad))
+
+
+def test_backend_options_are_per_backend_and_checked():
+    cfg = load_config("direct-massless", ['posterior.backend="pf"'])
+    assert cfg.posterior.backend_options() == {"num_particles": 1000}
+    assert load_config("direct-massless").posterior.backend_options() == {"preset": "unweighted"}
+    with pytest.raises(ConfigError, match="backend 'ukf' has no option 'bogus'; valid: preset"):
+        load_config("direct-massless", ["posterior.options.ukf.bogus=1"])
