@@ -25,7 +25,6 @@ BENCHMARKS = {
     "inference": "bcr_torch.benchmarks.inference",
     "loop": "bcr_torch.benchmarks.loop",
 }
-BACKEND_NAMES = ("kalman", "ukf", "pf", "svi")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -50,7 +49,7 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--runs", type=int)
     run.add_argument("--steps", type=int)
     run.add_argument("--seed", type=int)
-    run.add_argument("--backend", help=f"inference backend: {', '.join(BACKEND_NAMES)}")
+    run.add_argument("--backend", help="inference backend: kalman, ukf, pf or svi")
     run.add_argument("--controllers", help="comma-separated controller keys, e.g. ce,bcr")
     run.add_argument("--out", help="output folder (checkpoints, results, figures); resumable")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -80,9 +79,10 @@ def _overrides(args) -> list[str]:
                 raise _UsageError(f"--{name} must be >= 1, got {value}")
             over.append(f"{name}={value}")
     if args.backend is not None:
-        if args.backend not in BACKEND_NAMES:
-            raise _UsageError(f"unknown backend {args.backend!r}; valid: "
-                              f"{', '.join(BACKEND_NAMES)}")
+        from inference import BACKENDS
+
+        if args.backend not in BACKENDS:
+            raise _UsageError(f"unknown backend {args.backend!r}; valid: {', '.join(BACKENDS)}")
         over.append(f'posterior.backend="{args.backend}"')
     if args.controllers is not None:
         keys = [k.strip() for k in args.controllers.split(",") if k.strip()]
@@ -116,14 +116,17 @@ def _ratio(res: dict):
     base = "ce" if "ce" in c else "pi" if "pi" in c else None
     if base is None or "bcr" not in c:
         return None
-    ours = c[base]["gain_error"]["mean"] / c["bcr"]["gain_error"]["mean"]
+    denominator = c["bcr"]["gain_error"]["mean"]
+    if not denominator or denominator != denominator:  # zero or NaN: no ratio to show
+        return None
+    ours = c[base]["gain_error"]["mean"] / denominator
     paper = res.get("paper", {})
     ptxt = f"{paper[base][0] / paper['bcr'][0]:.2f}x" if base in paper and "bcr" in paper \
         else "-"
     return ours, ptxt
 
 
-QUICK = ["runs=20"]
+QUICK_RUNS = 20
 QUICK_STEPS = {"pointmass": 1500, "random-plants": 300, "direct-massless": 1500,
                "direct-random": 1500}
 REPRODUCE = ["pointmass", "random-plants", "direct-massless", "direct-random"]
@@ -136,7 +139,7 @@ def _reproduce(args) -> int:
 
     all_results = []
     for name in REPRODUCE:
-        over = [*QUICK, f"steps={QUICK_STEPS[name]}"] if args.quick else []
+        over = [f"runs={QUICK_RUNS}", f"steps={QUICK_STEPS[name]}"] if args.quick else []
         cfg = load_config(name, over)
         folder = Path(args.out) / ("quick" if args.quick else "full") / name
         all_results.append(run_experiment(cfg, folder, quiet=args.quiet))
@@ -166,14 +169,21 @@ def _run(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    threads = args.threads or int(os.environ.get("BCR_NUM_THREADS", "1"))
+    threads = args.threads
+    if threads is None:
+        try:
+            threads = int(os.environ.get("BCR_NUM_THREADS", "1"))
+        except ValueError:
+            parser.error(f"BCR_NUM_THREADS must be an integer, got "
+                         f"{os.environ['BCR_NUM_THREADS']!r}")
     if threads < 1:
-        parser.error(f"--threads must be >= 1, got {threads}")
+        parser.error(f"--threads / BCR_NUM_THREADS must be >= 1, got {threads}")
     import torch
 
     torch.set_num_threads(threads)
     from bcr_torch.errors import InputError
     from bcr_torch.simulate import Interrupted
+    from inference import InferenceInputError
 
     try:
         if args.command == "list":
@@ -195,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(BENCHMARKS[args.which])
         module.main(quick=args.quick)
         return 0
-    except (InputError, _UsageError, FileNotFoundError) as error:
+    except (InputError, InferenceInputError, _UsageError, FileNotFoundError) as error:
         print(f"bcr: error: {error}", file=sys.stderr)
         return 2
     except Interrupted as stop:

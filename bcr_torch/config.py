@@ -8,7 +8,7 @@ key, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
-import math
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +35,7 @@ class PlantConfig:
     dt: float = 0.01
     mass: float = 1.0
     noise_scale: float = 0.25  # the s in the point mass's N[0, sqrt(dt) diag(0, s, 0, s)]
-    noise_reading: str = "covariance"  # or "std": see bcr_torch.plants.point_mass
+    noise_reading: str = "std"  # or "covariance": see bcr_torch.plants.point_mass
     state_dim: int = 4  # random plants
     control_dim: int = 2
     low: float = 0.0
@@ -59,10 +59,10 @@ class CostConfig:
 class TaskConfig:
     trial_length: int = 100
     start: str = "periphery"
-    start_radius: float = 0.5
+    start_radius: float = 1.0
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
-    reset_bound: float = math.inf  # end a trial early once |x| exceeds this
+    reset_bound: float = 10.0  # end a trial early once |x| exceeds this
 
 
 @dataclass
@@ -88,7 +88,7 @@ class ExperimentConfig:
     steps: int = 5000
     window: int = 3000
     seed: int = 0
-    controllers: list = field(default_factory=lambda: ["ce", "bcr"])
+    controllers: list = field(default_factory=list)  # empty: every controller of the kind
     checkpoint_every: int = 500
     plant: PlantConfig = field(default_factory=PlantConfig)
     cost: CostConfig = field(default_factory=CostConfig)
@@ -101,6 +101,8 @@ class ExperimentConfig:
 
     def validate(self) -> ExperimentConfig:
         _one_of("kind", self.kind, KINDS)
+        if not self.controllers:
+            self.controllers = list(CONTROLLER_KEYS[self.kind])
         _one_of("plant.type", self.plant.type, PLANTS)
         nonlinear = self.plant.type in ("pendulum", "cartpole")
         if nonlinear != (self.kind == "nonlinear"):
@@ -111,20 +113,55 @@ class ExperimentConfig:
             self.posterior.backend_options()
         except InputError as error:
             raise ConfigError(str(error)) from None
-        for name in ("runs", "steps", "window", "checkpoint_every", "task.trial_length"):
+        for name, (low, inclusive) in _RANGES.items():
             value = _get(self, name)
-            if value < 1:
-                raise ConfigError(f"{name} must be >= 1, got {value}")
+            if value < low or (value == low and not inclusive):
+                bound = ">=" if inclusive else ">"
+                raise ConfigError(f"{name} must be {bound} {low}, got {value}")
+        if self.posterior.alpha > 1:
+            raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
+        if self.kind == "direct" and self.task.cost_noise_std <= 0:
+            raise ConfigError("task.cost_noise_std must be > 0 for the direct case (it is the "
+                              f"likelihood's sigma), got {self.task.cost_noise_std}")
+        if self.task.divergence_bound <= self.task.start_radius:
+            raise ConfigError(f"task.divergence_bound ({self.task.divergence_bound}) must "
+                              f"exceed task.start_radius ({self.task.start_radius})")
+        if self.cost.random and self.cost.dof < max(self.plant.state_dim,
+                                                     self.plant.control_dim):
+            raise ConfigError(f"cost.dof must be >= the state and control sizes for inverse "
+                              f"Wishart costs, got {self.cost.dof}")
         if self.window > self.steps:
             raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
-        if not self.controllers:
-            raise ConfigError("controllers must name at least one controller")
         for key in self.controllers:
             _one_of("controllers", key, CONTROLLER_KEYS[self.kind])
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ConfigError(f"controllers must not repeat a key, got {self.controllers}")
+        for key, value in self.paper.items():
+            ok = (isinstance(value, list) and len(value) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                          for v in value))
+            if not ok:
+                raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
         return self
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+# Lower bounds of numeric fields: name -> (bound, whether the bound itself is allowed).
+_RANGES = {
+    "runs": (1, True), "steps": (1, True), "window": (1, True), "checkpoint_every": (1, True),
+    "plant.dt": (0, False), "plant.mass": (0, False), "plant.noise_scale": (0, True),
+    "plant.noise_std": (0, True), "plant.u_max": (0, False), "plant.prior_log_std": (0, True),
+    "plant.state_dim": (1, True), "plant.control_dim": (1, True),
+    "task.trial_length": (1, True), "task.start_radius": (0, False),
+    "task.cost_noise_std": (0, True), "task.reset_bound": (0, False),
+    "posterior.prior_std": (0, False), "posterior.drift_std": (0, True),
+    "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
+    "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),
+    "pi.exploration_std": (0, True), "pi.rls_init": (0, False),
+    "pi.initial_cost_ratio": (0, True),
+}
 
 
 def _one_of(name, value, options):
@@ -141,8 +178,7 @@ def _get(obj, dotted):
 def _check_type(name: str, value, hint):
     """Raise naming ``name`` unless ``value`` fits the annotation ``hint`` (TOML types)."""
     origin = typing.get_origin(hint)
-    options = typing.get_args(hint) if origin in (typing.Union, __import__("types").UnionType) \
-        else (hint,)
+    options = typing.get_args(hint) if origin in (typing.Union, types.UnionType) else (hint,)
     for option in options:
         base = typing.get_origin(option) or option
         if base is float and isinstance(value, (int, float)) and not isinstance(value, bool):
@@ -197,11 +233,12 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
         if not path.exists():
             raise ConfigError(f"unknown experiment {name_or_path!r}; valid: "
                               f"{', '.join(list_experiments())}")
-    elif not path.exists():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
+    elif not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist or is not a file")
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
+        text = path.read_text()
+        data = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"malformed TOML in {path}: {error}") from None
     overridden = set()
     for override in overrides:
@@ -216,7 +253,7 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     cfg = from_dict(ExperimentConfig, data)
     if "steps" in overridden and "window" not in overridden:
         # A shorter run keeps the same share of final steps in its summary window.
-        full = from_dict(ExperimentConfig, tomllib.loads(path.read_text()))
+        full = from_dict(ExperimentConfig, tomllib.loads(text))
         cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
     return cfg.validate()
 

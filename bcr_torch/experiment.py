@@ -25,6 +25,7 @@ from bcr_torch.controllers import (
     PolicyIteration,
 )
 from bcr_torch.controllers.nonlinear import LinearizedLQR
+from bcr_torch.errors import InputError
 from bcr_torch.nonlinear import make_nonlinear_plant
 from bcr_torch.plants import massless_particle, point_mass, random_plants
 from bcr_torch.simulate import Trace, simulate
@@ -57,20 +58,26 @@ def build_task(cfg: ExperimentConfig) -> LQTask:
         Q = inverse_wishart((cfg.runs,), n, cfg.cost.dof, gen)
         R = inverse_wishart((cfg.runs,), m, cfg.cost.dof, gen)
     else:
-        Q = torch.tensor(cfg.cost.Q, dtype=dtype)
-        R = torch.tensor(cfg.cost.R, dtype=dtype)
-        Q = Q if Q.shape == (n, n) else _bad_cost("cost.Q", Q, n)
-        R = R if R.shape == (m, m) else _bad_cost("cost.R", R, m)
+        Q = _cost_matrix("cost.Q", cfg.cost.Q, n)
+        R = _cost_matrix("cost.R", cfg.cost.R, m)
     t = cfg.task
     return LQTask(plant, Q, R, cfg.runs, t.trial_length, t.start, t.start_radius,
                   t.cost_noise_std, t.divergence_bound, t.reset_bound)
 
 
-def _bad_cost(name, value, size):
+def _cost_matrix(name: str, value, size: int) -> torch.Tensor:
+    """A config's nested list as a `(size, size)` float64 matrix, or a ConfigError naming it."""
     from bcr_torch.config import ConfigError
 
-    raise ConfigError(f"{name} must be a {size}x{size} list of lists for this plant, "
-                      f"got shape {tuple(value.shape)}")
+    try:
+        matrix = torch.tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise ConfigError(f"{name} must be a {size}x{size} list of lists of numbers, "
+                          f"got {value!r}") from None
+    if matrix.shape != (size, size):
+        raise ConfigError(f"{name} must be a {size}x{size} list of lists for this plant, "
+                          f"got shape {tuple(matrix.shape)}")
+    return matrix
 
 
 def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torch.Tensor:
@@ -80,8 +87,8 @@ def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torc
     (i = 0..p-1), A_ij ~ N(0, 1) below the diagonal; the draw is W^{-1}. Chi-square draws are
     sums of squared normals (integer dof), so one torch generator drives it all.
     """
-    if dof <= p - 1:
-        raise ValueError(f"dof must exceed p - 1 = {p - 1}, got {dof}")
+    if dof < p:  # Bartlett with integer chi-square draws needs dof - i >= 1 for i < p
+        raise InputError(f"dof must be >= p = {p}, got {dof}")
     A = torch.randn(*batch, p, p, generator=generator, dtype=torch.float64).tril(-1)
     for i in range(p):
         k = dof - i
@@ -109,9 +116,11 @@ def build_controller(key: str, cfg: ExperimentConfig) -> Controller:
 def summarise(trace: Trace, window: int) -> dict:
     """Mean and standard error over runs of the per-run averages over the last ``window``
     steps (diverged runs excluded and counted)."""
+    keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
+
     def stat(values: torch.Tensor) -> dict:
         per_run = values[-window:].nanmean(0)
-        per_run = per_run[torch.isfinite(per_run)]
+        per_run = per_run[keep & torch.isfinite(per_run)]
         k = per_run.numel()
         mean = float(per_run.mean()) if k else math.nan
         sem = float(per_run.std() / math.sqrt(k)) if k > 1 else math.nan
@@ -169,24 +178,42 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
                 Path(ckpt).unlink(missing_ok=True)
         results["controllers"][key] = summarise(traces[key], cfg.window)
     if "oracle" in traces:
-        ref = traces["oracle"].cost[-cfg.window:].nanmean()
+        # Both over the runs that neither controller lost, so the ratio compares like with like.
         for key, trace in traces.items():
-            results["controllers"][key]["cost_over_oracle"] = float(
-                trace.cost[-cfg.window:].nanmean() / ref)
+            keep = ~(trace.diverged | traces["oracle"].diverged)
+            ratio = (trace.cost[-cfg.window:, keep].nanmean()
+                     / traces["oracle"].cost[-cfg.window:, keep].nanmean())
+            results["controllers"][key]["cost_over_oracle"] = float(ratio)
     results["wall_seconds"] = time.perf_counter() - started
     if out:
-        (out / "results.json").write_text(json.dumps(results, indent=2))
+        (out / "results.json").write_text(json.dumps(_finite_or_none(results), indent=2,
+                                                     allow_nan=False))
     return results
 
 
-def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
-    saved = out / "config.json"
-    if saved.exists() and any(out.glob("checkpoint_*.pt")) or any(out.glob("trace_*.npz")):
-        if saved.exists() and json.loads(saved.read_text())["config"] != cfg.to_dict():
-            from bcr_torch.config import ConfigError
+def _finite_or_none(value):
+    """NaN and inf become null, so results.json is strict JSON every parser reads."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
-            raise ConfigError(f"{out} holds a run of a different config; use another --out "
-                              "or delete the folder")
+
+def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
+    from bcr_torch.config import ConfigError
+
+    saved = out / "config.json"
+    if any(out.glob("checkpoint_*.pt")) or any(out.glob("trace_*.npz")):
+        try:
+            same = json.loads(saved.read_text())["config"] == cfg.to_dict()
+        except (OSError, ValueError, KeyError):
+            same = False
+        if not same:
+            raise ConfigError(f"{out} holds a run of a different (or unknown) config; use "
+                              "another --out or delete the folder")
 
 
 def _progress(label: str, total: int, quiet: bool):

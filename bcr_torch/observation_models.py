@@ -19,7 +19,8 @@ import math
 
 import torch
 
-from inference import CholeskyTransform, FunctionObservation, InferenceInputError, LinearObservation
+from bcr_torch.errors import InputError
+from inference import CholeskyTransform, FunctionObservation, LinearObservation
 
 __all__ = [
     "DirectCostObservation",
@@ -35,7 +36,7 @@ __all__ = [
 def _check_sizes(n: int, m: int) -> None:
     for name, value in (("n", n), ("m", m)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise InferenceInputError(f"{name}: expected a positive int, got {value!r}")
+            raise InputError(f"{name}: expected a positive int, got {value!r}")
 
 
 # ---------------------------------------------------------------------- indirect
@@ -43,7 +44,7 @@ def unpack_dynamics(w: torch.Tensor, n: int, m: int) -> tuple[torch.Tensor, torc
     """w `(*batch, n(n+m))` -> F `(*batch, n, n)`, G `(*batch, n, m)` (row-major ``[F G]``)."""
     _check_sizes(n, m)
     if w.shape[-1] != n * (n + m):
-        raise InferenceInputError(
+        raise InputError(
             f"w: expected shape (*batch, {n * (n + m)}), got {tuple(w.shape)}"
         )
     fg = w.reshape(*w.shape[:-1], n, n + m)
@@ -53,7 +54,7 @@ def unpack_dynamics(w: torch.Tensor, n: int, m: int) -> tuple[torch.Tensor, torc
 def pack_dynamics(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     """F `(*batch, n, n)`, G `(*batch, n, m)` -> w `(*batch, n(n+m))`."""
     if f.shape[-1] != f.shape[-2] or g.shape[-2] != f.shape[-2]:
-        raise InferenceInputError(
+        raise InputError(
             f"F, G: expected shapes (*batch, n, n) and (*batch, n, m), "
             f"got {tuple(f.shape)} and {tuple(g.shape)}"
         )
@@ -89,7 +90,7 @@ def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> Linea
 def gain_from_q_matrix(q: torch.Tensor, n: int) -> torch.Tensor:
     """L = M22^{-1} M21 `(*batch, m, n)` from M `(*batch, n+m, n+m)`; the control is u = -L x."""
     if q.dim() < 2 or q.shape[-1] != q.shape[-2] or not 0 < n < q.shape[-1]:
-        raise InferenceInputError(
+        raise InputError(
             f"M: expected shape (*batch, n+m, n+m) with n={n} < n+m, got {tuple(q.shape)}"
         )
     return torch.linalg.solve(q[..., n:, n:], q[..., n:, :n])
@@ -114,7 +115,7 @@ class DirectCostObservation(FunctionObservation):
     def __init__(self, n: int, m: int, sigma: float, positive: str = "exp"):
         _check_sizes(n, m)
         if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
-            raise InferenceInputError(f"sigma: expected a positive number, got {sigma!r}")
+            raise InputError(f"sigma: expected a positive number, got {sigma!r}")
         self.n, self.m = n, m
         self.transform = CholeskyTransform(n + m, positive)
         noise = torch.full((1, 1), float(sigma) ** 2, dtype=torch.float64)

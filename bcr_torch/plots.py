@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bcr_torch.config import ExperimentConfig, from_dict  # noqa: E402
+from bcr_torch.errors import InputError  # noqa: E402
 
 COLORS = {"ce": "tab:blue", "bcr": "tab:red", "pi": "tab:green", "oracle": "black"}
 LABELS = {"ce": "certainty equivalent", "bcr": "Bayesian control rule",
@@ -24,9 +25,16 @@ def plot_folder(folder: str | Path) -> list[Path]:
     config_file = folder / "config.json"
     if not config_file.exists():
         raise FileNotFoundError(f"{folder} has no config.json; is it a `bcr run --out` folder?")
-    cfg = from_dict(ExperimentConfig, json.loads(config_file.read_text())["config"])
-    traces = {p.stem.removeprefix("trace_"): dict(np.load(p))
-              for p in sorted(folder.glob("trace_*.npz"))}
+    try:
+        cfg = from_dict(ExperimentConfig, json.loads(config_file.read_text())["config"])
+    except (ValueError, KeyError, TypeError) as error:
+        raise InputError(f"{config_file} is not a bcr config.json ({error})") from None
+    traces = {}
+    for path in sorted(folder.glob("trace_*.npz")):
+        try:
+            traces[path.stem.removeprefix("trace_")] = dict(np.load(path))
+        except (OSError, ValueError, EOFError) as error:
+            raise InputError(f"{path} is not a readable trace ({error})") from None
     if not traces:
         raise FileNotFoundError(f"{folder} has no trace_*.npz files yet")
     from bcr_torch.experiment import build_task
@@ -66,9 +74,8 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.plot(t, mean, color="tab:red", label="posterior mean")
         ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
                         label="+- 2 std")
-        true_f = build_true_first(cfg)
-        if true_f is not None:
-            ax.axhline(true_f, color="black", lw=0.8, ls="--", label="true value")
+        if cfg.plant.type == "point_mass":  # F[0, 0] = 1; random plants differ per run
+            ax.axhline(1.0, color="black", lw=0.8, ls="--", label="true value")
         ax.set(xlabel=unit, ylabel="estimate of F[0, 0]",
                title=f"(a) estimate of F[0, 0], run 0, first {early} steps")
         ax.set_ylim(np.nanmin(mean[len(mean) // 20:]) - 0.5, np.nanmax(mean) + 0.5)
@@ -103,12 +110,6 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.legend(fontsize=8)
     out.append(_save(fig, folder / "fig1ef_gain_over_runs.png"))
     return out
-
-
-def build_true_first(cfg):
-    if cfg.plant.type == "point_mass":
-        return 1.0  # F[0, 0] of the point mass
-    return None
 
 
 def _trial_slices(T: int, trial: int, count: int, last: bool):

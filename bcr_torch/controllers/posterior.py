@@ -50,16 +50,20 @@ class PosteriorSpec:
         if self.backend not in BACKENDS:
             raise InputError(f"posterior.backend must be one of {', '.join(BACKENDS)}; "
                              f"got {self.backend!r}")
-        options = self.options
-        if options and set(options) <= set(BACKENDS):
-            options = options.get(self.backend, {})
-        params = inspect.signature(BACKENDS[self.backend].__init__).parameters
-        valid = [p for p in params if p not in _FILTER_ARGS]
-        for name in options:
-            if name not in valid:
-                raise InputError(f"posterior.options: backend {self.backend!r} has no option "
-                                 f"{name!r}; valid: {', '.join(valid)}")
-        return dict(options)
+        tables = self.options
+        if not (tables and set(tables) <= set(BACKENDS)):
+            tables = {self.backend: tables}  # a flat table is the active backend's
+        for backend, options in tables.items():
+            if not isinstance(options, dict):
+                raise InputError(f"posterior.options.{backend} must be a table of options, "
+                                 f"got {options!r}")
+            params = inspect.signature(BACKENDS[backend].__init__).parameters
+            valid = [p for p in params if p not in _FILTER_ARGS]
+            for name in options:
+                if name not in valid:
+                    raise InputError(f"posterior.options: backend {backend!r} has no option "
+                                     f"{name!r}; valid: {', '.join(valid)}")
+        return dict(tables.get(self.backend, {}))
 
     def build(self, model, batch: int, dtype: torch.dtype) -> Filter:
         """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``)."""

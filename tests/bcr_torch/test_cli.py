@@ -20,6 +20,9 @@ def test_list(capsys):
     (["run", "pointmass", "--runs", "0"], "--runs must be >= 1"),
     (["run", "pointmass", "--set", "nonsense=1"], "unknown config key nonsense"),
     (["run", "pointmass", "--steps", "x"], "invalid int value"),
+    (["run", "pointmass", "--set", "posterior.prior_std=0"], "posterior.prior_std must be > 0"),
+    (["run", "direct-massless", "--set", "task.cost_noise_std=0"], "cost_noise_std"),
+    (["--threads", "0", "list"], "must be >= 1"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, match, capsys):
     with pytest.raises(SystemExit) as stop:
@@ -83,3 +86,18 @@ def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
     ref = json.loads((ref_dir / "results.json").read_text())["controllers"]
     got = json.loads((run_dir / "results.json").read_text())["controllers"]
     assert got == ref
+
+
+def test_results_json_is_strict_json_and_diverged_runs_are_excluded(tmp_path, capsys):
+    out = tmp_path / "r"
+    # Run 0 of three random plants is held with zero gain by CE and leaves a tight bound.
+    argv = ["run", "random-plants", "--runs", "3", "--steps", "40", "--controllers", "ce",
+            "--set", "task.divergence_bound=5", "--set", "task.reset_bound=1000",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    text = (out / "results.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    res = json.loads(text)["controllers"]["ce"]
+    assert res["diverged_runs"] >= 1
+    if res["diverged_runs"] == 3:
+        assert res["gain_error"]["mean"] is None

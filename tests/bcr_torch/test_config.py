@@ -35,6 +35,13 @@ def test_shorter_run_keeps_the_share_of_the_summary_window():
     (["controllers=[\"pi\"]"], "controllers must be one of ce, bcr, oracle"),
     (["window=99999"], "window"),
     (["runs"], "--set expects key=value"),
+    (["task.start_radius=-1"], "task.start_radius must be > 0"),
+    (["posterior.prior_std=0"], "posterior.prior_std must be > 0"),
+    (["posterior.alpha=2"], "posterior.alpha must be <= 1"),
+    (["task.divergence_bound=0.5"], "task.divergence_bound"),
+    (["paper.ce=5"], "paper.ce must be \\[mean, sem\\]"),
+    (['controllers=["ce","ce"]'], "must not repeat"),
+    (["posterior.options.ukf=3"], "posterior.options.ukf must be a table"),
 ])
 def test_bad_overrides_are_named(override, match):
     with pytest.raises(ConfigError, match=match):
@@ -59,3 +66,22 @@ def test_backend_options_are_per_backend_and_checked():
     assert load_config("direct-massless").posterior.backend_options() == {"preset": "unweighted"}
     with pytest.raises(ConfigError, match="backend 'ukf' has no option 'bogus'; valid: preset"):
         load_config("direct-massless", ["posterior.options.ukf.bogus=1"])
+
+
+def test_cost_matrices_and_dof_are_checked_by_name():
+    from bcr_torch.experiment import build_task
+
+    with pytest.raises(ConfigError, match="cost.Q must be a 4x4 list of lists of numbers"):
+        build_task(load_config("pointmass", ['cost.Q=[[1,0],[0]]']))
+    with pytest.raises(ConfigError, match="cost.dof must be >="):
+        load_config("direct-random", ["cost.dof=1"])
+    with pytest.raises(ConfigError, match="pi.improve_every must be >= 1"):
+        load_config("direct-massless", ["pi.improve_every=0"])
+
+
+def test_controllers_default_to_every_controller_of_the_kind(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('kind = "direct"\n[plant]\ntype = "massless"\n'
+                    '[cost]\nQ = [[1.0, 0], [0, 1.0]]\nR = [[1.0, 0], [0, 1.0]]\n'
+                    '[task]\nstart = "sphere"\ncost_noise_std = 0.3\n')
+    assert load_config(str(path)).controllers == ["pi", "bcr", "oracle"]
