@@ -85,3 +85,11 @@ def test_controllers_default_to_every_controller_of_the_kind(tmp_path):
                     '[cost]\nQ = [[1.0, 0], [0, 1.0]]\nR = [[1.0, 0], [0, 1.0]]\n'
                     '[task]\nstart = "sphere"\ncost_noise_std = 0.3\n')
     assert load_config(str(path)).controllers == ["pi", "bcr", "oracle"]
+
+
+def test_the_unit_of_work_is_plain_picklable_data():
+    import pickle
+
+    cfg = load_config("pointmass", ["runs=3", 'posterior.backend="ukf"'])
+    again = pickle.loads(pickle.dumps(cfg))
+    assert again == cfg and again.to_dict() == cfg.to_dict()
