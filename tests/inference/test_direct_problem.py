@@ -102,11 +102,13 @@ def importance_reference(log_posterior, start, draws=20000, df=4, seed=0):
     return mean, sd, float(1.0 / w.pow(2).sum()), mode, float(log_posterior(mode))
 
 
-# Measured (seed 0, this data set): error in reference sd and mean |sd ratio - 1| against the
-# importance-sampling reference; the NUTS test below measures the same numbers against NUTS.
-#   ukf 0.74 / 0.30 (the unweighted UKF is ~1.3x too wide), pf (4000) 0.51 / 0.06,
-#   svi (3 steps) 1.94 / 0.12 (its early updates, 20 posterior sd from the prior, do not
-#   converge in 3 natural-gradient steps: 1.20 with 10 steps).
+# Measured (seed 0, this data set), error in reference sd / mean |sd ratio - 1|, against the
+# importance-sampling reference and (slow test) against NUTS (2 chains of 300 after 300
+# warmup, split r-hat 1.013; NUTS vs IS: means within 0.17 sd, sds within 6%):
+#   ukf 0.74 / 0.29 and 0.72 / 0.32 (the unweighted UKF is ~1.3x too wide);
+#   pf (4000) 0.51 / 0.06 and 0.53 / 0.08;
+#   svi (3 steps) 1.94 / 0.10 and 2.01 / 0.09 (its early updates, ~20 posterior sd from the
+#   prior, do not converge in 3 natural-gradient steps: 1.20 sd with 10 steps).
 TOLERANCES = {"ukf": (1.0, 0.45), "pf": (0.75, 0.2), "svi": (2.5, 0.25)}
 
 
