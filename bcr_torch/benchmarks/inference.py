@@ -1,10 +1,11 @@
 """``bcr bench inference``: per-update time for 100 runs and posterior error, per backend.
 
 Two problems: the point mass (indirect, d = 24, linear; reference = the exact Kalman filter)
-and the mass-less particle (direct, d = 10, nonlinear cost model; reference = an adaptively
-tempered particle filter with 4-10x more particles; the Pyro NUTS comparison is
-``tests/inference/test_direct_problem.py -m slow``). Error = mean over runs and coordinates of
-|mean - reference mean| / reference posterior sd; sd ratio = mean of backend sd / reference sd.
+and the mass-less particle (direct, d = 10, nonlinear cost model; reference = the exact
+posterior per run by importance sampling around its MAP, which the Pyro NUTS comparison in
+``tests/inference/test_direct_problem.py -m slow`` confirms on one data set). Error = mean
+over runs and coordinates of |mean - reference mean| / reference posterior sd; sd ratio = mean
+of backend sd / reference sd. ``--quick`` runs the PF rows on 20 of the 100 runs.
 """
 
 from __future__ import annotations
@@ -74,9 +75,81 @@ def _direct_data(steps: int, gen: torch.Generator):
     return model, prior_mean, 0.1 * torch.eye(10, dtype=torch.float64), (contexts, observations)
 
 
-def _run(name, model, prior_mean, prior_cov, data, **options):
-    f = inf.make_filter(name, model, prior_mean, prior_cov, batch_shape=(RUNS,), **options)
+class _Reference:
+    """Posterior mean `(R, d)` and covariance `(R, d, d)`, as :func:`_compare` reads them."""
+
+    def __init__(self, mean, covariance):
+        self.mean, self.covariance = mean, covariance
+
+
+def _importance_reference(
+    model, prior_mean, prior_cov, data, draws, rounds=3, df=4, chunk=250, seed=2
+):
+    """Exact posterior moments per run by self-normalised importance sampling.
+
+    The direct problem's posterior is unimodal and close to Gaussian (docs/inference.md), so a
+    multivariate-t proposal (``df``) at each run's MAP with 1.5x the inverse Hessian fits it;
+    ``rounds`` of adaptive IS then move the proposal to the weighted mean and 1.5x the
+    weighted covariance of the previous round. Returns the reference (last round) and the
+    smallest and median ESS over runs, as fractions of ``draws``.
+    """
     contexts, observations = data
+    prior = torch.distributions.MultivariateNormal(prior_mean, prior_cov)
+
+    def log_posterior(theta):  # theta (R, [N,] d) -> (R, [N])
+        total = prior.log_prob(theta)
+        for z, y in zip(contexts, observations, strict=True):
+            total = total + model.log_likelihood(y, theta, z)
+        return total
+
+    theta = prior_mean.expand(RUNS, -1).clone().requires_grad_(True)
+    opt = torch.optim.LBFGS(
+        [theta], max_iter=300, tolerance_grad=1e-9, tolerance_change=1e-14,
+        line_search_fn="strong_wolfe",
+    )
+
+    def closure():
+        opt.zero_grad()
+        loss = -log_posterior(theta).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    mode = theta.detach().requires_grad_(True)
+    grad = torch.autograd.grad(-log_posterior(mode).sum(), mode, create_graph=True)[0]
+    d = mode.shape[-1]
+    hessian = torch.stack(
+        [torch.autograd.grad(grad[:, i].sum(), mode, retain_graph=i + 1 < d)[0] for i in range(d)],
+        dim=-2,
+    )
+    centre = mode.detach()
+    tril = torch.linalg.cholesky(1.5 * torch.linalg.inv(0.5 * (hessian + hessian.mT)))
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(rounds):  # adaptive IS: refit the proposal to the weighted draws
+        xs, log_ws = [], []
+        for _ in range(0, draws, chunk):
+            z = torch.randn(RUNS, chunk, d, generator=gen, dtype=torch.float64)
+            chi2 = torch.randn(RUNS, chunk, df, generator=gen, dtype=torch.float64).pow(2).sum(-1)
+            x = centre.unsqueeze(-2) + (z / (chi2 / df).sqrt().unsqueeze(-1)) @ tril.mT
+            with torch.no_grad():
+                log_p = log_posterior(x)
+            xs.append(x)
+            log_ws.append(log_p + 0.5 * (df + d) * torch.log1p(z.pow(2).sum(-1) / chi2))
+        x, w = torch.cat(xs, -2), torch.softmax(torch.cat(log_ws, -1), dim=-1)
+        mean = torch.einsum("rn,rnd->rd", w, x)
+        centred = x - mean.unsqueeze(-2)
+        cov = centred.mT @ (centred * w.unsqueeze(-1))
+        centre, tril = mean, torch.linalg.cholesky(1.5 * 0.5 * (cov + cov.mT))
+    ess = (1.0 / w.pow(2).sum(-1)) / x.shape[-2]
+    return _Reference(mean, cov), (float(ess.min()), float(ess.median()))
+
+
+def _run(name, model, prior_mean, prior_cov, data, runs=RUNS, **options):
+    """Run a backend on the first ``runs`` runs; returns it and its ms per update."""
+    f = inf.make_filter(name, model, prior_mean, prior_cov, batch_shape=(runs,), **options)
+    contexts, observations = data
+    if runs < RUNS:
+        contexts, observations = [z[:runs] for z in contexts], [y[:runs] for y in observations]
     elapsed = 0.0
     for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
         start = time.perf_counter()
@@ -87,8 +160,9 @@ def _run(name, model, prior_mean, prior_cov, data, **options):
 
 
 def _compare(f, reference):
-    sd = reference.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    error = float(((f.mean - reference.mean).abs() / sd).mean())
+    runs = f.mean.shape[0]
+    sd = reference.covariance[:runs].diagonal(dim1=-2, dim2=-1).sqrt()
+    error = float(((f.mean - reference.mean[:runs]).abs() / sd).mean())
     ratio = float((f.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd).mean())
     return error, ratio
 
@@ -98,9 +172,15 @@ def main(quick: bool = False) -> None:
     # The point-mass posterior's tiny position variances produce subnormal floats, which are
     # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.
     torch.set_flush_denormal(True)
+    start = time.perf_counter()
     steps = 30 if quick else 60
     direct_steps = 20 if quick else 40
     particles = 1000
+    # The PF costs ~100-300x the others (tempering stages, each a resample and a move over
+    # runs x particles); --quick runs it on fewer runs and scales its time to RUNS runs
+    # (its kernels are batched over runs, so time ~ runs; the factor is printed).
+    pf_runs = 20 if quick else RUNS
+    ref_draws = 2000 if quick else 10000
     rows = []
     gen = torch.Generator().manual_seed(0)
     model, mean, cov, data = _point_mass_data(steps, gen)
@@ -108,27 +188,38 @@ def main(quick: bool = False) -> None:
     for name, options in [
         ("kalman", {}),
         ("ukf", {"preset": "unweighted"}),
-        ("pf", {"num_particles": particles}),
+        ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {"num_steps": 1}),
     ]:
         f, ms = _run(name, model, mean, cov, data, **options)
-        rows.append(("point mass (d=24)", name, ms, *_compare(f, reference)))
+        runs = options.get("runs", RUNS)
+        rows.append(("point mass (d=24)", name, ms * RUNS / runs, runs, *_compare(f, reference)))
     model, mean, cov, data = _direct_data(direct_steps, gen)
-    ref_particles = 4000 if quick else 10000
-    reference, _ = _run("pf", model, mean, cov, data, num_particles=ref_particles, seed=1)
+    reference, ess = _importance_reference(model, mean, cov, data, ref_draws)
     for name, options in [
         ("ukf", {"preset": "unweighted"}),
-        ("pf", {"num_particles": particles}),
+        ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {"num_steps": 3}),
     ]:
         f, ms = _run(name, model, mean, cov, data, **options)
-        rows.append(("direct (d=10)", name, ms, *_compare(f, reference)))
+        runs = options.get("runs", RUNS)
+        rows.append(("direct (d=10)", name, ms * RUNS / runs, runs, *_compare(f, reference)))
     print(f"inference backends, {RUNS} runs, float64, torch threads={torch.get_num_threads()}")
     print(f"point mass: {steps} updates, reference = exact Kalman filter")
     print(
-        f"direct: {direct_steps} updates, "
-        f"reference = tempered particle filter with {ref_particles} particles"
+        f"direct: {direct_steps} updates, reference = exact posterior by importance sampling "
+        f"({ref_draws} draws per run, 3 adaptive rounds; ESS min {ess[0]:.0%}, "
+        f"median {ess[1]:.0%})"
     )
-    print(f"{'problem':<18} {'backend':<7} {'ms/update':>10} {'error (sd)':>11} {'sd ratio':>9}")
-    for problem, name, ms, error, ratio in rows:
-        print(f"{problem:<18} {name:<7} {ms:>10.3f} {error:>11.3g} {ratio:>9.3f}")
+    if pf_runs < RUNS:
+        print(
+            f"pf ({particles} particles): measured on {pf_runs} runs, ms/update scaled "
+            f"x{RUNS // pf_runs} to {RUNS} runs; its error columns are over those runs"
+        )
+    print(
+        f"{'problem':<18} {'backend':<7} {'ms/update':>10} {'runs':>5} {'error (sd)':>11} "
+        f"{'sd ratio':>9}"
+    )
+    for problem, name, ms, runs, error, ratio in rows:
+        print(f"{problem:<18} {name:<7} {ms:>10.3f} {runs:>5} {error:>11.3g} {ratio:>9.3f}")
+    print(f"total {time.perf_counter() - start:.1f} s")
