@@ -30,14 +30,20 @@ def _has_quadratic_likelihood(model) -> bool:
 def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
     """Ancestor indices `(*batch, P)` for normalised float64 weights `(*batch, P)`.
 
-    ``uniform`` `(*batch, 1)` is one U[0, 1) draw per run. The last CDF entry is set to 1
-    and indices are clamped to P - 1, so round-off can never produce index P.
+    ``uniform`` `(*batch, 1)` is one U[0, 1) draw per run; the positions are
+    ``(uniform + j) / P``. The last CDF entry is set to 1 and indices are clamped to P - 1,
+    so round-off can never produce index P. Computed by counting rather than a search:
+    ``c_i = #{j : (u + j) / P <= cdf_i} = floor(P cdf_i - u) + 1`` and the ancestor of
+    position j is ``#{i : c_i <= j}``, a histogram of ``c`` and a cumulative sum (O(P) per
+    run; ``searchsorted`` is ~4x slower here). Indices come out sorted.
     """
     num = weights.shape[-1]
     cdf = torch.cumsum(weights, dim=-1)
     cdf[..., -1] = 1.0
-    positions = (uniform + torch.arange(num, dtype=weights.dtype, device=weights.device)) / num
-    return torch.searchsorted(cdf, positions).clamp_(max=num - 1)
+    counts = torch.floor(cdf * num - uniform).add_(1.0).clamp_(0, num).to(torch.int64)
+    hist = torch.zeros(*weights.shape[:-1], num + 1, dtype=torch.int64, device=weights.device)
+    hist.scatter_add_(-1, counts, torch.ones_like(counts))
+    return torch.cumsum(hist[..., :num], dim=-1).clamp_(max=num - 1)
 
 
 def _weighted_mean(particles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -222,7 +228,7 @@ class ParticleFilter(Filter):
             log_lik = log_lik.to(torch.float64)
             active = remaining > 0
             if self.tempering and stage + 1 < self.max_stages:
-                power = _tempering_increment(log_weights, log_lik, remaining, threshold)
+                power = _increment_active(log_weights, log_lik, remaining, active, threshold)
             else:
                 power = remaining
             log_weights = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
@@ -282,7 +288,10 @@ class ParticleFilter(Filter):
         weights = log_weights.exp()
         uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
         ancestors = systematic_resample(weights, uniform.to(self.device))
-        chosen = torch.gather(particles, -2, ancestors.unsqueeze(-1).expand(*batch, num, d))
+        # Row gather on the flattened cloud (~2.5x faster than torch.gather over the last dim).
+        offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
+        flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
+        chosen = particles.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
         if target is not None:
             mean, cov = _weighted_moments(particles, weights)
             chosen = self._mh_move(chosen, mean, robust_cholesky(cov), target, power)
@@ -296,39 +305,60 @@ class ParticleFilter(Filter):
                 self._randn(*batch, num, d).reshape(-1, num, d),
                 jitter_tril.transpose(-1, -2).reshape(-1, d, d),
             ).reshape(*batch, num, d)
-        particles = torch.where(resample[..., None, None], chosen, particles)
         uniform_log_w = torch.full_like(log_weights, -math.log(num))
+        if bool(resample.all()):  # the usual call (from _resample_move_subset): no copy
+            return chosen, uniform_log_w
+        particles = torch.where(resample[..., None, None], chosen, particles)
         return particles, torch.where(resample[..., None], uniform_log_w, log_weights)
 
     def _mh_move(self, particles, mean, tril, target, power):
-        """Independence Metropolis-Hastings with proposal N(mean, tril tril^T), `(*b, P, d)`."""
+        """Independence Metropolis-Hastings with proposal N(mean, tril tril^T), `(*b, P, d)`.
+
+        Works in whitened coordinates ``z = L^-1 (theta - mean)``: with ``M = L^T Prec L``
+        and ``g = L^T (lin - Prec mean)`` the log acceptance ratio needs only
+        ``g^T z - z^T (M - I) z / 2`` per particle, a d x d quadratic form in float32 on the
+        float32 proposal draws. ``M - I`` does not depend on the posterior's scale and is O(1)
+        when the proposal fits the target (acceptance ~0.74 per sweep on the d = 24 point
+        mass); float32 then perturbs a log ratio by ~1e-6 nats. A particle's new value
+        ``mean + L z`` is formed once, after the last sweep, and only where a proposal was
+        accepted; particles never accepted keep their exact values.
+        """
         stat_a, stat_b, a_t, b_t = target
         p = power.to(particles.dtype)[..., None]
         prec = stat_a + p.unsqueeze(-1) * a_t  # (*b, d, d)
         lin = stat_b + p * b_t  # (*b, d)
-
-        def log_target(theta):
-            return -0.5 * ((theta @ prec) * theta).sum(-1) + (theta @ lin.unsqueeze(-1)).squeeze(-1)
-
-        def whiten(theta):  # L^-1 (theta - mean) for every particle
-            centred = (theta - mean.unsqueeze(-2)).transpose(-1, -2)
-            return torch.linalg.solve_triangular(tril, centred, upper=False).transpose(-1, -2)
-
-        current_log_pi = log_target(particles)
-        current_log_q = -0.5 * whiten(particles).pow(2).sum(-1)
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        tril_t = tril.transpose(-1, -2)
+        whitened_prec = tril_t @ prec @ tril
+        excess = 0.5 * (whitened_prec + whitened_prec.transpose(-1, -2))
+        excess = excess - torch.eye(d, dtype=excess.dtype, device=excess.device)
+        grad = lin - (prec @ mean.unsqueeze(-1)).squeeze(-1)
+        grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
+        forms = torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
+
+        def log_ratio(z):  # log pi(mean + L z) - log q(mean + L z) + const, float64 (*b, P)
+            product = z @ forms
+            quad = (product[..., :d] * z).sum(-1)
+            return (product[..., d] - 0.5 * quad).to(torch.float64)
+
+        # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
+        # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
+        eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
+        inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
+        current = ((particles - mean.unsqueeze(-2)) @ inv_tril_t).to(torch.float32)
+        current_log_ratio = log_ratio(current)
+        moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
         for _ in range(self.mh_steps):
-            noise = self._randn(*batch, num, d)
-            proposal = mean.unsqueeze(-2) + noise @ tril.transpose(-1, -2)
-            proposal_log_pi = log_target(proposal)
-            proposal_log_q = -0.5 * noise.pow(2).sum(-1)
-            log_ratio = (proposal_log_pi - current_log_pi) - (proposal_log_q - current_log_q)
+            noise = torch.randn(*batch, num, d, generator=self.generator, dtype=torch.float32)
+            noise = noise.to(particles.device)
+            proposal_log_ratio = log_ratio(noise)
             uniform = torch.rand(*batch, num, generator=self.generator, dtype=torch.float64)
-            accept = uniform.to(self.device).log() < log_ratio.to(torch.float64)
-            particles = torch.where(accept[..., None], proposal, particles)
-            current_log_pi = torch.where(accept, proposal_log_pi, current_log_pi)
-            current_log_q = torch.where(accept, proposal_log_q, current_log_q)
-        return particles
+            accept = uniform.to(self.device).log() < proposal_log_ratio - current_log_ratio
+            current = torch.where(accept[..., None], noise, current)
+            current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
+            moved = moved | accept
+        proposal = mean.unsqueeze(-2) + current.to(particles.dtype) @ tril_t
+        return torch.where(moved[..., None], proposal, particles)
 
     def _sample(self, generator, sample_shape):
         batch, (num, d) = self._batch_shape, self.particles.shape[-2:]
@@ -343,8 +373,26 @@ class ParticleFilter(Filter):
 
 def _log_ess(log_weights: torch.Tensor, log_lik: torch.Tensor, power: torch.Tensor):
     """log ESS `(*b,)` of weights prop. to exp(log_weights + power log_lik), `(*b, P)`."""
-    a = log_weights + power.unsqueeze(-1) * log_lik
-    return 2.0 * torch.logsumexp(a, dim=-1) - torch.logsumexp(2.0 * a, dim=-1)
+    # One shared shift and one exp: 2 log sum e^a - log sum e^2a (the bisection's hot loop).
+    a = torch.addcmul(log_weights, power.unsqueeze(-1), log_lik)
+    shifted = (a - a.amax(dim=-1, keepdim=True)).exp_()
+    first = shifted.sum(-1)
+    second = shifted.square_().sum(-1)
+    return 2.0 * first.log() - second.log()
+
+
+def _increment_active(log_weights, log_lik, remaining, active, threshold):
+    """:func:`_tempering_increment` computed only on the ``active`` runs (0 elsewhere)."""
+    if bool(active.all()):
+        return _tempering_increment(log_weights, log_lik, remaining, threshold)
+    num = log_weights.shape[-1]
+    rows = active.reshape(-1).nonzero().squeeze(-1)
+    sub = _tempering_increment(
+        log_weights.reshape(-1, num)[rows], log_lik.reshape(-1, num)[rows],
+        remaining.reshape(-1)[rows], threshold,
+    )
+    power = torch.zeros_like(remaining).reshape(-1).index_copy(0, rows, sub)
+    return power.reshape(remaining.shape)
 
 
 def _tempering_increment(
@@ -365,6 +413,8 @@ def _tempering_increment(
     log_threshold = math.log(threshold)
     log_lik = torch.where(torch.isfinite(log_lik), log_lik, torch.finfo(log_lik.dtype).min / 4)
     done = _log_ess(log_weights, log_lik, remaining) >= log_threshold
+    if bool((done | (remaining <= 0)).all()):  # every run takes all it has left
+        return torch.where(remaining > 0, remaining, 0.0)
     safe = remaining.clamp_min(1e-300)
     low = safe.log() + math.log(smallest)
     high = safe.log()

@@ -128,7 +128,8 @@ def test_kalman_stays_symmetric_psd_1e5_steps():
     steps = 100_000
     model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
     f = inf.KalmanFilter(
-        model, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+        model, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+        batch_shape=(4,),
     )
     for t in range(steps):
         f.update(y[t], z[t])

@@ -1,0 +1,98 @@
+"""Kernels of the particle filter: the counting systematic resampler and the whitened MH move."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import inference as inf
+from inference.particle import _log_ess, systematic_resample
+
+
+def _searchsorted_reference(weights, uniform):
+    num = weights.shape[-1]
+    cdf = torch.cumsum(weights, dim=-1)
+    cdf[..., -1] = 1.0
+    positions = (uniform + torch.arange(num, dtype=weights.dtype)) / num
+    return torch.searchsorted(cdf, positions).clamp_(max=num - 1)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0, 5.0, 30.0])
+def test_systematic_resample_matches_search_and_counts(scale):
+    gen = torch.Generator().manual_seed(4)
+    runs, num = 50, 257
+    weights = torch.softmax(scale * torch.randn(runs, num, generator=gen, dtype=torch.float64), -1)
+    uniform = torch.rand(runs, 1, generator=gen, dtype=torch.float64)
+    uniform[0] = 0.0
+    index = systematic_resample(weights, uniform)
+    assert index.shape == (runs, num) and index.dtype == torch.int64
+    assert int(index.min()) >= 0 and int(index.max()) <= num - 1
+    assert bool((index.diff(dim=-1) >= 0).all())
+    assert torch.equal(index, _searchsorted_reference(weights, uniform))
+    # Systematic resampling: each particle is copied floor(P w) or ceil(P w) times (up to
+    # round-off in the CDF when P w is an integer).
+    copies = torch.zeros(runs, num, dtype=torch.int64).scatter_add_(
+        -1, index, torch.ones_like(index)
+    )
+    expected = weights * num
+    assert bool((copies >= (expected - 1e-9).floor()).all())
+    assert bool((copies <= (expected + 1e-9).ceil()).all())
+
+
+def test_systematic_resample_one_heavy_particle_and_batch_shapes():
+    weights = torch.zeros(2, 3, 10, dtype=torch.float64)
+    weights[..., 7] = 1.0
+    index = systematic_resample(weights, torch.full((2, 3, 1), 0.999, dtype=torch.float64))
+    assert index.shape == (2, 3, 10)
+    assert bool((index == 7).all())
+    single = systematic_resample(torch.full((4,), 0.25, dtype=torch.float64),
+                                 torch.tensor([0.5], dtype=torch.float64))
+    assert single.tolist() == [0, 1, 2, 3]
+
+
+def test_log_ess_matches_two_logsumexps():
+    gen = torch.Generator().manual_seed(5)
+    log_w = torch.log_softmax(3 * torch.randn(6, 500, generator=gen, dtype=torch.float64), -1)
+    log_lik = 1e4 * torch.randn(6, 500, generator=gen, dtype=torch.float64)
+    for power in (1e-12, 1e-4, 1.0):
+        p = torch.full((6,), power, dtype=torch.float64)
+        a = log_w + power * log_lik
+        ref = 2 * torch.logsumexp(a, -1) - torch.logsumexp(2 * a, -1)
+        assert torch.allclose(_log_ess(log_w, log_lik, p), ref, atol=1e-10, rtol=0)
+
+
+def test_mh_move_leaves_a_gaussian_target_invariant():
+    # Start the cloud exactly at the target N(m, S) (drawn), run the move with a deliberately
+    # mis-fitted proposal: the moved cloud must still have the target's moments.
+    d, runs, num = 4, 200, 2000
+    gen = torch.Generator().manual_seed(6)
+    root = torch.randn(d, d, generator=gen, dtype=torch.float64)
+    cov = root @ root.T + 0.5 * torch.eye(d, dtype=torch.float64)
+    prec = torch.linalg.inv(cov)
+    centre = torch.randn(d, generator=gen, dtype=torch.float64)
+    model, _, _ = _linear_model(d)
+    f = inf.ParticleFilter(model, torch.zeros(d, dtype=torch.float64),
+                           torch.eye(d, dtype=torch.float64), batch_shape=(runs,),
+                           num_particles=num, seed=7)
+    draws = centre + torch.randn(runs, num, d, generator=gen, dtype=torch.float64) @ (
+        torch.linalg.cholesky(cov).T
+    )
+    zeros = torch.zeros(runs, d, dtype=torch.float64)
+    target = (prec.expand(runs, d, d), (prec @ centre).expand(runs, d),
+              torch.zeros(runs, d, d, dtype=torch.float64), zeros)
+    proposal_mean = (centre + 0.3).expand(runs, d)
+    proposal_tril = torch.linalg.cholesky(1.5 * cov).expand(runs, d, d)
+    moved = f._mh_move(draws, proposal_mean, proposal_tril, target,
+                       torch.ones(runs, dtype=torch.float64))
+    assert bool((moved != draws).any(-1).float().mean() > 0.3)  # it does move
+    flat = moved.reshape(-1, d)
+    sd = cov.diagonal().sqrt()
+    se = sd / (runs * num) ** 0.5
+    assert bool(((flat.mean(0) - centre).abs() < 6 * se).all())
+    assert torch.allclose(torch.cov(flat.T), cov, rtol=0.03, atol=0.03 * float(sd.max() ** 2))
+
+
+def _linear_model(d):
+    from tests.inference.helpers import random_linear_problem
+
+    return random_linear_problem(d, 1, 1, (), seed=0)
