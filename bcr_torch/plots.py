@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -160,6 +161,12 @@ def _direct_panels(folder, cfg, traces):
 
 
 def _learning_curves(folder, cfg, traces):
+    with warnings.catch_warnings():  # steps where every run diverged are all-NaN: left blank
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _draw_learning_curves(folder, cfg, traces)
+
+
+def _draw_learning_curves(folder, cfg, traces):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         err = tr["gain_error"]
