@@ -37,6 +37,13 @@ def _as_cov(cov, name: str) -> torch.Tensor:
     return cov
 
 
+def _check_param_dim(cov: torch.Tensor, name: str, param_dim: int) -> None:
+    if cov.shape[-1] != param_dim:
+        raise InferenceInputError(
+            f"{name}: expected shape (*batch, {param_dim}, {param_dim}), got {tuple(cov.shape)}"
+        )
+
+
 class Drift:
     """Interface. ``state`` is a dict of per-run tensors with leading dims ``batch_shape``."""
 
@@ -67,11 +74,7 @@ class RandomWalkDrift(Drift):
         return f"RandomWalkDrift(cov of shape {tuple(self.cov.shape)})"
 
     def initial_state(self, batch_shape, param_dim, dtype, device):
-        if self.cov.shape[-1] != param_dim:
-            raise InferenceInputError(
-                f"drift.cov: expected shape (*batch, {param_dim}, {param_dim}), "
-                f"got {tuple(self.cov.shape)}"
-            )
+        _check_param_dim(self.cov, "drift.cov", param_dim)
         self._cast = self.cov.to(dtype=dtype, device=device)
         return {}
 
@@ -101,11 +104,7 @@ class RobbinsMonroDrift(Drift):
         return f"RobbinsMonroDrift(alpha={self.alpha})"
 
     def initial_state(self, batch_shape, param_dim, dtype, device):
-        if self.initial_cov.shape[-1] != param_dim:
-            raise InferenceInputError(
-                f"drift.initial_cov: expected shape (*batch, {param_dim}, {param_dim}), "
-                f"got {tuple(self.initial_cov.shape)}"
-            )
+        _check_param_dim(self.initial_cov, "drift.initial_cov", param_dim)
         cov = self.initial_cov.to(dtype=dtype, device=device)
         return {"drift_cov": cov.expand(*batch_shape, param_dim, param_dim).clone()}
 

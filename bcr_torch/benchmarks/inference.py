@@ -183,27 +183,28 @@ def main(quick: bool = False) -> None:
     ref_draws = 2000 if quick else 10000
     rows = []
     gen = torch.Generator().manual_seed(0)
-    model, mean, cov, data = _point_mass_data(steps, gen)
-    reference, _ = _run("kalman", model, mean, cov, data)
-    for name, options in [
+
+    def measure(problem, problem_data, reference, backends):
+        for name, options in backends:
+            f, ms = _run(name, *problem_data, **options)
+            runs = options.get("runs", RUNS)
+            rows.append((problem, name, ms * RUNS / runs, runs, *_compare(f, reference)))
+
+    problem_data = _point_mass_data(steps, gen)
+    reference, _ = _run("kalman", *problem_data)
+    measure("point mass (d=24)", problem_data, reference, [
         ("kalman", {}),
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {"num_steps": 1}),
-    ]:
-        f, ms = _run(name, model, mean, cov, data, **options)
-        runs = options.get("runs", RUNS)
-        rows.append(("point mass (d=24)", name, ms * RUNS / runs, runs, *_compare(f, reference)))
-    model, mean, cov, data = _direct_data(direct_steps, gen)
-    reference, ess = _importance_reference(model, mean, cov, data, ref_draws)
-    for name, options in [
+    ])
+    problem_data = _direct_data(direct_steps, gen)
+    reference, ess = _importance_reference(*problem_data, ref_draws)
+    measure("direct (d=10)", problem_data, reference, [
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {"num_steps": 3}),
-    ]:
-        f, ms = _run(name, model, mean, cov, data, **options)
-        runs = options.get("runs", RUNS)
-        rows.append(("direct (d=10)", name, ms * RUNS / runs, runs, *_compare(f, reference)))
+    ])
     print(f"inference backends, {RUNS} runs, float64, torch threads={torch.get_num_threads()}")
     print(f"point mass: {steps} updates, reference = exact Kalman filter")
     print(
