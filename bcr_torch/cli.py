@@ -94,21 +94,76 @@ class _UsageError(Exception):
     pass
 
 
+def _fmt(value, width: int = 0, spec: str = ".3f") -> str:
+    """``value`` formatted by ``spec``, right-aligned in ``width`` (left-aligned if < 0)."""
+    text = "nan" if value is None or value != value else format(value, spec)
+    return f"{text:<{-width}}" if width < 0 else f"{text:>{width}}"
+
+
 def _print_table(all_results: list[dict]) -> None:
-    print(f"{'experiment':<16} {'controller':<10} {'gain error (ours)':>22} "
-          f"{'paper':>16} {'median':>8} {'cost':>12} {'failed':>7} {'diverged':>8}")
+    """Gain error (the paper's metric) per controller, then regret where the experiment has
+    it. Means and s.e. are over the runs that did not diverge; "median all" counts a diverged
+    run as infinitely bad."""
+    print("gain error |L - L*| over the summary window; mean +- s.e. and median [95% CI of the "
+          "mean] over runs that did not diverge; median all: diverged runs counted as inf")
+    print(f"{'experiment':<16} {'controller':<10} {'mean +- s.e.':>18} {'paper':>16} "
+          f"{'median':>8} {'95% CI':>19} {'median all':>10} {'cost':>10} {'failed':>7} "
+          f"{'diverged':>8}")
     for res in all_results:
         for key, r in res["controllers"].items():
             g = r["gain_error"]
             paper = res.get("paper", {}).get(key)
             ptxt = f"{paper[0]:.3f} +- {paper[1]:.3f}" if paper else "-"
+            ci = f"[{_fmt(g['ci95'][0])}, {_fmt(g['ci95'][1])}]"
             print(f"{res['experiment']:<16} {key:<10} "
-                  f"{g['mean']:>11.3f} +- {g['sem']:<8.3f} {ptxt:>16} {g['median']:>8.3f} "
-                  f"{r['cost']['mean']:>12.4g} {r['failed_solves']:>7} "
+                  f"{_fmt(g['mean'], 9)} +- {_fmt(g['sem'], -6)} {ptxt:>16} "
+                  f"{_fmt(g['median'], 8)} {ci:>19} {_fmt(g['median_all'], 10)} "
+                  f"{_fmt(r['cost']['mean'], 10, '.4g')} {r['failed_solves']:>7} "
                   f"{r['diverged_runs']:>8}")
         ratio = _ratio(res)
         if ratio:
-            print(f"{'':<16} {'ratio':<10} {ratio[0]:>11.2f}x{'':>10} {ratio[1]:>15}")
+            print(f"{'':<16} {'ratio':<10} {ratio[0]:>9.2f}x{'':>8} {ratio[1]:>16}")
+    if any("regret" in r or "regret_vs_oracle" in r
+           for res in all_results for r in res["controllers"].values()):
+        _print_regret_table(all_results)
+
+
+def _print_regret_table(all_results: list[dict]) -> None:
+    print("\nregret after priming: sum_t (c_t - J*); vs oracle: sum_t (c_t - c_t of the oracle), "
+          "same noise; expected: sum_t (J(L_t) - J*); slope: d log(mean regret) / d log t over "
+          "the second half (sqrt(T) regret: 0.5)")
+    print(f"{'experiment':<16} {'controller':<10} {'regret mean +- s.e.':>24} {'median':>10} "
+          f"{'median all':>10} {'vs oracle mean +- s.e.':>24} {'expected':>10} {'slope':>6} "
+          f"{'unstable':>8} {'models':>7}")
+    for res in all_results:
+        for key, r in res["controllers"].items():
+            reg = r.get("regret")
+            vs = r.get("regret_vs_oracle")
+            regret = (f"{_fmt(reg['mean'], 11, '.4g')} +- {_fmt(reg['sem'], -9, '.3g')}"
+                      if reg else "-")
+            versus = (f"{_fmt(vs['mean'], 11, '.4g')} +- {_fmt(vs['sem'], -9, '.3g')}"
+                      if vs else "-")
+            median = _fmt(reg["median"], 10, ".4g") if reg else "-"
+            median_all = _fmt(reg["median_all"], 10, ".4g") if reg else "-"
+            expected = _fmt(r["expected_regret"]["mean"], 10, ".4g") \
+                if "expected_regret" in r else "-"
+            slope = _fmt(r["regret_slope"]["mean"], 6, ".2f") if "regret_slope" in r else "-"
+            print(f"{res['experiment']:<16} {key:<10} {regret:>24} {median:>10} "
+                  f"{median_all:>10} {versus:>24} {expected:>10} {slope:>6} "
+                  f"{r.get('unstable_steps', '-'):>8} {r['new_models']:>7.0f}")
+
+
+def _warn_undefined(res: dict) -> None:
+    """One stderr line per controller whose numbers are undefined because every run
+    diverged, so a table of nan is never the only sign."""
+    runs = res["config"]["runs"]
+    for key, r in res["controllers"].items():
+        if r["diverged_runs"] == runs:
+            print(f"bcr: warning: {res['experiment']}: {key} diverged in all {runs} runs; its "
+                  "means are undefined (null in results.json)", file=sys.stderr)
+        elif r["diverged_runs"] * 2 >= runs:
+            print(f"bcr: warning: {res['experiment']}: {key} diverged in {r['diverged_runs']} "
+                  f"of {runs} runs; its means cover the rest only", file=sys.stderr)
 
 
 def _ratio(res: dict):
@@ -146,6 +201,8 @@ def _reproduce(args) -> int:
         plot_folder(folder)
     print()
     _print_table(all_results)
+    for res in all_results:
+        _warn_undefined(res)
     print(f"\nfigures and results.json in {Path(args.out) / ('quick' if args.quick else 'full')}")
     return 0
 
@@ -161,6 +218,7 @@ def _run(args) -> int:
 
         plot_folder(args.out)
     _print_table([res])
+    _warn_undefined(res)
     print(f"wall time {res['wall_seconds']:.1f} s" + (f"; results in {args.out}"
                                                       if args.out else ""))
     return 0

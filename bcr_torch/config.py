@@ -16,21 +16,21 @@ from pathlib import Path
 import tomllib
 
 from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
-from bcr_torch.errors import InputError
+from bcr_torch.controllers.registry import KINDS, controller_keys
+from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.plant_types import NONLINEAR, PLANT_TYPES, get_plant_type
+from bcr_torch.tasks import START_KINDS
+
+__all__ = ["ConfigError", "ExperimentConfig", "list_experiments", "load_config"]
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
-KINDS = ("indirect", "direct", "nonlinear")
-PLANTS = ("point_mass", "random", "massless", "pendulum", "cartpole")
-CONTROLLER_KEYS = {"indirect": ("ce", "bcr", "oracle"), "direct": ("pi", "bcr", "oracle"),
-                   "nonlinear": ("ce", "bcr", "oracle")}
-
-
-class ConfigError(InputError):
-    """A config file or override is malformed; the message names the key."""
 
 
 @dataclass
 class PlantConfig:
+    """The ``[plant]`` table; ``type`` names an entry of :data:`bcr_torch.plant_types.PLANT_TYPES`
+    and each type reads the fields it needs."""
+
     type: str = "point_mass"
     dt: float = 0.01
     mass: float = 1.0
@@ -44,31 +44,65 @@ class PlantConfig:
     point_mass_noise: bool = True  # random plants reuse the point mass's noise if 4 x 2
     u_max: float = 5.0  # nonlinear plants: input limit
     prior_log_std: float = 0.3  # nonlinear plants: spread of log theta around nominal
+    F: list = field(default_factory=list)  # type "linear": (n, n) state matrix
+    G: list = field(default_factory=list)  # type "linear": (n, m) input matrix
+    noise_cov: list = field(default_factory=list)  # type "linear": (n, n); empty: noise_std^2 I
 
 
 @dataclass
 class CostConfig:
-    Q: list = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0], [0, 0, 1.0, 0],
+    """``Q`` (n x n) and ``R`` (m x m) as matrices, or a number q meaning q * I."""
+
+    Q: list | float = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0], [0, 0, 1.0, 0],
                                              [0, 0, 0, 0.01]])
-    R: list = field(default_factory=lambda: [[0.001, 0], [0, 0.001]])
+    R: list | float = field(default_factory=lambda: [[0.001, 0], [0, 0.001]])
     random: bool = False  # Q, R ~ inverse Wishart(I, dof) per run instead (Table 3)
     dof: int = 2
 
 
 @dataclass
 class TaskConfig:
-    trial_length: int = 100
-    start: str = "periphery"
+    """Trials (or one long episode) and the optional priming phase; see :class:`LQTask`."""
+
+    trial_length: int = 100  # >= steps: one long episode without resets
+    start: str = "periphery"  # or "sphere", "zero", "fixed" (at x0)
     start_radius: float = 1.0
+    x0: list = field(default_factory=list)  # start = "fixed": the n numbers of the start
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
     reset_bound: float = 10.0  # end a trial early once |x| exceeds this
+    prime_steps: int = 0  # steps under a known stabilizing gain before the controller acts
+    prime_cost_scale: float = 1.0  # priming gain: LQR of the true plant for (s I, I)
+    prime_excitation: float = 1.0  # std of the input noise added while priming
 
 
 @dataclass
 class BCRConfig:
     max_resamples: int = 3
     noise_floor: float = 1e-6
+
+
+@dataclass
+class ExploreConfig:
+    """``ce-explore``: exploration std ``sigma0 * (1 + t / tau)^(-1/4)``."""
+
+    sigma0: float = 1.0
+    tau: float = 1.0
+
+
+@dataclass
+class TSConfig:
+    """``ts`` and ``ofu``: the lazy schedule's longest period between new models."""
+
+    max_period: int = 100
+
+
+@dataclass
+class OFUConfig:
+    """``ofu``: models drawn per renewal and the credible ellipsoid's miss probability."""
+
+    num_samples: int = 64
+    delta: float = 0.05
 
 
 @dataclass
@@ -95,6 +129,9 @@ class ExperimentConfig:
     task: TaskConfig = field(default_factory=TaskConfig)
     posterior: PosteriorSpec = field(default_factory=PosteriorSpec)
     bcr: BCRConfig = field(default_factory=BCRConfig)
+    explore: ExploreConfig = field(default_factory=ExploreConfig)
+    ts: TSConfig = field(default_factory=TSConfig)
+    ofu: OFUConfig = field(default_factory=OFUConfig)
     pi: PIConfig = field(default_factory=PIConfig)
     paper: dict = field(default_factory=dict)  # {"ce": [mean, sem], ...}: the paper's numbers
     paper_table: str = ""
@@ -102,12 +139,22 @@ class ExperimentConfig:
     def validate(self) -> ExperimentConfig:
         _one_of("kind", self.kind, KINDS)
         if not self.controllers:
-            self.controllers = list(CONTROLLER_KEYS[self.kind])
-        _one_of("plant.type", self.plant.type, PLANTS)
-        nonlinear = self.plant.type in ("pendulum", "cartpole")
-        if nonlinear != (self.kind == "nonlinear"):
-            raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r}")
+            self.controllers = list(controller_keys(self.kind))
+        plant_type = get_plant_type(self.plant.type)
+        if (plant_type.kind == NONLINEAR) != (self.kind == "nonlinear"):
+            fits = [name for name, t in PLANT_TYPES.items()
+                    if (t.kind == NONLINEAR) == (self.kind == "nonlinear")]
+            raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r} "
+                              f"(plant types for it: {', '.join(fits)})")
         _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
+        _one_of("task.start", self.task.start, START_KINDS)
+        if self.task.x0 and self.task.start != "fixed":
+            raise ConfigError(f"task.x0 is used only with task.start = \"fixed\", got "
+                              f"task.start = {self.task.start!r}")
+        if self.task.start == "fixed" and not self.task.x0:
+            raise ConfigError("task.start = \"fixed\" needs task.x0, the start state")
+        if plant_type.check is not None:
+            plant_type.check(self.plant)
         _one_of("posterior.drift", self.posterior.drift, DRIFTS)
         try:
             self.posterior.backend_options()
@@ -115,9 +162,13 @@ class ExperimentConfig:
             raise ConfigError(str(error)) from None
         for name, (low, inclusive) in _RANGES.items():
             value = _get(self, name)
+            if value != value:  # NaN passes every comparison
+                raise ConfigError(f"{name} must be a number, got nan")
             if value < low or (value == low and not inclusive):
                 bound = ">=" if inclusive else ">"
                 raise ConfigError(f"{name} must be {bound} {low}, got {value}")
+        if not 0 < self.ofu.delta < 1:
+            raise ConfigError(f"ofu.delta must be in (0, 1), got {self.ofu.delta}")
         if self.posterior.alpha > 1:
             raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
         if self.kind == "direct" and self.task.cost_noise_std <= 0:
@@ -133,7 +184,7 @@ class ExperimentConfig:
         if self.window > self.steps:
             raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
         for key in self.controllers:
-            _one_of("controllers", key, CONTROLLER_KEYS[self.kind])
+            _one_of("controllers", key, controller_keys(self.kind))
         if len(set(self.controllers)) != len(self.controllers):
             raise ConfigError(f"controllers must not repeat a key, got {self.controllers}")
         for key, value in self.paper.items():
@@ -160,7 +211,10 @@ _RANGES = {
     "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
     "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),
     "pi.exploration_std": (0, True), "pi.rls_init": (0, False),
-    "pi.initial_cost_ratio": (0, True),
+    "pi.initial_cost_ratio": (0, True), "task.prime_steps": (0, True),
+    "task.prime_cost_scale": (0, False), "task.prime_excitation": (0, True),
+    "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
+    "ofu.num_samples": (1, True),
 }
 
 

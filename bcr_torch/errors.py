@@ -12,3 +12,7 @@ class InputError(ValueError):
 
 class SolverError(RuntimeError):
     """A solve failed for at least one batch element and the caller asked for ``throw=True``."""
+
+
+class ConfigError(InputError):
+    """A config file or override is malformed; the message names the key."""

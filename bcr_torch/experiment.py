@@ -10,26 +10,21 @@ import json
 import math
 import platform
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from bcr_torch.config import ExperimentConfig
-from bcr_torch.controllers import (
-    BayesianControlRule,
-    CertaintyEquivalent,
-    Controller,
-    DirectBayesianControlRule,
-    Oracle,
-    PolicyIteration,
-)
-from bcr_torch.controllers.nonlinear import LinearizedLQR
-from bcr_torch.errors import InputError
-from bcr_torch.nonlinear import make_nonlinear_plant
-from bcr_torch.plants import massless_particle, point_mass, random_plants
+from bcr_torch.controllers.registry import build_controller
+from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.metrics import regret_slope, run_stats
+from bcr_torch.plant_types import config_matrix, get_plant_type
 from bcr_torch.simulate import Trace, simulate
 from bcr_torch.tasks import LQTask
+
+__all__ = ["build_controller", "build_task", "run_experiment", "summarise"]
 
 # Plants and random costs are drawn from their own stream, shared by all controllers.
 TASK_STREAM = 104729
@@ -37,22 +32,8 @@ TASK_STREAM = 104729
 
 def build_task(cfg: ExperimentConfig) -> LQTask:
     """The task of ``cfg``: identical for every controller (same seed, same plants)."""
-    p, dtype = cfg.plant, torch.float64
     gen = torch.Generator().manual_seed(cfg.seed + TASK_STREAM)
-    if p.type == "point_mass":
-        plant = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading)
-    elif p.type in ("pendulum", "cartpole"):
-        plant = make_nonlinear_plant(p.type, cfg.runs, gen, p.dt, p.u_max, p.noise_std,
-                                     p.prior_log_std)
-    elif p.type == "random":
-        noise = None
-        if p.point_mass_noise and (p.state_dim, p.control_dim) == (4, 2):
-            noise = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading).noise_cov
-        elif p.noise_std > 0:
-            noise = p.noise_std**2 * torch.eye(p.state_dim, dtype=dtype)
-        plant = random_plants((cfg.runs,), p.state_dim, p.control_dim, gen, noise, p.low, p.high)
-    else:
-        plant = massless_particle(noise_std=p.noise_std)
+    plant = get_plant_type(cfg.plant.type).build(cfg.plant, cfg.runs, gen)
     n, m = plant.state_dim, plant.control_dim
     if cfg.cost.random:
         Q = inverse_wishart((cfg.runs,), n, cfg.cost.dof, gen)
@@ -61,23 +42,35 @@ def build_task(cfg: ExperimentConfig) -> LQTask:
         Q = _cost_matrix("cost.Q", cfg.cost.Q, n)
         R = _cost_matrix("cost.R", cfg.cost.R, m)
     t = cfg.task
+    x0 = None
+    if t.x0:
+        x0 = _vector("task.x0", t.x0, n)
     return LQTask(plant, Q, R, cfg.runs, t.trial_length, t.start, t.start_radius,
-                  t.cost_noise_std, t.divergence_bound, t.reset_bound)
+                  t.cost_noise_std, t.divergence_bound, t.reset_bound, x0=x0,
+                  prime_steps=t.prime_steps, prime_cost_scale=t.prime_cost_scale,
+                  prime_excitation=t.prime_excitation)
 
 
 def _cost_matrix(name: str, value, size: int) -> torch.Tensor:
-    """A config's nested list as a `(size, size)` float64 matrix, or a ConfigError naming it."""
-    from bcr_torch.config import ConfigError
+    """A config's nested list (or a number q: q * I) as a `(size, size)` float64 matrix, or a
+    ConfigError naming it."""
+    if isinstance(value, float):
+        if not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"{name} must be a finite number >= 0 (meaning {name} * I) or a "
+                              f"{size}x{size} matrix, got {value!r}")
+        return value * torch.eye(size, dtype=torch.float64)
+    return config_matrix(name, value, size, size)
 
+
+def _vector(name: str, value, size: int) -> torch.Tensor:
     try:
-        matrix = torch.tensor(value, dtype=torch.float64)
+        vector = torch.tensor(value, dtype=torch.float64)
     except (TypeError, ValueError, RuntimeError):
-        raise ConfigError(f"{name} must be a {size}x{size} list of lists of numbers, "
-                          f"got {value!r}") from None
-    if matrix.shape != (size, size):
-        raise ConfigError(f"{name} must be a {size}x{size} list of lists for this plant, "
-                          f"got shape {tuple(matrix.shape)}")
-    return matrix
+        vector = None
+    if vector is None or vector.shape != (size,) or not bool(torch.isfinite(vector).all()):
+        raise ConfigError(f"{name} must be a list of {size} finite numbers for this plant, "
+                          f"got {value!r}")
+    return vector
 
 
 def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torch.Tensor:
@@ -98,39 +91,50 @@ def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torc
     return torch.linalg.inv(W)
 
 
-def build_controller(key: str, cfg: ExperimentConfig) -> Controller:
-    if cfg.kind == "nonlinear":
-        return LinearizedLQR(key, cfg.posterior)
-    if key == "oracle":
-        return Oracle()
-    if cfg.kind == "indirect":
-        if key == "ce":
-            return CertaintyEquivalent(cfg.posterior, cfg.bcr.noise_floor)
-        return BayesianControlRule(cfg.posterior, cfg.bcr.noise_floor, cfg.bcr.max_resamples)
-    if key == "pi":
-        return PolicyIteration(cfg.pi.improve_every, cfg.pi.exploration_std, cfg.pi.rls_init,
-                               cfg.pi.initial_cost_ratio)
-    return DirectBayesianControlRule(cfg.posterior, cfg.task.cost_noise_std)
+def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = None,
+              oracle: Trace | None = None) -> dict:
+    """Per-controller summary for ``results.json``.
 
+    Args:
+        trace: the controller's trace `(T, B)`.
+        window: gain error and cost average over the last ``window`` steps per run.
+        optimal_cost: J* `(B,)` of the true plants (linear plants); without it there is no
+            ``regret``, ``expected_regret`` or ``regret_slope``.
+        oracle: the oracle's trace on the same task and seed, for ``regret_vs_oracle``.
 
-def summarise(trace: Trace, window: int) -> dict:
-    """Mean and standard error over runs of the per-run averages over the last ``window``
-    steps (diverged runs excluded and counted)."""
+    Returns:
+        Every metric as :func:`~bcr_torch.metrics.run_stats` over the runs that did not
+        diverge (diverged runs are out wherever they diverged; ``median_all`` counts them as
+        +inf), plus ``failed_solves``, ``diverged_runs``, ``unstable_steps`` and
+        ``new_models`` (mean per run).
+    """
     keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
 
-    def stat(values: torch.Tensor) -> dict:
-        per_run = values[-window:].nanmean(0)
-        per_run = per_run[keep & torch.isfinite(per_run)]
-        k = per_run.numel()
-        mean = float(per_run.mean()) if k else math.nan
-        sem = float(per_run.std() / math.sqrt(k)) if k > 1 else math.nan
-        # The median shows when a mean is carried by a few runs gone astray.
-        median = float(per_run.median()) if k else math.nan
-        return {"mean": mean, "sem": sem, "median": median}
+    def windowed(values):
+        with warnings.catch_warnings():  # runs without data in the window are NaN: dropped
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return values[-window:].nanmean(0)
 
-    return {"gain_error": stat(trace.gain_error), "cost": stat(trace.cost),
-            "failed_solves": int(trace.failed_solves[-1]),
-            "diverged_runs": int(trace.diverged.sum())}
+    summary = {"gain_error": run_stats(windowed(trace.gain_error), keep),
+               "cost": run_stats(windowed(trace.cost), keep)}
+    if optimal_cost is not None:
+        excess = trace.cost - optimal_cost
+        summary["regret"] = run_stats(excess.sum(0), keep)
+        curves = excess.cumsum(0).T[keep & torch.isfinite(optimal_cost)]
+        summary["regret_slope"] = regret_slope(curves.numpy())
+        expected = trace.expected_cost - optimal_cost
+        stable = torch.isfinite(expected)
+        summary["expected_regret"] = run_stats(torch.where(stable, expected, 0.0).sum(0), keep)
+        summary["unstable_steps"] = int((~stable & ~torch.isnan(trace.expected_cost))[:, keep]
+                                        .sum())
+    if oracle is not None:
+        both = keep & ~oracle.diverged
+        summary["regret_vs_oracle"] = run_stats((trace.cost - oracle.cost).sum(0), both)
+    summary["max_state_norm"] = run_stats(trace.max_state_norm, keep)
+    summary["failed_solves"] = int(trace.failed_solves[-1]) if len(trace.failed_solves) else 0
+    summary["diverged_runs"] = int(trace.diverged.sum())
+    summary["new_models"] = float(trace.new_models.double().mean())
+    return summary
 
 
 def versions() -> dict:
@@ -176,7 +180,14 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
             if trace_file:
                 save_trace(traces[key], trace_file)
                 Path(ckpt).unlink(missing_ok=True)
-        results["controllers"][key] = summarise(traces[key], cfg.window)
+    optimal_cost = task.optimal_cost if task.is_linear else None
+    if optimal_cost is not None and not bool(task.optimal.ok.all()):
+        warnings.warn(f"{cfg.name}: the true plant has no stabilizing LQR solution in "
+                      f"{int((~task.optimal.ok).sum())} run(s); they are left out of regret",
+                      stacklevel=2)
+    for key in cfg.controllers:
+        results["controllers"][key] = summarise(traces[key], cfg.window, optimal_cost,
+                                                traces.get("oracle"))
     if "oracle" in traces:
         # Both over the runs that neither controller lost, so the ratio compares like with like.
         for key, trace in traces.items():
@@ -203,8 +214,6 @@ def _finite_or_none(value):
 
 
 def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
-    from bcr_torch.config import ConfigError
-
     saved = out / "config.json"
     if any(out.glob("checkpoint_*.pt")) or any(out.glob("trace_*.npz")):
         try:

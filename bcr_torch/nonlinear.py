@@ -128,29 +128,21 @@ def cartpole_dynamics(dt: float):
     return f
 
 
-PLANTS = {
-    # name: (dynamics factory, parameter names, nominal values, state dim, noise std)
-    "pendulum": (pendulum_dynamics, ("mass", "length", "damping"), (1.0, 1.0, 0.1), 2),
-    "cartpole": (cartpole_dynamics, ("cart_mass", "pole_mass", "half_length"),
-                 (1.0, 0.1, 0.5), 4),
-}
+def log_normal_plant(dynamics, nominal: tuple[float, ...], names: tuple[str, ...],
+                     state_dim: int, runs: int, generator: torch.Generator, u_max: float,
+                     noise_std: float, prior_log_std: float,
+                     dtype: torch.dtype = torch.float64) -> NonlinearPlant:
+    """A plant with true parameters drawn per run from the log-normal prior
+    ``log theta ~ N(log nominal, prior_log_std^2)`` (positive by construction).
 
-
-def make_nonlinear_plant(name: str, runs: int, generator: torch.Generator, dt: float,
-                         u_max: float, noise_std: float, prior_log_std: float,
-                         dtype: torch.dtype = torch.float64) -> NonlinearPlant:
-    """A named plant with true parameters drawn per run from the log-normal prior
-    ``log theta ~ N(log nominal, prior_log_std^2)`` (positive by construction)."""
-    if name not in PLANTS:
-        raise InputError(f"nonlinear plant must be one of {', '.join(PLANTS)}, got {name!r}")
-    factory, names, nominal, n = PLANTS[name]
+    ``dynamics`` is an ``f(x, u, theta)`` as :class:`NonlinearPlant` takes it; the named plants
+    (``pendulum``, ``cartpole``) are registered in :mod:`bcr_torch.plant_types`.
+    """
+    if len(nominal) != len(names):
+        raise InputError(f"nominal: expected {len(names)} values (one per name in {names}), "
+                         f"got {len(nominal)}")
     log_nominal = torch.tensor([math.log(v) for v in nominal], dtype=dtype)
     theta = torch.exp(log_nominal + prior_log_std * torch.randn(
         runs, len(names), generator=generator, dtype=dtype))
-    noise = noise_std**2 * torch.eye(n, dtype=dtype)
-    return NonlinearPlant(factory(dt), theta, noise, u_max, names, control_dim=1)
-
-
-def nominal_log_parameters(name: str) -> list[float]:
-    """``log`` of the nominal parameters: the prior mean of the filters."""
-    return [math.log(v) for v in PLANTS[name][2]]
+    noise = noise_std**2 * torch.eye(state_dim, dtype=dtype)
+    return NonlinearPlant(dynamics, theta, noise, u_max, names, control_dim=1)

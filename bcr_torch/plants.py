@@ -7,6 +7,7 @@ The batch is the independent runs of an experiment. Noise is drawn only from an 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -18,6 +19,35 @@ from bcr_torch.validation import (
     check_psd,
     check_tensor,
 )
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """What the simulator, the tasks and the controllers need of a plant, linear or not.
+
+    Implemented by :class:`LinearGaussianPlant` and :class:`~bcr_torch.nonlinear.NonlinearPlant`;
+    named plant types for configs are registered in :mod:`bcr_torch.plant_types`.
+    """
+
+    noise_cov: torch.Tensor  # `(*batch, n, n)` process noise covariance Omega_xi
+
+    @property
+    def state_dim(self) -> int: ...
+
+    @property
+    def control_dim(self) -> int: ...
+
+    @property
+    def dtype(self) -> torch.dtype: ...
+
+    def linearization(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(A (*batch, n, n), B (*batch, n, m))`` at the target (the plant itself if linear)."""
+
+    def sample_noise(self, batch_shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
+        """`(*batch_shape, n)` process noise drawn from ``generator``."""
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Successor state `(*batch, n)` of x `(*batch, n)` under u `(*batch, m)` and noise."""
 
 
 @dataclass(frozen=True)

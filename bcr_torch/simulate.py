@@ -16,20 +16,24 @@ from dataclasses import dataclass
 
 import torch
 
-from bcr_torch.controllers.base import Controller
+from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.metrics import stationary_cost
 from bcr_torch.tasks import LQTask
 
 # Offsets that separate the random streams of one experiment seed.
-PLANT_STREAM, CONTROLLER_STREAM = 0, 7919
+PLANT_STREAM, CONTROLLER_STREAM, PRIMING_STREAM = 0, 7919, 15485863
 
 
 @dataclass
 class Trace:
-    """Per-step records of one controller, `(T, ...)` with T the number of steps.
+    """Per-step records of one controller, `(T, ...)` with T the number of steps after priming.
 
     Attributes:
         gain_error: `(T, B)` mean over gain entries of ``|L_t - L*|``.
         cost: `(T, B)` stage cost ``x'Qx + u'Ru`` (without observation noise).
+        expected_cost: `(T, B)` J(L_t), the stationary average cost of the true plant under
+            the executed gain (:func:`~bcr_torch.metrics.stationary_cost`); ``inf`` where the
+            closed loop is unstable, NaN for nonlinear plants and diverged runs.
         gain_first: `(T, B)` the executed gain's first entry ``L_t[0, 0]``.
         gain_mean, gain_var: `(T, m, n)` mean and variance of the executed gain over runs.
         states: `(T, k, n)` trajectories of the first k runs (for the figures).
@@ -38,6 +42,8 @@ class Trace:
         failed_solves: `(T,)` cumulative count, over all runs, of steps without a stabilizing
             gain up to each step.
         diverged: `(B,)` bool, runs stopped because the state left ``divergence_bound``.
+        max_state_norm: `(B,)` the largest ``|x_t|`` after priming.
+        new_models: `(B,)` how often the controller adopted a new model (0 if it has none).
     """
 
     gain_error: torch.Tensor
@@ -50,6 +56,9 @@ class Trace:
     param_std: torch.Tensor
     failed_solves: torch.Tensor
     diverged: torch.Tensor
+    expected_cost: torch.Tensor
+    max_state_norm: torch.Tensor
+    new_models: torch.Tensor
 
     @classmethod
     def empty(cls, steps: int, task: LQTask, keep_states: int = 5) -> Trace:
@@ -67,6 +76,9 @@ class Trace:
             param_std=torch.full((steps, B), nan, dtype=f64),
             failed_solves=torch.zeros(steps, dtype=torch.int64),
             diverged=torch.zeros(B, dtype=torch.bool),
+            expected_cost=torch.full((steps, B), nan, dtype=f64),
+            max_state_norm=torch.zeros(B, dtype=f64),
+            new_models=torch.zeros(B, dtype=torch.int64),
         )
 
     def as_dict(self) -> dict[str, torch.Tensor]:
@@ -114,12 +126,13 @@ def _signals(flag):
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
              checkpoint_path: str | None = None, checkpoint_every: int = 500,
              progress=None) -> Trace:
-    """Run ``controller`` on ``task`` for ``steps`` steps.
+    """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
+    priming, see :func:`prime`).
 
     Args:
         task: the plant, cost and trial structure for B runs.
         controller: any :class:`Controller`.
-        steps: number of time steps T.
+        steps: number of time steps T after priming.
         seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM``, the
             controller ``seed + CONTROLLER_STREAM``.
         checkpoint_path: if given, the full state is saved there every ``checkpoint_every``
@@ -139,7 +152,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     optimal = task.optimal.K
     x = task.initial_states(plant_gen)
     start = 0
-    if checkpoint_path and os.path.exists(checkpoint_path):
+    resume = bool(checkpoint_path and os.path.exists(checkpoint_path))
+    if not resume and task.prime_steps:
+        x, lost = prime(task, controller, x, seed)
+        trace.diverged |= lost
+        x = torch.where(lost[:, None], 0.0, x)
+    expected = _ExpectedCost(task) if task.is_linear else None
+    if resume:
         state = torch.load(checkpoint_path, weights_only=False)
         start, x = state["t"], state["x"]
         plant_gen.set_state(state["plant_generator"])
@@ -170,6 +189,11 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
             trace.diverged |= ~fine
             _record(trace, t, gain, optimal, cost, x, controller)
+            trace.max_state_norm = torch.where(
+                live, torch.maximum(trace.max_state_norm, x_next.norm(dim=-1).nan_to_num(
+                    nan=torch.inf)), trace.max_state_norm)
+            if expected is not None:
+                trace.expected_cost[t] = torch.where(live, expected(gain), torch.nan)
             # Fresh starts are drawn every step, used or not, so that the random stream does
             # not depend on which runs end a trial early.
             fresh = task.initial_states(plant_gen)
@@ -187,7 +211,71 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
                                      if checkpoint_path else ""))
             if checkpoint_path and (t + 1) % checkpoint_every == 0 and t + 1 < steps:
                 save(t + 1)
+    trace.new_models = controller.new_models.clone()
     return trace
+
+
+def prime(task: LQTask, controller: Controller, x: torch.Tensor,
+          seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drive the plant for ``task.prime_steps`` steps with a known stabilizing controller and
+    let ``controller`` learn from every transition (:meth:`Controller.prime`).
+
+    The priming input is ``u = -K x + prime_excitation * e``, K the LQR gain of the true plant
+    for the cost ``(prime_cost_scale * I, I)`` (:meth:`LQTask.priming_gain`); its noise comes
+    from its own stream (``seed + PRIMING_STREAM``), so the data are identical for every
+    controller and priming changes no random number that follows it. Runs whose priming
+    gain cannot be computed are not learned from.
+
+    Args:
+        x: `(B, n)` the start states.
+
+    Returns:
+        ``(x, lost)``: the state after priming `(B, n)` and `(B,)` bool, runs whose state
+        diverged while priming (flagged as diverged by :func:`simulate`).
+    """
+    gen = torch.Generator().manual_seed(seed + PRIMING_STREAM)
+    gain, gain_ok = task.priming_gain()
+    B, m = task.num_runs, task.control_dim
+    lost = torch.zeros(B, dtype=torch.bool)
+    for _ in range(task.prime_steps):
+        excitation = torch.randn(B, m, generator=gen, dtype=task.dtype)
+        noise = task.plant.sample_noise((B,), gen)
+        cost_noise = torch.randn(B, generator=gen, dtype=task.dtype)
+        u = feedback(gain, x) + task.prime_excitation * excitation
+        x_next = task.plant.step(x, u, noise)
+        fine = torch.isfinite(x_next).all(-1) & (x_next.norm(dim=-1) < task.divergence_bound)
+        cost = task.stage_cost(x, u) + task.cost_noise_std * cost_noise
+        controller.prime(x, u, x_next, cost, ~lost & fine & gain_ok)
+        lost |= ~fine
+        x = torch.where(lost[:, None], 0.0, x_next)
+    return x, lost
+
+
+class _ExpectedCost:
+    """J(L_t) of the true plant per run, recomputed only for the runs whose gain changed since
+    the last call (a lazy controller or the oracle keeps its gain for many steps)."""
+
+    def __init__(self, task: LQTask):
+        B, n, m = task.num_runs, task.state_dim, task.control_dim
+        plant = task.plant
+
+        def per_run(t, *core):
+            return t.expand(B, *core)
+
+        self.F, self.G = per_run(plant.F, n, n), per_run(plant.G, n, m)
+        self.Q, self.R = per_run(task.Q, n, n), per_run(task.R, m, m)
+        self.noise = per_run(plant.noise_cov, n, n)
+        self.gain = torch.full((B, m, n), torch.nan, dtype=task.dtype)
+        self.value = torch.full((B,), torch.nan, dtype=task.dtype)
+
+    def __call__(self, gain: torch.Tensor) -> torch.Tensor:
+        changed = (gain != self.gain).any(-1).any(-1)
+        if bool(changed.any()):
+            i = changed.nonzero()[:, 0]
+            self.value[i] = stationary_cost(self.F[i], self.G[i], self.Q[i], self.R[i],
+                                            gain[i], self.noise[i])
+            self.gain[i] = gain[i]
+        return self.value.clone()
 
 
 def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:

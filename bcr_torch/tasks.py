@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 import torch
 
 from bcr_torch.errors import InputError
-from bcr_torch.plants import LinearGaussianPlant
+from bcr_torch.plants import LinearGaussianPlant, Plant
 from bcr_torch.riccati import DareSolution, solve_dare
 
-START_KINDS = ("periphery", "sphere")
+START_KINDS = ("periphery", "sphere", "zero", "fixed")
 
 
 @dataclass
@@ -28,17 +28,25 @@ class LQTask:
         num_runs: B, the number of independent runs.
         trial_length: steps per trial; the state is reset to a fresh start after each trial.
         start: how trials start: ``"periphery"`` (planar point mass: positions on a circle of
-            radius ``start_radius``, zero velocity) or ``"sphere"`` (uniform direction in R^n at
-            radius ``start_radius``).
+            radius ``start_radius``, zero velocity), ``"sphere"`` (uniform direction in R^n at
+            radius ``start_radius``), ``"zero"`` (the origin) or ``"fixed"`` (at ``x0``).
+            With ``trial_length`` >= the steps and an infinite ``reset_bound`` a run is one
+            long episode, as in the regret literature.
         start_radius: distance of the start from the origin (the target).
+        x0: `(n,)` the start for ``start="fixed"``.
         cost_noise_std: std of the noise on the observed cost (the direct case's sigma).
         reset_bound: a trial whose state norm exceeds this ends early and the next one
             starts (an experimenter stopping a movement that went off the screen); the
             transition is still observed. Infinite by default.
         divergence_bound: a run whose state norm exceeds this is stopped and flagged.
+        prime_steps: steps before the controller acts, under the LQR gain of the true plant
+            (its linearisation) for the cost ``(prime_cost_scale * I, I)`` plus input noise of
+            std ``prime_excitation`` ("a stabilizing controller is known", Dean et al. 2018).
+            Every learner observes the priming data; they are the same for every controller
+            and are left out of every metric.
     """
 
-    plant: LinearGaussianPlant
+    plant: Plant
     Q: torch.Tensor
     R: torch.Tensor
     num_runs: int
@@ -48,6 +56,10 @@ class LQTask:
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
     reset_bound: float = math.inf
+    x0: torch.Tensor | None = None
+    prime_steps: int = 0
+    prime_cost_scale: float = 1.0
+    prime_excitation: float = 1.0
     _optimal: DareSolution | None = field(default=None, repr=False)
 
     def __post_init__(self):
@@ -60,6 +72,20 @@ class LQTask:
         if self.start == "periphery" and self.plant.state_dim != 4:
             raise InputError("start='periphery' needs the planar point mass state "
                              f"(x, vx, y, vy); got state_dim {self.plant.state_dim}")
+        if self.start == "fixed":
+            if self.x0 is None:
+                raise InputError("start='fixed' needs x0, the start state (n,)")
+            x0 = torch.as_tensor(self.x0, dtype=self.plant.dtype)
+            if x0.shape != (self.plant.state_dim,) or not bool(torch.isfinite(x0).all()):
+                raise InputError(f"x0 must be {self.plant.state_dim} finite numbers (the "
+                                 f"state), got {self.x0!r}")
+            self.x0 = x0
+        if not (isinstance(self.prime_steps, int) and self.prime_steps >= 0):
+            raise InputError(f"prime_steps must be an int >= 0, got {self.prime_steps!r}")
+        if not self.prime_cost_scale > 0:
+            raise InputError(f"prime_cost_scale must be > 0, got {self.prime_cost_scale!r}")
+        if not self.prime_excitation >= 0:
+            raise InputError(f"prime_excitation must be >= 0, got {self.prime_excitation!r}")
 
     @property
     def state_dim(self) -> int:
@@ -84,9 +110,40 @@ class LQTask:
             self._optimal = solve_dare(F, G, self.Q, self.R)
         return self._optimal
 
+    @property
+    def is_linear(self) -> bool:
+        """A linear plant: the optimal average cost J* and J(K) are defined."""
+        return isinstance(self.plant, LinearGaussianPlant)
+
+    @property
+    def optimal_cost(self) -> torch.Tensor:
+        """J* `(B,)` = trace(X* Omega_xi), the optimal stationary average stage cost of the true
+        plant (NaN where its DARE failed). Linear plants only."""
+        if not self.is_linear:
+            raise InputError("optimal_cost needs a linear plant (J* is not defined here)")
+        opt = self.optimal
+        noise = self.plant.noise_cov.expand(self.num_runs, self.state_dim, self.state_dim)
+        value = (opt.X * noise).sum((-2, -1))
+        return torch.where(opt.ok, value, torch.nan)
+
+    def priming_gain(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(K (B, m, n), ok (B,))``: the LQR gain of the true plant (linearised at the target)
+        for the cost ``(prime_cost_scale * I, I)``; zero where that DARE fails."""
+        F, G = self.plant.linearization()
+        B, n, m = self.num_runs, self.state_dim, self.control_dim
+        F, G = F.expand(B, n, n), G.expand(B, n, m)
+        eye_n, eye_m = torch.eye(n, dtype=self.dtype), torch.eye(m, dtype=self.dtype)
+        sol = solve_dare(F, G, self.prime_cost_scale * eye_n, eye_m)
+        return torch.where(sol.ok[:, None, None], sol.K, 0.0), sol.ok
+
     def initial_states(self, generator: torch.Generator) -> torch.Tensor:
-        """`(B, n)` fresh trial starts drawn from ``generator``."""
+        """`(B, n)` fresh trial starts drawn from ``generator`` (``zero`` and ``fixed`` draw
+        as many numbers as ``sphere`` and discard them)."""
         B, n = self.num_runs, self.state_dim
+        if self.start in ("zero", "fixed"):
+            torch.randn(B, n, generator=generator, dtype=self.dtype)  # keep the stream aligned
+            x0 = torch.zeros(n, dtype=self.dtype) if self.start == "zero" else self.x0
+            return x0.expand(B, n).clone()
         if self.start == "periphery":
             angle = 2 * math.pi * torch.rand(B, generator=generator, dtype=self.dtype)
             x = torch.zeros(B, n, dtype=self.dtype)

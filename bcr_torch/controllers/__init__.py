@@ -1,22 +1,38 @@
-"""Controllers: certainty equivalence, the Bayesian control rule (indirect, direct and on
-linearised nonlinear plants), Bradtke's policy iteration, and an oracle. All share
-:class:`Controller`."""
+"""Controllers: certainty equivalence (with and without exploration), the Bayesian control rule
+(indirect, direct and on linearised nonlinear plants), lazy Thompson sampling, optimism by
+sampling, Bradtke's policy iteration, and an oracle. All share :class:`Controller`; configs
+name them through one registry (:data:`CONTROLLERS`)."""
 
 from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.direct import DirectBayesianControlRule, Oracle, PolicyIteration
-from bcr_torch.controllers.indirect import BayesianControlRule, CertaintyEquivalent
+from bcr_torch.controllers.indirect import (
+    BayesianControlRule,
+    CertaintyEquivalent,
+    ExploringCertaintyEquivalent,
+    LazySchedule,
+    OptimisticSampling,
+    ThompsonSampling,
+)
 from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.controllers.registry import CONTROLLERS, build_controller, register_controller
 
 __all__ = [
+    "CONTROLLERS",
     "BayesianControlRule",
     "CertaintyEquivalent",
     "Controller",
     "DirectBayesianControlRule",
+    "ExploringCertaintyEquivalent",
+    "LazySchedule",
     "LinearizedLQR",
+    "OptimisticSampling",
     "Oracle",
     "PolicyIteration",
     "PosteriorController",
     "PosteriorSpec",
+    "ThompsonSampling",
+    "build_controller",
     "feedback",
+    "register_controller",
 ]

@@ -25,6 +25,8 @@ class Controller(ABC):
         key: short name used in results (``ce``, ``bcr``, ``pi``, ``oracle``).
         failed_solves: `(B,)` int64, steps on which no stabilizing gain could be computed for
             the run (the previous gain was kept).
+        new_models: `(B,)` int64, how often the run adopted a new model (a posterior sample
+            or mean) and its gain; 0 for controllers that do not learn a model.
     """
 
     key: str = "controller"
@@ -35,6 +37,7 @@ class Controller(ABC):
         B, m, n = task.num_runs, task.control_dim, task.state_dim
         self.gain = torch.zeros(B, m, n, dtype=task.dtype)
         self.failed_solves = torch.zeros(B, dtype=torch.int64)
+        self.new_models = torch.zeros(B, dtype=torch.int64)
         self._start()
 
     def _start(self) -> None:  # noqa: B027 - optional hook
@@ -49,6 +52,12 @@ class Controller(ABC):
         """Learn from a transition: x `(B, n)`, u `(B, m)`, x_next `(B, n)`, observed cost
         `(B,)`; ``alive`` `(B,)` bool is False for runs that must not learn this step."""
 
+    def prime(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
+              cost: torch.Tensor, alive: torch.Tensor) -> None:
+        """Learn from a priming transition (a known stabilizing controller acted, not this
+        one); same arguments as :meth:`observe`, which it calls by default."""
+        self.observe(x, u, x_next, cost, alive)
+
     def parameter_trace(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Posterior mean and std of the first parameter, `(B,)` each, for the figures."""
         return None
@@ -56,11 +65,13 @@ class Controller(ABC):
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         return {"gain": self.gain.clone(), "failed_solves": self.failed_solves.clone(),
-                "generator": self.generator.get_state(), **self._extra_state()}
+                "new_models": self.new_models.clone(), "generator": self.generator.get_state(),
+                **self._extra_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.gain = state["gain"].clone()
         self.failed_solves = state["failed_solves"].clone()
+        self.new_models = state["new_models"].clone()
         self.generator.set_state(state["generator"])
         self._load_extra_state(state)
 

@@ -1,52 +1,118 @@
 """Indirect (model-based) adaptive controllers: a posterior over w = vec([F G]) (section 3.1).
 
-Both controllers learn the same way (eq. 2 and 3: random-walk drift, Gaussian likelihood of
-x_{t+1}); they differ in how they turn the posterior into a gain:
+All of them learn the same way (eq. 2 and 3: drift, Gaussian likelihood of x_{t+1}); they differ
+only in how they turn the posterior into a gain:
 
-* :class:`CertaintyEquivalent`: the posterior mean, as if it were the truth.
-* :class:`BayesianControlRule`: one sample per run and step, and the LQR gain tailored to it.
+* :class:`CertaintyEquivalent` (``ce``): the posterior mean, as if it were the truth.
+* :class:`ExploringCertaintyEquivalent` (``ce-explore``): CE plus Gaussian input exploration
+  with a std decaying like ``t^(-1/4)`` (Mania, Tu & Recht 2019; Simchowitz & Foster 2020).
+* :class:`BayesianControlRule` (``bcr``): one posterior sample per run and step, and the LQR
+  gain tailored to it (the paper's Theorem 1).
+* :class:`ThompsonSampling` (``ts``): a new sample only when the posterior has sharpened
+  enough, on a :class:`LazySchedule` (Abeille & Lazaric 2018).
+* :class:`OptimisticSampling` (``ofu``): optimism by sampling, re-chosen on the same schedule.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
+from scipy.stats import chi2
 
 from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.errors import InputError
 from bcr_torch.observation_models import indirect_observation_model, unpack_dynamics
 from bcr_torch.riccati import solve_dare
 
 
 class IndirectController(PosteriorController):
-    """Shared learning part: a filter over w `(B, n(n+m))`.
+    """Shared learning part: a filter over w `(B, n(n+m))` (layout: row-major ``[F G]``).
 
     Args:
         posterior: backend, prior and drift of w.
         noise_floor: variance added to the diagonal of Omega_xi in the likelihood. The point
             mass's Omega_xi is singular (noiseless position rows) and eq. 3 needs its inverse;
             a small floor keeps the noiseless rows highly informative but finite.
+        max_resamples: for the sampling controllers, how often a sampled model without a
+            stabilizing solution is redrawn (for the failing runs only) before the previous
+            gain is kept and the step counted in ``failed_solves``.
     """
 
-    def __init__(self, posterior: PosteriorSpec, noise_floor: float = 1e-6):
+    def __init__(self, posterior: PosteriorSpec, noise_floor: float = 1e-6,
+                 max_resamples: int = 3):
         self.posterior = posterior
         self.noise_floor = noise_floor
+        self.max_resamples = max_resamples
 
     def _start(self):
         task = self.task
         n, m = task.state_dim, task.control_dim
         noise = task.plant.noise_cov + self.noise_floor * torch.eye(n, dtype=task.dtype)
         self.model = indirect_observation_model(n, m, noise)
+        # A matrix prior mean is the nominal model [F0 G0]: check its shape here, where n and m
+        # are known (the filter alone would accept any matrix with n(n+m) entries).
+        self.posterior.prior_mean_vector(n * (n + m), task.dtype, (n, n + m))
         self.filter = self.posterior.build(self.model, task.num_runs, task.dtype)
+        self.steps = 0  # act calls after priming: the clock of exploration and schedules
 
     def observe(self, x, u, x_next, cost, alive):
         self.filter.update(x_next, torch.cat([x, u], dim=-1), mask=alive)
 
-    def _gains(self, w: torch.Tensor):
-        """LQR solution for the dynamics w `(B, d)` of every run."""
+    def act(self, x):
+        self._update_gain()
+        self.steps += 1
+        return feedback(self.gain, x), self.gain
+
+    def _update_gain(self) -> None:
+        """Set ``self.gain`` `(B, m, n)` for this step (and count failures / new models)."""
+        raise NotImplementedError
+
+    def _cost_matrices(self, index: torch.Tensor | None):
+        Q, R = self.task.Q, self.task.R
+        if index is not None:
+            Q = Q[index] if Q.dim() == 3 else Q
+            R = R[index] if R.dim() == 3 else R
+        return Q, R
+
+    def _gains(self, w: torch.Tensor, index: torch.Tensor | None = None):
+        """LQR solution for dynamics w `(*S, k, d)`, k the runs picked by ``index`` (all runs
+        when None)."""
         F, G = unpack_dynamics(w, self.task.state_dim, self.task.control_dim)
+        Q, R = self._cost_matrices(index)
         # 50 doubling steps cover closed loops within 1e-12 of the unit circle; more would only
         # prolong the failure of unstabilizable models (the prior mean G = 0 is one).
-        return solve_dare(F, G, self.task.Q, self.task.R, validate=False, max_iter=50)
+        return solve_dare(F, G, Q, R, validate=False, max_iter=50)
+
+    def _sampled_gains(self, index: torch.Tensor | None = None):
+        """Gains of posterior samples for the runs ``index`` (all when None), redrawing up to
+        ``max_resamples`` times where a sample has no stabilizing solution.
+
+        Returns ``(K (k, m, n), ok (k,))``. Every draw covers all runs (one generator stream
+        whatever the schedule) and is used only where needed.
+        """
+        def draw():
+            w = self.filter.sample(self.generator)
+            return self._gains(w if index is None else w[index], index)
+
+        sol = draw()
+        gain, ok = sol.K, sol.ok
+        for _ in range(self.max_resamples):
+            if bool(ok.all()):
+                break
+            retry = draw()
+            fix = ~ok & retry.ok
+            gain = torch.where(fix[:, None, None], retry.K, gain)
+            ok = ok | fix
+        return gain, ok
+
+    def _extra_state(self):
+        return {**super()._extra_state(), "steps": self.steps}
+
+    def _load_extra_state(self, state):
+        super()._load_extra_state(state)
+        self.steps = state["steps"]
 
 
 class CertaintyEquivalent(IndirectController):
@@ -56,11 +122,42 @@ class CertaintyEquivalent(IndirectController):
 
     key = "ce"
 
-    def act(self, x):
+    def _update_gain(self):
         sol = self._gains(self.filter.mean)
         self.gain = torch.where(sol.ok[:, None, None], sol.K, self.gain)
         self.failed_solves += (~sol.ok).long()
-        return feedback(self.gain, x), self.gain
+        self.new_models += sol.ok.long()
+
+
+class ExploringCertaintyEquivalent(CertaintyEquivalent):
+    """CE plus input exploration: ``u = -L x + e``, ``e ~ N(0, sigma_t^2 I)`` with
+    ``sigma_t = sigma0 * (1 + t / tau)^(-1/4)``, t the steps after priming (Mania et al. 2019;
+    Simchowitz & Foster 2020: a variance decaying like 1/sqrt(t) gives sqrt(T) regret).
+
+    Args:
+        sigma0: exploration std at t = 0; tau: time scale of the decay (steps).
+    """
+
+    key = "ce-explore"
+
+    def __init__(self, posterior: PosteriorSpec, sigma0: float = 1.0, tau: float = 1.0,
+                 noise_floor: float = 1e-6):
+        super().__init__(posterior, noise_floor)
+        if not (sigma0 >= 0 and math.isfinite(sigma0)):
+            raise InputError(f"sigma0 must be a finite number >= 0, got {sigma0!r}")
+        if not (tau > 0 and math.isfinite(tau)):
+            raise InputError(f"tau must be a finite number > 0, got {tau!r}")
+        self.sigma0, self.tau = sigma0, tau
+
+    def exploration_std(self, t: int) -> float:
+        """sigma_t of step t (0-based, after priming)."""
+        return self.sigma0 * (1.0 + t / self.tau) ** -0.25
+
+    def act(self, x):
+        std = self.exploration_std(self.steps)
+        u, gain = super().act(x)
+        noise = torch.randn(u.shape, generator=self.generator, dtype=u.dtype)
+        return u + std * noise, gain
 
 
 class BayesianControlRule(IndirectController):
@@ -72,23 +169,152 @@ class BayesianControlRule(IndirectController):
 
     key = "bcr"
 
-    def __init__(self, posterior: PosteriorSpec, noise_floor: float = 1e-6,
-                 max_resamples: int = 3):
-        super().__init__(posterior, noise_floor)
-        self.max_resamples = max_resamples
-
-    def act(self, x):
-        w = self.filter.sample(self.generator)
-        sol = self._gains(w)
-        gain, ok = sol.K, sol.ok
-        for _ in range(self.max_resamples):
-            if bool(ok.all()):
-                break
-            # Redraw for every run (keeps one generator stream) but use it only where needed.
-            retry = self._gains(self.filter.sample(self.generator))
-            fix = ~ok & retry.ok
-            gain = torch.where(fix[:, None, None], retry.K, gain)
-            ok = ok | fix
+    def _update_gain(self):
+        gain, ok = self._sampled_gains()
         self.gain = torch.where(ok[:, None, None], gain, self.gain)
         self.failed_solves += (~ok).long()
-        return feedback(self.gain, x), self.gain
+        self.new_models += ok.long()
+
+
+def precision_logdet(cov: torch.Tensor) -> torch.Tensor:
+    """``log det(cov^-1)`` `(B,)` of covariances `(B, d, d)`; NaN where cov is not positive
+    definite (a degenerate particle cloud), so that such a run never looks "sharper"."""
+    factor, info = torch.linalg.cholesky_ex(cov)
+    logdet = -2.0 * factor.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    return torch.where(info == 0, logdet, torch.nan)
+
+
+class LazySchedule:
+    """When a lazy controller takes a new model, per run (Abeille & Lazaric 2018).
+
+    A run is due when it has never had a model, when the log-determinant of its posterior
+    precision has grown by ``log 2`` since its last model (the posterior's volume has
+    halved), or when ``max_period`` steps have passed since then.
+
+    State `(B,)`: ``last_logdet`` (``-inf`` before the first model) and ``age`` (steps since
+    the last model).
+    """
+
+    def __init__(self, max_period: int = 100):
+        if not (isinstance(max_period, int) and max_period >= 1):
+            raise InputError(f"max_period must be an int >= 1, got {max_period!r}")
+        self.max_period = max_period
+
+    def start(self, runs: int, dtype: torch.dtype) -> None:
+        self.last_logdet = torch.full((runs,), -math.inf, dtype=dtype)
+        self.age = torch.zeros(runs, dtype=torch.int64)
+
+    def due(self, logdet: torch.Tensor) -> torch.Tensor:
+        """`(B,)` bool from the current precision log-determinants `(B,)`."""
+        grown = (logdet - self.last_logdet) >= math.log(2.0)
+        never = torch.isinf(self.last_logdet)
+        return grown | never | (self.age >= self.max_period)
+
+    def renewed(self, mask: torch.Tensor, logdet: torch.Tensor) -> None:
+        """Runs ``mask`` `(B,)` took a new model at precision log-determinant ``logdet``."""
+        self.last_logdet = torch.where(mask, logdet, self.last_logdet)
+        self.age = torch.where(mask, 0, self.age)
+
+    def tick(self) -> None:
+        self.age = self.age + 1
+
+    def state_dict(self) -> dict:
+        return {"last_logdet": self.last_logdet.clone(), "age": self.age.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.last_logdet, self.age = state["last_logdet"].clone(), state["age"].clone()
+
+
+class _LazyController(IndirectController):
+    """Keeps its model until the :class:`LazySchedule` says a run is due; a due run whose new
+    model has no stabilizing gain keeps the old one (counted) and is due again next step."""
+
+    def __init__(self, posterior: PosteriorSpec, max_period: int = 100,
+                 noise_floor: float = 1e-6, max_resamples: int = 3):
+        super().__init__(posterior, noise_floor, max_resamples)
+        self.schedule = LazySchedule(max_period)
+
+    def _start(self):
+        super()._start()
+        self.schedule.start(self.task.num_runs, self.task.dtype)
+
+    def _update_gain(self):
+        logdet = precision_logdet(self.filter.covariance)
+        due = self.schedule.due(logdet)
+        if bool(due.any()):
+            index = due.nonzero()[:, 0]
+            gain, ok = self._new_gains(index)
+            adopt = torch.zeros_like(due)
+            adopt[index] = ok
+            full = self.gain.clone()
+            full[index] = gain
+            self.gain = torch.where(adopt[:, None, None], full, self.gain)
+            self.failed_solves += (due & ~adopt).long()
+            self.new_models += adopt.long()
+            self.schedule.renewed(adopt, logdet)
+        self.schedule.tick()
+
+    def _new_gains(self, index: torch.Tensor):
+        """``(K (k, m, n), ok (k,))`` for the due runs ``index`` `(k,)`."""
+        raise NotImplementedError
+
+    def _extra_state(self):
+        return {**super()._extra_state(), "schedule": self.schedule.state_dict()}
+
+    def _load_extra_state(self, state):
+        super()._load_extra_state(state)
+        self.schedule.load_state_dict(state["schedule"])
+
+
+class ThompsonSampling(_LazyController):
+    """Thompson sampling with lazy updates (Abeille & Lazaric 2018): the LQR gain of one
+    posterior sample, renewed on the :class:`LazySchedule`. BCR is the same rule with a new
+    sample every step."""
+
+    key = "ts"
+
+    def _new_gains(self, index):
+        return self._sampled_gains(index)
+
+
+class OptimisticSampling(_LazyController):
+    """Optimism in the face of uncertainty, approximated by sampling.
+
+    On the :class:`LazySchedule`, draw ``num_samples`` models from the posterior, keep those
+    inside its ``1 - delta`` credible ellipsoid ``(w - mean)' Cov^-1 (w - mean) <=
+    chi2_d(1 - delta)`` with a stabilizing solution, and apply the LQR gain of the one with the
+    smallest optimal average cost ``trace(X Omega_xi)``. This approximates the optimistic
+    controller of Abbasi-Yadkori & Szepesvari (2011), whose exact version optimises over the
+    whole confidence set (a non-convex problem); for a non-Gaussian posterior (particles) the
+    ellipsoid uses the posterior's mean and covariance.
+
+    Args:
+        num_samples: models drawn per renewal; delta: the ellipsoid's miss probability.
+    """
+
+    key = "ofu"
+
+    def __init__(self, posterior: PosteriorSpec, num_samples: int = 64, delta: float = 0.05,
+                 max_period: int = 100, noise_floor: float = 1e-6):
+        super().__init__(posterior, max_period, noise_floor)
+        if not (isinstance(num_samples, int) and num_samples >= 1):
+            raise InputError(f"num_samples must be an int >= 1, got {num_samples!r}")
+        if not 0 < delta < 1:
+            raise InputError(f"delta must be in (0, 1), got {delta!r}")
+        self.num_samples, self.delta = num_samples, delta
+
+    def _new_gains(self, index):
+        d = self.filter.param_dim
+        w = self.filter.sample(self.generator, (self.num_samples,))[:, index]  # (N, k, d)
+        mean, cov = self.filter.mean[index], self.filter.covariance[index]
+        factor, info = torch.linalg.cholesky_ex(cov)
+        white = torch.linalg.solve_triangular(factor, (w - mean).permute(1, 2, 0), upper=False)
+        inside = (white.square().sum(-2).T <= chi2.ppf(1 - self.delta, d)) & (info == 0)
+        sol = self._gains(w, index)
+        noise = self.task.plant.noise_cov
+        noise = noise[index] if noise.dim() == 3 else noise
+        optimal_cost = (sol.X * noise).sum((-2, -1))  # trace(X Omega), Omega symmetric
+        valid = inside & sol.ok
+        best = torch.where(valid, optimal_cost, math.inf).argmin(0)  # (k,)
+        gain = sol.K[best, torch.arange(index.numel())]
+        return gain, valid.any(0)

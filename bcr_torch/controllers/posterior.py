@@ -25,7 +25,10 @@ class PosteriorSpec:
 
     Attributes:
         backend: ``kalman``, ``ukf``, ``pf`` or ``svi`` (see ``inference.BACKENDS``).
-        prior_mean: scalar for every parameter, or a list of ``param_dim`` numbers.
+        prior_mean: a number for every parameter, a list of ``param_dim`` numbers, or a matrix
+            (list of lists) read row-major. For the indirect case the matrix is the nominal
+            model ``[F0 G0]`` `(n, n+m)`: w = vec([F G]) row by row, so row i holds row i of
+            F0 followed by row i of G0.
         prior_std: prior standard deviation of every parameter.
         drift: ``robbins_monro`` (the paper's adaptive Omega), ``random_walk`` (fixed Omega)
             or ``none`` (static parameters).
@@ -38,7 +41,7 @@ class PosteriorSpec:
     """
 
     backend: str = "kalman"
-    prior_mean: float | list[float] = 0.0
+    prior_mean: float | list = 0.0
     prior_std: float = 1.0
     drift: str = "robbins_monro"
     drift_std: float = 1e-3
@@ -65,11 +68,31 @@ class PosteriorSpec:
                                      f"{name!r}; valid: {', '.join(valid)}")
         return dict(tables.get(self.backend, {}))
 
+    def prior_mean_vector(self, d: int, dtype: torch.dtype,
+                          shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """``prior_mean`` as a `(d,)` vector; a matrix must have ``shape`` if given."""
+        try:
+            mean = torch.as_tensor(self.prior_mean, dtype=dtype)
+        except (TypeError, ValueError, RuntimeError):
+            raise InputError(f"posterior.prior_mean must be a number, a list of {d} numbers or "
+                             f"a matrix with {d} entries, got {self.prior_mean!r}") from None
+        if mean.dim() == 0:
+            mean = mean.expand(d).clone()
+        expected = f"a number, a list of {d} numbers or a matrix with {d} entries"
+        if shape is not None:
+            expected = f"a number, a list of {d} numbers or the {shape[0]}x{shape[1]} matrix"
+        if mean.dim() > 2 or mean.numel() != d or (
+                mean.dim() == 2 and shape is not None and tuple(mean.shape) != shape):
+            raise InputError(f"posterior.prior_mean must be {expected}, got shape "
+                             f"{tuple(mean.shape)}")
+        if not bool(torch.isfinite(mean).all()):
+            raise InputError("posterior.prior_mean must be finite, got non-finite entries")
+        return mean.reshape(d)
+
     def build(self, model, batch: int, dtype: torch.dtype) -> Filter:
         """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``)."""
         d = model.param_dim
-        mean = torch.as_tensor(self.prior_mean, dtype=dtype)
-        mean = mean.expand(d).clone() if mean.dim() == 0 else mean
+        mean = self.prior_mean_vector(d, dtype)
         cov = self.prior_std**2 * torch.eye(d, dtype=dtype)
         omega = self.drift_std**2 * torch.eye(d, dtype=dtype)
         drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),

@@ -1,0 +1,105 @@
+"""The one registry of controllers that configs and ``--controllers`` name, per experiment kind.
+
+An entry builds its controller from an experiment config (plain data), so a sweep can ship the
+config to another process and build the same controller there. A new controller is one
+:func:`register_controller` call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from bcr_torch.controllers.base import Controller
+from bcr_torch.controllers.direct import DirectBayesianControlRule, Oracle, PolicyIteration
+from bcr_torch.controllers.indirect import (
+    BayesianControlRule,
+    CertaintyEquivalent,
+    ExploringCertaintyEquivalent,
+    OptimisticSampling,
+    ThompsonSampling,
+)
+from bcr_torch.controllers.nonlinear import LinearizedLQR
+from bcr_torch.errors import ConfigError
+
+if TYPE_CHECKING:
+    from bcr_torch.config import ExperimentConfig
+
+KINDS = ("indirect", "direct", "nonlinear")
+
+
+@dataclass(frozen=True)
+class ControllerEntry:
+    """``build(config) -> Controller``; ``description`` is one line for ``bcr list``."""
+
+    key: str
+    description: str
+    build: Callable[[ExperimentConfig], Controller]
+
+
+CONTROLLERS: dict[str, dict[str, ControllerEntry]] = {kind: {} for kind in KINDS}
+
+
+def register_controller(kind: str, key: str, description: str,
+                        build: Callable[[ExperimentConfig], Controller]) -> None:
+    if kind not in CONTROLLERS:
+        raise ConfigError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
+    if key in CONTROLLERS[kind]:
+        raise ConfigError(f"controller {key!r} is already registered for kind {kind!r}")
+    CONTROLLERS[kind][key] = ControllerEntry(key, description, build)
+
+
+def controller_keys(kind: str) -> tuple[str, ...]:
+    return tuple(CONTROLLERS[kind])
+
+
+def build_controller(key: str, cfg: ExperimentConfig) -> Controller:
+    """The controller ``key`` of ``cfg.kind``, configured from ``cfg``."""
+    entries = CONTROLLERS[cfg.kind]
+    if key not in entries:
+        raise ConfigError(f"controllers must be one of {', '.join(entries)}; got {key!r}")
+    return entries[key].build(cfg)
+
+
+def _oracle(cfg):
+    return Oracle()
+
+
+register_controller("indirect", "oracle", "the LQR gain of the true plant (the reference)",
+                    _oracle)
+register_controller(
+    "indirect", "ce", "certainty equivalence: the gain of the posterior mean",
+    lambda cfg: CertaintyEquivalent(cfg.posterior, cfg.bcr.noise_floor))
+register_controller(
+    "indirect", "ce-explore", "CE plus input exploration, std sigma0 (1 + t/tau)^(-1/4)",
+    lambda cfg: ExploringCertaintyEquivalent(cfg.posterior, cfg.explore.sigma0,
+                                             cfg.explore.tau, cfg.bcr.noise_floor))
+register_controller(
+    "indirect", "ts", "lazy Thompson sampling: a new sample when det(precision) doubles",
+    lambda cfg: ThompsonSampling(cfg.posterior, cfg.ts.max_period, cfg.bcr.noise_floor,
+                                 cfg.bcr.max_resamples))
+register_controller(
+    "indirect", "bcr", "the Bayesian control rule: a new posterior sample every step",
+    lambda cfg: BayesianControlRule(cfg.posterior, cfg.bcr.noise_floor, cfg.bcr.max_resamples))
+register_controller(
+    "indirect", "ofu", "optimism by sampling: the cheapest model in the credible ellipsoid",
+    lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
+                                   cfg.ts.max_period, cfg.bcr.noise_floor))
+
+register_controller("direct", "pi", "Bradtke's Q-learning policy iteration (the paper's "
+                    "baseline)",
+                    lambda cfg: PolicyIteration(cfg.pi.improve_every, cfg.pi.exploration_std,
+                                                cfg.pi.rls_init, cfg.pi.initial_cost_ratio))
+register_controller("direct", "bcr", "the Bayesian control rule on the Q-function's "
+                    "Cholesky factor",
+                    lambda cfg: DirectBayesianControlRule(cfg.posterior,
+                                                          cfg.task.cost_noise_std))
+register_controller("direct", "oracle", "the LQR gain of the true plant (the reference)",
+                    _oracle)
+
+for _key, _text in (("oracle", "LQR on the linearisation for the true parameters"),
+                    ("ce", "LQR on the linearisation for the posterior mean"),
+                    ("bcr", "LQR on the linearisation for one posterior sample per step")):
+    register_controller("nonlinear", _key, _text,
+                        lambda cfg, key=_key: LinearizedLQR(key, cfg.posterior))

@@ -1,0 +1,139 @@
+"""Metrics of a closed-loop run: the stationary cost J(K), regret, and summaries over runs.
+
+* ``J(K) = trace(P_K Omega_xi)``, P_K solving ``P = Q + K'RK + (F - GK)' P (F - GK)``: the
+  average stage cost of the true plant under the fixed gain K; infinite when rho(F - GK) >= 1.
+  Computed in the equivalent form ``trace((Q + K'RK) Sigma)`` with the stationary state
+  covariance ``Sigma = Acl Sigma Acl' + Omega_xi`` (one batched Stein solve).
+* regret ``sum_t (c_t - J*)`` with ``J* = J(K*) = trace(X* Omega_xi)``; the regret against the
+  oracle ``sum_t (c_t - c_t^oracle)`` (paired: the same noise); the expected regret
+  ``sum_t (J(K_t) - J*)``; the log-log slope of the mean regret.
+
+Every per-run number is summarised by :func:`run_stats` (mean, s.e., median, bootstrap CI).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import torch
+from scipy import stats
+
+from bcr_torch.stein import solve_stein
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # fixed: the same data give the same interval
+
+
+def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.Tensor,
+                    K: torch.Tensor, noise_cov: torch.Tensor) -> torch.Tensor:
+    """J(K) `(*batch,)` of ``x' = F x + G u + xi``, ``u = -K x``, ``xi ~ N(0, noise_cov)``.
+
+    Args:
+        F: `(*batch, n, n)`; G: `(*batch, n, m)`; Q: `(*batch, n, n)`; R: `(*batch, m, m)`;
+        K: `(*batch, m, n)`; noise_cov: `(*batch, n, n)` (leading dims broadcast).
+
+    Returns:
+        The average stage cost, ``inf`` where the closed loop ``F - G K`` is not Schur stable
+        (the Stein series does not converge).
+    """
+    closed = F - G @ K
+    sigma, converged = solve_stein(closed, noise_cov)
+    stage = Q + K.mT @ R @ K
+    value = (stage * sigma).sum((-2, -1))  # trace(stage Sigma), both symmetric
+    return torch.where(converged & torch.isfinite(value), value, math.inf)
+
+
+def run_stats(values, valid=None) -> dict:
+    """Summary of one number per run.
+
+    Args:
+        values: `(B,)` per-run values; valid: `(B,)` bool, the runs that count (e.g. not
+            diverged); non-finite values count as invalid too.
+
+    Returns:
+        ``{"mean", "sem", "median", "ci95": [lo, hi], "runs", "median_all"}`` over the valid
+        runs; ``ci95`` is a BCa bootstrap interval of the mean (2000 resamples, fixed seed);
+        ``median_all`` is the median over all runs with the invalid ones counted as +inf
+        (infinitely bad), finite while fewer than half of the runs are invalid.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    valid = np.ones(values.shape, bool) if valid is None else np.asarray(valid, bool)
+    valid = valid & np.isfinite(values)
+    kept = values[valid]
+    k = kept.size
+    nan = math.nan
+    mean = float(kept.mean()) if k else nan
+    sem = float(kept.std(ddof=1) / math.sqrt(k)) if k > 1 else nan
+    median = float(np.median(kept)) if k else nan
+    counted = np.where(valid, values, np.inf)
+    median_all = float(np.median(counted)) if counted.size else nan
+    return {"mean": mean, "sem": sem, "median": median, "ci95": _bootstrap_ci(kept),
+            "runs": int(k), "median_all": median_all}
+
+
+def _bootstrap_ci(kept: np.ndarray) -> list[float]:
+    if kept.size < 2:
+        return [math.nan, math.nan]
+    if np.ptp(kept) == 0:  # every run the same: the interval is that point
+        return [float(kept[0]), float(kept[0])]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # BCa's degenerate-data warnings: NaN is the answer
+        res = stats.bootstrap((kept,), np.mean, n_resamples=BOOTSTRAP_RESAMPLES,
+                              method="BCa", rng=np.random.default_rng(BOOTSTRAP_SEED))
+    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+
+
+def loglog_slope(curve: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Least-squares slope of ``log curve`` against ``log t``.
+
+    Args:
+        curve: `(..., P)` values at the step counts ``t`` `(P,)` (P >= 2).
+
+    Returns:
+        `(...)` slopes; NaN where the curve is not positive at every point (a regret that
+        is not positive has no log).
+    """
+    t = np.asarray(t, np.float64)
+    positive = (curve > 0).all(-1)
+    logy = np.log(np.where(curve > 0, curve, 1.0))
+    logt = np.log(t) - np.log(t).mean()
+    slope = (logy * logt).sum(-1) / (logt * logt).sum()
+    return np.where(positive, slope, math.nan)
+
+
+def regret_slope(regret_curves: np.ndarray, max_points: int = 256) -> dict:
+    """Log-log slope of the mean cumulative regret over runs (sqrt(T) regret gives 0.5).
+
+    Args:
+        regret_curves: `(B, T)` cumulative regret of the runs that count; the fit uses the
+            second half of the steps, at ``max_points`` evenly spaced steps at most.
+
+    Returns:
+        ``{"mean": slope of the mean curve, "median": slope of the median curve, "sem":
+        bootstrap standard error, "ci95": percentile bootstrap interval (runs resampled),
+        "runs"}``.
+    """
+    B, T = regret_curves.shape
+    nan = math.nan
+    if B == 0 or T < 4:
+        return {"mean": nan, "sem": nan, "median": nan, "ci95": [nan, nan], "runs": int(B)}
+    steps = np.unique(np.linspace(T // 2, T - 1, min(max_points, T - T // 2)).astype(int))
+    t, curves = steps + 1.0, regret_curves[:, steps]  # curve[:, i] is the regret after i+1 steps
+    mean = float(loglog_slope(curves.mean(0), t))
+    median = float(loglog_slope(np.median(curves, 0), t))
+    sem, ci = nan, [nan, nan]
+    if B > 1 and math.isfinite(mean):
+        def slope_of_resample(index, axis=-1):
+            return loglog_slope(curves[index].mean(-2), t)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = stats.bootstrap((np.arange(B),), slope_of_resample, vectorized=True,
+                                  n_resamples=BOOTSTRAP_RESAMPLES, batch=200,
+                                  method="percentile",
+                                  rng=np.random.default_rng(BOOTSTRAP_SEED))
+        sem = float(res.standard_error)
+        ci = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+    return {"mean": mean, "sem": sem, "median": median, "ci95": ci, "runs": int(B)}

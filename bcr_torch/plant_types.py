@@ -1,0 +1,171 @@
+"""The one registry of plant types that experiment configs name (``[plant] type = ...``).
+
+A plant type turns the ``[plant]`` table of a config into a :class:`~bcr_torch.plants.Plant`
+for a batch of runs, checks the table first (errors name the key), and tells the figures how to
+draw it. A new plant type is one :func:`register_plant_type` call; ``bcr list`` shows them all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+
+from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.nonlinear import cartpole_dynamics, log_normal_plant, pendulum_dynamics
+from bcr_torch.plants import Plant, massless_particle, point_mass, random_plants
+
+if TYPE_CHECKING:
+    from bcr_torch.config import PlantConfig
+
+LINEAR, NONLINEAR = "linear", "nonlinear"
+
+
+@dataclass(frozen=True)
+class PlantType:
+    """One named kind of plant.
+
+    Attributes:
+        name: the config's ``plant.type``.
+        kind: ``"linear"`` (a :class:`~bcr_torch.plants.LinearGaussianPlant`: indirect and
+            direct experiments, regret against J*) or ``"nonlinear"``.
+        description: one line for ``bcr list``.
+        build: ``build(plant_config, runs, generator) -> Plant`` with batch `(runs,)` or shared;
+            random plants draw from ``generator`` (the experiment's task stream).
+        check: ``check(plant_config)`` raises :class:`ConfigError` naming a bad key; called when
+            a config is validated, before anything runs (optional).
+        time_step: ``time_step(plant_config)``: seconds per step for time axes, or None (steps).
+        plot_axes: two ``(state index, label)`` pairs for trajectory figures.
+        planar: the state is ``(x, vx, y, vy)`` (speed from the velocity entries; periphery
+            starts).
+    """
+
+    name: str
+    kind: str
+    description: str
+    build: Callable[[PlantConfig, int, torch.Generator], Plant]
+    check: Callable[[PlantConfig], None] | None = None
+    time_step: Callable[[PlantConfig], float | None] = lambda plant: None
+    plot_axes: tuple[tuple[int, str], tuple[int, str]] = ((0, "x"), (1, "y"))
+    planar: bool = False
+
+
+PLANT_TYPES: dict[str, PlantType] = {}
+
+
+def register_plant_type(plant_type: PlantType) -> PlantType:
+    """Add ``plant_type`` to :data:`PLANT_TYPES` (a name may be registered once)."""
+    if plant_type.kind not in (LINEAR, NONLINEAR):
+        raise InputError(f"kind must be {LINEAR!r} or {NONLINEAR!r}, got {plant_type.kind!r}")
+    if plant_type.name in PLANT_TYPES:
+        raise InputError(f"plant type {plant_type.name!r} is already registered")
+    PLANT_TYPES[plant_type.name] = plant_type
+    return plant_type
+
+
+def get_plant_type(name: str) -> PlantType:
+    """The registered type ``name``, or a ConfigError listing the valid ones."""
+    if name not in PLANT_TYPES:
+        raise ConfigError(f"plant.type must be one of {', '.join(PLANT_TYPES)}; got {name!r}")
+    return PLANT_TYPES[name]
+
+
+# ------------------------------------------------------------------ matrices from a config
+def config_matrix(name: str, value, rows: int | None = None, cols: int | None = None,
+                  square: bool = False) -> torch.Tensor:
+    """A config's list of lists as a float64 `(rows, cols)` matrix, or a ConfigError naming
+    ``name`` with the expected shape and what it got (ragged rows, strings, NaN/inf)."""
+    want = f"({rows if rows is not None else 'r'}, {cols if cols is not None else 'c'})"
+    try:
+        matrix = torch.tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise ConfigError(f"{name} must be a {want} list of lists of numbers, "
+                          f"got {value!r}") from None
+    if matrix.dim() != 2 or matrix.numel() == 0:
+        raise ConfigError(f"{name} must be a {want} list of lists of numbers, got shape "
+                          f"{tuple(matrix.shape)}")
+    r, c = matrix.shape
+    if (rows is not None and r != rows) or (cols is not None and c != cols) or \
+            (square and r != c):
+        raise ConfigError(f"{name} must have shape {want if not square else '(n, n)'}, got "
+                          f"({r}, {c})")
+    if not bool(torch.isfinite(matrix).all()):
+        raise ConfigError(f"{name} must have finite entries, got {value!r}")
+    return matrix
+
+
+def _linear_matrices(p: PlantConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    if not p.F or not p.G:
+        raise ConfigError("plant.type 'linear' needs plant.F (n x n) and plant.G (n x m)")
+    F = config_matrix("plant.F", p.F, square=True)
+    n = F.shape[0]
+    G = config_matrix("plant.G", p.G, rows=n)
+    if p.noise_cov:
+        noise = config_matrix("plant.noise_cov", p.noise_cov, rows=n, cols=n)
+        asym = float((noise - noise.T).abs().max())
+        if asym > 1e-12 * max(1.0, float(noise.abs().max())):
+            raise ConfigError(f"plant.noise_cov must be symmetric, largest asymmetry {asym:.3g}")
+        low = float(torch.linalg.eigvalsh(noise).min())
+        if low < -1e-12 * max(1.0, float(noise.abs().max())):
+            raise ConfigError(f"plant.noise_cov must be positive semi-definite, smallest "
+                              f"eigenvalue {low:.3g}")
+    else:
+        noise = p.noise_std**2 * torch.eye(n, dtype=torch.float64)
+    return F, G, noise
+
+
+def _build_linear(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
+    from bcr_torch.plants import LinearGaussianPlant
+
+    return LinearGaussianPlant(*_linear_matrices(p))
+
+
+def _build_random(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
+    noise = None
+    if p.point_mass_noise and (p.state_dim, p.control_dim) == (4, 2):
+        noise = point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading).noise_cov
+    elif p.noise_std > 0:
+        noise = p.noise_std**2 * torch.eye(p.state_dim, dtype=torch.float64)
+    return random_plants((runs,), p.state_dim, p.control_dim, generator, noise, p.low, p.high)
+
+
+def _nonlinear(dynamics, nominal, names, state_dim):
+    def build(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
+        return log_normal_plant(dynamics(p.dt), nominal, names, state_dim, runs, generator,
+                                p.u_max, p.noise_std, p.prior_log_std)
+
+    return build
+
+
+def _check_nonlinear_noise(p: PlantConfig) -> None:
+    if not p.noise_std > 0:
+        raise ConfigError(f"plant.noise_std must be > 0 for nonlinear plants (the likelihood "
+                          f"needs a positive definite noise), got {p.noise_std}")
+
+
+register_plant_type(PlantType(
+    "point_mass", LINEAR, "the paper's planar point mass (section 3.1), 4 states, 2 inputs",
+    lambda p, runs, gen: point_mass(p.dt, p.mass, p.noise_scale, p.noise_reading),
+    time_step=lambda p: p.dt, plot_axes=((0, "x"), (2, "y")), planar=True))
+register_plant_type(PlantType(
+    "random", LINEAR, "random F, G with entries ~ U[low, high], one plant per run (Tables 2, 3)",
+    _build_random))
+register_plant_type(PlantType(
+    "massless", LINEAR, "the paper's mass-less particle F = G = I (section 3.2)",
+    lambda p, runs, gen: massless_particle(noise_std=p.noise_std)))
+register_plant_type(PlantType(
+    "linear", LINEAR, "any linear plant: plant.F, plant.G and plant.noise_cov as matrices",
+    _build_linear, check=lambda p: _linear_matrices(p) and None))
+register_plant_type(PlantType(
+    "pendulum", NONLINEAR, "damped pendulum upright, unknown (mass, length, damping)",
+    _nonlinear(pendulum_dynamics, (1.0, 1.0, 0.1), ("mass", "length", "damping"), 2),
+    check=_check_nonlinear_noise, time_step=lambda p: p.dt,
+    plot_axes=((0, "angle"), (1, "angular velocity"))))
+register_plant_type(PlantType(
+    "cartpole", NONLINEAR, "cart-pole balance, unknown (cart mass, pole mass, half-length)",
+    _nonlinear(cartpole_dynamics, (1.0, 0.1, 0.5), ("cart_mass", "pole_mass", "half_length"), 4),
+    check=_check_nonlinear_noise, time_step=lambda p: p.dt,
+    plot_axes=((0, "cart position"), (2, "pole angle"))))
+
