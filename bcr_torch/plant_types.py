@@ -77,7 +77,7 @@ def config_matrix(name: str, value, rows: int | None = None, cols: int | None = 
                   square: bool = False) -> torch.Tensor:
     """A config's list of lists as a float64 `(rows, cols)` matrix, or a ConfigError naming
     ``name`` with the expected shape and what it got (ragged rows, strings, NaN/inf)."""
-    want = f"({rows if rows is not None else 'r'}, {cols if cols is not None else 'c'})"
+    want = f"{rows if rows is not None else 'r'}x{cols if cols is not None else 'c'}"
     try:
         matrix = torch.tensor(value, dtype=torch.float64)
     except (TypeError, ValueError, RuntimeError):
@@ -89,8 +89,8 @@ def config_matrix(name: str, value, rows: int | None = None, cols: int | None = 
     r, c = matrix.shape
     if (rows is not None and r != rows) or (cols is not None and c != cols) or \
             (square and r != c):
-        raise ConfigError(f"{name} must have shape {want if not square else '(n, n)'}, got "
-                          f"({r}, {c})")
+        raise ConfigError(f"{name} must be a {want if not square else 'square (n x n)'} "
+                          f"list of lists for this plant, got shape ({r}, {c})")
     if not bool(torch.isfinite(matrix).all()):
         raise ConfigError(f"{name} must have finite entries, got {value!r}")
     return matrix
@@ -114,6 +114,10 @@ def _linear_matrices(p: PlantConfig) -> tuple[torch.Tensor, torch.Tensor, torch.
     else:
         noise = p.noise_std**2 * torch.eye(n, dtype=torch.float64)
     return F, G, noise
+
+
+def _check_linear(p: PlantConfig) -> None:
+    _linear_matrices(p)
 
 
 def _build_linear(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
@@ -157,7 +161,7 @@ register_plant_type(PlantType(
     lambda p, runs, gen: massless_particle(noise_std=p.noise_std)))
 register_plant_type(PlantType(
     "linear", LINEAR, "any linear plant: plant.F, plant.G and plant.noise_cov as matrices",
-    _build_linear, check=lambda p: _linear_matrices(p) and None))
+    _build_linear, check=_check_linear))
 register_plant_type(PlantType(
     "pendulum", NONLINEAR, "damped pendulum upright, unknown (mass, length, damping)",
     _nonlinear(pendulum_dynamics, (1.0, 1.0, 0.1), ("mass", "length", "damping"), 2),

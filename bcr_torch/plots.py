@@ -14,10 +14,13 @@ import numpy as np  # noqa: E402
 
 from bcr_torch.config import ExperimentConfig, from_dict  # noqa: E402
 from bcr_torch.errors import InputError  # noqa: E402
+from bcr_torch.plant_types import get_plant_type  # noqa: E402
 
-COLORS = {"ce": "tab:blue", "bcr": "tab:red", "pi": "tab:green", "oracle": "black"}
-LABELS = {"ce": "certainty equivalent", "bcr": "Bayesian control rule",
-          "pi": "policy iteration", "oracle": "oracle"}
+COLORS = {"ce": "tab:blue", "ce-explore": "tab:cyan", "ts": "tab:purple", "bcr": "tab:red",
+          "ofu": "tab:orange", "pi": "tab:green", "oracle": "black"}
+LABELS = {"ce": "certainty equivalent", "ce-explore": "CE + exploration",
+          "ts": "lazy Thompson sampling", "bcr": "Bayesian control rule",
+          "ofu": "optimism by sampling", "pi": "policy iteration", "oracle": "oracle"}
 
 
 def plot_folder(folder: str | Path) -> list[Path]:
@@ -40,7 +43,8 @@ def plot_folder(folder: str | Path) -> list[Path]:
         raise FileNotFoundError(f"{folder} has no trace_*.npz files yet")
     from bcr_torch.experiment import build_task
 
-    optimal = build_task(cfg).optimal.K.numpy()
+    task = build_task(cfg)
+    optimal = task.optimal.K.numpy()
     written = []
     if cfg.kind == "indirect":
         written += _indirect_panels(folder, cfg, traces, optimal)
@@ -52,6 +56,10 @@ def plot_folder(folder: str | Path) -> list[Path]:
                 written.append(_trajectory_panels(folder, cfg, traces[key], key,
                                                   f"{key}_trajectories.png", cfg.name))
     written.append(_learning_curves(folder, cfg, traces))
+    optimal_cost = task.optimal_cost.numpy() if task.is_linear else None
+    regret = _regret_figure(folder, cfg, traces, optimal_cost)
+    if regret is not None:
+        written.append(regret)
     return written
 
 
@@ -64,8 +72,9 @@ def _save(fig, path: Path) -> Path:
 
 def _indirect_panels(folder, cfg, traces, optimal):
     out = []
-    dt = cfg.plant.dt if cfg.plant.type == "point_mass" else 1.0
-    unit = "time [s]" if cfg.plant.type == "point_mass" else "time step"
+    dt = get_plant_type(cfg.plant.type).time_step(cfg.plant)
+    unit = "time [s]" if dt else "time step"
+    dt = dt or 1.0
     bcr = traces.get("bcr")
     if bcr is not None:
         early = min(len(bcr["param_mean"]), 1500)  # learning happens early: show it
@@ -121,12 +130,12 @@ def _trial_slices(T: int, trial: int, count: int, last: bool):
 
 def _trajectory_panels(folder, cfg, tr, key, name, tag):
     states = tr["states"][:, 0]  # run 0, (T, n)
-    trial = cfg.task.trial_length
-    planar = cfg.plant.type == "point_mass"
-    xi, yi = (0, 2) if planar or cfg.plant.type == "cartpole" else (0, 1)
-    names = {"pendulum": ("angle", "angular velocity"), "cartpole": ("cart position",
-                                                                      "pole angle")}
-    xlabel, ylabel = names.get(cfg.plant.type, ("x", "y"))
+    trial = min(cfg.task.trial_length, len(states))
+    plant_type = get_plant_type(cfg.plant.type)
+    planar = plant_type.planar
+    (xi, xlabel), (yi, ylabel) = plant_type.plot_axes
+    if max(xi, yi) >= states.shape[-1]:  # a one-state plant: the state against time
+        (xi, xlabel), (yi, ylabel) = (0, "x"), (0, "x")
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for last, color, label in ((False, "tab:blue", "first 5 trials"),
                                (True, "black", "last 5 trials")):
@@ -142,7 +151,7 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
                          label=label if i == 0 else None)
     axes[0].plot(0, 0, "k+", ms=12)
     axes[0].set(xlabel=xlabel, ylabel=ylabel,
-                title=f"{tag} trajectories, {LABELS[key]}, run 0")
+                title=f"{tag} trajectories, {LABELS.get(key, key)}, run 0")
     axes[0].set_aspect("equal", adjustable="datalim")
     axes[1].set(xlabel="step within trial", ylabel="speed", title="speed profiles")
     for ax in axes:
@@ -172,8 +181,10 @@ def _draw_learning_curves(folder, cfg, traces):
         err = tr["gain_error"]
         mean = np.nanmean(err, axis=1)
         axes[0].semilogy(mean, color=COLORS.get(key), label=LABELS.get(key))
-        trial = cfg.task.trial_length
-        T = (len(tr["cost"]) // trial) * trial
+        steps = len(tr["cost"])
+        # Trials, or blocks of a long episode (one trial longer than the run).
+        trial = cfg.task.trial_length if cfg.task.trial_length < steps else max(1, steps // 50)
+        T = (steps // trial) * trial
         per_trial = np.nanmean(tr["cost"][:T].reshape(-1, trial, tr["cost"].shape[1]),
                                axis=(1, 2))
         axes[1].semilogy(np.arange(len(per_trial)), per_trial, color=COLORS.get(key),
@@ -181,7 +192,48 @@ def _draw_learning_curves(folder, cfg, traces):
     axes[0].axvspan(len(mean) - cfg.window, len(mean), color="0.9", label="summary window")
     axes[0].set(xlabel="time step", ylabel="mean |L - L*|",
                 title=f"{cfg.name}: gain error (mean over runs)")
-    axes[1].set(xlabel="trial", ylabel="mean stage cost", title="cost per trial")
+    block = "trial" if cfg.task.trial_length < len(mean) else \
+        f"block of {max(1, len(mean) // 50)} steps"
+    axes[1].set(xlabel=block, ylabel="mean stage cost", title=f"cost per {block}")
     for ax in axes:
         ax.legend(fontsize=8)
     return _save(fig, folder / "learning_curves.png")
+
+
+def _regret_figure(folder, cfg, traces, optimal_cost):
+    """Cumulative regret against t, log-log: median and a 90% band over the runs that did not
+    diverge, per controller; against J* on linear plants and, if the oracle ran, against the
+    oracle's cost on the same noise (paired, so far less noisy). None when neither exists.
+    Non-positive values have no log and are left out of the drawing (the oracle's regret
+    against J* wanders around zero)."""
+    panels = []
+    if optimal_cost is not None:
+        panels.append((optimal_cost[None, :], None, "sum of (c_t - J*)"))
+    if "oracle" in traces:
+        panels.append((traces["oracle"]["cost"], traces["oracle"]["diverged"],
+                       "sum of (c_t - c_t of the oracle), same noise"))
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (baseline, baseline_lost, what) in zip(axes[0], panels, strict=True):
+        drawn = False
+        for key, tr in traces.items():
+            keep = ~tr["diverged"] if baseline_lost is None else ~tr["diverged"] & ~baseline_lost
+            if (baseline_lost is not None and key == "oracle") or not keep.any():
+                continue
+            curves = np.cumsum(tr["cost"] - baseline, axis=0)[:, keep]  # (T, runs kept)
+            t = np.arange(1, len(curves) + 1)
+            lo, med, hi = np.percentile(curves, [5, 50, 95], axis=1)
+            positive = med > 0
+            ax.plot(t[positive], med[positive], color=COLORS.get(key),
+                    label=LABELS.get(key, key))
+            ax.fill_between(t, np.where(lo > 0, lo, np.nan), np.where(hi > 0, hi, np.nan),
+                            color=COLORS.get(key), alpha=0.15)
+            drawn = drawn or bool(positive.any())
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set(xlabel="time step after priming", ylabel="cumulative regret",
+               title=f"{cfg.name}: {what}\nmedian and 5-95% band over runs")
+        if drawn:
+            ax.legend(fontsize=8)
+    return _save(fig, folder / "regret.png")

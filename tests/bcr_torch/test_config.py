@@ -32,7 +32,7 @@ def test_shorter_run_keeps_the_share_of_the_summary_window():
     (["runs=\"many\""], "runs must be int"),
     (["runs=0"], "runs must be >= 1"),
     (["posterior.backend=\"kalmann\""], "posterior.backend must be one of"),
-    (["controllers=[\"pi\"]"], "controllers must be one of ce, bcr, oracle"),
+    (["controllers=[\"pi\"]"], "controllers must be one of oracle, ce, ce-explore, ts, bcr, ofu"),
     (["window=99999"], "window"),
     (["runs"], "--set expects key=value"),
     (["task.start_radius=-1"], "task.start_radius must be > 0"),

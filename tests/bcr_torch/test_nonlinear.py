@@ -7,7 +7,9 @@ import torch
 
 from bcr_torch.config import load_config
 from bcr_torch.experiment import build_controller, build_task
-from bcr_torch.nonlinear import GRAVITY, linearize, make_nonlinear_plant, pendulum_dynamics
+from bcr_torch.config import PlantConfig
+from bcr_torch.nonlinear import GRAVITY, linearize, pendulum_dynamics
+from bcr_torch.plant_types import PLANT_TYPES
 from bcr_torch.simulate import simulate
 
 F64 = torch.float64
@@ -26,10 +28,9 @@ def test_pendulum_linearization_matches_the_analytic_jacobian():
 
 
 def test_true_parameters_are_positive_and_frozen_by_seed():
-    a = make_nonlinear_plant("cartpole", 50, torch.Generator().manual_seed(1), 0.02, 20.0,
-                             0.01, 0.5)
-    b = make_nonlinear_plant("cartpole", 50, torch.Generator().manual_seed(1), 0.02, 20.0,
-                             0.01, 0.5)
+    p = PlantConfig(type="cartpole", dt=0.02, u_max=20.0, noise_std=0.01, prior_log_std=0.5)
+    a = PLANT_TYPES["cartpole"].build(p, 50, torch.Generator().manual_seed(1))
+    b = PLANT_TYPES["cartpole"].build(p, 50, torch.Generator().manual_seed(1))
     assert bool((a.theta > 0).all()) and torch.equal(a.theta, b.theta)
 
 
