@@ -42,7 +42,7 @@ def _build_parser() -> argparse.ArgumentParser:
                              "several threads fighting for two cores are many times slower)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    sub.add_parser("list", help="the experiments, one line each")
+    sub.add_parser("list", help="the experiments, plant types and controllers, one line each")
 
     run = sub.add_parser("run", help="run one experiment")
     run.add_argument("experiment", help="experiment name (see `bcr list`) or a .toml path")
@@ -246,9 +246,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "list":
             from bcr_torch.config import list_experiments, load_config
+            from bcr_torch.controllers import CONTROLLERS
+            from bcr_torch.plant_types import PLANT_TYPES
 
+            print("experiments (bcr run NAME):")
             for name in list_experiments():
-                print(f"{name:<16} {load_config(name).description}")
+                print(f"  {name:<16} {load_config(name).description}")
+            print("\nplant types ([plant] type = ...):")
+            for name, plant_type in PLANT_TYPES.items():
+                print(f"  {name:<16} {plant_type.kind:<10} {plant_type.description}")
+            print("\ncontrollers (--controllers, per experiment kind):")
+            for kind, entries in CONTROLLERS.items():
+                for key, entry in entries.items():
+                    print(f"  {kind:<10} {key:<11} {entry.description}")
             return 0
         if args.command == "run":
             return _run(args)

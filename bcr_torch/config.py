@@ -53,8 +53,8 @@ class PlantConfig:
 class CostConfig:
     """``Q`` (n x n) and ``R`` (m x m) as matrices, or a number q meaning q * I."""
 
-    Q: list | float = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0], [0, 0, 1.0, 0],
-                                             [0, 0, 0, 0.01]])
+    Q: list | float = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0],
+                                                     [0, 0, 1.0, 0], [0, 0, 0, 0.01]])
     R: list | float = field(default_factory=lambda: [[0.001, 0], [0, 0.001]])
     random: bool = False  # Q, R ~ inverse Wishart(I, dof) per run instead (Table 3)
     dof: int = 2

@@ -5,9 +5,8 @@ from pathlib import Path
 
 import torch
 
-from bcr_torch.config import load_config
+from bcr_torch.config import PlantConfig, load_config
 from bcr_torch.experiment import build_controller, build_task
-from bcr_torch.config import PlantConfig
 from bcr_torch.nonlinear import GRAVITY, linearize, pendulum_dynamics
 from bcr_torch.plant_types import PLANT_TYPES
 from bcr_torch.simulate import simulate

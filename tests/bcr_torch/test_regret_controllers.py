@@ -192,8 +192,8 @@ def test_priming_data_give_the_closed_form_posterior():
 @pytest.mark.parametrize("backend", ["kalman", "ukf", "pf", "svi"])
 def test_every_controller_runs_with_every_backend(backend):
     cfg, task = _laplacian("runs=2", "steps=6", "task.prime_steps=5",
-                           f'posterior.backend="{backend}"', "posterior.options.pf.num_particles=64",
-                           "ofu.num_samples=8")
+                           f'posterior.backend="{backend}"',
+                           "posterior.options.pf.num_particles=64", "ofu.num_samples=8")
     for key in controller_keys("indirect"):
         trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed)
         assert torch.isfinite(trace.cost).all(), (key, backend)
