@@ -104,17 +104,18 @@ def _print_table(all_results: list[dict]) -> None:
     """Gain error (the paper's metric) per controller, then regret where the experiment has
     it. Means and s.e. are over the runs that did not diverge; "median all" counts a diverged
     run as infinitely bad."""
-    print("gain error |L - L*| over the summary window; mean +- s.e. and median [95% CI of the "
-          "mean] over runs that did not diverge; median all: diverged runs counted as inf")
+    print("gain error |L - L*| over the summary window; mean +- s.e. and median [its 95% "
+          "bootstrap CI] over the runs that did not diverge (diverged runs are left out); "
+          "median all: over all runs, a diverged run counted as inf")
     print(f"{'experiment':<16} {'controller':<10} {'mean +- s.e.':>18} {'paper':>16} "
-          f"{'median':>8} {'95% CI':>19} {'median all':>10} {'cost':>10} {'failed':>7} "
+          f"{'median':>8} {'median 95% CI':>19} {'median all':>10} {'cost':>10} {'failed':>7} "
           f"{'diverged':>8}")
     for res in all_results:
         for key, r in res["controllers"].items():
             g = r["gain_error"]
             paper = res.get("paper", {}).get(key)
             ptxt = f"{paper[0]:.3f} +- {paper[1]:.3f}" if paper else "-"
-            ci = f"[{_fmt(g['ci95'][0])}, {_fmt(g['ci95'][1])}]"
+            ci = f"[{_fmt(g['median_ci95'][0])}, {_fmt(g['median_ci95'][1])}]"
             print(f"{res['experiment']:<16} {key:<10} "
                   f"{_fmt(g['mean'], 9)} +- {_fmt(g['sem'], -6)} {ptxt:>16} "
                   f"{_fmt(g['median'], 8)} {ci:>19} {_fmt(g['median_all'], 10)} "

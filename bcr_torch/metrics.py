@@ -53,10 +53,11 @@ def run_stats(values, valid=None) -> dict:
             diverged); non-finite values count as invalid too.
 
     Returns:
-        ``{"mean", "sem", "median", "ci95": [lo, hi], "runs", "median_all"}`` over the valid
-        runs; ``ci95`` is a BCa bootstrap interval of the mean (2000 resamples, fixed seed);
-        ``median_all`` is the median over all runs with the invalid ones counted as +inf
-        (infinitely bad), finite while fewer than half of the runs are invalid.
+        ``{"mean", "sem", "median", "ci95": [lo, hi], "median_ci95": [lo, hi], "runs",
+        "median_all"}`` over the valid runs; ``ci95`` is a BCa bootstrap interval of the mean,
+        ``median_ci95`` a percentile bootstrap interval of the median (2000 resamples, fixed
+        seed); ``median_all`` is the median over all runs with the invalid ones counted as
+        +inf (infinitely bad), finite while fewer than half of the runs are invalid.
     """
     values = np.asarray(values, dtype=np.float64)
     valid = np.ones(values.shape, bool) if valid is None else np.asarray(valid, bool)
@@ -69,19 +70,21 @@ def run_stats(values, valid=None) -> dict:
     median = float(np.median(kept)) if k else nan
     counted = np.where(valid, values, np.inf)
     median_all = float(np.median(counted)) if counted.size else nan
-    return {"mean": mean, "sem": sem, "median": median, "ci95": _bootstrap_ci(kept),
+    return {"mean": mean, "sem": sem, "median": median,
+            "ci95": _bootstrap_ci(kept, np.mean, "BCa"),
+            "median_ci95": _bootstrap_ci(kept, np.median, "percentile"),
             "runs": int(k), "median_all": median_all}
 
 
-def _bootstrap_ci(kept: np.ndarray) -> list[float]:
+def _bootstrap_ci(kept: np.ndarray, statistic, method: str) -> list[float]:
     if kept.size < 2:
         return [math.nan, math.nan]
     if np.ptp(kept) == 0:  # every run the same: the interval is that point
         return [float(kept[0]), float(kept[0])]
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # BCa's degenerate-data warnings: NaN is the answer
-        res = stats.bootstrap((kept,), np.mean, n_resamples=BOOTSTRAP_RESAMPLES,
-                              method="BCa", rng=np.random.default_rng(BOOTSTRAP_SEED))
+        warnings.simplefilter("ignore")  # degenerate-data warnings: NaN is the answer
+        res = stats.bootstrap((kept,), statistic, n_resamples=BOOTSTRAP_RESAMPLES,
+                              method=method, rng=np.random.default_rng(BOOTSTRAP_SEED))
     return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
 
 
