@@ -120,7 +120,7 @@ class ExperimentConfig:
     kind: str = "indirect"
     runs: int = 100
     steps: int = 5000
-    window: int = 3000
+    window: int = 0  # steps at the end that gain error and cost average over; 0: the last half
     seed: int = 0
     controllers: list = field(default_factory=list)  # empty: every controller of the kind
     checkpoint_every: int = 500
@@ -140,6 +140,8 @@ class ExperimentConfig:
         _one_of("kind", self.kind, KINDS)
         if not self.controllers:
             self.controllers = list(controller_keys(self.kind))
+        if self.window == 0 and isinstance(self.steps, int):
+            self.window = max(1, self.steps // 2)
         plant_type = get_plant_type(self.plant.type)
         if (plant_type.kind == NONLINEAR) != (self.kind == "nonlinear"):
             fits = [name for name, t in PLANT_TYPES.items()
@@ -308,7 +310,8 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     if "steps" in overridden and "window" not in overridden:
         # A shorter run keeps the same share of final steps in its summary window.
         full = from_dict(ExperimentConfig, tomllib.loads(text))
-        cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
+        if full.window > 0:
+            cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
     return cfg.validate()
 
 

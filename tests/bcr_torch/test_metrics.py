@@ -142,3 +142,20 @@ def test_the_oracle_has_zero_expected_regret():
     scale = cfg.steps * float(task.optimal_cost.max())
     assert abs(s["expected_regret"]["mean"]) < 1e-10 * scale
     assert s["unstable_steps"] == 0
+
+
+def test_docs_price_of_sampling_snippet_runs(capsys):
+    import re
+    from pathlib import Path
+
+    text = Path(__file__).resolve().parents[2].joinpath("docs", "regret.md").read_text()
+    block = re.search(r"<!-- price-of-sampling -->\n```python\n(.*?)```", text, re.S)
+    assert block, "docs/regret.md lost its price-of-sampling snippet"
+    code = block.group(1).replace('load_config("laplacian-q10")',
+                                  'load_config("laplacian-q10", ["runs=3", "steps=30"])')
+    threads = torch.get_num_threads()
+    try:
+        exec(compile(code, "docs snippet", "exec"), {})
+    finally:
+        torch.set_num_threads(threads)
+    assert "posterior-mean gains" in capsys.readouterr().out

@@ -130,3 +130,19 @@ def test_bcr_run_on_a_users_linear_system_and_bcr_list(tmp_path, capsys):
 def test_nonlinear_plants_need_process_noise():
     with pytest.raises(ConfigError, match="plant.noise_std must be > 0 for nonlinear"):
         load_config("pendulum", ["plant.noise_std=0"])
+
+
+def test_readme_linear_plant_example_runs(tmp_path):
+    import re
+    from pathlib import Path
+
+    text = Path(__file__).resolve().parents[2].joinpath("README.md").read_text()
+    block = re.search(r"<!-- linear-plant-example -->\n```toml\n(.*?)```", text, re.S)
+    assert block, "README lost its linear-plant example"
+    path = tmp_path / "mine.toml"
+    path.write_text(block.group(1))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--runs", "2", "--steps", "15", "--out", str(out),
+                 "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["controllers"]) == {"oracle", "ce", "ts", "bcr"}
