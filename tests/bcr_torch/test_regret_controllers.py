@@ -198,3 +198,19 @@ def test_every_controller_runs_with_every_backend(backend):
         trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed)
         assert torch.isfinite(trace.cost).all(), (key, backend)
         assert not torch.isnan(trace.expected_cost).any(), (key, backend)  # inf: unstable
+
+
+@pytest.mark.parametrize("key", ["ce-explore", "ts", "ofu"])
+def test_a_resumed_run_ends_with_the_numbers_of_an_uninterrupted_one(tmp_path, key):
+    cfg, task = _laplacian("steps=30", "ts.max_period=7", "ofu.num_samples=8")
+    whole = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed)
+    path = str(tmp_path / "checkpoint.pt")
+    simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed, path, checkpoint_every=12)
+    # The checkpoint of step 24 is still there: a second call resumes from it.
+    calls = []
+    resumed = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed, path,
+                       progress=calls.append)
+    assert calls[0] == 24  # it did resume, from the checkpoint
+    assert torch.equal(resumed.cost, whole.cost)
+    assert torch.equal(resumed.gain_first, whole.gain_first)
+    assert torch.equal(resumed.new_models, whole.new_models)
