@@ -18,6 +18,7 @@ import importlib
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 
 BENCHMARKS = {
@@ -240,6 +241,15 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(threads)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        code = _dispatch(args)
+    for warning in caught:  # one line each, as every other message of the CLI
+        print(f"bcr: warning: {warning.message}", file=sys.stderr)
+    return code
+
+
+def _dispatch(args) -> int:
     from bcr_torch.errors import InputError
     from bcr_torch.simulate import Interrupted
     from inference import InferenceInputError

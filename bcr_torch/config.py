@@ -8,6 +8,7 @@ key, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -64,13 +65,13 @@ class CostConfig:
 class TaskConfig:
     """Trials (or one long episode) and the optional priming phase; see :class:`LQTask`."""
 
-    trial_length: int = 100  # >= steps: one long episode without resets
-    start: str = "periphery"  # or "sphere", "zero", "fixed" (at x0)
+    trial_length: int = 0  # 0 (or >= steps): one long episode without resets
+    start: str = "zero"  # or "sphere", "periphery" (planar point mass), "fixed" (at x0)
     start_radius: float = 1.0
     x0: list = field(default_factory=list)  # start = "fixed": the n numbers of the start
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6
-    reset_bound: float = 10.0  # end a trial early once |x| exceeds this
+    reset_bound: float = math.inf  # end a trial early once |x| exceeds this
     prime_steps: int = 0  # steps under a known stabilizing gain before the controller acts
     prime_cost_scale: float = 1.0  # priming gain: LQR of the true plant for (s I, I)
     prime_excitation: float = 1.0  # std of the input noise added while priming
@@ -142,6 +143,8 @@ class ExperimentConfig:
             self.controllers = list(controller_keys(self.kind))
         if self.window == 0 and isinstance(self.steps, int):
             self.window = max(1, self.steps // 2)
+        if self.task.trial_length == 0 and isinstance(self.steps, int):
+            self.task.trial_length = max(1, self.steps)  # one episode: no reset inside it
         plant_type = get_plant_type(self.plant.type)
         if (plant_type.kind == NONLINEAR) != (self.kind == "nonlinear"):
             fits = [name for name, t in PLANT_TYPES.items()
@@ -166,11 +169,19 @@ class ExperimentConfig:
             value = _get(self, name)
             if value != value:  # NaN passes every comparison
                 raise ConfigError(f"{name} must be a number, got nan")
+            if not -_LARGEST <= value <= _LARGEST:
+                raise ConfigError(f"{name} must be finite and at most {_LARGEST:g}, got {value}")
             if value < low or (value == low and not inclusive):
                 bound = ">=" if inclusive else ">"
                 raise ConfigError(f"{name} must be {bound} {low}, got {value}")
         if not 0 < self.ofu.delta < 1:
             raise ConfigError(f"ofu.delta must be in (0, 1), got {self.ofu.delta}")
+        if not self.task.reset_bound > 0:
+            raise ConfigError(f"task.reset_bound must be > 0, got {self.task.reset_bound}")
+        for name, value in (("cost.Q", self.cost.Q), ("cost.R", self.cost.R)):
+            if isinstance(value, float) and not 0 <= value <= _LARGEST:
+                raise ConfigError(f"{name} must be a finite number >= 0 (meaning {name} * I) or "
+                                  f"a matrix, got {value}")
         if self.posterior.alpha > 1:
             raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
         if self.kind == "direct" and self.task.cost_noise_std <= 0:
@@ -201,6 +212,10 @@ class ExperimentConfig:
         return dataclasses.asdict(self)
 
 
+# Numeric fields must be below this (their squares and products must stay finite in float64);
+# the bounds that may be infinite (task.reset_bound, task.divergence_bound) are not in _RANGES.
+_LARGEST = 1e100
+
 # Lower bounds of numeric fields: name -> (bound, whether the bound itself is allowed).
 _RANGES = {
     "runs": (1, True), "steps": (1, True), "window": (1, True), "checkpoint_every": (1, True),
@@ -208,7 +223,7 @@ _RANGES = {
     "plant.noise_std": (0, True), "plant.u_max": (0, False), "plant.prior_log_std": (0, True),
     "plant.state_dim": (1, True), "plant.control_dim": (1, True),
     "task.trial_length": (1, True), "task.start_radius": (0, False),
-    "task.cost_noise_std": (0, True), "task.reset_bound": (0, False),
+    "task.cost_noise_std": (0, True),
     "posterior.prior_std": (0, False), "posterior.drift_std": (0, True),
     "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
     "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),

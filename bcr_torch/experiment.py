@@ -106,7 +106,9 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
         Every metric as :func:`~bcr_torch.metrics.run_stats` over the runs that did not
         diverge (diverged runs are out wherever they diverged; ``median_all`` counts them as
         +inf), plus ``failed_solves``, ``diverged_runs``, ``unstable_steps`` and
-        ``new_models`` (mean per run).
+        ``new_models`` (mean per run). ``expected_regret`` leaves unstable steps out (they are
+        counted in ``unstable_steps``) and is undefined (NaN) for a run that was never stable.
+        ``regret_slope`` is a :func:`~bcr_torch.metrics.regret_slope` summary.
     """
     keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
 
@@ -118,15 +120,17 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
     summary = {"gain_error": run_stats(windowed(trace.gain_error), keep),
                "cost": run_stats(windowed(trace.cost), keep)}
     if optimal_cost is not None:
+        keep_j = keep & torch.isfinite(optimal_cost)  # runs whose true plant has a J*
         excess = trace.cost - optimal_cost
-        summary["regret"] = run_stats(excess.sum(0), keep)
-        curves = excess.cumsum(0).T[keep & torch.isfinite(optimal_cost)]
-        summary["regret_slope"] = regret_slope(curves.numpy())
-        expected = trace.expected_cost - optimal_cost
-        stable = torch.isfinite(expected)
-        summary["expected_regret"] = run_stats(torch.where(stable, expected, 0.0).sum(0), keep)
-        summary["unstable_steps"] = int((~stable & ~torch.isnan(trace.expected_cost))[:, keep]
-                                        .sum())
+        summary["regret"] = run_stats(excess.sum(0), keep_j)
+        summary["regret_slope"] = regret_slope(excess.cumsum(0).T[keep_j].numpy())
+        # expected_cost is NaN exactly where the closed loop was unstable (for runs kept).
+        stable = torch.isfinite(trace.expected_cost)
+        expected = torch.where(stable, trace.expected_cost - optimal_cost, 0.0).sum(0)
+        # A run that was never stable has no expected regret to speak of (not 0).
+        expected = torch.where(stable.any(0), expected, torch.nan)
+        summary["expected_regret"] = run_stats(expected, keep_j)
+        summary["unstable_steps"] = int((~stable)[:, keep_j].sum())
     if oracle is not None:
         both = keep & ~oracle.diverged
         summary["regret_vs_oracle"] = run_stats((trace.cost - oracle.cost).sum(0), both)
@@ -153,12 +157,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     again with the same folder resumes (finished controllers are loaded, not rerun).
     """
     out = Path(out_dir) if out_dir else None
+    task = build_task(cfg)
+    _preflight(task, cfg)  # every bad value raises here, before anything is written
     if out:
         out.mkdir(parents=True, exist_ok=True)
         _check_same_config(out, cfg)
         (out / "config.json").write_text(json.dumps(
             {"config": cfg.to_dict(), "versions": versions()}, indent=2))
-    task = build_task(cfg)
     started = time.perf_counter()
     results = {"experiment": cfg.name, "config": cfg.to_dict(), "controllers": {},
                "paper": cfg.paper, "paper_table": cfg.paper_table}
@@ -200,6 +205,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         (out / "results.json").write_text(json.dumps(_finite_or_none(results), indent=2,
                                                      allow_nan=False))
     return results
+
+
+def _preflight(task: LQTask, cfg: ExperimentConfig) -> None:
+    """Build and start every controller of ``cfg`` once, so that values checked only there
+    (a prior mean of the wrong shape, backend options) fail before the first run."""
+    for key in cfg.controllers:
+        build_controller(key, cfg).start(task, torch.Generator().manual_seed(0))
 
 
 def _finite_or_none(value):

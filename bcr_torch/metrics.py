@@ -36,13 +36,15 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
 
     Returns:
         The average stage cost, ``inf`` where the closed loop ``F - G K`` is not Schur stable
-        (the Stein series does not converge).
+        (spectral radius >= 1, from its eigenvalues: a zero or singular noise would let the
+        Stein series "converge" on an unstable loop).
     """
     closed = F - G @ K
+    stable = torch.linalg.eigvals(closed).abs().amax(-1) < 1
     sigma, converged = solve_stein(closed, noise_cov)
     stage = Q + K.mT @ R @ K
     value = (stage * sigma).sum((-2, -1))  # trace(stage Sigma), both symmetric
-    return torch.where(converged & torch.isfinite(value), value, math.inf)
+    return torch.where(stable & converged & torch.isfinite(value), value, math.inf)
 
 
 def run_stats(values, valid=None) -> dict:

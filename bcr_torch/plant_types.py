@@ -77,22 +77,28 @@ def config_matrix(name: str, value, rows: int | None = None, cols: int | None = 
                   square: bool = False) -> torch.Tensor:
     """A config's list of lists as a float64 `(rows, cols)` matrix, or a ConfigError naming
     ``name`` with the expected shape and what it got (ragged rows, strings, NaN/inf)."""
-    want = f"{rows if rows is not None else 'r'}x{cols if cols is not None else 'c'}"
+    if rows is None and cols is None:
+        want = "list of lists of numbers (rows of equal length)"
+    else:
+        want = (f"{rows if rows is not None else 'n'}x{cols if cols is not None else 'm'} "
+                "list of lists of numbers")
+    if not isinstance(value, list) or not all(
+            isinstance(row, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                          for v in row) for row in value):
+        raise ConfigError(f"{name} must be a {want}, got {value!r}")
     try:
         matrix = torch.tensor(value, dtype=torch.float64)
     except (TypeError, ValueError, RuntimeError):
-        raise ConfigError(f"{name} must be a {want} list of lists of numbers, "
-                          f"got {value!r}") from None
+        raise ConfigError(f"{name} must be a {want}, got {value!r}") from None
     if matrix.dim() != 2 or matrix.numel() == 0:
-        raise ConfigError(f"{name} must be a {want} list of lists of numbers, got shape "
-                          f"{tuple(matrix.shape)}")
+        raise ConfigError(f"{name} must be a {want}, got shape {tuple(matrix.shape)}")
     r, c = matrix.shape
     if (rows is not None and r != rows) or (cols is not None and c != cols) or \
             (square and r != c):
-        raise ConfigError(f"{name} must be a {want if not square else 'square (n x n)'} "
-                          f"list of lists for this plant, got shape ({r}, {c})")
-    if not bool(torch.isfinite(matrix).all()):
-        raise ConfigError(f"{name} must have finite entries, got {value!r}")
+        shape = "square (n x n) list of lists of numbers" if square else want
+        raise ConfigError(f"{name} must be a {shape} for this plant, got shape ({r}, {c})")
+    if not bool(torch.isfinite(matrix).all()) or float(matrix.abs().max()) > 1e100:
+        raise ConfigError(f"{name} must have finite entries of at most 1e100, got {value!r}")
     return matrix
 
 

@@ -32,8 +32,8 @@ class Trace:
         gain_error: `(T, B)` mean over gain entries of ``|L_t - L*|``.
         cost: `(T, B)` stage cost ``x'Qx + u'Ru`` (without observation noise).
         expected_cost: `(T, B)` J(L_t), the stationary average cost of the true plant under
-            the executed gain (:func:`~bcr_torch.metrics.stationary_cost`); ``inf`` where the
-            closed loop is unstable, NaN for nonlinear plants and diverged runs.
+            the executed gain (:func:`~bcr_torch.metrics.stationary_cost`); NaN where the
+            closed loop is unstable, for nonlinear plants and after a run diverged.
         gain_first: `(T, B)` the executed gain's first entry ``L_t[0, 0]``.
         gain_mean, gain_var: `(T, m, n)` mean and variance of the executed gain over runs.
         states: `(T, k, n)` trajectories of the first k runs (for the figures).
@@ -153,10 +153,6 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     x = task.initial_states(plant_gen)
     start = 0
     resume = bool(checkpoint_path and os.path.exists(checkpoint_path))
-    if not resume and task.prime_steps:
-        x, lost = prime(task, controller, x, seed)
-        trace.diverged |= lost
-        x = torch.where(lost[:, None], 0.0, x)
     expected = _ExpectedCost(task) if task.is_linear else None
     if resume:
         state = torch.load(checkpoint_path, weights_only=False)
@@ -176,6 +172,14 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
 
     B = task.num_runs
     with _deferred_interrupt() as interrupted:
+        if not resume and task.prime_steps:
+            x, lost = prime(task, controller, x, seed)
+            trace.diverged |= lost
+            x = torch.where(lost[:, None], 0.0, x)
+            if interrupted[0]:  # Ctrl-C while priming: keep what priming taught
+                save(0)
+                raise Interrupted("interrupted after priming" + (
+                    f"; state saved to {checkpoint_path}" if checkpoint_path else ""))
         for t in range(start, steps):
             u, gain = controller.act(x)
             noise = task.plant.sample_noise((B,), plant_gen)
@@ -193,7 +197,9 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
                 live, torch.maximum(trace.max_state_norm, x_next.norm(dim=-1).nan_to_num(
                     nan=torch.inf)), trace.max_state_norm)
             if expected is not None:
-                trace.expected_cost[t] = torch.where(live, expected(gain), torch.nan)
+                value = expected(gain)
+                trace.expected_cost[t] = torch.where(live & torch.isfinite(value), value,
+                                                     torch.nan)
             # Fresh starts are drawn every step, used or not, so that the random stream does
             # not depend on which runs end a trial early.
             fresh = task.initial_states(plant_gen)

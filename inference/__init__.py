@@ -1,7 +1,8 @@
 """Generic Bayesian filtering of slowly drifting parameters (knows nothing about control).
 
-One protocol, four backends: ``KalmanFilter`` (exact, linear models), ``UnscentedKalmanFilter``,
-``ParticleFilter`` and ``SVIFilter``; see ``docs/inference.md``.
+One protocol, five backends: ``KalmanFilter`` (exact, linear models), ``UnscentedKalmanFilter``,
+``ParticleFilter``, ``SVIFilter`` (Pyro SVI) and ``NaturalGradientFilter``; see
+``docs/inference.md``.
 """
 
 from inference.base import Filter, GaussianFilter
@@ -9,7 +10,9 @@ from inference.drift import Drift, RandomWalkDrift, RobbinsMonroDrift
 from inference.errors import InferenceInputError
 from inference.kalman import KalmanFilter
 from inference.models import FunctionObservation, LinearObservation, ObservationModel
+from inference.ngvi import NaturalGradientFilter
 from inference.particle import ParticleFilter, systematic_resample
+from inference.particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
 from inference.registry import BACKENDS, make_filter
 from inference.svi import SVIFilter
 from inference.transforms import CholeskyTransform
@@ -17,15 +20,21 @@ from inference.ukf import SIGMA_POINT_PRESETS, UnscentedKalmanFilter
 
 __all__ = [
     "BACKENDS",
+    "MOVES",
     "SIGMA_POINT_PRESETS",
     "CholeskyTransform",
     "Drift",
+    "ExactGaussianMH",
     "Filter",
     "FunctionObservation",
     "GaussianFilter",
+    "GaussianTarget",
     "InferenceInputError",
     "KalmanFilter",
     "LinearObservation",
+    "LiuWest",
+    "Move",
+    "NaturalGradientFilter",
     "ObservationModel",
     "ParticleFilter",
     "RandomWalkDrift",

@@ -1,4 +1,5 @@
-"""Batched particle filter: adaptive likelihood tempering, systematic resampling, Liu-West moves.
+"""Batched particle filter: the locally optimal proposal, adaptive likelihood tempering,
+systematic resampling and rejuvenation moves (:mod:`inference.particle_moves`).
 
 Hand-written because Pyro's ``SMCFilter`` keeps one weight vector (it cannot batch
 independent runs) and its systematic resampler can return index N in float32.
@@ -13,10 +14,9 @@ import torch
 from inference._linalg import robust_cholesky
 from inference.base import Filter
 from inference.errors import InferenceInputError
+from inference.particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
 
 __all__ = ["ParticleFilter", "systematic_resample"]
-
-_MOVES = ("auto", "liu-west", "mh")
 
 
 def _has_quadratic_likelihood(model) -> bool:
@@ -64,40 +64,60 @@ def _weighted_moments(
 
 
 class ParticleFilter(Filter):
-    """Sequential Monte Carlo over theta, vectorised over runs, with adaptive tempering.
+    """Sequential Monte Carlo over theta, vectorised over runs.
 
-    State: particles `(*batch, P, d)` and float64 log-weights `(*batch, P)`. Each update:
+    State: particles `(*batch, P, d)`, float64 log-weights `(*batch, P)`, the resampling count
+    per run and, where the model's log-likelihood is quadratic in theta (a
+    ``LinearObservation``), the exact posterior's information-form statistics. Each update
+    chooses per run between two steps that target the same posterior:
 
-    1. drift: every particle takes a random-walk step ``N(0, Omega)``;
-    2. tempered reweighting: the likelihood ``p(y | theta)`` is applied in powers
-       ``phi_1 + phi_2 + ... = 1``, each chosen per run (log-space bisection) so that the
-       effective sample size after the stage is ``ess_threshold * P``; a run whose whole
-       remaining likelihood keeps ESS above that takes it in one stage;
-    3. after every intermediate stage (and after the last one if ESS fell below the
-       threshold): systematic resampling, then Liu-West rejuvenation, each particle shrunk
-       towards the weighted mean, ``a x + (1 - a) mean``, and jittered with
-       ``N(0, (1 - a^2) C)``, C the weighted covariance of the cloud before resampling, so
-       the cloud keeps its mean and covariance and regains distinct values. The likelihood is
-       re-evaluated at the moved particles before the next stage.
+    1. **locally optimal (fully adapted) proposal** (``proposal="locally-optimal"``, the
+       default for a ``LinearObservation`` under a drift): each particle moves by
+       ``theta_t ~ p(theta_t | theta_{t-1}, y_t)``, a Gaussian with covariance
+       ``Omega - K S K^T`` shared by the run's particles (``S = H Omega H^T + R``,
+       ``K = Omega H^T S^-1``: one Cholesky of S per run and step), and is weighted by
+       ``p(y_t | theta_{t-1}) = N(y_t; H theta_{t-1}, S)``; the draw is
+       ``(theta + omega) + K (y - H (theta + omega) - v)``, ``omega ~ N(0, Omega)``,
+       ``v ~ N(0, R)``, which has exactly that mean and covariance and never factorises the
+       (possibly singular) ``Omega - K S K^T``. A run takes this step when the new weights
+       keep ESS >= ``ess_threshold * P``;
+    2. otherwise **tempered resample-move** (and always for ``proposal="bootstrap"``): the
+       particles drift by ``N(0, Omega)`` and the likelihood is applied in powers
+       ``phi_1 + phi_2 + ... = 1``, each chosen per run (log-space bisection) so that ESS
+       after the stage is ``ess_threshold * P``; after every intermediate stage (and after
+       the last if ESS fell below the threshold) systematic resampling and a :class:`Move`
+       (``ExactGaussianMH`` on the exact tempered posterior where the model allows it, else
+       ``LiuWest``).
 
-    Without tempering one informative observation of a 24-d parameter leaves an ESS of about
-    one particle, and a static parameter then degenerates to a handful of values (a plain
-    bootstrap filter stalls). ``a = (3 delta - 1) / (2 delta)`` (Liu & West 2001).
+    The exact tempered posterior of the linear case, with or without drift, is
+    ``p(theta_t | y_{1:t-1}) p(y_t | theta_t)^phi``: its prior part is the accumulated
+    statistics ``A = P^-1``, ``b = P^-1 m`` widened by the drift (``P + Omega``), one d x d
+    Cholesky per run and step. The likelihood is evaluated in closed form for Gaussian
+    models (no Pyro trace in the loop); a model that overrides ``observe`` (a non-Gaussian
+    likelihood) goes through its Pyro trace.
 
     Backend options:
         num_particles: P (default 1000).
-        ess_threshold: target ESS fraction of a tempering stage and the resampling trigger
-            (default 0.5).
-        discount: Liu-West delta in (1/3, 1] (default 0.8); 1 disables rejuvenation.
-        tempering: split an informative likelihood into stages (default True); False is the
-            classic one-stage SIR filter with Liu-West moves.
-        max_stages: cap on the tempering stages per update (default 100); the last one takes
-            whatever likelihood is left.
-        seed / generator: the filter's own random stream (initial draw, drift noise,
-            resampling, jitter); saved in ``state_dict``.
+        ess_threshold: the resampling trigger and the ESS target of a tempering stage, as a
+            fraction of P (default 0.5).
+        proposal: ``"auto"`` (locally optimal where available), ``"locally-optimal"`` or
+            ``"bootstrap"``.
+        move: ``"auto"`` (``"exact-mh"`` where the model's likelihood is quadratic, else
+            ``"liu-west"``), a name of :data:`~inference.particle_moves.MOVES`, or a
+            :class:`~inference.particle_moves.Move` object.
+        mh_steps: sweeps of the exact MH move (default 2); discount: Liu-West delta in
+            (1/3, 1] (default 0.8). Used when ``move`` is given by name.
+        tempering: split an informative likelihood into stages (default True).
+        max_stages: cap on the tempering stages per update (default 100).
+        seed / generator: the filter's own random stream; saved in ``state_dict``.
 
-    Gaussian draws for the drift and the jitter are made in float32 and promoted (torch's
-    float64 normal sampler is ~5x slower on CPU and these perturbations need no more bits).
+    Diagnostics (per run): :attr:`effective_sample_size`, :attr:`resample_count` (cumulative
+    resampling events) and :attr:`last_stages` (tempering stages of the last update, 0 for a
+    fully adapted step).
+
+    Gaussian draws for the drift, the proposals and the jitter are made in float32 and
+    promoted (torch's float64 normal sampler is ~5x slower on CPU and these perturbations
+    need no more bits).
     """
 
     name = "pf"
@@ -111,44 +131,48 @@ class ParticleFilter(Filter):
         batch_shape=None,
         num_particles: int = 1000,
         ess_threshold: float = 0.5,
+        proposal: str = "auto",
+        move="auto",
+        mh_steps: int = 2,
         discount: float = 0.8,
         tempering: bool = True,
         max_stages: int = 100,
-        move: str = "auto",
-        mh_steps: int = 2,
+        ess_floor: float = 0.1,
         seed: int = 0,
         generator: torch.Generator | None = None,
     ):
+        from inference.models import LinearObservation
+
         if not isinstance(num_particles, int) or num_particles < 2:
             raise InferenceInputError(f"num_particles: expected an int >= 2, got {num_particles!r}")
         if not 0.0 < float(ess_threshold) < 1.0:
             raise InferenceInputError(f"ess_threshold: expected in (0, 1), got {ess_threshold!r}")
-        if not 1.0 / 3.0 < float(discount) <= 1.0:
-            raise InferenceInputError(f"discount: expected in (1/3, 1], got {discount!r}")
         if not isinstance(max_stages, int) or max_stages < 1:
             raise InferenceInputError(f"max_stages: expected an int >= 1, got {max_stages!r}")
-        if move not in _MOVES:
-            raise InferenceInputError(f"move: expected one of {list(_MOVES)}, got {move!r}")
-        if not isinstance(mh_steps, int) or mh_steps < 1:
-            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {mh_steps!r}")
+        if not 0.0 < float(ess_floor) <= 1.0:
+            raise InferenceInputError(f"ess_floor: expected in (0, 1], got {ess_floor!r}")
+        self.ess_floor = float(ess_floor)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise InferenceInputError(
                 f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
             )
-        exact_available = drift is None and _has_quadratic_likelihood(model)
-        if move == "mh" and not exact_available:
+        exact = _has_quadratic_likelihood(model)
+        self.move = _make_move(move, exact, mh_steps, discount)
+        optimal = isinstance(model, LinearObservation) and drift is not None
+        if proposal not in _PROPOSALS:
+            raise InferenceInputError(f"proposal: expected one of {list(_PROPOSALS)}, "
+                                      f"got {proposal!r}")
+        if proposal == "locally-optimal" and not optimal:
             raise InferenceInputError(
-                "move: 'mh' needs a static parameter (drift=None) and a model with "
-                "quadratic_log_likelihood (e.g. LinearObservation); use 'liu-west' or 'auto'"
+                "proposal: 'locally-optimal' needs a LinearObservation model and a drift "
+                "(without drift the proposal cannot move a particle); use 'bootstrap' or 'auto'"
             )
-        self.move = "mh" if move == "mh" or (move == "auto" and exact_available) else "liu-west"
-        self.mh_steps = mh_steps
+        self.proposal = "locally-optimal" if proposal != "bootstrap" and optimal else "bootstrap"
+        self.exact = exact
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
-        self.discount = float(discount)
         self.tempering = bool(tempering)
         self.max_stages = max_stages
-        self.shrinkage = (3.0 * self.discount - 1.0) / (2.0 * self.discount)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
         #: tempering stages used by each run in the last update, `(*batch,)` int64.
         self.last_stages = None
@@ -170,9 +194,11 @@ class ParticleFilter(Filter):
             particles.shape[:-1], -math.log(self.num_particles), dtype=torch.float64,
             device=self.device,
         )
-        state = {"particles": particles, "log_weights": log_weights}
-        if self.move == "mh":
-            # Accumulated log-posterior -theta^T A theta / 2 + b^T theta, started at the prior.
+        state = {"particles": particles, "log_weights": log_weights,
+                 "resample_count": torch.zeros(mean.shape[:-1], dtype=torch.int64,
+                                               device=self.device)}
+        if self.exact:
+            # The exact posterior -theta^T A theta / 2 + b^T theta, started at the prior.
             precision = torch.cholesky_inverse(tril)
             state["stat_a"] = precision
             state["stat_b"] = (precision @ mean.unsqueeze(-1)).squeeze(-1)
@@ -194,6 +220,11 @@ class ParticleFilter(Filter):
         return 1.0 / (self.weights**2).sum(-1)
 
     @property
+    def resample_count(self) -> torch.Tensor:
+        """Resampling events per run since the start, `(*batch,)` int64."""
+        return self._state["resample_count"]
+
+    @property
     def mean(self) -> torch.Tensor:
         return _weighted_mean(self.particles, self.weights)
 
@@ -208,82 +239,180 @@ class ParticleFilter(Filter):
         self.generator.set_state(extra["generator_state"])
 
     # ------------------------------------------------------------------ algorithm
+    def _log_likelihood(self, observation, particles, context):
+        """log p(y | theta) up to a constant, `(*b, P)` float64, closed form if Gaussian."""
+        from inference.models import ObservationModel
+
+        if type(self.model).observe is not ObservationModel.observe:
+            return self.model.log_likelihood(observation, particles, context).to(torch.float64)
+        residual = observation.unsqueeze(-2) - self.model.predict(particles, context)
+        inv_tril = self._noise_inverse_tril()
+        white = residual @ inv_tril.transpose(-1, -2)
+        return (-0.5 * white.square().sum(-1)).to(torch.float64)
+
+    def _noise_inverse_tril(self):
+        """L_R^-1 `(*b or 1, 1, k, k)` so that it broadcasts against `(*b, P, k)` rows."""
+        tril = self.model.noise_scale_tril(self.dtype, self.device)
+        eye = torch.eye(tril.shape[-1], dtype=tril.dtype, device=tril.device)
+        inv = torch.linalg.solve_triangular(tril, eye.expand_as(tril), upper=False)
+        return inv.unsqueeze(-3) if inv.dim() > 2 else inv
+
+    def _predicted_target_prior(self, state, drift_cov):
+        """``(A, b)`` of ``p(theta_t | y_{1:t-1})``: the statistics widened by the drift."""
+        stat_a, stat_b = state["stat_a"], state["stat_b"]
+        if drift_cov is None:
+            return stat_a, stat_b
+        tril = robust_cholesky(stat_a)
+        cov = torch.cholesky_inverse(tril)
+        mean = torch.cholesky_solve(stat_b.unsqueeze(-1), tril)
+        widened = robust_cholesky(0.5 * (cov + cov.transpose(-1, -2)) + drift_cov)
+        precision = torch.cholesky_inverse(widened)
+        return 0.5 * (precision + precision.transpose(-1, -2)), (precision @ mean).squeeze(-1)
+
     def _step(self, state, observation, context, drift_cov):
         particles, log_weights = state["particles"], state["log_weights"]
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        if drift_cov is not None:
-            tril = robust_cholesky(drift_cov.expand(*batch, d, d))
-            particles = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
         old_mean = _weighted_mean(particles, log_weights.exp())
         threshold = self.ess_threshold * num
         target = None
-        if self.move == "mh":
+        if self.exact:
+            prior_a, prior_b = self._predicted_target_prior(state, drift_cov)
             a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
-            a_t, b_t = a_t.expand(*batch, d, d), b_t.expand(*batch, d)
-            target = (state["stat_a"], state["stat_b"], a_t, b_t)
+            target = GaussianTarget(prior_a, prior_b, a_t.expand(*batch, d, d),
+                                    b_t.expand(*batch, d))
         remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
+        innovation_shift = None
+        if self.proposal == "locally-optimal":
+            particles, log_weights, adapted, resampled, innovation_shift = self._locally_optimal(
+                particles, log_weights, observation, context, drift_cov.expand(*batch, d, d),
+                target, threshold)
+            remaining = torch.where(adapted, 0.0, remaining)
+        else:
+            resampled = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        tempered = remaining > 0
+        if drift_cov is not None and bool(tempered.any()):
+            tril = robust_cholesky(drift_cov.expand(*batch, d, d))
+            drifted = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
+            particles = torch.where(tempered[..., None, None], drifted, particles)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        resamples = resampled
         for stage in range(self.max_stages):
-            log_lik = self.model.log_likelihood(observation, particles, context)
-            log_lik = log_lik.to(torch.float64)
+            if not bool((remaining > 0).any()):
+                break
+            log_lik = self._log_likelihood(observation, particles, context)
             active = remaining > 0
             if self.tempering and stage + 1 < self.max_stages:
                 power = _increment_active(log_weights, log_lik, remaining, active, threshold)
             else:
                 power = remaining
-            log_weights = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
+            step_log_w = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
+            log_weights = torch.where(active[..., None], step_log_w, log_weights)
             remaining = torch.where(power >= remaining, 0.0, remaining - power)
             stages = stages + active.to(torch.int64)
             ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
             resample = active & ((remaining > 0) | (ess < threshold))
             if bool(resample.any()):
+                resamples = resamples + resample.to(torch.int64)
                 particles, log_weights = self._resample_move_subset(
                     particles, log_weights, resample, target, 1.0 - remaining
                 )
-            if not bool((remaining > 0).any()):
-                break
         self.last_stages = stages
         mean = _weighted_mean(particles, log_weights.exp())
-        # The adaptive drift's "K nu" is approximated by the change of the posterior mean.
-        new_state = {"particles": particles, "log_weights": log_weights}
+        # The adaptive drift's "K nu": the gain times the innovation of the cloud's predicted
+        # observation where the proposal has a gain, else the change of the cloud's mean
+        # (which also carries the Monte Carlo noise of the step).
+        shift = mean - old_mean if innovation_shift is None else innovation_shift
+        new_state = {"particles": particles, "log_weights": log_weights,
+                     "resample_count": state["resample_count"] + resamples}
         if target is not None:
-            new_state["stat_a"] = state["stat_a"] + a_t
-            new_state["stat_b"] = state["stat_b"] + b_t
-        return new_state, mean - old_mean
+            new_state["stat_a"] = target.prior_precision + target.lik_precision
+            new_state["stat_b"] = target.prior_linear + target.lik_linear
+        return new_state, shift
+
+    def _locally_optimal(self, particles, log_weights, observation, context, drift_cov, target,
+                         threshold):
+        """The fully adapted step: weights times ``p(y_t | theta_{t-1})``; where the ESS falls
+        below ``threshold`` systematic resampling by those weights; then every particle drawn
+        from ``p(theta_t | theta_{t-1}, y_t)``; after a resampling, :attr:`move` on the exact
+        posterior. Runs whose ESS would fall below ``ess_floor * threshold`` (an observation far
+        more informative than the drift, e.g. the first ones from a broad prior) are left to
+        the tempered step and come back unchanged.
+
+        Returns ``(particles (*b, P, d), log_weights (*b, P), adapted (*b,), resampled (*b,),
+        shift (*b, d))``, ``shift = K (y - H mean)`` the gain times the innovation of the
+        cloud's weighted mean (for every run: the Robbins-Monro drift adapts on it).
+        """
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
+        k = h.shape[-2]
+        r = self.model.noise_covariance(self.dtype, self.device)
+        h_omega = h @ drift_cov  # (*b, k, d)
+        s_tril = robust_cholesky(h_omega @ h.transpose(-1, -2) + r)  # S = L L^T, (*b, k, k)
+        gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T = S^-1 H Omega, (*b, k, d)
+        residual = observation.unsqueeze(-2) - particles @ h.transpose(-1, -2)  # (*b, P, k)
+        white = torch.linalg.solve_triangular(s_tril, residual.transpose(-1, -2), upper=False)
+        log_w = torch.log_softmax(log_weights - 0.5 * white.square().sum(-2).to(torch.float64),
+                                  dim=-1)
+        # The cloud's own Kalman gain and innovation: C = cov + Omega predicted from the cloud's
+        # moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
+        cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
+        c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)  # (*b, d, k)
+        c_tril = robust_cholesky(h @ c_h + r)
+        cloud_innovation = observation - (h @ cloud_mean.unsqueeze(-1)).squeeze(-1)
+        shift = (c_h @ torch.cholesky_solve(cloud_innovation.unsqueeze(-1), c_tril)).squeeze(-1)
+        ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
+        adapted = ess >= self.ess_floor * threshold
+        resample = adapted & (ess < threshold)
+        if bool(resample.any()):
+            uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
+            ancestors = systematic_resample(log_w.exp(), uniform.to(self.device))
+            ancestors = torch.where(resample[..., None], ancestors,
+                                    torch.arange(num, device=self.device))
+            offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
+            flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
+            particles = particles.reshape(-1, d).index_select(0, flat_index).reshape(
+                *batch, num, d)
+            log_w = torch.where(resample[..., None], -math.log(num), log_w)
+        omega_tril = robust_cholesky(drift_cov)
+        r_tril = self.model.noise_scale_tril(self.dtype, self.device)
+        if r_tril.dim() > 2:
+            r_tril = r_tril.unsqueeze(-3)
+        perturbed = particles + self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
+        v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
+        innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
+        moved = perturbed + innovation @ gain_t
+        if bool(resample.any()) and target is not None:
+            rows = resample.reshape(-1).nonzero().squeeze(-1)
+            flat = moved.reshape(-1, num, d)
+            sub = flat[rows]
+            mean, cov = _weighted_moments(sub, torch.full(sub.shape[:-1], 1.0 / num,
+                                                          dtype=torch.float64))
+            power = torch.ones(rows.shape, dtype=torch.float64, device=self.device)
+            sub = self.move(sub, mean, robust_cholesky(cov), target.rows(rows, len(batch)),
+                            power, self.generator)
+            moved = flat.index_copy(0, rows, sub).reshape(moved.shape)
+        particles = torch.where(adapted[..., None, None], moved, particles)
+        log_weights = torch.where(adapted[..., None], log_w, log_weights)
+        return particles, log_weights, adapted, resample.to(torch.int64), shift
 
     def _resample_move_subset(self, particles, log_weights, resample, target, power):
         """:meth:`_resample_move` computed only on the runs that resample (often a few)."""
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         if bool(resample.all()):
-            return self._resample_move(particles, log_weights, resample, target, power)
-        flat = resample.reshape(-1)
-        rows = flat.nonzero().squeeze(-1)
+            return self._resample_move(particles, log_weights, target, power)
+        rows = resample.reshape(-1).nonzero().squeeze(-1)
         flat_particles = particles.reshape(-1, num, d)
         flat_log_w = log_weights.reshape(-1, num)
-
-        def pick(x, trailing):
-            return None if x is None else x.reshape(-1, *trailing)[rows]
-
-        sub_target = None
-        if target is not None:
-            sub_target = tuple(pick(x, x.shape[len(batch):]) for x in target)
-        sub_power = None if power is None else pick(power, ())
+        sub_target = None if target is None else target.rows(rows, len(batch))
         moved, moved_log_w = self._resample_move(
-            flat_particles[rows], flat_log_w[rows], torch.ones_like(rows, dtype=torch.bool),
-            sub_target, sub_power,
+            flat_particles[rows], flat_log_w[rows], sub_target, power.reshape(-1)[rows],
         )
         flat_particles = flat_particles.index_copy(0, rows, moved)
         flat_log_w = flat_log_w.index_copy(0, rows, moved_log_w)
         return flat_particles.reshape(particles.shape), flat_log_w.reshape(log_weights.shape)
 
-    def _resample_move(self, particles, log_weights, resample, target=None, power=None):
-        """Systematic resampling, then a move, in the runs where ``resample`` `(*b,)`.
-
-        The move is Liu-West jitter, or (``target`` given) ``mh_steps`` Metropolis-Hastings
-        steps with an independent Gaussian proposal fitted to the weighted cloud, leaving the
-        tempered posterior ``-theta^T (A + power A_t) theta / 2 + (b + power b_t)^T theta``
-        invariant.
-        """
+    def _resample_move(self, particles, log_weights, target, power):
+        """Systematic resampling, then :attr:`move`, for every run given."""
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         weights = log_weights.exp()
         uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
@@ -292,73 +421,9 @@ class ParticleFilter(Filter):
         offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
         flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
         chosen = particles.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
-        if target is not None:
-            mean, cov = _weighted_moments(particles, weights)
-            chosen = self._mh_move(chosen, mean, robust_cholesky(cov), target, power)
-        elif self.discount < 1.0:
-            mean, cov = _weighted_moments(particles, weights)
-            a = self.shrinkage
-            jitter_tril = math.sqrt(1.0 - a * a) * robust_cholesky(cov)
-            centre = ((1.0 - a) * mean).unsqueeze(-2)
-            chosen = torch.baddbmm(
-                (a * chosen + centre).reshape(-1, num, d),
-                self._randn(*batch, num, d).reshape(-1, num, d),
-                jitter_tril.transpose(-1, -2).reshape(-1, d, d),
-            ).reshape(*batch, num, d)
-        uniform_log_w = torch.full_like(log_weights, -math.log(num))
-        if bool(resample.all()):  # the usual call (from _resample_move_subset): no copy
-            return chosen, uniform_log_w
-        particles = torch.where(resample[..., None, None], chosen, particles)
-        return particles, torch.where(resample[..., None], uniform_log_w, log_weights)
-
-    def _mh_move(self, particles, mean, tril, target, power):
-        """Independence Metropolis-Hastings with proposal N(mean, tril tril^T), `(*b, P, d)`.
-
-        Works in whitened coordinates ``z = L^-1 (theta - mean)``: with ``M = L^T Prec L``
-        and ``g = L^T (lin - Prec mean)`` the log acceptance ratio needs only
-        ``g^T z - z^T (M - I) z / 2`` per particle, a d x d quadratic form in float32 on the
-        float32 proposal draws. ``M - I`` does not depend on the posterior's scale and is O(1)
-        when the proposal fits the target (acceptance ~0.74 per sweep on the d = 24 point
-        mass); float32 then perturbs a log ratio by ~1e-6 nats. A particle's new value
-        ``mean + L z`` is formed once, after the last sweep, and only where a proposal was
-        accepted; particles never accepted keep their exact values.
-        """
-        stat_a, stat_b, a_t, b_t = target
-        p = power.to(particles.dtype)[..., None]
-        prec = stat_a + p.unsqueeze(-1) * a_t  # (*b, d, d)
-        lin = stat_b + p * b_t  # (*b, d)
-        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        tril_t = tril.transpose(-1, -2)
-        whitened_prec = tril_t @ prec @ tril
-        excess = 0.5 * (whitened_prec + whitened_prec.transpose(-1, -2))
-        excess = excess - torch.eye(d, dtype=excess.dtype, device=excess.device)
-        grad = lin - (prec @ mean.unsqueeze(-1)).squeeze(-1)
-        grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
-        forms = torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
-
-        def log_ratio(z):  # log pi(mean + L z) - log q(mean + L z) + const, float64 (*b, P)
-            product = z @ forms
-            quad = (product[..., :d] * z).sum(-1)
-            return (product[..., d] - 0.5 * quad).to(torch.float64)
-
-        # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
-        # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
-        eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
-        inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
-        current = ((particles - mean.unsqueeze(-2)) @ inv_tril_t).to(torch.float32)
-        current_log_ratio = log_ratio(current)
-        moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
-        for _ in range(self.mh_steps):
-            noise = torch.randn(*batch, num, d, generator=self.generator, dtype=torch.float32)
-            noise = noise.to(particles.device)
-            proposal_log_ratio = log_ratio(noise)
-            uniform = torch.rand(*batch, num, generator=self.generator, dtype=torch.float64)
-            accept = uniform.to(self.device).log() < proposal_log_ratio - current_log_ratio
-            current = torch.where(accept[..., None], noise, current)
-            current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
-            moved = moved | accept
-        proposal = mean.unsqueeze(-2) + current.to(particles.dtype) @ tril_t
-        return torch.where(moved[..., None], proposal, particles)
+        mean, cov = _weighted_moments(particles, weights)
+        chosen = self.move(chosen, mean, robust_cholesky(cov), target, power, self.generator)
+        return chosen, torch.full_like(log_weights, -math.log(num))
 
     def _sample(self, generator, sample_shape):
         batch, (num, d) = self._batch_shape, self.particles.shape[-2:]
@@ -369,6 +434,34 @@ class ParticleFilter(Filter):
         draws = torch.gather(flat_particles, 1, index.unsqueeze(-1).expand(-1, count, d))
         draws = draws.transpose(0, 1).reshape(*sample_shape, *batch, d)  # (count, B, d)
         return draws
+
+
+_PROPOSALS = ("auto", "locally-optimal", "bootstrap")
+
+
+def _make_move(move, exact: bool, mh_steps: int, discount: float) -> Move:
+    """The move object for the ``move`` option (a name or a :class:`Move`)."""
+    if isinstance(move, Move):
+        if move.needs_target and not exact:
+            raise InferenceInputError(
+                f"move: {move!r} needs a model with quadratic_log_likelihood (e.g. "
+                "LinearObservation); use LiuWest for this model"
+            )
+        return move
+    aliases = {"mh": "exact-mh"}  # the name of earlier versions
+    name = aliases.get(move, move)
+    if name == "auto":
+        name = "exact-mh" if exact else "liu-west"
+    if name not in MOVES:
+        raise InferenceInputError(
+            f"move: expected 'auto', one of {list(MOVES)} or a Move object, got {move!r}"
+        )
+    if name == "exact-mh" and not exact:
+        raise InferenceInputError(
+            "move: 'exact-mh' needs a model with quadratic_log_likelihood (e.g. "
+            "LinearObservation); use 'liu-west' or 'auto'"
+        )
+    return ExactGaussianMH(mh_steps) if name == "exact-mh" else LiuWest(discount)
 
 
 def _log_ess(log_weights: torch.Tensor, log_lik: torch.Tensor, power: torch.Tensor):

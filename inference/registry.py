@@ -5,6 +5,7 @@ from __future__ import annotations
 from inference.base import Filter
 from inference.errors import InferenceInputError
 from inference.kalman import KalmanFilter
+from inference.ngvi import NaturalGradientFilter
 from inference.particle import ParticleFilter
 from inference.svi import SVIFilter
 from inference.ukf import UnscentedKalmanFilter
@@ -16,6 +17,7 @@ BACKENDS: dict[str, type[Filter]] = {
     "ukf": UnscentedKalmanFilter,
     "pf": ParticleFilter,
     "svi": SVIFilter,
+    "ngvi": NaturalGradientFilter,
 }
 
 

@@ -1,165 +1,156 @@
-"""Streamed stochastic variational inference with one full-rank Gaussian guide per run.
+"""Streamed stochastic variational inference through Pyro: ``pyro.infer.SVI`` per update.
 
-At step t the prior is the previous guide widened by the drift, ``N(m, S + Omega)``; the guide
-``q = N(loc, scale_tril scale_tril^T)`` (``pyro.param`` sites with
-``constraints.lower_cholesky`` inside ``pyro.plate("runs", B)``; not an AutoGuide, which would
-flatten the plate and couple the runs) is warm-started at that prior and moved by a few
-vectorised natural-gradient steps on the ELBO (the Bayesian learning rule / variational online
-Gauss-Newton; Khan & Rue 2021):
+At step t the prior is the previous posterior widened by the drift, ``N(m, S + Omega)``; the
+guide is one full-rank Gaussian per run (``pyro.param`` sites inside ``pyro.plate("runs",
+B)``; not an AutoGuide, which would flatten the plate and couple the runs); a Pyro ELBO
+(``TraceMeanField_ELBO``, with the analytic KL between the Gaussian guide and the Gaussian
+prior, or ``Trace_ELBO``) is maximised by ``num_steps`` steps of a ``pyro.optim`` optimiser
+(Adam) over ``num_particles`` vectorised draws.
 
-    Lambda <- (1 - rho) Lambda + rho (Lambda_prior + E_q[J^T R^-1 J])
-    loc    <- loc + rho Lambda^-1 E_q[grad_theta log p(y, theta)]
+Conditioning: an informative observation shrinks some posterior directions by orders of
+magnitude in one step (the point mass's position rows), which a first-order optimiser cannot
+follow from the prior in a few steps. The guide is therefore parameterised around an
+initialisation ``(m0, L0)``: ``loc = m0 + L0 delta``, ``scale_tril = L0 T`` with the
+``pyro.param`` sites ``delta`` `(B, d)` (0 at the start) and ``T`` `(B, d, d)` (lower
+Cholesky, I at the start), so that an optimiser step of size ``lr`` moves the guide by
+``lr`` posterior standard deviations whatever the scale. ``init="gauss-newton"`` (default)
+takes ``(m0, L0)`` from ``init_steps`` natural-gradient steps (:mod:`inference.ngvi`, exact
+on a linear model); ``init="prior"`` starts at the prior.
 
-The expectations are Monte Carlo over antithetic reparameterised draws of the guide; the
-gradient of the log joint comes from autograd through a trace of the Pyro model (prior and
-observation ``pyro.sample`` sites), the curvature from the Gauss-Newton approximation of the
-expected Hessian (exact for linear models, always positive definite). For a linear-Gaussian
-model one step with rho = 1 is the exact posterior; a nonlinear model needs a few.
-Hand-written: Pyro's optimisers are first-order (Adam etc.), which took ~20 steps per
-observation and stayed far less accurate than Kalman.
+Pyro's parameter store is global: every update runs inside ``param_store.scope()``, so the
+user's own parameters are untouched and no state leaks between filters.
 """
 
 from __future__ import annotations
 
 import pyro
 import pyro.distributions as dist
+import pyro.optim
 import torch
-from pyro import poutine
+from pyro.infer import SVI, Trace_ELBO, TraceMeanField_ELBO
 from torch.distributions import constraints
 
-from inference._linalg import robust_cholesky, symmetrize
-from inference.base import GaussianFilter
 from inference.errors import InferenceInputError
+from inference.ngvi import NaturalGradientFilter
 
 __all__ = ["SVIFilter"]
 
+ELBOS = {"meanfield": TraceMeanField_ELBO, "trace": Trace_ELBO}
+INITS = ("gauss-newton", "prior")
 
-class SVIFilter(GaussianFilter):
-    """Gaussian variational filter; the model must provide ``predict`` (and a Jacobian).
+
+class SVIFilter(NaturalGradientFilter):
+    """Gaussian variational filter by Pyro SVI; the model must be a Gaussian-noise
+    ``ObservationModel`` with ``predict`` (its ``observe`` statement is the likelihood).
 
     Backend options:
-        num_steps: natural-gradient steps per observation (default 3).
-        num_samples: Monte Carlo draws of the guide per step, even (default 8, antithetic).
-        step_size: rho in (0, 1] (default 1).
-        seed / generator: the filter's own random stream; saved in ``state_dict``.
+        num_steps: SVI (optimiser) steps per observation (default 5).
+        num_particles: ELBO Monte Carlo draws per step, vectorised (default 8).
+        lr: the Adam step size, in posterior standard deviations (default 0.01).
+        elbo: ``"meanfield"`` (``TraceMeanField_ELBO``, analytic KL; default) or ``"trace"``.
+        init: ``"gauss-newton"`` (default) or ``"prior"``, see the module docstring.
+        init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3).
+        num_samples: Monte Carlo draws of those steps, even (default 8, antithetic).
+        seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
+            draws inside SVI use torch's global generator, which is saved and restored
+            around each update and seeded from the filter's stream, so runs are repeatable
+            and the caller's global random state is not consumed.
     """
 
     name = "svi"
 
-    def __init__(
-        self,
-        model,
-        prior_mean,
-        prior_cov,
-        drift=None,
-        batch_shape=None,
-        num_steps: int = 3,
-        num_samples: int = 8,
-        step_size: float = 1.0,
-        seed: int = 0,
-        generator: torch.Generator | None = None,
-    ):
-        if not isinstance(num_steps, int) or num_steps < 1:
-            raise InferenceInputError(f"num_steps: expected an int >= 1, got {num_steps!r}")
-        if not isinstance(num_samples, int) or num_samples < 2 or num_samples % 2:
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None,
+                 num_steps: int = 5, num_particles: int = 8, lr: float = 0.01,
+                 elbo: str = "meanfield", init: str = "gauss-newton", init_steps: int = 3,
+                 num_samples: int = 8, seed: int = 0,
+                 generator: torch.Generator | None = None):
+        if not isinstance(num_particles, int) or num_particles < 1:
             raise InferenceInputError(
-                f"num_samples: expected an even int >= 2 (antithetic pairs), got {num_samples!r}"
-            )
-        if not 0.0 < float(step_size) <= 1.0:
-            raise InferenceInputError(f"step_size: expected in (0, 1], got {step_size!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise InferenceInputError(
-                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
-            )
-        self.num_steps = num_steps
-        self.num_samples = num_samples
-        self.step_size = float(step_size)
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
-        super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+                f"num_particles: expected an int >= 1, got {num_particles!r}")
+        if not (isinstance(lr, (int, float)) and lr > 0):
+            raise InferenceInputError(f"lr: expected a positive number, got {lr!r}")
+        if elbo not in ELBOS:
+            raise InferenceInputError(f"elbo: expected one of {list(ELBOS)}, got {elbo!r}")
+        if init not in INITS:
+            raise InferenceInputError(f"init: expected one of {list(INITS)}, got {init!r}")
+        if not isinstance(init_steps, int) or init_steps < 1:
+            raise InferenceInputError(f"init_steps: expected an int >= 1, got {init_steps!r}")
+        self.num_particles, self.lr = num_particles, float(lr)
+        self.elbo_name, self.init, self.init_steps = elbo, init, init_steps
+        super().__init__(model, prior_mean, prior_cov, drift, batch_shape,
+                         num_steps=num_steps, num_samples=num_samples, seed=seed,
+                         generator=generator)
 
     # ------------------------------------------------------------------ Pyro model and guide
-    def step_model(self, observation, context, prior_loc, prior_scale_tril, theta_shape=None):
-        """Pyro model of one step over a flat batch: theta ~ prior, y ~ p(y | theta).
+    def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,
+                  init_tril=None):
+        """One step as a Pyro model over a flat batch of B runs: ``theta ~ N(prior)`` (site
+        "theta"), then the observation model's ``observe`` (site "obs"), in ``plate("runs")``.
 
         Args:
             observation: `(B, k)`; context: `(B, c)`; prior_loc: `(B, d)`;
-            prior_scale_tril: `(B, d, d)`; theta_shape: `(B, S)` to draw S values per run.
+            prior_scale_tril: `(B, d, d)`; init_loc, init_tril: the guide's (unused here; SVI
+            hands model and guide the same arguments).
         """
-        runs, draws = (prior_loc.shape[0], 1) if theta_shape is None else theta_shape
-        prior = dist.MultivariateNormal(
-            prior_loc.unsqueeze(-2), scale_tril=prior_scale_tril.unsqueeze(-3), validate_args=False
-        )
-        with pyro.plate("runs", runs, dim=-2), pyro.plate("draws", draws, dim=-1):
-            theta = pyro.sample("theta", prior)
-            self.model.observe(theta, context, observation)
+        with pyro.plate("runs", prior_loc.shape[0], dim=-1):
+            theta = pyro.sample("theta", dist.MultivariateNormal(prior_loc,
+                                                                 scale_tril=prior_scale_tril))
+            # Vectorised ELBO particles add a leading dim; give the context the same dims so
+            # the model sees (N, B, .) everywhere.
+            lead = theta.shape[:-1]
+            self.model.observe(theta, context.expand(*lead, context.shape[-1]),
+                               observation.expand(*lead, observation.shape[-1]))
         return theta
 
-    def guide(self, observation, context, prior_loc, prior_scale_tril, theta_shape=None):
-        """The guide: one full-rank Gaussian per run (``pyro.param`` loc and scale_tril)."""
-        runs, draws = (prior_loc.shape[0], 1) if theta_shape is None else theta_shape
-        with pyro.plate("runs", runs, dim=-2):
-            loc = pyro.param("loc", lambda: prior_loc.detach().clone())
-            scale_tril = pyro.param(
-                "scale_tril",
-                lambda: prior_scale_tril.detach().clone(),
-                constraint=constraints.lower_cholesky,
-            )
-            with pyro.plate("draws", draws, dim=-1):
-                return pyro.sample(
-                    "theta",
-                    dist.MultivariateNormal(loc.unsqueeze(-2), scale_tril=scale_tril.unsqueeze(-3)),
-                )
+    def guide(self, observation, context, prior_loc, prior_scale_tril, init_loc, init_tril):
+        """One full-rank Gaussian per run: ``loc = init_loc + init_tril delta``, ``scale_tril =
+        init_tril T``, with ``pyro.param`` sites ``delta`` `(B, d)` and ``T`` `(B, d, d)`
+        (``constraints.lower_cholesky``)."""
+        runs, d = init_loc.shape
+        with pyro.plate("runs", runs, dim=-1):
+            delta = pyro.param("delta", lambda: torch.zeros_like(init_loc))
+            factor = pyro.param(
+                "T", lambda: torch.eye(d, dtype=init_loc.dtype).expand(runs, d, d).clone(),
+                constraint=constraints.lower_cholesky)
+            loc = init_loc + (init_tril @ delta.unsqueeze(-1)).squeeze(-1)
+            return pyro.sample("theta", dist.MultivariateNormal(
+                loc, scale_tril=init_tril @ factor))
 
     # ------------------------------------------------------------------ algorithm
-    def _extra_state(self):
-        return {"generator_state": self.generator.get_state()}
-
-    def _load_extra_state(self, extra):
-        self.generator.set_state(extra["generator_state"])
-
-    def _log_joint_grad(self, theta, observation, context, prior_loc, prior_tril):
-        """grad_theta log p(y, theta) `(B, S, d)` through a trace of :meth:`step_model`."""
-        with torch.enable_grad():
-            theta = theta.detach().requires_grad_(True)
-            conditioned = poutine.condition(self.step_model, data={"theta": theta})
-            trace = poutine.trace(conditioned).get_trace(
-                observation, context, prior_loc, prior_tril, theta.shape[:2]
-            )
-            (grad,) = torch.autograd.grad(trace.log_prob_sum(), theta)
-        return grad
-
     def _step(self, state, observation, context, drift_cov):
         batch, d = self._batch_shape, self.param_dim
         mean, cov = state["mean"], state["cov"]
         if drift_cov is not None:
             cov = cov + drift_cov
-        flat = (-1,)
-        prior_loc = mean.reshape(*flat, d)
-        prior_cov = cov.reshape(*flat, d, d)
-        y, z = observation.reshape(prior_loc.shape[0], -1), context.reshape(prior_loc.shape[0], -1)
-        prior_tril = robust_cholesky(prior_cov)
-        prior_precision = torch.cholesky_inverse(prior_tril)
-        r_inv = torch.cholesky_inverse(self.model.noise_scale_tril(self.dtype, self.device))
-        if r_inv.dim() > 2:
-            r_inv = r_inv.reshape(-1, *r_inv.shape[-2:]).expand(prior_loc.shape[0], -1, -1)
-            r_inv = r_inv.unsqueeze(-3)
-        loc, precision, scale_tril = prior_loc, prior_precision, prior_tril
-        half = self.num_samples // 2
-        rho = self.step_size
-        for _ in range(self.num_steps):
-            eps = torch.randn(
-                prior_loc.shape[0], half, d, generator=self.generator, dtype=self.dtype
-            ).to(self.device)
-            eps = torch.cat([eps, -eps], dim=-2)  # antithetic: the sample mean of eps is 0
-            theta = loc.unsqueeze(-2) + eps @ scale_tril.transpose(-1, -2)  # (B, S, d)
-            grad = self._log_joint_grad(theta, y, z, prior_loc, prior_tril).mean(-2)
-            jac = self.model.jacobian(theta, z)  # (B, S, k, d)
-            ggn = (jac.transpose(-1, -2) @ r_inv @ jac).mean(-3)  # (B, d, d)
-            precision = symmetrize((1.0 - rho) * precision + rho * (prior_precision + ggn))
-            precision_tril = robust_cholesky(precision)
-            loc = loc + rho * torch.cholesky_solve(grad.unsqueeze(-1), precision_tril).squeeze(-1)
-            covariance = symmetrize(torch.cholesky_inverse(precision_tril))
-            scale_tril = robust_cholesky(covariance)
+        prior_loc, prior_tril, y, z = self._flat_prior(mean, cov, observation, context)
+        if self.init == "gauss-newton":
+            init_loc, init_cov = self._natural_gradient(prior_loc, prior_tril, y, z,
+                                                        self.init_steps)
+            from inference._linalg import robust_cholesky
+
+            init_tril = robust_cholesky(init_cov)
+        else:
+            init_loc, init_tril = prior_loc, prior_tril
+        loc, tril = self._svi(y, z, prior_loc, prior_tril, init_loc.detach(), init_tril.detach())
         new_mean = loc.reshape(*batch, d)
-        new_cov = covariance.reshape(*batch, d, d)
-        return {"mean": new_mean, "cov": new_cov}, new_mean - mean
+        new_cov = (tril @ tril.transpose(-1, -2)).reshape(*batch, d, d)
+        return {"mean": new_mean, "cov": 0.5 * (new_cov + new_cov.transpose(-1, -2))}, \
+            new_mean - mean
+
+    def _svi(self, y, z, prior_loc, prior_tril, init_loc, init_tril):
+        """Pyro SVI from the initialisation: ``(loc (B, d), scale_tril (B, d, d))``."""
+        loss = ELBOS[self.elbo_name](num_particles=self.num_particles,
+                                     vectorize_particles=self.num_particles > 1,
+                                     max_plate_nesting=1)
+        optimiser = pyro.optim.Adam({"lr": self.lr})
+        svi = SVI(self.svi_model, self.guide, optimiser, loss)
+        seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
+        store = pyro.get_param_store()
+        with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad():
+            torch.manual_seed(seed)
+            for _ in range(self.num_steps):
+                svi.step(y, z, prior_loc, prior_tril, init_loc, init_tril)
+            delta = pyro.param("delta").detach()
+            factor = pyro.param("T").detach()
+        loc = init_loc + (init_tril @ delta.unsqueeze(-1)).squeeze(-1)
+        return loc, init_tril @ factor

@@ -37,6 +37,40 @@ def test_stationary_cost_is_infinite_for_an_unstable_closed_loop():
     assert math.isinf(float(J))
 
 
+@pytest.mark.parametrize("noise", [[[0.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]]])
+def test_an_unstable_loop_has_infinite_cost_even_without_noise(noise):
+    """rho(F) = 1.1 with K = 0: a zero or singular noise must not hide the instability."""
+    F = torch.tensor([[1.1, 0.2], [0.0, 0.9]], dtype=F64)
+    eye = torch.eye(2, dtype=F64)
+    J = stationary_cost(F, eye, eye, eye, torch.zeros(2, 2, dtype=F64),
+                        torch.tensor(noise, dtype=F64))
+    assert math.isinf(float(J))
+
+
+def test_runs_without_j_star_or_a_stable_step_are_left_out_of_regret():
+    steps, runs = 3, 3
+    trace = Trace.empty(steps, _scalar_task(runs))
+    trace.cost = torch.ones(steps, runs, dtype=F64)
+    trace.gain_error = torch.zeros(steps, runs, dtype=F64)
+    trace.expected_cost = torch.tensor([[2.0, float("nan"), 2.0]] * steps, dtype=F64)
+    s = summarise(trace, 1, torch.tensor([0.5, 0.5, float("nan")], dtype=F64))
+    assert s["regret"]["runs"] == 2 and s["regret"]["mean"] == pytest.approx(1.5)
+    # Run 1 was never stable: no expected regret; run 2 has no J*: left out.
+    assert s["expected_regret"]["runs"] == 1 and s["expected_regret"]["mean"] == 4.5
+    assert s["unstable_steps"] == 3
+
+
+def test_regret_vs_oracle_leaves_out_runs_the_oracle_lost():
+    steps, runs = 2, 2
+    trace, oracle = Trace.empty(steps, _scalar_task(runs)), Trace.empty(steps, _scalar_task(runs))
+    trace.cost = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=F64)
+    trace.gain_error = torch.zeros(steps, runs, dtype=F64)
+    oracle.cost = torch.tensor([[0.0, 0.0], [0.0, float("nan")]], dtype=F64)
+    oracle.diverged = torch.tensor([False, True])
+    s = summarise(trace, 1, None, oracle)
+    assert s["regret_vs_oracle"]["runs"] == 1 and s["regret_vs_oracle"]["mean"] == 2.0
+
+
 def test_stationary_cost_agrees_with_scipy_lyapunov():
     g = np.random.default_rng(3)
     F = g.normal(size=(3, 3)) * 0.4

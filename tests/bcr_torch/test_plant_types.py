@@ -70,10 +70,12 @@ def test_a_linear_plant_config_builds_exactly_the_matrices_given(tmp_path):
 
 @pytest.mark.parametrize("matrices, match", [
     ({"F": "[[0.9, 0.1]]"}, "plant.F must be a square"),
-    ({"F": "[[0.9, 0.1], [0.0]]"}, "plant.F must be a rxc list of lists of numbers"),
+    ({"F": "[[0.9, 0.1], [0.0]]"}, "plant.F must be a list of lists of numbers \\(rows of"),
+    ({"F": "[[true, 0.1], [0.0, 1.0]]"}, "plant.F must be a list of lists of numbers"),
     ({"F": '[["a", 0.1], [0.0, 1.0]]'}, "plant.F must be"),
     ({"F": "[[nan, 0.1], [0.0, 1.0]]"}, "plant.F must have finite entries"),
-    ({"G": "[[1.0], [1.0], [0.0]]"}, "plant.G must be a 2xc"),
+    ({"F": "[[1e200, 0.1], [0.0, 1.0]]"}, "plant.F must have finite entries of at most"),
+    ({"G": "[[1.0], [1.0], [0.0]]"}, "plant.G must be a 2xm list of lists of numbers for"),
     ({"noise": "[[1.0, 0.0], [0.0, -1.0]]"}, "plant.noise_cov must be positive semi-definite"),
     ({"noise": "[[1.0, 0.5], [0.0, 1.0]]"}, "plant.noise_cov must be symmetric"),
     ({"noise": "[[1.0]]"}, "plant.noise_cov must be a 2x2"),
@@ -146,3 +148,26 @@ def test_readme_linear_plant_example_runs(tmp_path):
                  "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     assert set(res["controllers"]) == {"oracle", "ce", "ts", "bcr"}
+
+
+def test_the_task_defaults_are_one_long_episode(tmp_path):
+    """A config without a [task] table: start at zero, no trial resets, no reset bound, so a
+    state beyond 10 is not sent back to the start."""
+    path = tmp_path / "bare.toml"
+    path.write_text('kind = "indirect"\nruns = 2\nsteps = 40\ncontrollers = ["oracle"]\n'
+                    '[plant]\ntype = "linear"\nF = [[1.0]]\nG = [[1.0]]\n'
+                    'noise_cov = [[1.0]]\n[cost]\nQ = 1.0\nR = 1.0\n')
+    cfg = load_config(str(path))
+    task = build_task(cfg)
+    assert task.start == "zero" and task.trial_length >= cfg.steps
+    assert task.reset_bound == float("inf")
+    from bcr_torch.controllers import Controller, feedback
+    from bcr_torch.simulate import simulate
+
+    class Push(Controller):  # drives the state away: +3 per step
+        def act(self, x):
+            return feedback(self.gain, x) + 3.0, self.gain
+
+    trace = simulate(task, Push(), cfg.steps, cfg.seed)
+    states = trace.states[:, 0, 0]
+    assert float(states[-1]) > 60  # kept growing: never reset

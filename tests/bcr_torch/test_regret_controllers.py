@@ -99,7 +99,9 @@ def test_lazy_thompson_sampling_samples_only_on_its_schedule():
 
 
 def test_optimism_picks_the_cheapest_model_inside_the_credible_ellipsoid():
-    cfg, task = _laplacian("runs=3")
+    # A non-isotropic noise, so that trace(X Omega) and trace(X) pick different models.
+    noise = np.diag([0.1, 5.0, 1.0])
+    cfg, task = _laplacian("runs=3", f"plant.noise_cov={noise.tolist()}")
     ofu = OptimisticSampling(cfg.posterior, num_samples=16, delta=0.3)
     ofu.start(task, torch.Generator().manual_seed(4))
     x = torch.zeros(3, 3, dtype=F64)
@@ -126,8 +128,8 @@ def test_optimism_picks_the_cheapest_model_inside_the_credible_ellipsoid():
             K = np.linalg.solve(np.eye(3) + G.T @ X @ G, G.T @ X @ F)
             if max(abs(np.linalg.eigvals(F - G @ K))) >= 1:
                 continue
-            if np.trace(X) < best_cost:
-                best, best_cost = K, np.trace(X)
+            if np.trace(X @ noise) < best_cost:
+                best, best_cost = K, np.trace(X @ noise)
         assert best is not None
         assert np.allclose(gain[run].numpy(), best, rtol=1e-8, atol=1e-10)
 
@@ -197,7 +199,8 @@ def test_every_controller_runs_with_every_backend(backend):
     for key in controller_keys("indirect"):
         trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed)
         assert torch.isfinite(trace.cost).all(), (key, backend)
-        assert not torch.isnan(trace.expected_cost).any(), (key, backend)  # inf: unstable
+        # J(L_t) is a number, or NaN where the executed closed loop was unstable; never inf.
+        assert not torch.isinf(trace.expected_cost).any(), (key, backend)
 
 
 @pytest.mark.parametrize("key", ["ce-explore", "ts", "ofu"])

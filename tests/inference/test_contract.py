@@ -9,7 +9,9 @@ from inference import BACKENDS, InferenceInputError, RobbinsMonroDrift, make_fil
 from tests.inference.helpers import random_linear_problem
 
 D, K = 3, 2
-SMALL_OPTIONS = {"kalman": {}, "ukf": {}, "pf": {"num_particles": 64}, "svi": {"num_samples": 4}}
+SMALL_OPTIONS = {"kalman": {}, "ukf": {}, "pf": {"num_particles": 64},
+                 "svi": {"num_samples": 4, "num_steps": 2, "num_particles": 2},
+                 "ngvi": {"num_samples": 4}}
 
 
 @pytest.fixture(params=sorted(BACKENDS))

@@ -46,15 +46,41 @@ def test_ukf_standard_preset_equals_kalman_loosely():
 
 @pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
 @pytest.mark.parametrize("drift", [False, True])
-def test_svi_matches_kalman(d, k, drift):
+def test_natural_gradient_filter_matches_kalman(d, k, drift):
     # One natural-gradient step with rho = 1 and antithetic draws is exact on a linear model.
-    exact, svi = _run("svi", d, k, 300, 0.5, drift=drift, num_steps=1)
-    assert torch.allclose(svi.mean, exact.mean, atol=1e-8, rtol=0)
-    assert torch.allclose(svi.covariance, exact.covariance, atol=1e-8, rtol=0)
+    exact, ngvi = _run("ngvi", d, k, 300, 0.5, drift=drift, num_steps=1)
+    assert torch.allclose(ngvi.mean, exact.mean, atol=1e-8, rtol=0)
+    assert torch.allclose(ngvi.covariance, exact.covariance, atol=1e-8, rtol=0)
 
 
-def test_svi_with_damped_steps_stays_close():
-    exact, svi = _run("svi", 3, 1, 300, 0.5, num_steps=3, step_size=0.7)
+@pytest.mark.parametrize("drift", [False, True])
+def test_pyro_svi_stays_close_to_kalman(drift):
+    """Pyro SVI (TraceMeanField_ELBO, Adam) after a Gauss-Newton start: on a linear model the
+    start is exact and the ELBO steps add Monte Carlo noise (measured: mean error ~0.05 sd
+    after 100 updates). Seeded, 8 runs."""
+    exact, svi = _run("svi", 3, 1, 100, 0.5, drift=drift)
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    assert float(((svi.mean - exact.mean).abs() / sd).mean()) < 0.15
+    ratio = svi.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd
+    assert bool(((ratio - 1).abs() < 0.2).all())
+
+
+def test_pyro_svi_leaves_the_users_param_store_and_rng_alone():
+    import pyro
+
+    pyro.get_param_store().clear()
+    pyro.param("users_own", torch.ones(2))
+    torch.manual_seed(123)
+    expected_next = torch.rand(1)
+    torch.manual_seed(123)
+    _run("svi", 3, 1, 3, 0.5)
+    assert torch.equal(torch.rand(1), expected_next)  # the global stream was not consumed
+    assert set(pyro.get_param_store().keys()) == {"users_own"}
+    pyro.get_param_store().clear()
+
+
+def test_natural_gradient_filter_with_damped_steps_stays_close():
+    exact, svi = _run("ngvi", 3, 1, 300, 0.5, num_steps=3, step_size=0.7)
     sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
     assert ((svi.mean - exact.mean).abs() / sd).max() < 0.05
     ratio = svi.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
@@ -75,11 +101,10 @@ def test_particle_filter_matches_kalman_d3():
     assert float(rel.mean()) < 0.2
 
 
-@pytest.mark.slow
 def test_particle_filter_matches_kalman_d24():
     # Tempering + resample-move with exact (sufficient-statistic) MH moves, 1000 particles.
     exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=1000)
-    assert pf.move == "mh"
+    assert isinstance(pf.move, inf.ExactGaussianMH)
     sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
     z_score = (pf.mean - exact.mean).abs() / sd
     # Monte Carlo s.e. ~ sd / sqrt(ESS) ~ 0.04 sd (ESS ~ 700); measured mean 0.04, max 0.17.
@@ -97,13 +122,32 @@ def test_particle_filter_matches_kalman_d24():
     assert float(rel.max()) < 0.3
 
 
-@pytest.mark.slow
-def test_particle_filter_liu_west_d24_collapses():
-    # Documents why the exact move matters: Liu-West alone loses ~0.06 of log-variance per
-    # dimension and tempering stage in 24 d (measured var ratio ~0.24 after 300 steps).
-    exact, pf = _run("pf", 24, 4, 100, 1.0, num_particles=1000, move="liu-west")
-    sd2 = exact.covariance.diagonal(dim1=-2, dim2=-1)
-    assert float((pf.covariance.diagonal(dim1=-2, dim2=-1) / sd2).mean()) < 0.6
+@pytest.mark.parametrize("drift", ["random_walk", "robbins_monro"])
+def test_particle_filter_with_drift_matches_kalman_d24(drift):
+    """Locally optimal proposal plus tempered resample-move, d = 24, under a drift. Seeded,
+    8 runs x 150 steps, 1000 particles. Random walk (the same Omega for both filters):
+    measured mean error 0.04 sd. Robbins-Monro: each filter adapts Omega on its own
+    innovations, so Monte Carlo error of the cloud feeds back (measured ~0.15 sd)."""
+    model, z, y = random_linear_problem(24, 4, 150, (RUNS,), noise=1.0, seed=1)
+    eye = torch.eye(24, dtype=torch.float64)
+    make_drift = {"random_walk": lambda: inf.RandomWalkDrift(1e-4 * eye),
+                  "robbins_monro": lambda: inf.RobbinsMonroDrift(1e-4 * eye)}[drift]
+    filters = [inf.make_filter(name, model, torch.zeros(24, dtype=torch.float64), eye,
+                               drift=make_drift(), batch_shape=(RUNS,), **options)
+               for name, options in (("kalman", {}), ("pf", {"num_particles": 1000}))]
+    for t in range(150):
+        for f in filters:
+            f.update(y[t], z[t])
+    exact, pf = filters
+    assert pf.proposal == "locally-optimal"
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    z_score = (pf.mean - exact.mean).abs() / sd
+    ratio = pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd
+    bound = 0.1 if drift == "random_walk" else 0.3
+    assert float(z_score.mean()) < bound
+    assert abs(float(ratio.mean()) - 1) < 0.1
+    assert int(pf.resample_count.min()) > 0  # the early, informative steps resampled
+    assert pf.effective_sample_size.shape == (RUNS,)
 
 
 def test_kalman_stays_symmetric_psd_long_run():

@@ -78,12 +78,13 @@ def test_mh_move_leaves_a_gaussian_target_invariant():
         torch.linalg.cholesky(cov).T
     )
     zeros = torch.zeros(runs, d, dtype=torch.float64)
-    target = (prec.expand(runs, d, d), (prec @ centre).expand(runs, d),
-              torch.zeros(runs, d, d, dtype=torch.float64), zeros)
+    target = inf.GaussianTarget(prec.expand(runs, d, d), (prec @ centre).expand(runs, d),
+                                torch.zeros(runs, d, d, dtype=torch.float64), zeros)
     proposal_mean = (centre + 0.3).expand(runs, d)
     proposal_tril = torch.linalg.cholesky(1.5 * cov).expand(runs, d, d)
-    moved = f._mh_move(draws, proposal_mean, proposal_tril, target,
-                       torch.ones(runs, dtype=torch.float64))
+    assert isinstance(f.move, inf.ExactGaussianMH)
+    moved = f.move(draws, proposal_mean, proposal_tril, target,
+                   torch.ones(runs, dtype=torch.float64), torch.Generator().manual_seed(8))
     assert bool((moved != draws).any(-1).float().mean() > 0.3)  # it does move
     flat = moved.reshape(-1, d)
     sd = cov.diagonal().sqrt()
@@ -96,3 +97,36 @@ def _linear_model(d):
     from tests.inference.helpers import random_linear_problem
 
     return random_linear_problem(d, 1, 1, (), seed=0)
+
+
+def test_liu_west_move_keeps_the_clouds_mean_and_covariance():
+    """Moment preservation (Liu & West 2001): after resampling a weighted cloud and the
+    shrink-and-jitter move, mean and covariance equal the weighted ones before (up to Monte
+    Carlo error). Seeded, 400 runs x 2000 particles, d = 5."""
+    d, runs, num = 5, 400, 2000
+    gen = torch.Generator().manual_seed(9)
+    root = torch.randn(d, d, generator=gen, dtype=torch.float64)
+    cov = root @ root.T + 0.2 * torch.eye(d, dtype=torch.float64)
+    mean = torch.randn(d, generator=gen, dtype=torch.float64)
+    chosen = mean + torch.randn(runs, num, d, generator=gen, dtype=torch.float64) @ (
+        torch.linalg.cholesky(cov).T)  # an equally weighted cloud with these moments
+    move = inf.LiuWest(discount=0.8)
+    moved = move(chosen, mean.expand(runs, d), torch.linalg.cholesky(cov).expand(runs, d, d),
+                 None, None, torch.Generator().manual_seed(10))
+    flat = moved.reshape(-1, d)
+    sd = cov.diagonal().sqrt()
+    assert bool(((flat.mean(0) - mean).abs() < 6 * sd / (runs * num) ** 0.5).all())
+    assert torch.allclose(torch.cov(flat.T), cov, rtol=0.03, atol=0.03 * float(sd.max() ** 2))
+    assert not torch.equal(moved, chosen)  # it jittered: the particles are distinct again
+    assert float((moved - chosen).norm()) > 0
+
+
+def test_moves_are_objects_and_names_map_to_them():
+    model, _, _ = _linear_model(3)
+    zero, eye = torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    assert isinstance(inf.ParticleFilter(model, zero, eye).move, inf.ExactGaussianMH)
+    assert isinstance(inf.ParticleFilter(model, zero, eye, move="liu-west").move, inf.LiuWest)
+    custom = inf.LiuWest(0.9)
+    assert inf.ParticleFilter(model, zero, eye, move=custom).move is custom
+    with pytest.raises(inf.InferenceInputError, match="move: expected 'auto'"):
+        inf.ParticleFilter(model, zero, eye, move="jiggle")

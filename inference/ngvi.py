@@ -1,0 +1,162 @@
+"""A natural-gradient Gaussian variational filter (``ngvi``), one full-rank Gaussian per run.
+
+At step t the prior is the previous guide widened by the drift, ``N(m, S + Omega)``; the guide
+``q = N(loc, scale_tril scale_tril^T)`` (``pyro.param`` sites with
+``constraints.lower_cholesky`` inside ``pyro.plate("runs", B)``; not an AutoGuide, which would
+flatten the plate and couple the runs) is warm-started at that prior and moved by a few
+vectorised natural-gradient steps on the ELBO (the Bayesian learning rule / variational online
+Gauss-Newton; Khan & Rue 2021):
+
+    Lambda <- (1 - rho) Lambda + rho (Lambda_prior + E_q[J^T R^-1 J])
+    loc    <- loc + rho Lambda^-1 E_q[grad_theta log p(y, theta)]
+
+The expectations are Monte Carlo over antithetic reparameterised draws of the guide; the
+gradient of the log joint comes from autograd through a trace of the Pyro model (prior and
+observation ``pyro.sample`` sites), the curvature from the Gauss-Newton approximation of the
+expected Hessian (exact for linear models, always positive definite). For a linear-Gaussian
+model one step with rho = 1 is the exact posterior; a nonlinear model needs a few.
+Hand-written: Pyro's optimisers are first-order (Adam etc.); the Pyro-SVI backend
+(:class:`~inference.svi.SVIFilter`) starts its ELBO optimisation from one step of this filter.
+"""
+
+from __future__ import annotations
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+
+from inference._linalg import robust_cholesky, symmetrize
+from inference.base import GaussianFilter
+from inference.errors import InferenceInputError
+
+__all__ = ["NaturalGradientFilter"]
+
+
+class NaturalGradientFilter(GaussianFilter):
+    """Gaussian variational filter by natural-gradient steps on the ELBO; the model must
+    provide ``predict`` (and a Jacobian). Exact in one step on a linear-Gaussian model.
+
+    Backend options:
+        num_steps: natural-gradient steps per observation (default 3).
+        num_samples: Monte Carlo draws of the guide per step, even (default 8, antithetic).
+        step_size: rho in (0, 1] (default 1).
+        seed / generator: the filter's own random stream; saved in ``state_dict``.
+    """
+
+    name = "ngvi"
+
+    def __init__(
+        self,
+        model,
+        prior_mean,
+        prior_cov,
+        drift=None,
+        batch_shape=None,
+        num_steps: int = 3,
+        num_samples: int = 8,
+        step_size: float = 1.0,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ):
+        if not isinstance(num_steps, int) or num_steps < 1:
+            raise InferenceInputError(f"num_steps: expected an int >= 1, got {num_steps!r}")
+        if not isinstance(num_samples, int) or num_samples < 2 or num_samples % 2:
+            raise InferenceInputError(
+                f"num_samples: expected an even int >= 2 (antithetic pairs), got {num_samples!r}"
+            )
+        if not 0.0 < float(step_size) <= 1.0:
+            raise InferenceInputError(f"step_size: expected in (0, 1], got {step_size!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise InferenceInputError(
+                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
+            )
+        self.num_steps = num_steps
+        self.num_samples = num_samples
+        self.step_size = float(step_size)
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+        super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+
+    # ------------------------------------------------------------------ Pyro model and guide
+    def step_model(self, observation, context, prior_loc, prior_scale_tril, theta_shape=None):
+        """Pyro model of one step over a flat batch: theta ~ prior, y ~ p(y | theta).
+
+        Args:
+            observation: `(B, k)`; context: `(B, c)`; prior_loc: `(B, d)`;
+            prior_scale_tril: `(B, d, d)`; theta_shape: `(B, S)` to draw S values per run.
+        """
+        runs, draws = (prior_loc.shape[0], 1) if theta_shape is None else theta_shape
+        prior = dist.MultivariateNormal(
+            prior_loc.unsqueeze(-2), scale_tril=prior_scale_tril.unsqueeze(-3), validate_args=False
+        )
+        with pyro.plate("runs", runs, dim=-2), pyro.plate("draws", draws, dim=-1):
+            theta = pyro.sample("theta", prior)
+            self.model.observe(theta, context, observation)
+        return theta
+
+    # ------------------------------------------------------------------ algorithm
+    def _extra_state(self):
+        return {"generator_state": self.generator.get_state()}
+
+    def _load_extra_state(self, extra):
+        self.generator.set_state(extra["generator_state"])
+
+    def _log_joint_grad(self, theta, observation, context, prior_loc, prior_tril):
+        """grad_theta log p(y, theta) `(B, S, d)` through a trace of :meth:`step_model`."""
+        with torch.enable_grad():
+            theta = theta.detach().requires_grad_(True)
+            conditioned = poutine.condition(self.step_model, data={"theta": theta})
+            trace = poutine.trace(conditioned).get_trace(
+                observation, context, prior_loc, prior_tril, theta.shape[:2]
+            )
+            (grad,) = torch.autograd.grad(trace.log_prob_sum(), theta)
+        return grad
+
+    def _step(self, state, observation, context, drift_cov):
+        batch, d = self._batch_shape, self.param_dim
+        mean, cov = state["mean"], state["cov"]
+        if drift_cov is not None:
+            cov = cov + drift_cov
+        prior_loc, prior_tril, y, z = self._flat_prior(mean, cov, observation, context)
+        loc, covariance = self._natural_gradient(prior_loc, prior_tril, y, z, self.num_steps)
+        new_mean = loc.reshape(*batch, d)
+        new_cov = covariance.reshape(*batch, d, d)
+        return {"mean": new_mean, "cov": new_cov}, new_mean - mean
+
+    def _flat_prior(self, mean, cov, observation, context):
+        """The step's prior and data over one flat batch: loc `(B, d)`, scale_tril `(B, d, d)`,
+        observation `(B, k)`, context `(B, c)`."""
+        d = self.param_dim
+        prior_loc = mean.reshape(-1, d)
+        runs = prior_loc.shape[0]
+        prior_tril = robust_cholesky(cov.reshape(-1, d, d))
+        return prior_loc, prior_tril, observation.reshape(runs, -1), context.reshape(runs, -1)
+
+    def _natural_gradient(self, prior_loc, prior_tril, y, z, steps):
+        """``steps`` natural-gradient (Gauss-Newton) steps from the prior: ``(loc (B, d),
+        covariance (B, d, d))``."""
+        d = self.param_dim
+        prior_precision = torch.cholesky_inverse(prior_tril)
+        r_inv = torch.cholesky_inverse(self.model.noise_scale_tril(self.dtype, self.device))
+        if r_inv.dim() > 2:
+            r_inv = r_inv.reshape(-1, *r_inv.shape[-2:]).expand(prior_loc.shape[0], -1, -1)
+            r_inv = r_inv.unsqueeze(-3)
+        loc, precision, scale_tril = prior_loc, prior_precision, prior_tril
+        covariance = prior_tril @ prior_tril.transpose(-1, -2)
+        half = self.num_samples // 2
+        rho = self.step_size
+        for _ in range(steps):
+            eps = torch.randn(
+                prior_loc.shape[0], half, d, generator=self.generator, dtype=self.dtype
+            ).to(self.device)
+            eps = torch.cat([eps, -eps], dim=-2)  # antithetic: the sample mean of eps is 0
+            theta = loc.unsqueeze(-2) + eps @ scale_tril.transpose(-1, -2)  # (B, S, d)
+            grad = self._log_joint_grad(theta, y, z, prior_loc, prior_tril).mean(-2)
+            jac = self.model.jacobian(theta, z)  # (B, S, k, d)
+            ggn = (jac.transpose(-1, -2) @ r_inv @ jac).mean(-3)  # (B, d, d)
+            precision = symmetrize((1.0 - rho) * precision + rho * (prior_precision + ggn))
+            precision_tril = robust_cholesky(precision)
+            loc = loc + rho * torch.cholesky_solve(grad.unsqueeze(-1), precision_tril).squeeze(-1)
+            covariance = symmetrize(torch.cholesky_inverse(precision_tril))
+            scale_tril = robust_cholesky(covariance)
+        return loc, covariance

@@ -1,0 +1,175 @@
+"""Rejuvenation moves of the particle filter, as small objects (after nchopin/particles).
+
+A move runs after resampling, on the runs that resampled, and must leave the current
+(tempered) posterior invariant, or at least keep its first two moments (Liu-West):
+
+* :class:`ExactGaussianMH`: independence Metropolis-Hastings with a Gaussian proposal fitted to
+  the weighted cloud, whose target is a :class:`GaussianTarget`, the exact posterior of a model
+  whose log-likelihood is quadratic in theta (a ``LinearObservation``) under a Gaussian drift.
+* :class:`LiuWest`: shrink towards the weighted mean and jitter (Liu & West 2001); for any
+  model, but in many dimensions the cloud's covariance loses a little at every move.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from inference.errors import InferenceInputError
+
+__all__ = ["ExactGaussianMH", "GaussianTarget", "LiuWest", "Move", "MOVES"]
+
+
+@dataclass(frozen=True)
+class GaussianTarget:
+    """A tempered Gaussian posterior in information form, per run.
+
+    ``log pi(theta) = -theta^T A theta / 2 + b^T theta + const`` with
+    ``A = prior_precision + power * lik_precision`` and ``b = prior_linear + power *
+    lik_linear``: the prior is the exact predictive ``p(theta_t | y_{1:t-1})`` (the accumulated
+    sufficient statistics widened by the drift), the likelihood that of the new observation.
+
+    Attributes:
+        prior_precision, lik_precision: `(*b, d, d)`; prior_linear, lik_linear: `(*b, d)`.
+    """
+
+    prior_precision: torch.Tensor
+    prior_linear: torch.Tensor
+    lik_precision: torch.Tensor
+    lik_linear: torch.Tensor
+
+    def at(self, power: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(A (*b, d, d), b (*b, d))`` at the tempering power `(*b,)`."""
+        p = power.to(self.prior_linear.dtype)[..., None]
+        return (self.prior_precision + p.unsqueeze(-1) * self.lik_precision,
+                self.prior_linear + p * self.lik_linear)
+
+    def rows(self, index: torch.Tensor, batch_dims: int) -> GaussianTarget:
+        """The target of the flattened runs ``index`` (leading ``batch_dims`` dims flattened)."""
+        def pick(x):
+            return x.reshape(-1, *x.shape[batch_dims:])[index]
+
+        return GaussianTarget(pick(self.prior_precision), pick(self.prior_linear),
+                              pick(self.lik_precision), pick(self.lik_linear))
+
+
+class Move:
+    """Interface: ``move(particles, mean, tril, target, power, generator)``.
+
+    Args:
+        particles: `(*b, P, d)` the resampled cloud (equal weights).
+        mean, tril: `(*b, d)`, `(*b, d, d)` weighted mean and Cholesky factor of the weighted
+            covariance of the cloud before resampling.
+        target: a :class:`GaussianTarget` or None (moves with ``needs_target`` get one).
+        power: `(*b,)` the tempering power reached.
+        generator: the filter's random stream.
+
+    Returns the moved particles `(*b, P, d)`.
+    """
+
+    needs_target = False
+    name = "move"
+
+    def __call__(self, particles, mean, tril, target, power, generator):
+        raise NotImplementedError
+
+
+class ExactGaussianMH(Move):
+    """``steps`` independence Metropolis-Hastings sweeps with proposal ``N(mean, tril tril^T)``.
+
+    Works in whitened coordinates ``z = L^-1 (theta - mean)``: with ``M = L^T A L`` and
+    ``g = L^T (b - A mean)`` the log acceptance ratio needs only ``g^T z - z^T (M - I) z / 2``
+    per particle, a d x d quadratic form in float32 on the float32 proposal draws. ``M - I`` is
+    O(1) when the proposal fits the target (acceptance ~0.74 per sweep on the d = 24 point
+    mass); float32 then perturbs a log ratio by ~1e-6 nats. A particle's new value
+    ``mean + L z`` is formed once, after the last sweep, and only where a proposal was
+    accepted; particles never accepted keep their exact values.
+    """
+
+    needs_target = True
+    name = "exact-mh"
+
+    def __init__(self, steps: int = 2):
+        if not isinstance(steps, int) or steps < 1:
+            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {steps!r}")
+        self.steps = steps
+
+    def __repr__(self):
+        return f"ExactGaussianMH(steps={self.steps})"
+
+    def __call__(self, particles, mean, tril, target, power, generator):
+        prec, lin = target.at(power)
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        tril_t = tril.transpose(-1, -2)
+        whitened_prec = tril_t @ prec @ tril
+        excess = 0.5 * (whitened_prec + whitened_prec.transpose(-1, -2))
+        excess = excess - torch.eye(d, dtype=excess.dtype, device=excess.device)
+        grad = lin - (prec @ mean.unsqueeze(-1)).squeeze(-1)
+        grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
+        forms = torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
+
+        def log_ratio(z):  # log pi(mean + L z) - log q(mean + L z) + const, float64 (*b, P)
+            product = z @ forms
+            quad = (product[..., :d] * z).sum(-1)
+            return (product[..., d] - 0.5 * quad).to(torch.float64)
+
+        # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
+        # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
+        eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
+        inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
+        current = ((particles - mean.unsqueeze(-2)) @ inv_tril_t).to(torch.float32)
+        current_log_ratio = log_ratio(current)
+        moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
+        for _ in range(self.steps):
+            noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
+            noise = noise.to(particles.device)
+            proposal_log_ratio = log_ratio(noise)
+            uniform = torch.rand(*batch, num, generator=generator, dtype=torch.float64)
+            accept = uniform.to(particles.device).log() < proposal_log_ratio - current_log_ratio
+            current = torch.where(accept[..., None], noise, current)
+            current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
+            moved = moved | accept
+        proposal = mean.unsqueeze(-2) + current.to(particles.dtype) @ tril_t
+        return torch.where(moved[..., None], proposal, particles)
+
+
+class LiuWest(Move):
+    """Shrink each particle towards the weighted mean, ``a x + (1 - a) mean``, and jitter with
+    ``N(0, (1 - a^2) C)``, C the weighted covariance before resampling: the cloud keeps its
+    mean and covariance and regains distinct values. ``a = (3 delta - 1) / (2 delta)``.
+
+    Args:
+        discount: delta in (1/3, 1]; 1 disables the jitter (plain resampling).
+    """
+
+    name = "liu-west"
+
+    def __init__(self, discount: float = 0.8):
+        if not 1.0 / 3.0 < float(discount) <= 1.0:
+            raise InferenceInputError(f"discount: expected in (1/3, 1], got {discount!r}")
+        self.discount = float(discount)
+        self.shrinkage = (3.0 * self.discount - 1.0) / (2.0 * self.discount)
+
+    def __repr__(self):
+        return f"LiuWest(discount={self.discount})"
+
+    def __call__(self, particles, mean, tril, target, power, generator):
+        if self.discount >= 1.0:
+            return particles
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        a = self.shrinkage
+        jitter_tril = math.sqrt(1.0 - a * a) * tril
+        centre = ((1.0 - a) * mean).unsqueeze(-2)
+        noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
+        noise = noise.to(device=particles.device, dtype=particles.dtype)
+        return torch.baddbmm(
+            (a * particles + centre).reshape(-1, num, d),
+            noise.reshape(-1, num, d),
+            jitter_tril.transpose(-1, -2).reshape(-1, d, d),
+        ).reshape(*batch, num, d)
+
+
+#: Moves by name, for configs (``move = "liu-west"``).
+MOVES = {"exact-mh": ExactGaussianMH, "liu-west": LiuWest}
