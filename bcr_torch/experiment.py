@@ -138,6 +138,11 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
     summary["failed_solves"] = int(trace.failed_solves[-1]) if len(trace.failed_solves) else 0
     summary["diverged_runs"] = int(trace.diverged.sum())
     summary["new_models"] = float(trace.new_models.double().mean())
+    if bool(torch.isfinite(trace.ess).any()):  # a particle-filter posterior
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            summary["ess"] = run_stats(trace.ess.nanmean(0), keep)
+        summary["resamples"] = float(trace.resamples.double().mean())
     return summary
 
 

@@ -44,6 +44,10 @@ class Trace:
         diverged: `(B,)` bool, runs stopped because the state left ``divergence_bound``.
         max_state_norm: `(B,)` the largest ``|x_t|`` after priming.
         new_models: `(B,)` how often the controller adopted a new model (0 if it has none).
+        ess: `(T, B)` the particle filter's effective sample size after each step's update
+            (NaN for other backends and controllers without a filter).
+        resamples: `(B,)` the particle filter's resampling events over the run, priming
+            included (0 for other backends).
     """
 
     gain_error: torch.Tensor
@@ -59,6 +63,8 @@ class Trace:
     expected_cost: torch.Tensor
     max_state_norm: torch.Tensor
     new_models: torch.Tensor
+    ess: torch.Tensor
+    resamples: torch.Tensor
 
     @classmethod
     def empty(cls, steps: int, task: LQTask, keep_states: int = 5) -> Trace:
@@ -79,6 +85,8 @@ class Trace:
             expected_cost=torch.full((steps, B), nan, dtype=f64),
             max_state_norm=torch.zeros(B, dtype=f64),
             new_models=torch.zeros(B, dtype=torch.int64),
+            ess=torch.full((steps, B), nan, dtype=f64),
+            resamples=torch.zeros(B, dtype=torch.int64),
         )
 
     def as_dict(self) -> dict[str, torch.Tensor]:
@@ -218,6 +226,9 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             if checkpoint_path and (t + 1) % checkpoint_every == 0 and t + 1 < steps:
                 save(t + 1)
     trace.new_models = controller.new_models.clone()
+    diagnostics = controller.filter_diagnostics()
+    if diagnostics is not None:
+        trace.resamples = diagnostics["resamples"].clone()
     return trace
 
 
@@ -297,4 +308,7 @@ def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:
     params = controller.parameter_trace()
     if params is not None:
         trace.param_mean[t], trace.param_std[t] = params
+    diagnostics = controller.filter_diagnostics()
+    if diagnostics is not None:
+        trace.ess[t] = diagnostics["ess"]
     trace.failed_solves[t] = int(controller.failed_solves.sum())

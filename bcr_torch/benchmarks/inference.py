@@ -144,9 +144,10 @@ def _importance_reference(
     return _Reference(mean, cov), (float(ess.min()), float(ess.median()))
 
 
-def _run(name, model, prior_mean, prior_cov, data, runs=RUNS, **options):
+def _run(name, model, prior_mean, prior_cov, data, runs=RUNS, drift=None, **options):
     """Run a backend on the first ``runs`` runs; returns it and its ms per update."""
-    f = inf.make_filter(name, model, prior_mean, prior_cov, batch_shape=(runs,), **options)
+    f = inf.make_filter(name, model, prior_mean, prior_cov, drift=drift, batch_shape=(runs,),
+                        **options)
     contexts, observations = data
     if runs < RUNS:
         contexts, observations = [z[:runs] for z in contexts], [y[:runs] for y in observations]
@@ -167,27 +168,58 @@ def _compare(f, reference):
     return error, ratio
 
 
+def _robbins_monro():
+    """The paper's drift for the point mass: Omega_0 = (1e-3)^2 I, alpha = 0.05."""
+    return inf.RobbinsMonroDrift(1e-6 * torch.eye(24, dtype=torch.float64), 0.05)
+
+
+def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float, float]:
+    """BCR on the point mass (the paper's Robbins-Monro drift) driven by ``backend``: the gain
+    error over the config's summary window (mean over runs) and the seconds it took."""
+    from bcr_torch.config import load_config
+    from bcr_torch.experiment import build_controller, build_task, summarise
+    from bcr_torch.simulate import simulate
+
+    cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}",
+                                    f'posterior.backend="{backend}"'])
+    task = build_task(cfg)
+    start = time.perf_counter()
+    trace = simulate(task, build_controller("bcr", cfg), cfg.steps, cfg.seed)
+    seconds = time.perf_counter() - start
+    return summarise(trace, cfg.window)["gain_error"]["mean"], seconds
+
+
 def main(quick: bool = False) -> None:
+    from bcr_torch.benchmarks.timing import pinned_threads
+
+    with pinned_threads() as threads:
+        _main(quick, threads)
+
+
+def _main(quick: bool, threads: str) -> None:
     torch.set_default_dtype(torch.float64)
     # The point-mass posterior's tiny position variances produce subnormal floats, which are
     # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.
     torch.set_flush_denormal(True)
     start = time.perf_counter()
     steps = 30 if quick else 60
+    drift_steps = 30 if quick else 200
     direct_steps = 20 if quick else 40
+    loop_runs, loop_steps = (5, 200) if quick else (20, 1000)
     particles = 1000
-    # The PF costs ~100-300x the others (tempering stages, each a resample and a move over
-    # runs x particles); --quick runs it on fewer runs and scales its time to RUNS runs
-    # (its kernels are batched over runs, so time ~ runs; the factor is printed).
+    # --quick runs the PF on fewer runs and scales its time to RUNS runs (its kernels are
+    # batched over runs, so time ~ runs; the factor is printed).
     pf_runs = 20 if quick else RUNS
     ref_draws = 2000 if quick else 10000
     rows = []
     gen = torch.Generator().manual_seed(0)
 
-    def measure(problem, problem_data, reference, backends):
+    def measure(problem, problem_data, reference, backends, drift=None):
         for name, options in backends:
-            f, ms = _run(name, *problem_data, **options)
-            runs = options.get("runs", RUNS)
+            options = dict(options)
+            runs = options.pop("runs", RUNS)
+            f, ms = _run(name, *problem_data, runs=runs, drift=drift() if drift else None,
+                         **options)
             rows.append((problem, name, ms * RUNS / runs, runs, *_compare(f, reference)))
 
     problem_data = _point_mass_data(steps, gen)
@@ -196,17 +228,30 @@ def main(quick: bool = False) -> None:
         ("kalman", {}),
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
-        ("svi", {"num_steps": 1}),
+        ("svi", {}),
+        ("ngvi", {"num_steps": 1}),
     ])
+    drift_data = _point_mass_data(drift_steps, torch.Generator().manual_seed(1))
+    drift_reference, _ = _run("kalman", *drift_data, drift=_robbins_monro())
+    measure("point mass, RM drift", drift_data, drift_reference, [
+        ("ukf", {"preset": "unweighted"}),
+        ("pf", {"num_particles": particles, "runs": pf_runs}),
+        ("svi", {}),
+        ("ngvi", {"num_steps": 1}),
+    ], drift=_robbins_monro)
     problem_data = _direct_data(direct_steps, gen)
     reference, ess = _importance_reference(*problem_data, ref_draws)
     measure("direct (d=10)", problem_data, reference, [
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
-        ("svi", {"num_steps": 3}),
+        ("svi", {}),
+        ("ngvi", {"num_steps": 3}),
     ])
-    print(f"inference backends, {RUNS} runs, float64, torch threads={torch.get_num_threads()}")
-    print(f"point mass: {steps} updates, reference = exact Kalman filter")
+    loop = {name: _closed_loop_gain_error(name, loop_runs, loop_steps)
+            for name in ("kalman", "pf", "svi", "ngvi")}
+    print(f"inference backends, {RUNS} runs, float64, {threads}")
+    print(f"point mass: {steps} updates, reference = exact Kalman filter; with Robbins-Monro "
+          f"drift: {drift_steps} updates, reference = the Kalman filter with the same drift")
     print(
         f"direct: {direct_steps} updates, reference = exact posterior by importance sampling "
         f"({ref_draws} draws per run, 3 adaptive rounds; ESS min {ess[0]:.0%}, "
@@ -218,9 +263,44 @@ def main(quick: bool = False) -> None:
             f"x{RUNS // pf_runs} to {RUNS} runs; its error columns are over those runs"
         )
     print(
-        f"{'problem':<18} {'backend':<7} {'ms/update':>10} {'runs':>5} {'error (sd)':>11} "
+        f"{'problem':<21} {'backend':<7} {'ms/update':>10} {'runs':>5} {'error (sd)':>11} "
         f"{'sd ratio':>9}"
     )
     for problem, name, ms, runs, error, ratio in rows:
-        print(f"{problem:<18} {name:<7} {ms:>10.3f} {runs:>5} {error:>11.3g} {ratio:>9.3f}")
+        print(f"{problem:<21} {name:<7} {ms:>10.3f} {runs:>5} {error:>11.3g} {ratio:>9.3f}")
+    print(f"\nBCR on the point mass (Robbins-Monro drift), {loop_runs} runs x {loop_steps} "
+          "steps, gain error over the summary window:")
+    for name, (gain, seconds) in loop.items():
+        ratio = gain / loop["kalman"][0]
+        print(f"  {name:<7} {gain:8.3f}   ({seconds:.0f} s)   / kalman {ratio:.2f}x")
+    _print_targets(rows, loop)
     print(f"total {time.perf_counter() - start:.1f} s")
+
+
+def _print_targets(rows, loop) -> None:
+    """The issue's targets beside what this run measured."""
+    got = {(problem, name): (ms, error, ratio) for problem, name, ms, _, error, ratio in rows}
+    drift_pf = got["point mass, RM drift", "pf"]
+    targets = [
+        ("PF, point mass, RM drift, ms per update", f"{drift_pf[0]:.0f}", "<= 20",
+         drift_pf[0] <= 20),
+        ("PF error vs Kalman (sd) / sd ratio, RM drift", f"{drift_pf[1]:.3f} / {drift_pf[2]:.3f}",
+         "<= 0.05 / 0.9-1.1", drift_pf[1] <= 0.05 and 0.9 <= drift_pf[2] <= 1.1),
+        ("BCR gain error pf / kalman", f"{loop['pf'][0] / loop['kalman'][0]:.2f}x", "<= 1.2x",
+         loop["pf"][0] <= 1.2 * loop["kalman"][0]),
+        ("PF, direct, error vs IS (sd)", f"{got['direct (d=10)', 'pf'][1]:.2f}", "<= 0.5",
+         got["direct (d=10)", "pf"][1] <= 0.5),
+        ("SVI, point mass, error vs Kalman (sd), RM drift",
+         f"{got['point mass, RM drift', 'svi'][1]:.3f}", "<= 0.1",
+         got["point mass, RM drift", "svi"][1] <= 0.1),
+        ("SVI, direct, error (sd)", f"{got['direct (d=10)', 'svi'][1]:.2f}", "<= 1.0",
+         got["direct (d=10)", "svi"][1] <= 1.0),
+        ("SVI ms per update (point mass)", f"{got['point mass (d=24)', 'svi'][0]:.1f}", "<= 20",
+         got["point mass (d=24)", "svi"][0] <= 20),
+        ("BCR gain error svi / kalman", f"{loop['svi'][0] / loop['kalman'][0]:.2f}x", "<= 1.2x",
+         loop["svi"][0] <= 1.2 * loop["kalman"][0]),
+    ]
+    print("\ntargets:")
+    print(f"  {'what':<48} {'measured':>17} {'target':>18}  met")
+    for what, measured, target, met in targets:
+        print(f"  {what:<48} {measured:>17} {target:>18}  {'yes' if met else 'NO'}")

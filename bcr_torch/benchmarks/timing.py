@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
+
+import torch
 
 
 def best_time(fn: Callable[[], object], min_seconds: float = 0.2, repeats: int = 5) -> float:
@@ -23,3 +26,24 @@ def best_time(fn: Callable[[], object], min_seconds: float = 0.2, repeats: int =
             fn()
         best = min(best, (time.perf_counter() - start) / calls)
     return best
+
+
+@contextlib.contextmanager
+def pinned_threads():
+    """Pin numpy/scipy BLAS threads to torch's intra-op thread count for a benchmark, restore
+    them (and torch's default dtype) afterwards; yields a line naming both counts.
+
+    An unpinned BLAS on a loaded machine is many times slower than a pinned one and distorts
+    any comparison; threadpoolctl is the maintained way to set it from Python.
+    """
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    torch_threads = torch.get_num_threads()
+    dtype = torch.get_default_dtype()
+    with threadpool_limits(limits=torch_threads):
+        blas = sorted({pool["num_threads"] for pool in threadpool_info()}) or [torch_threads]
+        try:
+            yield (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
+                   f"{','.join(map(str, blas))}")
+        finally:
+            torch.set_default_dtype(dtype)

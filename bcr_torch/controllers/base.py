@@ -62,6 +62,10 @@ class Controller(ABC):
         """Posterior mean and std of the first parameter, `(B,)` each, for the figures."""
         return None
 
+    def filter_diagnostics(self) -> dict[str, torch.Tensor] | None:
+        """``{"ess": (B,), "resamples": (B,)}`` of a particle-filter posterior, else None."""
+        return None
+
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         return {"gain": self.gain.clone(), "failed_solves": self.failed_solves.clone(),
@@ -92,6 +96,11 @@ class PosteriorController(Controller):
         if self.filter is None:
             return None
         return self.filter.mean[:, 0], self.filter.covariance[:, 0, 0].clamp_min(0).sqrt()
+
+    def filter_diagnostics(self):
+        if self.filter is None or not hasattr(self.filter, "resample_count"):
+            return None
+        return {"ess": self.filter.effective_sample_size, "resamples": self.filter.resample_count}
 
     def _extra_state(self):
         return {"filter": self.filter.state_dict()} if self.filter is not None else {}

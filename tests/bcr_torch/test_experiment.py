@@ -16,7 +16,8 @@ def test_a_run_that_diverges_inside_the_window_is_excluded():
                   failed_solves=torch.zeros(steps, dtype=torch.int64),
                   diverged=torch.tensor([False, False, True]), expected_cost=zeros.clone(),
                   max_state_norm=torch.zeros(runs, dtype=torch.float64),
-                  new_models=torch.zeros(runs, dtype=torch.int64))
+                  new_models=torch.zeros(runs, dtype=torch.int64), ess=zeros.clone(),
+                  resamples=torch.zeros(runs, dtype=torch.int64))
     trace.gain_error[:, 2] = 100.0
     trace.gain_error[8:, 2] = float("nan")  # run 2 diverged at step 8, inside the window
     summary = summarise(trace, window=5)
