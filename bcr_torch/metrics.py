@@ -40,7 +40,11 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
         Stein series "converge" on an unstable loop).
     """
     closed = F - G @ K
-    stable = torch.linalg.eigvals(closed).abs().amax(-1) < 1
+    finite = torch.isfinite(closed).all(-1).all(-1)
+    # eigvals of a matrix with NaN/inf makes LAPACK fail (and hang here): zero those first.
+    safe = torch.where(finite[..., None, None], closed, 0.0)
+    stable = finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
+    closed = safe
     sigma, converged = solve_stein(closed, noise_cov)
     stage = Q + K.mT @ R @ K
     value = (stage * sigma).sum((-2, -1))  # trace(stage Sigma), both symmetric

@@ -14,7 +14,14 @@ import torch
 from inference._linalg import robust_cholesky
 from inference.base import Filter
 from inference.errors import InferenceInputError
-from inference.particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
+from inference.particle_moves import (
+    MOVES,
+    ConditionalRandomWalkMH,
+    ExactGaussianMH,
+    GaussianTarget,
+    LiuWest,
+    Move,
+)
 
 __all__ = ["ParticleFilter", "systematic_resample"]
 
@@ -40,7 +47,10 @@ def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.T
     num = weights.shape[-1]
     cdf = torch.cumsum(weights, dim=-1)
     cdf[..., -1] = 1.0
-    counts = torch.floor(cdf * num - uniform).add_(1.0).clamp_(0, num).to(torch.int64)
+    # NaN weights (a run whose likelihood broke down) give valid indices here; the run's NaN
+    # log-weights then make the filter reject its update and flag it in ``ok``.
+    positions = torch.nan_to_num(cdf * num - uniform, nan=0.0)
+    counts = torch.floor(positions).add_(1.0).clamp_(0, num).to(torch.int64)
     hist = torch.zeros(*weights.shape[:-1], num + 1, dtype=torch.int64, device=weights.device)
     hist.scatter_add_(-1, counts, torch.ones_like(counts))
     return torch.cumsum(hist[..., :num], dim=-1).clamp_(max=num - 1)
@@ -156,9 +166,14 @@ class ParticleFilter(Filter):
             raise InferenceInputError(
                 f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
             )
+        from inference.models import ObservationModel
+
         exact = _has_quadratic_likelihood(model)
         self.move = _make_move(move, exact, mh_steps, discount)
+        self.conditional_move = ConditionalRandomWalkMH(mh_steps)
         optimal = isinstance(model, LinearObservation) and drift is not None
+        gaussian = type(model).observe is ObservationModel.observe
+        linearizable = gaussian and drift is not None
         if proposal not in _PROPOSALS:
             raise InferenceInputError(f"proposal: expected one of {list(_PROPOSALS)}, "
                                       f"got {proposal!r}")
@@ -167,7 +182,14 @@ class ParticleFilter(Filter):
                 "proposal: 'locally-optimal' needs a LinearObservation model and a drift "
                 "(without drift the proposal cannot move a particle); use 'bootstrap' or 'auto'"
             )
-        self.proposal = "locally-optimal" if proposal != "bootstrap" and optimal else "bootstrap"
+        if proposal == "linearized" and not linearizable:
+            raise InferenceInputError(
+                "proposal: 'linearized' needs a Gaussian-noise model (the default observe) and "
+                "a drift; use 'bootstrap' or 'auto'")
+        if proposal == "auto":
+            proposal = ("locally-optimal" if optimal else
+                        "linearized" if linearizable else "bootstrap")
+        self.proposal = proposal
         self.exact = exact
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
@@ -239,14 +261,17 @@ class ParticleFilter(Filter):
         self.generator.set_state(extra["generator_state"])
 
     # ------------------------------------------------------------------ algorithm
-    def _log_likelihood(self, observation, particles, context):
-        """log p(y | theta) up to a constant, `(*b, P)` float64, closed form if Gaussian."""
+    def _log_likelihood(self, observation, particles, context, rows=None):
+        """log p(y | theta) up to a constant, `(*b, P)` float64, closed form if Gaussian;
+        ``rows`` picks the flattened runs whose noise factors apply (a subset of the runs)."""
         from inference.models import ObservationModel
 
         if type(self.model).observe is not ObservationModel.observe:
             return self.model.log_likelihood(observation, particles, context).to(torch.float64)
         residual = observation.unsqueeze(-2) - self.model.predict(particles, context)
         inv_tril = self._noise_inverse_tril()
+        if rows is not None and inv_tril.dim() > 2:
+            inv_tril = inv_tril.reshape(-1, 1, *inv_tril.shape[-2:])[rows]
         white = residual @ inv_tril.transpose(-1, -2)
         return (-0.5 * white.square().sum(-1)).to(torch.float64)
 
@@ -282,8 +307,10 @@ class ParticleFilter(Filter):
                                     b_t.expand(*batch, d))
         remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
         innovation_shift = None
-        if self.proposal == "locally-optimal":
-            particles, log_weights, adapted, resampled, innovation_shift = self._locally_optimal(
+        if self.proposal in ("locally-optimal", "linearized"):
+            adapt = self._locally_optimal if self.proposal == "locally-optimal" \
+                else self._linearized
+            particles, log_weights, adapted, resampled, innovation_shift = adapt(
                 particles, log_weights, observation, context, drift_cov.expand(*batch, d, d),
                 target, threshold)
             remaining = torch.where(adapted, 0.0, remaining)
@@ -300,6 +327,7 @@ class ParticleFilter(Filter):
             if not bool((remaining > 0).any()):
                 break
             log_lik = self._log_likelihood(observation, particles, context)
+            log_lik = torch.where(torch.isnan(log_lik), -math.inf, log_lik)
             active = remaining > 0
             if self.tempering and stage + 1 < self.max_stages:
                 power = _increment_active(log_weights, log_lik, remaining, active, threshold)
@@ -395,6 +423,90 @@ class ParticleFilter(Filter):
         log_weights = torch.where(adapted[..., None], log_w, log_weights)
         return particles, log_weights, adapted, resample.to(torch.int64), shift
 
+    def _linearized(self, particles, log_weights, observation, context, drift_cov, target,
+                    threshold):
+        """The adapted step for a nonlinear model: the locally optimal proposal of the model
+        linearised at the cloud's mean (``H`` its Jacobian there, one per run, so the proposal
+        covariance is shared), importance-corrected: ``w *= p(y | theta_t) p(theta_t |
+        theta_{t-1}) / q(theta_t | theta_{t-1})``. Where the ESS falls below ``threshold``:
+        systematic resampling and :class:`ConditionalRandomWalkMH` on each particle's new
+        value given its own previous one. Runs below ``ess_floor * threshold`` go to the
+        tempered step. Same returns as :meth:`_locally_optimal`."""
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        weights = log_weights.exp()
+        cloud_mean, cloud_cov = _weighted_moments(particles, weights)
+        h = self.model.jacobian(cloud_mean, context).to(self.dtype)  # (*b, k, d)
+        k = h.shape[-2]
+        r = self.model.noise_covariance(self.dtype, self.device)
+        h_omega = h @ drift_cov
+        s_cov = h_omega @ h.transpose(-1, -2) + r
+        s_tril = robust_cholesky(s_cov)
+        gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T, (*b, k, d)
+        predicted = self.model.predict(particles, context)  # (*b, P, k)
+        omega_tril = robust_cholesky(drift_cov)
+        r_tril = self.model.noise_scale_tril(self.dtype, self.device)
+        if r_tril.dim() > 2:
+            r_tril = r_tril.unsqueeze(-3)
+        omega = self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
+        v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
+        centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means
+        moved = centre + omega - (omega @ h.transpose(-1, -2) + v) @ gain_t
+        sigma = drift_cov - gain_t.transpose(-1, -2) @ s_cov @ gain_t
+        sigma_tril = robust_cholesky(0.5 * (sigma + sigma.transpose(-1, -2)))
+
+        def white_sq(x, tril):  # |L^-1 x|^2 per particle, x (*b, P, d)
+            solved = torch.linalg.solve_triangular(tril, x.transpose(-1, -2), upper=False)
+            return solved.square().sum(-2).to(torch.float64)
+
+        log_ratio = (-0.5 * white_sq(moved - particles, omega_tril)
+                     + 0.5 * white_sq(moved - centre, sigma_tril))  # log p/q, up to constants
+        increment = self._log_likelihood(observation, moved, context) + log_ratio
+        # A particle whose weight is not a number (an overflow far out in the tails) gets none.
+        increment = torch.where(torch.isnan(increment), -math.inf, increment)
+        log_w = torch.log_softmax(log_weights + increment, dim=-1)
+        ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
+        # Runs with no finite weight left (ess NaN) go to the tempered step.
+        adapted = (ess >= self.ess_floor * threshold) & torch.isfinite(moved).all(-1).all(-1)
+        resample = adapted & (ess < threshold)
+        if bool(resample.any()):
+            uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
+            ancestors = systematic_resample(log_w.exp(), uniform.to(self.device))
+            ancestors = torch.where(resample[..., None], ancestors,
+                                    torch.arange(num, device=self.device))
+            offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
+            flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
+
+            def pick(x):
+                return x.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
+
+            previous, chosen = pick(particles), pick(moved)
+            rows = resample.reshape(-1).nonzero().squeeze(-1)
+
+            def sub(x):
+                return x.reshape(-1, *x.shape[len(batch):])[rows]
+
+            new_mean, new_cov = _weighted_moments(moved, log_w.exp())
+            z_rows = sub(context)
+            y_rows = sub(observation)
+
+            def log_likelihood(theta):
+                return self._log_likelihood(y_rows, theta, z_rows, rows)
+
+            shifted = self.conditional_move(
+                sub(chosen), sub(previous), sub(omega_tril), log_likelihood,
+                robust_cholesky(sub(new_cov)), self.generator)
+            moved = chosen.reshape(-1, num, d).index_copy(0, rows, shifted).reshape(
+                *batch, num, d)
+            log_w = torch.where(resample[..., None], -math.log(num), log_w)
+        # The Robbins-Monro innovation from the cloud's moments, linearised at its mean.
+        c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
+        c_tril = robust_cholesky(h @ c_h + r)
+        innovation = observation - (weights.to(self.dtype).unsqueeze(-2) @ predicted).squeeze(-2)
+        shift = (c_h @ torch.cholesky_solve(innovation.unsqueeze(-1), c_tril)).squeeze(-1)
+        particles = torch.where(adapted[..., None, None], moved, particles)
+        log_weights = torch.where(adapted[..., None], log_w, log_weights)
+        return particles, log_weights, adapted, resample.to(torch.int64), shift
+
     def _resample_move_subset(self, particles, log_weights, resample, target, power):
         """:meth:`_resample_move` computed only on the runs that resample (often a few)."""
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
@@ -436,7 +548,7 @@ class ParticleFilter(Filter):
         return draws
 
 
-_PROPOSALS = ("auto", "locally-optimal", "bootstrap")
+_PROPOSALS = ("auto", "locally-optimal", "linearized", "bootstrap")
 
 
 def _make_move(move, exact: bool, mh_steps: int, discount: float) -> Move:

@@ -8,6 +8,8 @@ A move runs after resampling, on the runs that resampled, and must leave the cur
   whose log-likelihood is quadratic in theta (a ``LinearObservation``) under a Gaussian drift.
 * :class:`LiuWest`: shrink towards the weighted mean and jitter (Liu & West 2001); for any
   model, but in many dimensions the cloud's covariance loses a little at every move.
+* :class:`ConditionalRandomWalkMH`: for the linearised proposal under a drift, random-walk MH
+  on each particle's new value given its own previous one (any likelihood).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import torch
 
 from inference.errors import InferenceInputError
 
-__all__ = ["ExactGaussianMH", "GaussianTarget", "LiuWest", "Move", "MOVES"]
+__all__ = ["ConditionalRandomWalkMH", "ExactGaussianMH", "GaussianTarget", "LiuWest", "Move",
+           "MOVES"]
 
 
 @dataclass(frozen=True)
@@ -173,3 +176,56 @@ class LiuWest(Move):
 
 #: Moves by name, for configs (``move = "liu-west"``).
 MOVES = {"exact-mh": ExactGaussianMH, "liu-west": LiuWest}
+
+
+class ConditionalRandomWalkMH:
+    """Metropolis-Hastings on ``theta_t`` given each particle's own ``theta_{t-1}``.
+
+    After resampling a cloud drawn by a (linearised) proposal, each particle i keeps its
+    ancestor's previous value ``prev_i`` and is moved by ``steps`` random-walk sweeps
+    ``theta' = theta + scale * L eps`` (L the Cholesky factor of the cloud's covariance)
+    targeting ``N(theta; prev_i, Omega) p(y_t | theta)``, the exact conditional posterior of
+    the new value: any likelihood, no full history needed. Needs a drift (``Omega > 0``).
+
+    Args:
+        steps: sweeps (default 2); scale: random-walk step relative to the cloud's spread
+            (default ``2.38 / sqrt(d)``, Roberts & Rosenthal's optimum for a Gaussian target).
+    """
+
+    name = "conditional-mh"
+
+    def __init__(self, steps: int = 2, scale: float | None = None):
+        if not isinstance(steps, int) or steps < 1:
+            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {steps!r}")
+        if scale is not None and not scale > 0:
+            raise InferenceInputError(f"scale: expected a positive number, got {scale!r}")
+        self.steps, self.scale = steps, scale
+
+    def __repr__(self):
+        return f"ConditionalRandomWalkMH(steps={self.steps}, scale={self.scale})"
+
+    def __call__(self, particles, previous, drift_tril, log_likelihood, proposal_tril,
+                 generator):
+        """particles, previous `(*b, P, d)`; drift_tril, proposal_tril `(*b, d, d)`;
+        ``log_likelihood(theta (*b, P, d)) -> (*b, P)``. Returns the moved particles."""
+        d = particles.shape[-1]
+        scale = self.scale if self.scale is not None else 2.38 / math.sqrt(d)
+        eye = torch.eye(d, dtype=drift_tril.dtype, device=drift_tril.device)
+        inv_drift_t = torch.linalg.solve_triangular(
+            drift_tril, eye.expand_as(drift_tril), upper=False).transpose(-1, -2)
+        step_t = (scale * proposal_tril).transpose(-1, -2)
+
+        def log_target(theta):
+            white = (theta - previous) @ inv_drift_t
+            return log_likelihood(theta) - 0.5 * white.square().sum(-1).to(torch.float64)
+
+        current = log_target(particles)
+        for _ in range(self.steps):
+            noise = torch.randn(particles.shape, generator=generator, dtype=torch.float32)
+            proposal = particles + noise.to(particles.dtype) @ step_t
+            candidate = log_target(proposal)
+            uniform = torch.rand(current.shape, generator=generator, dtype=torch.float64)
+            accept = uniform.log() < candidate - current
+            particles = torch.where(accept[..., None], proposal, particles)
+            current = torch.where(accept, candidate, current)
+        return particles

@@ -51,6 +51,7 @@ class SVIFilter(NaturalGradientFilter):
         init: ``"gauss-newton"`` (default) or ``"prior"``, see the module docstring.
         init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3).
         num_samples: Monte Carlo draws of those steps, even (default 8, antithetic).
+        step_size: the damping rho in (0, 1] of those steps (default 1).
         seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
             draws inside SVI use torch's global generator, which is saved and restored
             around each update and seeded from the filter's stream, so runs are repeatable
@@ -62,7 +63,7 @@ class SVIFilter(NaturalGradientFilter):
     def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None,
                  num_steps: int = 5, num_particles: int = 8, lr: float = 0.01,
                  elbo: str = "meanfield", init: str = "gauss-newton", init_steps: int = 3,
-                 num_samples: int = 8, seed: int = 0,
+                 num_samples: int = 8, step_size: float = 1.0, seed: int = 0,
                  generator: torch.Generator | None = None):
         if not isinstance(num_particles, int) or num_particles < 1:
             raise InferenceInputError(
@@ -78,8 +79,8 @@ class SVIFilter(NaturalGradientFilter):
         self.num_particles, self.lr = num_particles, float(lr)
         self.elbo_name, self.init, self.init_steps = elbo, init, init_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape,
-                         num_steps=num_steps, num_samples=num_samples, seed=seed,
-                         generator=generator)
+                         num_steps=num_steps, num_samples=num_samples, step_size=step_size,
+                         seed=seed, generator=generator)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,
@@ -131,7 +132,14 @@ class SVIFilter(NaturalGradientFilter):
             init_tril = robust_cholesky(init_cov)
         else:
             init_loc, init_tril = prior_loc, prior_tril
+        # A run whose start is not finite (its data sent the Gauss-Newton step astray) is
+        # optimised from its prior so that it cannot disturb the others, then rejected (NaN):
+        # the filter keeps its old state and flags it in ``ok``.
+        bad = ~(torch.isfinite(init_loc).all(-1) & torch.isfinite(init_tril).all(-1).all(-1))
+        init_loc = torch.where(bad[:, None], prior_loc, init_loc)
+        init_tril = torch.where(bad[:, None, None], prior_tril, init_tril)
         loc, tril = self._svi(y, z, prior_loc, prior_tril, init_loc.detach(), init_tril.detach())
+        loc = torch.where(bad[:, None], torch.nan, loc)
         new_mean = loc.reshape(*batch, d)
         new_cov = (tril @ tril.transpose(-1, -2)).reshape(*batch, d, d)
         return {"mean": new_mean, "cov": 0.5 * (new_cov + new_cov.transpose(-1, -2))}, \
@@ -146,7 +154,8 @@ class SVIFilter(NaturalGradientFilter):
         svi = SVI(self.svi_model, self.guide, optimiser, loss)
         seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
         store = pyro.get_param_store()
-        with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad():
+        with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad(), \
+                pyro.validation_enabled(False):
             torch.manual_seed(seed)
             for _ in range(self.num_steps):
                 svi.step(y, z, prior_loc, prior_tril, init_loc, init_tril)

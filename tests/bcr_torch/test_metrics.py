@@ -193,3 +193,12 @@ def test_docs_price_of_sampling_snippet_runs(capsys):
     finally:
         torch.set_num_threads(threads)
     assert "posterior-mean gains" in capsys.readouterr().out
+
+
+def test_a_non_finite_gain_has_infinite_cost_and_does_not_reach_lapack():
+    eye = torch.eye(2, dtype=F64)
+    K = torch.stack([torch.full((2, 2), float("nan"), dtype=F64), torch.full((2, 2), math.inf,
+                                                                               dtype=F64),
+                     0.5 * eye])
+    J = stationary_cost(0.9 * eye, eye, eye, eye, K, eye)
+    assert math.isinf(float(J[0])) and math.isinf(float(J[1])) and math.isfinite(float(J[2]))

@@ -179,3 +179,32 @@ def test_kalman_stays_symmetric_psd_1e5_steps():
         f.update(y[t], z[t])
     assert torch.equal(f.covariance, f.covariance.mT)
     assert bool((torch.linalg.eigvalsh(f.covariance) > 0).all())
+
+
+def test_linearized_proposal_is_exact_on_a_linear_model_seen_as_nonlinear():
+    """A linear model wrapped as a FunctionObservation: the PF cannot know it is linear, so it
+    linearises (at the cloud mean, which is exact here) and moves by conditional MH; it must
+    match the Kalman filter. Seeded, 8 runs x 100 steps, d = 6, 2000 particles, random-walk
+    drift; measured mean error 0.056 sd, sd ratio 0.99."""
+    d, k, steps = 6, 2, 100
+    model, z, y = random_linear_problem(d, k, steps, (RUNS,), noise=0.5, seed=1)
+
+    def predict(theta, context):  # theta (*b, [P,] d), context (*b, [1,] c)
+        h = model.matrix(context)
+        return (h @ theta.unsqueeze(-1)).squeeze(-1)
+
+    wrapped = inf.FunctionObservation(predict, model.noise_cov, d, k)
+    eye = torch.eye(d, dtype=torch.float64)
+    zero = torch.zeros(d, dtype=torch.float64)
+    exact = inf.KalmanFilter(model, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (RUNS,))
+    pf = inf.ParticleFilter(wrapped, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (RUNS,),
+                            num_particles=2000)
+    assert pf.proposal == "linearized" and isinstance(pf.move, inf.LiuWest)
+    for t in range(steps):
+        exact.update(y[t], z[t])
+        pf.update(y[t], z[t])
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    assert float(((pf.mean - exact.mean).abs() / sd).mean()) < 0.15
+    ratio = pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd
+    assert abs(float(ratio.mean()) - 1) < 0.1
+    assert int(pf.last_stages.max()) == 0  # late updates take the adapted step
