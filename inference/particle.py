@@ -190,6 +190,10 @@ class ParticleFilter(Filter):
             proposal = ("locally-optimal" if optimal else
                         "linearized" if linearizable else "bootstrap")
         self.proposal = proposal
+        from inference.drift import Drift
+
+        # Only an adaptive drift (Robbins-Monro) needs the innovation of each step.
+        self._adaptive_drift = drift is not None and type(drift).adapt is not Drift.adapt
         self.exact = exact
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
@@ -381,13 +385,16 @@ class ParticleFilter(Filter):
         white = torch.linalg.solve_triangular(s_tril, residual.transpose(-1, -2), upper=False)
         log_w = torch.log_softmax(log_weights - 0.5 * white.square().sum(-2).to(torch.float64),
                                   dim=-1)
-        # The cloud's own Kalman gain and innovation: C = cov + Omega predicted from the cloud's
-        # moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
-        cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
-        c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)  # (*b, d, k)
-        c_tril = robust_cholesky(h @ c_h + r)
-        cloud_innovation = observation - (h @ cloud_mean.unsqueeze(-1)).squeeze(-1)
-        shift = (c_h @ torch.cholesky_solve(cloud_innovation.unsqueeze(-1), c_tril)).squeeze(-1)
+        shift = None
+        if self._adaptive_drift:
+            # The cloud's own Kalman gain and innovation: C = cov + Omega predicted from the
+            # cloud's moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
+            cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
+            c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)  # (*b, d, k)
+            c_tril = robust_cholesky(h @ c_h + r)
+            cloud_innovation = observation - (h @ cloud_mean.unsqueeze(-1)).squeeze(-1)
+            shift = (c_h @ torch.cholesky_solve(cloud_innovation.unsqueeze(-1),
+                                                c_tril)).squeeze(-1)
         ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
         adapted = ess >= self.ess_floor * threshold
         resample = adapted & (ess < threshold)
@@ -419,6 +426,8 @@ class ParticleFilter(Filter):
             sub = self.move(sub, mean, robust_cholesky(cov), target.rows(rows, len(batch)),
                             power, self.generator)
             moved = flat.index_copy(0, rows, sub).reshape(moved.shape)
+        if bool(adapted.all()):  # the usual late update: no copies
+            return moved, log_w, adapted, resample.to(torch.int64), shift
         particles = torch.where(adapted[..., None, None], moved, particles)
         log_weights = torch.where(adapted[..., None], log_w, log_weights)
         return particles, log_weights, adapted, resample.to(torch.int64), shift
@@ -498,11 +507,15 @@ class ParticleFilter(Filter):
             moved = chosen.reshape(-1, num, d).index_copy(0, rows, shifted).reshape(
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
-        # The Robbins-Monro innovation from the cloud's moments, linearised at its mean.
-        c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
-        c_tril = robust_cholesky(h @ c_h + r)
-        innovation = observation - (weights.to(self.dtype).unsqueeze(-2) @ predicted).squeeze(-2)
-        shift = (c_h @ torch.cholesky_solve(innovation.unsqueeze(-1), c_tril)).squeeze(-1)
+        shift = None
+        if self._adaptive_drift:  # the Robbins-Monro innovation from the cloud, linearised
+            c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
+            c_tril = robust_cholesky(h @ c_h + r)
+            innovation = observation - (weights.to(self.dtype).unsqueeze(-2)
+                                        @ predicted).squeeze(-2)
+            shift = (c_h @ torch.cholesky_solve(innovation.unsqueeze(-1), c_tril)).squeeze(-1)
+        if bool(adapted.all()):  # the usual late update: no copies
+            return moved, log_w, adapted, resample.to(torch.int64), shift
         particles = torch.where(adapted[..., None, None], moved, particles)
         log_weights = torch.where(adapted[..., None], log_w, log_weights)
         return particles, log_weights, adapted, resample.to(torch.int64), shift
