@@ -399,12 +399,7 @@ class ParticleFilter(Filter):
         adapted = ess >= self.ess_floor * threshold
         resample = adapted & (ess < threshold)
         if bool(resample.any()):
-            uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
-            ancestors = systematic_resample(log_w.exp(), uniform.to(self.device))
-            ancestors = torch.where(resample[..., None], ancestors,
-                                    torch.arange(num, device=self.device))
-            offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
-            flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
+            flat_index = self._ancestor_rows(log_w, resample)
             particles = particles.reshape(-1, d).index_select(0, flat_index).reshape(
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
@@ -478,12 +473,7 @@ class ParticleFilter(Filter):
         adapted = (ess >= self.ess_floor * threshold) & torch.isfinite(moved).all(-1).all(-1)
         resample = adapted & (ess < threshold)
         if bool(resample.any()):
-            uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
-            ancestors = systematic_resample(log_w.exp(), uniform.to(self.device))
-            ancestors = torch.where(resample[..., None], ancestors,
-                                    torch.arange(num, device=self.device))
-            offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
-            flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
+            flat_index = self._ancestor_rows(log_w, resample)
 
             def pick(x):
                 return x.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
@@ -519,6 +509,17 @@ class ParticleFilter(Filter):
         particles = torch.where(adapted[..., None, None], moved, particles)
         log_weights = torch.where(adapted[..., None], log_w, log_weights)
         return particles, log_weights, adapted, resample.to(torch.int64), shift
+
+    def _ancestor_rows(self, log_weights, resample):
+        """Rows of the flattened cloud `(*b * P,)` after systematic resampling of the runs
+        ``resample`` `(*b,)` (the others keep their own particles, in order)."""
+        batch, num = log_weights.shape[:-1], log_weights.shape[-1]
+        uniform = torch.rand(*batch, 1, generator=self.generator, dtype=torch.float64)
+        ancestors = systematic_resample(log_weights.exp(), uniform.to(self.device))
+        ancestors = torch.where(resample[..., None], ancestors,
+                                torch.arange(num, device=self.device))
+        offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
+        return (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
 
     def _resample_move_subset(self, particles, log_weights, resample, target, power):
         """:meth:`_resample_move` computed only on the runs that resample (often a few)."""
