@@ -90,7 +90,13 @@ class ParticleFilter(Filter):
        ``(theta + omega) + K (y - H (theta + omega) - v)``, ``omega ~ N(0, Omega)``,
        ``v ~ N(0, R)``, which has exactly that mean and covariance and never factorises the
        (possibly singular) ``Omega - K S K^T``. A run takes this step when the new weights
-       keep ESS >= ``ess_threshold * P``;
+       keep ESS >= ``ess_floor * ess_threshold * P`` (below ``ess_threshold * P`` it is
+       resampled first and rejuvenated by the exact MH move afterwards).
+       ``proposal="linearized"`` (opt-in, for Gaussian-noise nonlinear models under a
+       drift) does the same for the model linearised at the cloud's mean, importance-
+       corrected, with :class:`~inference.particle_moves.ConditionalRandomWalkMH` after a
+       resampling; with a small drift that move barely moves and the cloud degenerates, so
+       it is not the default (docs/inference.md);
     2. otherwise **tempered resample-move** (and always for ``proposal="bootstrap"``): the
        particles drift by ``N(0, Omega)`` and the likelihood is applied in powers
        ``phi_1 + phi_2 + ... = 1``, each chosen per run (log-space bisection) so that ESS
@@ -110,8 +116,10 @@ class ParticleFilter(Filter):
         num_particles: P (default 1000).
         ess_threshold: the resampling trigger and the ESS target of a tempering stage, as a
             fraction of P (default 0.5).
-        proposal: ``"auto"`` (locally optimal where available), ``"locally-optimal"`` or
-            ``"bootstrap"``.
+        proposal: ``"auto"`` (locally optimal where available, else bootstrap),
+            ``"locally-optimal"``, ``"linearized"`` or ``"bootstrap"``.
+        ess_floor: below ``ess_floor * ess_threshold * P`` after the adapted step's weights
+            a run takes the tempered step instead (default 0.1).
         move: ``"auto"`` (``"exact-mh"`` where the model's likelihood is quadratic, else
             ``"liu-west"``), a name of :data:`~inference.particle_moves.MOVES`, or a
             :class:`~inference.particle_moves.Move` object.
@@ -187,8 +195,9 @@ class ParticleFilter(Filter):
                 "proposal: 'linearized' needs a Gaussian-noise model (the default observe) and "
                 "a drift; use 'bootstrap' or 'auto'")
         if proposal == "auto":
-            proposal = ("locally-optimal" if optimal else
-                        "linearized" if linearizable else "bootstrap")
+            # The linearised proposal is opt-in: with a small drift its conditional MH barely
+            # moves and the cloud degenerates (docs/inference.md has the measurements).
+            proposal = "locally-optimal" if optimal else "bootstrap"
         self.proposal = proposal
         from inference.drift import Drift
 
@@ -275,16 +284,17 @@ class ParticleFilter(Filter):
         residual = observation.unsqueeze(-2) - self.model.predict(particles, context)
         inv_tril = self._noise_inverse_tril()
         if rows is not None and inv_tril.dim() > 2:
-            inv_tril = inv_tril.reshape(-1, 1, *inv_tril.shape[-2:])[rows]
+            flat = inv_tril.expand(*self._batch_shape, *inv_tril.shape[-2:])
+            inv_tril = flat.reshape(-1, *inv_tril.shape[-2:])[rows]
         white = residual @ inv_tril.transpose(-1, -2)
         return (-0.5 * white.square().sum(-1)).to(torch.float64)
 
     def _noise_inverse_tril(self):
-        """L_R^-1 `(*b or 1, 1, k, k)` so that it broadcasts against `(*b, P, k)` rows."""
+        """L_R^-1, `(k, k)` or `(*b, k, k)`: its batch dims line up with those of `(*b, P, k)`
+        rows in a matmul (the particle dim is the matrix row dim)."""
         tril = self.model.noise_scale_tril(self.dtype, self.device)
         eye = torch.eye(tril.shape[-1], dtype=tril.dtype, device=tril.device)
-        inv = torch.linalg.solve_triangular(tril, eye.expand_as(tril), upper=False)
-        return inv.unsqueeze(-3) if inv.dim() > 2 else inv
+        return torch.linalg.solve_triangular(tril, eye.expand_as(tril), upper=False)
 
     def _predicted_target_prior(self, state, drift_cov):
         """``(A, b)`` of ``p(theta_t | y_{1:t-1})``: the statistics widened by the drift."""
@@ -404,9 +414,7 @@ class ParticleFilter(Filter):
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
         omega_tril = robust_cholesky(drift_cov)
-        r_tril = self.model.noise_scale_tril(self.dtype, self.device)
-        if r_tril.dim() > 2:
-            r_tril = r_tril.unsqueeze(-3)
+        r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
         perturbed = particles + self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
         v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
         innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
@@ -448,9 +456,7 @@ class ParticleFilter(Filter):
         gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T, (*b, k, d)
         predicted = self.model.predict(particles, context)  # (*b, P, k)
         omega_tril = robust_cholesky(drift_cov)
-        r_tril = self.model.noise_scale_tril(self.dtype, self.device)
-        if r_tril.dim() > 2:
-            r_tril = r_tril.unsqueeze(-3)
+        r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
         omega = self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
         v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
         centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means

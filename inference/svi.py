@@ -52,6 +52,8 @@ class SVIFilter(NaturalGradientFilter):
         init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3).
         num_samples: Monte Carlo draws of those steps, even (default 8, antithetic).
         step_size: the damping rho in (0, 1] of those steps (default 1).
+        expectation: ``"mean"`` (default) or ``"samples"`` for those steps (see
+            ``NaturalGradientFilter``).
         seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
             draws inside SVI use torch's global generator, which is saved and restored
             around each update and seeded from the filter's stream, so runs are repeatable
@@ -63,8 +65,8 @@ class SVIFilter(NaturalGradientFilter):
     def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None,
                  num_steps: int = 5, num_particles: int = 8, lr: float = 0.01,
                  elbo: str = "meanfield", init: str = "gauss-newton", init_steps: int = 3,
-                 num_samples: int = 8, step_size: float = 1.0, seed: int = 0,
-                 generator: torch.Generator | None = None):
+                 num_samples: int = 8, step_size: float = 1.0, expectation: str = "mean",
+                 seed: int = 0, generator: torch.Generator | None = None):
         if not isinstance(num_particles, int) or num_particles < 1:
             raise InferenceInputError(
                 f"num_particles: expected an int >= 1, got {num_particles!r}")
@@ -80,7 +82,7 @@ class SVIFilter(NaturalGradientFilter):
         self.elbo_name, self.init, self.init_steps = elbo, init, init_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape,
                          num_steps=num_steps, num_samples=num_samples, step_size=step_size,
-                         seed=seed, generator=generator)
+                         expectation=expectation, seed=seed, generator=generator)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,

@@ -107,9 +107,10 @@ def importance_reference(log_posterior, start, draws=20000, df=4, seed=0):
 # warmup, split r-hat 1.013; NUTS vs IS: means within 0.17 sd, sds within 6%):
 #   ukf 0.74 / 0.29 and 0.72 / 0.32 (the unweighted UKF is ~1.3x too wide);
 #   pf (4000) 0.51 / 0.06 and 0.53 / 0.08;
-#   ngvi (3 steps) 1.94 / 0.10 and 2.01 / 0.09 (its early updates, ~20 posterior sd from the
-#   prior, do not converge in 3 natural-gradient steps: 1.20 sd with 10 steps);
-#   svi (Pyro, 3 Gauss-Newton steps then 5 Adam steps) 1.57 / 0.14 against IS. The issue's
+#   ngvi (3 steps, expectations over guide draws) 1.94 / 0.10 and 2.01 / 0.09 (its early
+#   updates, ~20 posterior sd from the prior, do not converge in 3 natural-gradient steps:
+#   1.20 sd with 10 steps); with the default Gauss-Newton step at the mean 1.76 / 0.08;
+#   svi (Pyro, 3 Gauss-Newton steps then 5 Adam steps) 1.79 / 0.07 against IS. The issue's
 #   target for svi is 1.0 sd: not met; these bounds guard against regressions.
 TOLERANCES = {"ukf": (1.0, 0.45), "pf": (0.75, 0.2), "ngvi": (2.5, 0.25), "svi": (2.0, 0.25)}
 

@@ -198,7 +198,7 @@ def test_linearized_proposal_is_exact_on_a_linear_model_seen_as_nonlinear():
     zero = torch.zeros(d, dtype=torch.float64)
     exact = inf.KalmanFilter(model, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (RUNS,))
     pf = inf.ParticleFilter(wrapped, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (RUNS,),
-                            num_particles=2000)
+                            num_particles=2000, proposal="linearized")
     assert pf.proposal == "linearized" and isinstance(pf.move, inf.LiuWest)
     for t in range(steps):
         exact.update(y[t], z[t])

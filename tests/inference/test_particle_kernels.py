@@ -130,3 +130,73 @@ def test_moves_are_objects_and_names_map_to_them():
     assert inf.ParticleFilter(model, zero, eye, move=custom).move is custom
     with pytest.raises(inf.InferenceInputError, match="move: expected 'auto'"):
         inf.ParticleFilter(model, zero, eye, move="jiggle")
+
+
+def test_one_locally_optimal_step_has_the_closed_form_moments_and_weights():
+    """From particles theta_i, one update under a random-walk drift Omega: every particle is
+    drawn from N(theta + K (y - H theta), Omega - K S K^T) and weighted by N(y; H theta, S),
+    S = H Omega H^T + R, K = Omega H^T S^-1 (closed form, numpy). Seeded; 4 runs x 20000
+    particles; moments within 5 standard errors / 3%, weights to round-off."""
+    import numpy as np
+
+    d, k, runs, num = 3, 2, 4, 20000
+    model, contexts, observations = _linear_model_k(d, k)
+    omega = 0.2 * torch.eye(d, dtype=torch.float64) + 0.05
+    f = inf.ParticleFilter(model, torch.zeros(d, dtype=torch.float64),
+                           torch.eye(d, dtype=torch.float64), inf.RandomWalkDrift(omega),
+                           (runs,), num_particles=num, seed=3)
+    assert f.proposal == "locally-optimal"
+    state = f.state_dict()
+    theta0 = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    spread = 0.05 * torch.randn(runs, num, d, generator=torch.Generator().manual_seed(4),
+                                dtype=torch.float64)
+    state["state"]["particles"] = theta0 + spread
+    f.load_state_dict(state)
+    before = f.particles.clone()
+    y, z = observations[0].expand(runs, k), contexts[0].expand(runs, -1)
+    f.update(y, z)
+    H = model.matrix(z)[0].numpy()
+    R = model.noise_cov.numpy()
+    Om = omega.numpy()
+    S = H @ Om @ H.T + R
+    K = Om @ H.T @ np.linalg.inv(S)
+    Sigma = Om - K @ S @ K.T
+    # Weights: N(y; H theta_i, S), normalised.
+    resid = y[0].numpy() - before[0].numpy() @ H.T
+    logw = -0.5 * np.einsum("pi,ij,pj->p", resid, np.linalg.inv(S), resid)
+    logw -= logw.max()
+    w = np.exp(logw) / np.exp(logw).sum()
+    assert np.allclose(f.weights[0].numpy(), w, rtol=1e-8, atol=1e-14)
+    # Moments of the moved particles given where they came from: mean theta + K (y - H theta).
+    centre = before.numpy() + (y.numpy()[:, None, :] - before.numpy() @ H.T) @ K.T
+    noise = (f.particles.numpy() - centre).reshape(-1, d)
+    se = np.sqrt(np.diag(Sigma) / noise.shape[0])
+    assert (np.abs(noise.mean(0)) < 5 * se).all()
+    assert np.allclose(np.cov(noise.T), Sigma, rtol=0.03, atol=0.03 * Sigma.diagonal().max())
+
+
+def _linear_model_k(d, k):
+    from tests.inference.helpers import random_linear_problem
+
+    model, contexts, observations = random_linear_problem(d, k, 1, (), seed=5, noise=1.0)
+    return model, contexts, observations
+
+
+def test_the_particle_filter_takes_a_per_run_noise_covariance():
+    """R of shape (*batch, k, k): each run is weighted by its own noise (as the Kalman
+    filter is); measured against Kalman per run."""
+    d, k, runs = 3, 1, 4
+    from tests.inference.helpers import random_linear_problem
+
+    base, z, y = random_linear_problem(d, k, 60, (runs,), seed=6, noise=0.5)
+    noise = torch.tensor([0.1, 0.5, 1.0, 2.0], dtype=torch.float64)[:, None, None]
+    model = inf.LinearObservation(base.matrix_fn, noise, d)
+    eye, zero = torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)
+    for drift in (None, inf.RandomWalkDrift(1e-3 * eye)):
+        exact = inf.KalmanFilter(model, zero, eye, drift, (runs,))
+        pf = inf.ParticleFilter(model, zero, eye, drift, (runs,), num_particles=2000)
+        for t in range(60):
+            exact.update(y[t], z[t])
+            pf.update(y[t], z[t])
+        sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+        assert float(((pf.mean - exact.mean).abs() / sd).mean()) < 0.2
