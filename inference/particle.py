@@ -126,7 +126,8 @@ class ParticleFilter(Filter):
         mh_steps: sweeps of the exact MH move (default 2); discount: Liu-West delta in
             (1/3, 1] (default 0.8). Used when ``move`` is given by name.
         tempering: split an informative likelihood into stages (default True).
-        max_stages: cap on the tempering stages per update (default 100).
+        max_stages: cap on the tempering stages per update (default 100); a run that needs
+            all of them (a gross outlier) has its update rejected and ``ok`` set False.
         seed / generator: the filter's own random stream; saved in ``state_dict``.
 
     Diagnostics (per run): :attr:`effective_sample_size`, :attr:`resample_count` (cumulative
@@ -359,6 +360,12 @@ class ParticleFilter(Filter):
                     particles, log_weights, resample, target, 1.0 - remaining
                 )
         self.last_stages = stages
+        if self.tempering and self.max_stages > 1:
+            # A run that needed every stage took an observation far outside what its cloud
+            # predicts (a gross outlier): its update is rejected (NaN) and flagged in ``ok``
+            # rather than ending silently on a collapsed cloud.
+            exhausted = stages >= self.max_stages
+            log_weights = torch.where(exhausted[..., None], torch.nan, log_weights)
         mean = _weighted_mean(particles, log_weights.exp())
         # The adaptive drift's "K nu": the gain times the innovation of the cloud's predicted
         # observation where the proposal has a gain, else the change of the cloud's mean

@@ -200,3 +200,23 @@ def test_the_particle_filter_takes_a_per_run_noise_covariance():
             pf.update(y[t], z[t])
         sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
         assert float(((pf.mean - exact.mean).abs() / sd).mean()) < 0.2
+
+
+def test_a_gross_outlier_is_rejected_and_flagged_for_its_run_only():
+    from tests.inference.helpers import random_linear_problem
+
+    d, k, runs = 4, 1, 3
+    model, z, y = random_linear_problem(d, k, 20, (runs,), seed=7, noise=0.5)
+    eye, zero = torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)
+    pf = inf.ParticleFilter(model, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (runs,),
+                            num_particles=500)
+    exact = inf.KalmanFilter(model, zero, eye, inf.RandomWalkDrift(1e-3 * eye), (runs,))
+    for t in range(19):
+        pf.update(y[t], z[t])
+        exact.update(y[t], z[t])
+    before = pf.state_dict()["state"]["particles"].clone()
+    bad = y[19].clone()
+    bad[1] = 1e6  # needs more than max_stages tempering stages
+    pf.update(bad, z[19])
+    assert pf.ok.tolist() == [True, False, True]
+    assert torch.equal(pf.particles[1], before[1])  # the outlier's run kept its state
