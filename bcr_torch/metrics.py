@@ -3,7 +3,8 @@
 * ``J(K) = trace(P_K Omega_xi)``, P_K solving ``P = Q + K'RK + (F - GK)' P (F - GK)``: the
   average stage cost of the true plant under the fixed gain K; infinite when rho(F - GK) >= 1.
   Computed in the equivalent form ``trace((Q + K'RK) Sigma)`` with the stationary state
-  covariance ``Sigma = Acl Sigma Acl' + Omega_xi`` (one batched Stein solve).
+  covariance ``Sigma = Acl Sigma Acl' + Omega_xi`` (a Kronecker linear solve for small n,
+  Smith's doubling beyond).
 * regret ``sum_t (c_t - J*)`` with ``J* = J(K*) = trace(X* Omega_xi)``; the regret against the
   oracle ``sum_t (c_t - c_t^oracle)`` (paired: the same noise); the expected regret
   ``sum_t (J(K_t) - J*)``; the log-log slope of the mean regret.
@@ -44,11 +45,35 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
     # eigvals of a matrix with NaN/inf makes LAPACK fail (and hang here): zero those first.
     safe = torch.where(finite[..., None, None], closed, 0.0)
     stable = finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
-    closed = safe
-    sigma, converged = solve_stein(closed, noise_cov)
+    closed = torch.where(stable[..., None, None], safe, 0.0)  # unstable: any solvable system
+    sigma, converged = _stationary_covariance(closed, noise_cov)
     stage = Q + K.mT @ R @ K
     value = (stage * sigma).sum((-2, -1))  # trace(stage Sigma), both symmetric
     return torch.where(stable & converged & torch.isfinite(value), value, math.inf)
+
+
+KRONECKER_MAX_STATES = 6  # up to here one (n^2 x n^2) solve beats the doubling iterations
+
+
+def _stationary_covariance(closed: torch.Tensor, noise_cov: torch.Tensor):
+    """Sigma = Acl Sigma Acl^T + Omega for stable ``closed`` `(*b, n, n)`: ``(Sigma, ok)``.
+
+    Small n: one batched linear solve of ``(I - Acl kron Acl) vec(Sigma) = vec(Omega)``
+    (measured 0.6 ms against 2.6 ms for Smith's doubling at 100 runs, n = 4; the closed loop
+    is evaluated at every step of a run). Larger n: :func:`~bcr_torch.stein.solve_stein`.
+    """
+    n = closed.shape[-1]
+    if n > KRONECKER_MAX_STATES:
+        return solve_stein(closed, noise_cov)
+    batch = torch.broadcast_shapes(closed.shape[:-2], noise_cov.shape[:-2])
+    closed = closed.expand(*batch, n, n)
+    kron = (closed[..., :, None, :, None] * closed[..., None, :, None, :]).reshape(
+        *batch, n * n, n * n)
+    system = torch.eye(n * n, dtype=closed.dtype, device=closed.device) - kron
+    rhs = noise_cov.expand(*batch, n, n).reshape(*batch, n * n, 1)
+    solution, info = torch.linalg.solve_ex(system, rhs)
+    sigma = solution.reshape(*batch, n, n)
+    return 0.5 * (sigma + sigma.mT), info == 0
 
 
 def run_stats(values, valid=None) -> dict:

@@ -71,13 +71,14 @@ def test_regret_vs_oracle_leaves_out_runs_the_oracle_lost():
     assert s["regret_vs_oracle"]["runs"] == 1 and s["regret_vs_oracle"]["mean"] == 2.0
 
 
-def test_stationary_cost_agrees_with_scipy_lyapunov():
+@pytest.mark.parametrize("n", [3, 8])  # the Kronecker solve and the doubling path
+def test_stationary_cost_agrees_with_scipy_lyapunov(n):
     g = np.random.default_rng(3)
-    F = g.normal(size=(3, 3)) * 0.4
-    G = g.normal(size=(3, 2))
-    K = g.normal(size=(2, 3)) * 0.1
-    Q, R = np.diag([1.0, 2.0, 0.5]), np.diag([0.3, 1.0])
-    W = g.normal(size=(3, 3))
+    F = g.normal(size=(n, n)) * (0.4 if n == 3 else 0.08)
+    G = g.normal(size=(n, 2))
+    K = g.normal(size=(2, n)) * 0.1
+    Q, R = np.diag(np.linspace(0.5, 2.0, n)), np.diag([0.3, 1.0])
+    W = g.normal(size=(n, n))
     noise = W @ W.T
     closed = F - G @ K
     assert max(abs(np.linalg.eigvals(closed))) < 1
