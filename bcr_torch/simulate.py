@@ -133,7 +133,7 @@ def _signals(flag):
 
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
              checkpoint_path: str | None = None, checkpoint_every: int = 500,
-             progress=None) -> Trace:
+             progress=None, expected_cost: bool = True) -> Trace:
     """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
     priming, see :func:`prime`).
 
@@ -147,6 +147,8 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             steps and on Ctrl-C; if the file exists the run resumes from it and ends with the
             same numbers as an uninterrupted run.
         progress: optional callable ``progress(steps_done)`` (e.g. a tqdm ``update``).
+        expected_cost: record J(L_t) per step (linear plants; a Lyapunov solve for every run
+            whose gain changed); False leaves ``trace.expected_cost`` NaN.
 
     Returns:
         The :class:`Trace`. A run whose state diverges (non-finite or beyond
@@ -161,7 +163,7 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     x = task.initial_states(plant_gen)
     start = 0
     resume = bool(checkpoint_path and os.path.exists(checkpoint_path))
-    expected = _ExpectedCost(task) if task.is_linear else None
+    expected = _ExpectedCost(task) if task.is_linear and expected_cost else None
     if resume:
         state = torch.load(checkpoint_path, weights_only=False)
         start, x = state["t"], state["x"]

@@ -68,9 +68,10 @@ def main(quick: bool = False) -> None:
     base_runs, base_steps = (2, 100) if quick else (5, 300)
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}"])
     task = build_task(cfg)
-    simulate(task, build_controller("bcr", cfg), 20, seed=0)  # warm up
+    # The numpy loop does not price the executed gains: neither does this side.
+    simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False)  # warm up
     start = time.perf_counter()
-    simulate(task, build_controller("bcr", cfg), steps, seed=0)
+    simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False)
     ours = time.perf_counter() - start
     base = sum(baseline_run(base_steps, seed, cfg) for seed in range(base_runs))
     ours_rate = runs * steps / ours
