@@ -15,7 +15,13 @@ import torch
 
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.nonlinear import cartpole_dynamics, log_normal_plant, pendulum_dynamics
-from bcr_torch.plants import Plant, massless_particle, point_mass, random_plants
+from bcr_torch.plants import (
+    LinearGaussianPlant,
+    Plant,
+    massless_particle,
+    point_mass,
+    random_plants,
+)
 
 if TYPE_CHECKING:
     from bcr_torch.config import PlantConfig
@@ -127,8 +133,6 @@ def _check_linear(p: PlantConfig) -> None:
 
 
 def _build_linear(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
-    from bcr_torch.plants import LinearGaussianPlant
-
     return LinearGaussianPlant(*_linear_matrices(p))
 
 

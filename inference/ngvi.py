@@ -125,19 +125,20 @@ class NaturalGradientFilter(GaussianFilter):
 
     def _step(self, state, observation, context, drift_cov):
         batch, d = self._batch_shape, self.param_dim
-        mean, cov = state["mean"], state["cov"]
-        if drift_cov is not None:
-            cov = cov + drift_cov
-        prior_loc, prior_tril, y, z = self._flat_prior(mean, cov, observation, context)
+        mean = state["mean"]
+        prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
         loc, covariance = self._natural_gradient(prior_loc, prior_tril, y, z, self.num_steps)
         new_mean = loc.reshape(*batch, d)
         new_cov = covariance.reshape(*batch, d, d)
         return {"mean": new_mean, "cov": new_cov}, new_mean - mean
 
-    def _flat_prior(self, mean, cov, observation, context):
-        """The step's prior and data over one flat batch: loc `(B, d)`, scale_tril `(B, d, d)`,
-        observation `(B, k)`, context `(B, c)`."""
+    def _flat_prior(self, state, drift_cov, observation, context):
+        """The step's prior (the posterior widened by the drift) and data over one flat batch:
+        loc `(B, d)`, scale_tril `(B, d, d)`, observation `(B, k)`, context `(B, c)`."""
         d = self.param_dim
+        mean, cov = state["mean"], state["cov"]
+        if drift_cov is not None:
+            cov = cov + drift_cov
         prior_loc = mean.reshape(-1, d)
         runs = prior_loc.shape[0]
         prior_tril = robust_cholesky(cov.reshape(-1, d, d))

@@ -30,6 +30,7 @@ import torch
 from pyro.infer import SVI, Trace_ELBO, TraceMeanField_ELBO
 from torch.distributions import constraints
 
+from inference._linalg import robust_cholesky
 from inference.errors import InferenceInputError
 from inference.ngvi import NaturalGradientFilter
 
@@ -122,15 +123,11 @@ class SVIFilter(NaturalGradientFilter):
     # ------------------------------------------------------------------ algorithm
     def _step(self, state, observation, context, drift_cov):
         batch, d = self._batch_shape, self.param_dim
-        mean, cov = state["mean"], state["cov"]
-        if drift_cov is not None:
-            cov = cov + drift_cov
-        prior_loc, prior_tril, y, z = self._flat_prior(mean, cov, observation, context)
+        mean = state["mean"]
+        prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
         if self.init == "gauss-newton":
             init_loc, init_cov = self._natural_gradient(prior_loc, prior_tril, y, z,
                                                         self.init_steps)
-            from inference._linalg import robust_cholesky
-
             init_tril = robust_cholesky(init_cov)
         else:
             init_loc, init_tril = prior_loc, prior_tril
