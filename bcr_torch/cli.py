@@ -241,16 +241,19 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(threads)
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings():
         warnings.simplefilter("always", UserWarning)
-        code = _dispatch(args)
-    for warning in caught:  # one line each, as every other message of the CLI
-        print(f"bcr: warning: {warning.message}", file=sys.stderr)
-    return code
+        warnings.showwarning = _one_line_warning  # restored when the block ends
+        return _dispatch(args)
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Print a warning at once, one line, as every other message of the CLI."""
+    print(f"bcr: warning: {message}", file=sys.stderr)
 
 
 def _dispatch(args) -> int:
-    from bcr_torch.errors import InputError
+    from bcr_torch.errors import InputError, OutputError
     from bcr_torch.simulate import Interrupted
     from inference import InferenceInputError
 
@@ -284,7 +287,8 @@ def _dispatch(args) -> int:
         module = importlib.import_module(BENCHMARKS[args.which])
         module.main(quick=args.quick)
         return 0
-    except (InputError, InferenceInputError, _UsageError, FileNotFoundError) as error:
+    except (InputError, InferenceInputError, _UsageError, FileNotFoundError,
+            OutputError) as error:
         print(f"bcr: error: {error}", file=sys.stderr)
         return 2
     except Interrupted as stop:

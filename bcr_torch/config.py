@@ -165,6 +165,7 @@ class ExperimentConfig:
             self.posterior.backend_options()
         except InputError as error:
             raise ConfigError(str(error)) from None
+        _check_numbers(self)
         for name, (low, inclusive) in _RANGES.items():
             value = _get(self, name)
             if value != value:  # NaN passes every comparison
@@ -182,12 +183,15 @@ class ExperimentConfig:
             if isinstance(value, float) and not 0 <= value <= _LARGEST:
                 raise ConfigError(f"{name} must be a finite number >= 0 (meaning {name} * I) or "
                                   f"a matrix, got {value}")
+        if not 0 <= self.seed <= _LARGEST_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {_LARGEST_SEED}] (the random "
+                              f"streams add offsets to it), got {self.seed}")
         if self.posterior.alpha > 1:
             raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
         if self.kind == "direct" and self.task.cost_noise_std <= 0:
             raise ConfigError("task.cost_noise_std must be > 0 for the direct case (it is the "
                               f"likelihood's sigma), got {self.task.cost_noise_std}")
-        if self.task.divergence_bound <= self.task.start_radius:
+        if not self.task.divergence_bound > self.task.start_radius:  # also rejects NaN
             raise ConfigError(f"task.divergence_bound ({self.task.divergence_bound}) must "
                               f"exceed task.start_radius ({self.task.start_radius})")
         if self.cost.random and self.cost.dof < max(self.plant.state_dim,
@@ -215,6 +219,8 @@ class ExperimentConfig:
 # Numeric fields must be below this (their squares and products must stay finite in float64);
 # the bounds that may be infinite (task.reset_bound, task.divergence_bound) are not in _RANGES.
 _LARGEST = 1e100
+# torch seeds are 64-bit; the streams of one experiment seed add offsets below 2^24.
+_LARGEST_SEED = 2**63 - 2**24
 
 # Lower bounds of numeric fields: name -> (bound, whether the bound itself is allowed).
 _RANGES = {
@@ -233,6 +239,33 @@ _RANGES = {
     "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
     "ofu.num_samples": (1, True),
 }
+
+
+# Fields that may be infinite (a bound that never triggers); every other number must be finite.
+_MAY_BE_INFINITE = ("task.reset_bound", "task.divergence_bound")
+
+
+def _check_numbers(obj, prefix: str = "") -> None:
+    """NaN nowhere, inf only where :data:`_MAY_BE_INFINITE` allows it: every float of the
+    config tree, nested lists (matrices) and the backends' option tables included."""
+
+    def walk(name, value):
+        if isinstance(value, float):
+            if value != value:
+                raise ConfigError(f"{name} must be a number, got nan")
+            if math.isinf(value) and name not in _MAY_BE_INFINITE:
+                raise ConfigError(f"{name} must be finite, got {value}")
+        elif isinstance(value, list):
+            for item in value:
+                walk(name, item)
+        elif isinstance(value, dict):
+            for key, item in value.items():
+                walk(f"{name}.{key}", item)
+        elif dataclasses.is_dataclass(value):
+            for f in dataclasses.fields(value):
+                walk(f"{name}.{f.name}" if name else f.name, getattr(value, f.name))
+
+    walk(prefix, obj)
 
 
 def _one_of(name, value, options):

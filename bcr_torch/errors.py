@@ -16,3 +16,7 @@ class SolverError(RuntimeError):
 
 class ConfigError(InputError):
     """A config file or override is malformed; the message names the key."""
+
+
+class OutputError(OSError):
+    """An output file or folder cannot be created or written; the message names it."""

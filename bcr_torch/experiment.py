@@ -16,15 +16,27 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bcr_torch.checkpoint import CheckpointStore
 from bcr_torch.config import ExperimentConfig
 from bcr_torch.controllers.registry import build_controller
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.metrics import regret_slope, run_stats
+from bcr_torch.output import (
+    FolderLock,
+    TraceBroken,
+    clean_temporaries,
+    load_trace,
+    make_folder,
+    save_trace,
+    write_json,
+)
 from bcr_torch.plant_types import config_matrix, get_plant_type
+from bcr_torch.resources import check_memory
 from bcr_torch.simulate import Trace, simulate
 from bcr_torch.tasks import LQTask
 
-__all__ = ["build_controller", "build_task", "run_experiment", "summarise"]
+__all__ = ["build_controller", "build_task", "load_trace", "run_experiment", "save_trace",
+           "summarise"]
 
 # Plants and random costs are drawn from their own stream, shared by all controllers.
 TASK_STREAM = 104729
@@ -92,7 +104,7 @@ def inverse_wishart(batch, p: int, dof: int, generator: torch.Generator) -> torc
 
 
 def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = None,
-              oracle: Trace | None = None) -> dict:
+              oracle: Trace | None = None, reference_ok: torch.Tensor | None = None) -> dict:
     """Per-controller summary for ``results.json``.
 
     Args:
@@ -101,6 +113,9 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
         optimal_cost: J* `(B,)` of the true plants (linear plants); without it there is no
             ``regret``, ``expected_regret`` or ``regret_slope``.
         oracle: the oracle's trace on the same task and seed, for ``regret_vs_oracle``.
+        reference_ok: `(B,)` bool, runs whose reference gain L* was computed (the true
+            plant's DARE succeeded); the others are left out of every statistic and counted
+            in ``reference_failed``. None: all runs.
 
     Returns:
         Every metric as :func:`~bcr_torch.metrics.run_stats` over the runs that did not
@@ -111,6 +126,8 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
         ``regret_slope`` is a :func:`~bcr_torch.metrics.regret_slope` summary.
     """
     keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
+    if reference_ok is not None:
+        keep = keep & reference_ok  # scored against a failed L*, a run's numbers mean nothing
 
     def windowed(values):
         with warnings.catch_warnings():  # runs without data in the window are NaN: dropped
@@ -137,6 +154,7 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
     summary["max_state_norm"] = run_stats(trace.max_state_norm, keep)
     summary["failed_solves"] = int(trace.failed_solves[-1]) if len(trace.failed_solves) else 0
     summary["diverged_runs"] = int(trace.diverged.sum())
+    summary["reference_failed"] = 0 if reference_ok is None else int((~reference_ok).sum())
     summary["new_models"] = float(trace.new_models.double().mean())
     if bool(torch.isfinite(trace.ess).any()):  # a particle-filter posterior
         with warnings.catch_warnings():
@@ -158,58 +176,76 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     """Simulate every controller of ``cfg`` on the same task; return the results dict.
 
     With ``out_dir`` the folder gets ``config.json`` (resolved config, seed, versions),
-    ``results.json``, ``trace_KEY.npz`` per controller and checkpoints while running; calling
-    again with the same folder resumes (finished controllers are loaded, not rerun).
+    ``results.json``, ``trace_KEY.npz`` per controller and a ``checkpoint_KEY/`` folder while
+    it runs. The process holds the folder's lock (:class:`~bcr_torch.output.FolderLock`) the
+    whole time; every file is written atomically. Calling again with the same folder resumes:
+    a controller whose trace verifies is loaded, one with a broken trace or a checkpoint is
+    recomputed from its newest good checkpoint, ending with the numbers of an uninterrupted run.
     """
-    out = Path(out_dir) if out_dir else None
+    check_memory(cfg)  # a run that clearly cannot fit is refused before it allocates
     task = build_task(cfg)
     _preflight(task, cfg)  # every bad value raises here, before anything is written
-    if out:
-        out.mkdir(parents=True, exist_ok=True)
+    if not out_dir:
+        return _run_all(cfg, task, None, quiet)
+    out = make_folder(out_dir)
+    with FolderLock(out):
         _check_same_config(out, cfg)
-        (out / "config.json").write_text(json.dumps(
-            {"config": cfg.to_dict(), "versions": versions()}, indent=2))
+        clean_temporaries(out)
+        write_json(out / "config.json", {"config": cfg.to_dict(), "versions": versions()})
+        return _run_all(cfg, task, out, quiet)
+
+
+def _run_all(cfg: ExperimentConfig, task: LQTask, out: Path | None, quiet: bool) -> dict:
     started = time.perf_counter()
     results = {"experiment": cfg.name, "config": cfg.to_dict(), "controllers": {},
                "paper": cfg.paper, "paper_table": cfg.paper_table}
-    traces = {}
-    for key in cfg.controllers:
-        trace_file = out / f"trace_{key}.npz" if out else None
-        if trace_file and trace_file.exists():
-            traces[key] = load_trace(trace_file)
-        else:
-            ckpt = str(out / f"checkpoint_{key}.pt") if out else None
-            bar = _progress(f"{cfg.name}:{key}", cfg.steps, quiet)
-            try:
-                traces[key] = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed,
-                                       ckpt, cfg.checkpoint_every,
-                                       bar.update if bar else None)
-            finally:
-                if bar:
-                    bar.close()
-            if trace_file:
-                save_trace(traces[key], trace_file)
-                Path(ckpt).unlink(missing_ok=True)
+    traces = {key: _controller_trace(cfg, task, key, out, quiet) for key in cfg.controllers}
     optimal_cost = task.optimal_cost if task.is_linear else None
-    if optimal_cost is not None and not bool(task.optimal.ok.all()):
-        warnings.warn(f"{cfg.name}: the true plant has no stabilizing LQR solution in "
-                      f"{int((~task.optimal.ok).sum())} run(s); they are left out of regret",
-                      stacklevel=2)
+    reference_ok = task.optimal.ok
+    if not bool(reference_ok.all()):
+        warnings.warn(f"{cfg.name}: the reference gain L* (the true plant's DARE) failed in "
+                      f"{int((~reference_ok).sum())} of {cfg.runs} run(s); they are left out "
+                      "of every statistic (reference_failed in results.json)", stacklevel=2)
     for key in cfg.controllers:
         results["controllers"][key] = summarise(traces[key], cfg.window, optimal_cost,
-                                                traces.get("oracle"))
+                                                traces.get("oracle"), reference_ok)
     if "oracle" in traces:
         # Both over the runs that neither controller lost, so the ratio compares like with like.
         for key, trace in traces.items():
-            keep = ~(trace.diverged | traces["oracle"].diverged)
+            keep = ~(trace.diverged | traces["oracle"].diverged) & reference_ok
             ratio = (trace.cost[-cfg.window:, keep].nanmean()
                      / traces["oracle"].cost[-cfg.window:, keep].nanmean())
             results["controllers"][key]["cost_over_oracle"] = float(ratio)
     results["wall_seconds"] = time.perf_counter() - started
     if out:
-        (out / "results.json").write_text(json.dumps(_finite_or_none(results), indent=2,
-                                                     allow_nan=False))
+        write_json(out / "results.json", _finite_or_none(results))
     return results
+
+
+def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path | None,
+                      quiet: bool) -> Trace:
+    """The trace of controller ``key``: loaded if its file verifies, else simulated (resuming
+    from its checkpoint folder where one is good)."""
+    trace_file = out / f"trace_{key}.npz" if out else None
+    if trace_file and trace_file.exists():
+        try:
+            return load_trace(trace_file, cfg.steps, cfg.runs)
+        except TraceBroken as error:
+            warnings.warn(f"{trace_file} is broken ({error}); recomputing {key}", stacklevel=2)
+            trace_file.unlink(missing_ok=True)
+    checkpoint = out / f"checkpoint_{key}" if out else None
+    bar = _progress(f"{cfg.name}:{key}", cfg.steps, quiet)
+    try:
+        trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed,
+                         checkpoint and str(checkpoint), cfg.checkpoint_every,
+                         bar.update if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    if trace_file:
+        save_trace(trace, trace_file)  # atomic: the trace is whole before the checkpoint goes
+        CheckpointStore(checkpoint, Trace.STEP_FIELDS).clear()
+    return trace
 
 
 def _preflight(task: LQTask, cfg: ExperimentConfig) -> None:
@@ -231,15 +267,18 @@ def _finite_or_none(value):
 
 
 def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
+    """Refuse a folder that holds another config's files (before anything is written)."""
     saved = out / "config.json"
-    if any(out.glob("checkpoint_*.pt")) or any(out.glob("trace_*.npz")):
-        try:
-            same = json.loads(saved.read_text())["config"] == cfg.to_dict()
-        except (OSError, ValueError, KeyError):
-            same = False
-        if not same:
-            raise ConfigError(f"{out} holds a run of a different (or unknown) config; use "
-                              "another --out or delete the folder")
+    ours = ("results.json", "trace_*.npz", "checkpoint_*")
+    if not saved.exists() and not any(any(out.glob(pattern)) for pattern in ours):
+        return  # a new folder (or one without bcr files)
+    try:
+        same = json.loads(saved.read_text())["config"] == cfg.to_dict()
+    except (OSError, ValueError, KeyError, TypeError):
+        same = False
+    if not same:
+        raise ConfigError(f"{out} holds a run of a different (or unknown) config; use "
+                          "another --out or delete the folder")
 
 
 def _progress(label: str, total: int, quiet: bool):
@@ -248,12 +287,3 @@ def _progress(label: str, total: int, quiet: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=label, unit="step", leave=False, mininterval=0.5)
-
-
-def save_trace(trace: Trace, path: Path) -> None:
-    np.savez_compressed(path, **{k: v.numpy() for k, v in trace.as_dict().items()})
-
-
-def load_trace(path: Path) -> Trace:
-    with np.load(path) as data:
-        return Trace(**{k: torch.from_numpy(data[k]) for k in data.files})

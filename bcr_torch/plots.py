@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 
 from bcr_torch.config import ExperimentConfig, from_dict  # noqa: E402
 from bcr_torch.errors import InputError  # noqa: E402
+from bcr_torch.output import TraceBroken, atomic_path, load_trace  # noqa: E402
 from bcr_torch.plant_types import get_plant_type  # noqa: E402
 
 COLORS = {"ce": "tab:blue", "ce-explore": "tab:cyan", "ts": "tab:purple", "bcr": "tab:red",
@@ -36,9 +37,12 @@ def plot_folder(folder: str | Path) -> list[Path]:
     traces = {}
     for path in sorted(folder.glob("trace_*.npz")):
         try:
-            traces[path.stem.removeprefix("trace_")] = dict(np.load(path))
-        except (OSError, ValueError, EOFError) as error:
-            raise InputError(f"{path} is not a readable trace ({error})") from None
+            trace = load_trace(path)
+        except TraceBroken as error:
+            raise InputError(f"{path} is not a readable trace ({error}); rerun the "
+                             "same `bcr run` to recompute it") from None
+        traces[path.stem.removeprefix("trace_")] = {k: v.numpy()
+                                                    for k, v in trace.as_dict().items()}
     if not traces:
         raise FileNotFoundError(f"{folder} has no trace_*.npz files yet")
     from bcr_torch.experiment import build_task
@@ -65,8 +69,11 @@ def plot_folder(folder: str | Path) -> list[Path]:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:  # a figure is whole or absent, never half-written
+            fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
+    finally:
+        plt.close(fig)
     return path
 
 

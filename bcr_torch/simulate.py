@@ -9,14 +9,16 @@ controller's own sampling has its own generator.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import threading
+import typing
 from dataclasses import dataclass
 
 import torch
 
+from bcr_torch.checkpoint import CheckpointStore
 from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.errors import InputError
 from bcr_torch.metrics import stationary_cost
 from bcr_torch.tasks import LQTask
 
@@ -65,6 +67,13 @@ class Trace:
     new_models: torch.Tensor
     ess: torch.Tensor
     resamples: torch.Tensor
+
+    # Records per run `(B,)`; every other field is per step `(T, ...)`.
+    RUN_FIELDS: typing.ClassVar[tuple[str, ...]] = ("diverged", "max_state_norm", "new_models",
+                                                    "resamples")
+    STEP_FIELDS: typing.ClassVar[tuple[str, ...]] = (
+        "gain_error", "cost", "gain_first", "gain_mean", "gain_var", "states", "param_mean",
+        "param_std", "failed_solves", "expected_cost", "ess")
 
     @classmethod
     def empty(cls, steps: int, task: LQTask, keep_states: int = 5) -> Trace:
@@ -143,9 +152,11 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         steps: number of time steps T after priming.
         seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM``, the
             controller ``seed + CONTROLLER_STREAM``.
-        checkpoint_path: if given, the full state is saved there every ``checkpoint_every``
-            steps and on Ctrl-C; if the file exists the run resumes from it and ends with the
-            same numbers as an uninterrupted run.
+        checkpoint_path: a folder (:class:`~bcr_torch.checkpoint.CheckpointStore`); if given,
+            the state is saved there every ``checkpoint_every`` steps and on Ctrl-C (only the
+            records since the last save are added, so a save does not grow with the run);
+            if it holds a checkpoint the run resumes from the newest good one and ends with
+            the same numbers as an uninterrupted run.
         progress: optional callable ``progress(steps_done)`` (e.g. a tqdm ``update``).
         expected_cost: record J(L_t) per step (linear plants; a Lyapunov solve for every run
             whose gain changed); False leaves ``trace.expected_cost`` NaN.
@@ -155,6 +166,7 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         ``task.divergence_bound``) is flagged in ``trace.diverged``, stops learning and is
         held at the origin; the other runs are untouched.
     """
+    steps = _check_steps(steps, checkpoint_every)
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
     ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
     controller.start(task, ctrl_gen)
@@ -162,23 +174,30 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     optimal = task.optimal.K
     x = task.initial_states(plant_gen)
     start = 0
-    resume = bool(checkpoint_path and os.path.exists(checkpoint_path))
+    store = CheckpointStore(checkpoint_path, Trace.STEP_FIELDS) if checkpoint_path else None
     expected = _ExpectedCost(task) if task.is_linear and expected_cost else None
+    state = store.load(trace.as_dict()) if store is not None else None
+    resume = state is not None
     if resume:
-        state = torch.load(checkpoint_path, weights_only=False)
-        start, x = state["t"], state["x"]
-        plant_gen.set_state(state["plant_generator"])
-        controller.load_state_dict(state["controller"])
-        trace = Trace(**state["trace"])
+        try:
+            start, x = state["t"], state["x"]
+            plant_gen.set_state(state["plant_generator"])
+            controller.load_state_dict(state["controller"])
+            for key in Trace.RUN_FIELDS:
+                setattr(trace, key, state["runs"][key].clone())
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise InputError(f"checkpoint in {checkpoint_path} does not fit this run "
+                             f"({type(error).__name__}: {error}); delete it to start over"
+                             ) from None
         if progress:
             progress(start)
 
     def save(t):
-        if checkpoint_path:
-            tmp = checkpoint_path + ".tmp"
-            torch.save({"t": t, "x": x, "plant_generator": plant_gen.get_state(),
-                        "controller": controller.state_dict(), "trace": trace.as_dict()}, tmp)
-            os.replace(tmp, checkpoint_path)  # atomic: a crash never leaves half a file
+        if store is not None:
+            runs = {key: getattr(trace, key) for key in Trace.RUN_FIELDS}
+            store.save(t, {"x": x, "plant_generator": plant_gen.get_state(),
+                           "controller": controller.state_dict(), "runs": runs},
+                       trace.as_dict())
 
     B = task.num_runs
     with _deferred_interrupt() as interrupted:
@@ -232,6 +251,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     if diagnostics is not None:
         trace.resamples = diagnostics["resamples"].clone()
     return trace
+
+
+def _check_steps(steps, checkpoint_every) -> int:
+    for name, value, low in (("steps", steps, 0), ("checkpoint_every", checkpoint_every, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
+    return steps
 
 
 def prime(task: LQTask, controller: Controller, x: torch.Tensor,

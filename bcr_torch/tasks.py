@@ -63,10 +63,18 @@ class LQTask:
     _optimal: DareSolution | None = field(default=None, repr=False)
 
     def __post_init__(self):
-        if self.num_runs < 1:
-            raise InputError(f"num_runs must be >= 1, got {self.num_runs}")
-        if self.trial_length < 1:
-            raise InputError(f"trial_length must be >= 1, got {self.trial_length}")
+        for name in ("num_runs", "trial_length"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"{name} must be an integer >= 1, got {value!r}")
+        plant_batch = tuple(getattr(self.plant, "batch_shape", ()))
+        if plant_batch not in ((), (1,), (self.num_runs,)):
+            raise InputError(f"plant: expected a shared plant or a batch of num_runs = "
+                             f"{self.num_runs} plants, got batch shape {plant_batch}")
+        for name in ("start_radius", "cost_noise_std", "divergence_bound", "reset_bound"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value >= 0):  # False for NaN
+                raise InputError(f"{name} must be a number >= 0, got {value!r}")
         if self.start not in START_KINDS:
             raise InputError(f"start must be one of {', '.join(START_KINDS)}, got {self.start!r}")
         if self.start == "periphery" and self.plant.state_dim != 4:

@@ -40,7 +40,11 @@ class KalmanFilter(GaussianFilter):
         r = self.model.noise_covariance(self.dtype, self.device)
         hp = h @ cov  # (*b, k, d); P is symmetric so (P H^T)^T = H P
         innovation = observation - batched_mv(h, mean)
-        chol = torch.linalg.cholesky(hp @ h.transpose(-1, -2) + r)  # S = L L^T, (*b, k, k)
+        # S = L L^T, (*b, k, k). cholesky_ex: a run whose S is not numerically positive
+        # definite (an extreme context, a blown-up drift) gets NaN, so the commit in
+        # Filter.update rejects that run alone and flags ok[run]; the others are untouched.
+        chol, info = torch.linalg.cholesky_ex(hp @ h.transpose(-1, -2) + r)
+        chol = torch.where((info != 0)[..., None, None], torch.nan, chol)
         # One triangular solve gives the whitened gain factor W = L^-1 H P and the whitened
         # innovation; then K nu = W^T L^-1 nu and K S K^T = W^T W (a symmetric rank-k downdate,
         # no d x d x d product, four batched matmuls in all).

@@ -75,7 +75,7 @@ def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
     proc = subprocess.Popen([sys.executable, *common, "--out", str(run_dir)],
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
-    while not (run_dir / "checkpoint_bcr.pt").exists() and time.time() < deadline:
+    while not (run_dir / "checkpoint_bcr").exists() and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)

@@ -131,6 +131,37 @@ class TestFilterContract:
         with pytest.raises(InferenceInputError, match="state_dict"):
             g.load_state_dict({"backend": "nope"})
 
+    def test_extreme_context_flags_only_its_run(self, backend, batch, dtype):
+        """One run fed a huge finite context is flagged (``ok`` False) and keeps its state;
+        the other runs end exactly as in a batch without it, and later updates never raise.
+
+        The particle filter's extra tempering stages for the flagged run draw from the shared
+        generator, so its other runs see other random numbers: for it the test checks that
+        they stay ok and finite instead of bit-equal."""
+        if not batch:
+            pytest.skip("needs at least two runs")
+        huge = 1e200 if dtype == torch.float64 else 1e30  # finite, S overflows to inf
+        clean, z, y = self.build(backend, batch, dtype)
+        poisoned, _, _ = self.build(backend, batch, dtype)
+        others = torch.ones(batch, dtype=torch.bool)
+        others.view(-1)[1] = False
+        for t in range(4):
+            clean.update(y[t], z[t])
+            ctx = z[t].clone()
+            if t == 1:
+                ctx.view(-1, ctx.shape[-1])[1] = huge
+                before = poisoned.mean.clone()
+            poisoned.update(y[t], ctx)
+            if t == 1:
+                assert not bool(poisoned.ok.view(-1)[1]) and bool(poisoned.ok[others].all())
+                assert torch.equal(poisoned.mean.view(-1, D)[1], before.view(-1, D)[1])
+        assert bool(torch.isfinite(poisoned.mean).all())
+        if backend == "pf":
+            assert bool(poisoned.ok[others].all())
+            return
+        assert torch.equal(poisoned.mean[others], clean.mean[others])
+        assert torch.equal(poisoned.covariance[others], clean.covariance[others])
+
     def test_determinism_with_fixed_generator(self, backend, batch, dtype):
         runs = []
         for _ in range(2):
