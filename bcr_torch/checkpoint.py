@@ -84,6 +84,7 @@ class CheckpointStore:
             except Exception as error:  # any damage: report it, fall back to an older state
                 warnings.warn(f"checkpoint {path} is broken ({_reason(error)}); "
                               "falling back to an earlier checkpoint", stacklevel=2)
+                path.unlink(missing_ok=True)  # useless now; it must not outlive good saves
                 continue
             self._saved_until = t
             # Newer (broken) states and chunks past t belong to saves that failed: drop them.
@@ -94,9 +95,10 @@ class CheckpointStore:
                 if a >= t:
                     chunk.unlink(missing_ok=True)
             return state
-        if self.exists():
+        if self.folder.is_dir() and any(self.folder.iterdir()):
             warnings.warn(f"no checkpoint in {self.folder} is readable; starting over",
                           stacklevel=2)
+            self.clear()
         return None
 
     def clear(self) -> None:

@@ -20,7 +20,8 @@ from bcr_torch.checkpoint import CheckpointStore
 from bcr_torch.config import ExperimentConfig
 from bcr_torch.controllers.registry import build_controller
 from bcr_torch.errors import ConfigError, InputError
-from bcr_torch.metrics import regret_slope, run_stats
+from bcr_torch.metrics import regret_slope
+from bcr_torch.metrics import run_stats as _run_stats
 from bcr_torch.output import (
     FolderLock,
     TraceBroken,
@@ -126,8 +127,11 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
         ``regret_slope`` is a :func:`~bcr_torch.metrics.regret_slope` summary.
     """
     keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
-    if reference_ok is not None:
-        keep = keep & reference_ok  # scored against a failed L*, a run's numbers mean nothing
+    # A run scored against a failed L* has no numbers: out of every statistic (median_all too).
+    ref = torch.ones_like(keep) if reference_ok is None else reference_ok
+
+    def run_stats(values, valid):
+        return _run_stats(values, valid & ref, among=ref)
 
     def windowed(values):
         with warnings.catch_warnings():  # runs without data in the window are NaN: dropped
@@ -140,14 +144,14 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
         keep_j = keep & torch.isfinite(optimal_cost)  # runs whose true plant has a J*
         excess = trace.cost - optimal_cost
         summary["regret"] = run_stats(excess.sum(0), keep_j)
-        summary["regret_slope"] = regret_slope(excess.cumsum(0).T[keep_j].numpy())
+        summary["regret_slope"] = regret_slope(excess.cumsum(0).T[keep_j & ref].numpy())
         # expected_cost is NaN exactly where the closed loop was unstable (for runs kept).
         stable = torch.isfinite(trace.expected_cost)
         expected = torch.where(stable, trace.expected_cost - optimal_cost, 0.0).sum(0)
         # A run that was never stable has no expected regret to speak of (not 0).
         expected = torch.where(stable.any(0), expected, torch.nan)
         summary["expected_regret"] = run_stats(expected, keep_j)
-        summary["unstable_steps"] = int((~stable)[:, keep_j].sum())
+        summary["unstable_steps"] = int((~stable)[:, keep_j & ref].sum())
     if oracle is not None:
         both = keep & ~oracle.diverged
         summary["regret_vs_oracle"] = run_stats((trace.cost - oracle.cost).sum(0), both)
@@ -191,7 +195,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     with FolderLock(out):
         _check_same_config(out, cfg)
         clean_temporaries(out)
-        write_json(out / "config.json", {"config": cfg.to_dict(), "versions": versions()})
+        write_json(out / "config.json", {"config": cfg.to_dict(), "versions": versions()},
+                   strict=False)  # infinite bounds are valid config values
         return _run_all(cfg, task, out, quiet)
 
 

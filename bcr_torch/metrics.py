@@ -76,12 +76,14 @@ def _stationary_covariance(closed: torch.Tensor, noise_cov: torch.Tensor):
     return 0.5 * (sigma + sigma.mT), info == 0
 
 
-def run_stats(values, valid=None) -> dict:
+def run_stats(values, valid=None, among=None) -> dict:
     """Summary of one number per run.
 
     Args:
         values: `(B,)` per-run values; valid: `(B,)` bool, the runs that count (e.g. not
             diverged); non-finite values count as invalid too.
+        among: `(B,)` bool, the runs that exist for this summary at all (e.g. those with a
+            reference gain); the others are left out of ``median_all`` too. None: all.
 
     Returns:
         ``{"mean", "sem", "median", "ci95": [lo, hi], "median_ci95": [lo, hi], "runs",
@@ -92,6 +94,9 @@ def run_stats(values, valid=None) -> dict:
     """
     values = np.asarray(values, dtype=np.float64)
     valid = np.ones(values.shape, bool) if valid is None else np.asarray(valid, bool)
+    if among is not None:
+        among = np.asarray(among, bool)
+        values, valid = values[among], valid[among]
     valid = valid & np.isfinite(values)
     kept = values[valid]
     k = kept.size

@@ -151,9 +151,10 @@ def atomic_path(path: str | Path):
         raise
 
 
-def write_json(path: str | Path, data) -> None:
-    """Strict JSON (no NaN), written atomically."""
-    text = json.dumps(data, indent=2, allow_nan=False)
+def write_json(path: str | Path, data, strict: bool = True) -> None:
+    """JSON written atomically; ``strict`` refuses NaN and inf (results for every parser),
+    else they are written as Python's ``json`` reads them back (a config's infinite bounds)."""
+    text = json.dumps(data, indent=2, allow_nan=not strict)
     with atomic_path(path) as tmp:
         tmp.write_text(text)
 

@@ -226,6 +226,7 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
         drawn = False
         for key, tr in traces.items():
             keep = ~tr["diverged"] if baseline_lost is None else ~tr["diverged"] & ~baseline_lost
+            keep = keep & np.isfinite(baseline).all(axis=0)  # no J*: the reference failed
             if (baseline_lost is not None and key == "oracle") or not keep.any():
                 continue
             curves = np.cumsum(tr["cost"] - baseline, axis=0)[:, keep]  # (T, runs kept)
@@ -237,10 +238,13 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
             ax.fill_between(t, np.where(lo > 0, lo, np.nan), np.where(hi > 0, hi, np.nan),
                             color=COLORS.get(key), alpha=0.15)
             drawn = drawn or bool(positive.any())
-        ax.set_xscale("log")
-        ax.set_yscale("log")
         ax.set(xlabel="time step after priming", ylabel="cumulative regret",
                title=f"{cfg.name}: {what}\nmedian and 5-95% band over runs")
-        if drawn:
+        if drawn:  # a log axis needs at least one positive value
+            ax.set_xscale("log")
+            ax.set_yscale("log")
             ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no run with a positive regret to draw", ha="center",
+                    transform=ax.transAxes)
     return _save(fig, folder / "regret.png")

@@ -32,6 +32,8 @@ def _as_float_tensor(x, name: str, dtype: torch.dtype | None = None) -> torch.Te
         x = torch.as_tensor(x)
     except (TypeError, ValueError, RuntimeError) as error:
         raise InferenceInputError(f"{name}: expected a tensor, got {type(x).__name__}") from error
+    if x.is_complex():
+        raise InferenceInputError(f"{name}: expected real numbers, got a {x.dtype} tensor")
     if dtype is not None:
         return x.to(dtype)
     return x if x.is_floating_point() else x.to(torch.get_default_dtype())
@@ -102,6 +104,10 @@ class Filter(ABC):
         if batch_shape is None:
             batch_shape = implied
         batch_shape = torch.Size(batch_shape)
+        if any(size < 1 for size in batch_shape):
+            raise InferenceInputError(
+                f"batch_shape: expected sizes >= 1 (runs), got {tuple(batch_shape)}"
+            )
         if not _broadcasts_to(implied, batch_shape):
             raise InferenceInputError(
                 f"batch_shape: expected a shape the priors' batch dims {tuple(implied)} "
@@ -235,14 +241,31 @@ class Filter(ABC):
             )
         for key, value in state.items():
             old = self._state[key]
+            if not isinstance(value, torch.Tensor):
+                raise InferenceInputError(
+                    f"state_dict['state'][{key!r}]: expected a tensor, got {type(value).__name__}"
+                )
             if value.shape != old.shape or value.dtype != old.dtype:
                 raise InferenceInputError(
                     f"state_dict['state'][{key!r}]: expected {tuple(old.shape)} {old.dtype}, "
                     f"got {tuple(value.shape)} {value.dtype}"
                 )
+        ok = state_dict.get("ok")
+        if not (isinstance(ok, torch.Tensor) and ok.dtype == torch.bool
+                and ok.shape == self._batch_shape):
+            got = f"{ok.dtype} {tuple(ok.shape)}" if isinstance(ok, torch.Tensor) else repr(ok)
+            raise InferenceInputError(
+                f"state_dict['ok']: expected a bool tensor of shape {tuple(self._batch_shape)}, "
+                f"got {got}"
+            )
+        try:  # first, so that a bad extra (a generator state) leaves the filter as it was
+            self._load_extra_state(state_dict.get("extra", {}))
+        except (KeyError, TypeError, RuntimeError) as error:
+            raise InferenceInputError(
+                f"state_dict['extra']: does not fit a {self.name!r} filter ({error})"
+            ) from None
         self._state = {key: value.clone().to(self.device) for key, value in state.items()}
-        self.ok = state_dict["ok"].clone().to(self.device)
-        self._load_extra_state(state_dict.get("extra", {}))
+        self.ok = ok.clone().to(self.device)
         self._after_commit()
 
     def __repr__(self) -> str:

@@ -93,3 +93,49 @@ def test_the_unit_of_work_is_plain_picklable_data():
     cfg = load_config("pointmass", ["runs=3", 'posterior.backend="ukf"'])
     again = pickle.loads(pickle.dumps(cfg))
     assert again == cfg and again.to_dict() == cfg.to_dict()
+
+
+def _numeric_fields(cls=None, prefix=""):
+    """Every int and float field of the config tree, by walking the dataclasses."""
+    import dataclasses
+    import typing
+
+    from bcr_torch.config import ExperimentConfig
+
+    cls = cls or ExperimentConfig
+    for f in dataclasses.fields(cls):
+        hint = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(hint):
+            yield from _numeric_fields(hint, f"{prefix}{f.name}.")
+        elif hint in (int, float) or "float" in str(hint):
+            yield f"{prefix}{f.name}"
+
+
+@pytest.mark.parametrize("key", sorted(_numeric_fields()))
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_nan_and_inf_are_rejected_in_every_numeric_field(key, value):
+    from bcr_torch.config import load_config
+
+    if value == "inf" and key in ("task.reset_bound", "task.divergence_bound"):
+        cfg = load_config("pointmass", [f"{key}={value}"])  # a bound that never triggers
+        assert cfg.task.reset_bound > 0
+        return
+    experiment = "random-plants" if key.startswith("plant.") else "pointmass"
+    with pytest.raises(ConfigError, match=key.split(".")[-1]):
+        load_config(experiment, [f"{key}={value}"])
+
+
+@pytest.mark.parametrize("matrix", ["cost.Q", "cost.R", "posterior.prior_mean"])
+def test_nan_inside_a_matrix_is_rejected(matrix):
+    from bcr_torch.config import load_config
+
+    with pytest.raises(ConfigError, match=matrix.split(".")[-1]):
+        load_config("pointmass", [f"{matrix}=[[nan, 0], [0, 1]]"])
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63, 2**64 - 1])
+def test_seeds_outside_the_generator_range_are_rejected(seed):
+    from bcr_torch.config import load_config
+
+    with pytest.raises(ConfigError, match="seed"):
+        load_config("pointmass", [f"seed={seed}"])

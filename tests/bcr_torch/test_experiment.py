@@ -28,3 +28,43 @@ def test_inverse_wishart_draws_are_symmetric_positive_definite():
     draws = inverse_wishart((200,), 2, 2, torch.Generator().manual_seed(0))
     assert torch.allclose(draws, draws.mT)
     assert bool((torch.linalg.eigvalsh(draws) > 0).all())
+
+
+def _trace(gain_error: torch.Tensor) -> Trace:
+    steps, runs = gain_error.shape
+    zeros = torch.zeros(steps, runs, dtype=torch.float64)
+    return Trace(gain_error=gain_error, cost=zeros.clone() + 1.0, gain_first=zeros.clone(),
+                 gain_mean=torch.zeros(steps, 1, 1), gain_var=torch.zeros(steps, 1, 1),
+                 states=torch.zeros(steps, 1, 1), param_mean=zeros.clone(),
+                 param_std=zeros.clone(), failed_solves=torch.zeros(steps, dtype=torch.int64),
+                 diverged=torch.zeros(runs, dtype=torch.bool), expected_cost=zeros.clone(),
+                 max_state_norm=torch.zeros(runs, dtype=torch.float64),
+                 new_models=torch.zeros(runs, dtype=torch.int64), ess=zeros.clone(),
+                 resamples=torch.zeros(runs, dtype=torch.int64))
+
+
+def test_runs_whose_reference_gain_failed_are_left_out_and_counted():
+    gain_error = torch.tensor([[1.0, 5e72, 3.0]] * 4, dtype=torch.float64)  # run 1: bad L*
+    ok = torch.tensor([True, False, True])
+    summary = summarise(_trace(gain_error), window=2, reference_ok=ok)
+    assert summary["reference_failed"] == 1
+    assert summary["gain_error"]["mean"] == 2.0 and summary["gain_error"]["runs"] == 2
+    assert summary["gain_error"]["median_all"] == 2.0  # not counted as a diverged (inf) run
+    assert summarise(_trace(gain_error), window=2)["gain_error"]["mean"] > 1e72
+
+
+def test_an_unstabilizable_true_plant_is_flagged_not_scored(tmp_path, capsys):
+    import json
+
+    from bcr_torch.cli import main
+
+    config = tmp_path / "unstab.toml"
+    config.write_text('name = "unstab"\nkind = "indirect"\nruns = 3\nsteps = 20\n'
+                      'controllers = ["ce", "bcr"]\n[plant]\ntype = "linear"\n'
+                      'F = [[1.2, 0.0], [0.0, 0.5]]\nG = [[0.0], [1.0]]\nnoise_std = 0.1\n'
+                      '[cost]\nQ = 1.0\nR = 1.0\n')
+    assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "reference gain L*" in err and "failed in 3 of 3" in err
+    res = json.loads((tmp_path / "r" / "results.json").read_text())["controllers"]
+    assert res["bcr"]["reference_failed"] == 3 and res["bcr"]["gain_error"]["mean"] is None

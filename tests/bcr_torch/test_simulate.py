@@ -64,3 +64,20 @@ def test_resume_from_checkpoint_is_exact(scalar_task, tmp_path):
         assert torch.equal(value.nan_to_num(-1.0) if value.is_floating_point() else value,
                            getattr(resumed, name).nan_to_num(-1.0)
                            if value.is_floating_point() else getattr(resumed, name)), name
+
+
+def test_bad_steps_and_task_arguments_raise_naming_them(scalar_task):
+    from bcr_torch.errors import InputError
+
+    with pytest.raises(InputError, match="steps must be an integer >= 0"):
+        simulate(scalar_task, Oracle(), -1, seed=0)
+    with pytest.raises(InputError, match="checkpoint_every"):
+        simulate(scalar_task, Oracle(), 5, seed=0, checkpoint_every=0)
+    F = torch.ones(3, 1, 1, dtype=F64)
+    plant = LinearGaussianPlant(F, F.clone(), 0.01 * torch.eye(1, dtype=F64))
+    eye = torch.eye(1, dtype=F64)
+    with pytest.raises(InputError, match="plant: expected a shared plant or a batch of"):
+        LQTask(plant, eye, eye, num_runs=5, trial_length=10)
+    with pytest.raises(InputError, match="divergence_bound"):
+        LQTask(plant, eye, eye, num_runs=3, trial_length=10, divergence_bound=float("nan"))
+    assert simulate(scalar_task, Oracle(), 0, seed=0).cost.shape[0] == 0

@@ -131,6 +131,30 @@ class TestFilterContract:
         with pytest.raises(InferenceInputError, match="state_dict"):
             g.load_state_dict({"backend": "nope"})
 
+    def test_load_state_dict_checks_every_part(self, backend, batch, dtype):
+        f, z, y = self.build(backend, batch, dtype)
+        good = f.state_dict()
+        wrong_ok = {**good, "ok": torch.ones(7, dtype=torch.bool)}
+        with pytest.raises(InferenceInputError, match="ok"):
+            f.load_state_dict(wrong_ok)
+        key = sorted(good["state"])[0]
+        wrong_shape = {**good, "state": {**good["state"], key: torch.zeros(1, 2, 3)}}
+        with pytest.raises(InferenceInputError, match=key):
+            f.load_state_dict(wrong_shape)
+        if good["extra"]:
+            with pytest.raises(InferenceInputError, match="extra"):
+                f.load_state_dict({**good, "extra": {}})
+        f.update(y[0], z[0])  # the failed loads changed nothing: the filter still works
+        assert bool(f.ok.all())
+
+    def test_complex_and_empty_inputs_are_rejected(self, backend, batch, dtype):
+        f, z, y = self.build(backend, batch, dtype)
+        with pytest.raises(InferenceInputError, match="observation: expected real"):
+            f.update(y[0].to(torch.complex128), z[0])
+        with pytest.raises(InferenceInputError, match="batch_shape"):
+            make_filter(backend, f.model, torch.zeros(D, dtype=dtype), torch.eye(D, dtype=dtype),
+                        batch_shape=(0,), **SMALL_OPTIONS[backend])
+
     def test_extreme_context_flags_only_its_run(self, backend, batch, dtype):
         """One run fed a huge finite context is flagged (``ok`` False) and keeps its state;
         the other runs end exactly as in a batch without it, and later updates never raise.
