@@ -3,8 +3,9 @@
     X = A^T X A - A^T X B (R + B^T X B)^{-1} B^T X A + Q,     K = (R + B^T X B)^{-1} B^T X A
 
 so that ``u = -K x`` is the LQR feedback. The forward solve is the structure-preserving doubling
-algorithm (SDA; Chu, Fan, Lin & Wang 2004), vectorised over the batch, optionally replaced by
-Newton-Hewer refinement from a warm start. Gradients come from the implicit function theorem
+algorithm (SDA; Chu, Fan, Lin & Wang 2004), vectorised over the batch, polished by Newton steps
+where its residual is above round-off, optionally replaced by Newton-Hewer refinement from a
+warm start. Gradients come from the implicit function theorem
 (one Stein solve per backward), never from unrolling the iteration.
 
 Hand-written because no maintained library does this: scipy's ``solve_discrete_are`` loops in
@@ -49,7 +50,7 @@ class DareSolution:
         ok: `(*batch)` bool, True where X is a verified stabilizing solution.
         status: `(*batch)` int64 :class:`DareStatus` codes.
         residual: `(*batch)` relative residual ``||DARE(X)|| / (||Q|| + ||A^T X A|| + ||X||)``.
-        iterations: `(*batch)` int64 doubling (or Newton) steps the element took.
+        iterations: `(*batch)` int64 doubling plus Newton steps the element took.
     """
 
     X: torch.Tensor
@@ -94,11 +95,17 @@ def solve_dare(
             Elements whose warm start is not stabilizing, or whose Newton steps do not
             converge within ``newton_iter``, are re-solved from scratch by doubling.
         max_iter: doubling steps at most (about 31 suffice within 1e-8 of the unit circle).
-        newton_iter: Newton-Hewer steps at most when warm-started.
-        tol: relative change of X that counts as converged (default ``sqrt(eps)``: doubling
-            converges quadratically, so the iterate after such a change is accurate to
-            round-off; measured against scipy: relative error ~1e-14).
-        residual_tol: largest accepted relative residual (default ``sqrt(eps)``).
+        newton_iter: Newton steps at most, when warm-started and when polishing.
+        tol: convergence tolerance (default ``sqrt(eps)``). Doubling stops an element when
+            ``||A_k||_F <= tol``; since ``0 <= X - X_k <= A_k^T X A_k`` its relative error is
+            then below ``tol^2`` whatever the scaling of Q (measured against scipy: ~1e-14).
+            Newton steps (warm start, polish) stop when the step is below ``tol`` relative
+            to X, which by quadratic convergence leaves an error of about ``tol^2``.
+        residual_tol: largest accepted relative residual (default ``sqrt(eps)``). Elements
+            whose residual exceeds ``min(eps^0.75, residual_tol)`` (round-off; happens for
+            ill-conditioned Q or cheap control, R/Q <= 1e-10) or that fail verification get
+            up to ``newton_iter`` Newton steps from the doubling result; these replace it
+            only where they verify with a smaller residual, and count in ``iterations``.
         validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
             dtypes are always checked; turn the rest off in hot loops with trusted inputs.
         throw: raise :class:`SolverError` if any element is not ``ok``.
@@ -120,6 +127,7 @@ def solve_dare(
     eps = torch.finfo(A.dtype).eps
     tol = eps**0.5 if tol is None else tol
     residual_tol = eps**0.5 if residual_tol is None else residual_tol
+    polish_tol = min(eps**0.75, residual_tol)
     # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
     A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
                   for t in (A, B, Q, R))
@@ -138,11 +146,22 @@ def solve_dare(
             retry = ~converged
             if bool(retry.any()):
                 X_s, it_s, conv_s, fin_s = _sda(Ad[retry], Bd[retry], Qd[retry], Rd[retry],
-                                                max_iter, tol)
+                                                max_iter, tol, residual_tol)
                 X[retry], iters[retry], converged[retry], finite[retry] = X_s, it_s, conv_s, fin_s
         else:
-            X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol)
+            X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol, residual_tol)
         K, residual, stable = _verify(Ad, Bd, Qd, Rd, X)
+        # Where doubling's answer fails verification or its residual is above round-off
+        # (ill-conditioned W = I + G H: large cond(Q), cheap control), Newton steps from it
+        # polish it; they replace it only where the result verifies with a smaller residual.
+        fix = converged & finite & ~(stable & (residual <= polish_tol))
+        if bool(fix.any()):
+            X_f, steps = _refine(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X[fix], newton_iter, tol)
+            K_f, res_f, stab_f = _verify(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X_f)
+            good = stab_f & (res_f <= residual_tol) & ~(stable[fix] & (res_f >= residual[fix]))
+            idx = fix.nonzero().squeeze(-1)[good]
+            X[idx], K[idx], residual[idx], stable[idx] = X_f[good], K_f[good], res_f[good], True
+            iters[idx] += steps[good]
 
     # Later codes win: a non-finite element is reported as such, not as "large residual".
     status = torch.where(residual > residual_tol, int(DareStatus.LARGE_RESIDUAL), 0)
@@ -214,13 +233,23 @@ def _gain(A, B, R, X):
     return torch.linalg.solve(R + BtX @ B, BtXA), BtXA
 
 
-def _sda(A, B, Q, R, max_iter, tol):
+def _sda(A, B, Q, R, max_iter, tol, res_tol):
     """Structure-preserving doubling, vectorised; returns ``(X, iterations, converged, finite)``.
 
     All arguments are flat, `(N, ., .)`. The iteration:
     A_0 = A, G_0 = B R^-1 B^T, H_0 = Q;  W = I + G H;
     A' = A W^-1 A,  G' = G + A W^-1 G A^T,  H' = H + A^T H W^-1 A;  H -> X quadratically.
-    A converged element is frozen by zeroing its A_k (then H and G stop moving, and A_k cannot
+
+    Convergence is judged on A_k, not on the change of H: ``0 <= X - H_k <= A_k^T X A_k``, so
+    ``||A_k||_F <= tol`` bounds the relative error of H_k by ``tol^2`` whatever the scaling of
+    Q. (A relative change of H is blind to the small directions of an ill-conditioned Q: with
+    cond(Q) = 1e10 it stopped after one step, far from X.) An element whose H stops moving
+    (relative change <= tol) while A_k grows past ``1/tol`` and whose relative residual is
+    below ``res_tol`` has found a fixed point that is not stabilizing (e.g. X = 0 for the
+    undetectable A = 2, B = 1, Q = 0); it stops there and the verification flags it. (Without
+    the residual, a large H that barely moves in relative terms would pass for one.)
+
+    A stopped element is frozen by zeroing its A_k (then H and G stop moving, and A_k cannot
     sink into slow denormals); a diverged one turns non-finite and stays so. Neither touches
     the others, and freezing by a multiply is cheaper than compacting the batch, since at these
     sizes every tensor op costs microseconds of dispatch whatever it computes.
@@ -241,19 +270,56 @@ def _sda(A, B, Q, R, max_iter, tol):
         sol, _ = torch.linalg.solve_ex(W, rhs)
         WA, WG = sol[..., :n], sol[..., n:]
         dH = Ak.mT @ (Hk @ WA)
+        # H and G are kept exactly symmetric: W is built from them transposed (above), and
+        # with cond(W) ~ 1e11 (cond(Q) = 1e10) their round-off asymmetry cost 4-7 digits.
         Hk = Hk + dH
+        Hk = 0.5 * (Hk + Hk.mT)
         iters += live
+        Gk = torch.baddbmm(Gk, Ak @ WG, Ak.mT)
+        Gk = 0.5 * (Gk + Gk.mT)
+        Ak = Ak @ WA
+        a2 = Ak.square().sum((-2, -1))
+        h2 = Hk.square().sum((-2, -1))
+        stalled = live & (dH.square().sum((-2, -1)) <= tol2 * h2) & (a2 * tol2 >= 1)
+        if bool(stalled.any()):  # rare: only then is the residual worth its cost
+            Xs = Hk[stalled]
+            stalled[stalled.clone()] = _residual(A[stalled], B[stalled], Q[stalled],
+                                                 R[stalled], 0.5 * (Xs + Xs.mT))[0] <= res_tol
         # nan compares False, so a diverged element stops being live here too.
-        live = dH.square().sum((-2, -1)) > tol2 * Hk.square().sum((-2, -1))
+        live = live & (a2 > tol2) & ~stalled & torch.isfinite(h2)
         if not bool(live.any()):
             break
         Ak = Ak * live[:, None, None].to(Ak.dtype)
-        Gk = torch.baddbmm(Gk, Ak @ WG, Ak.mT)
-        Ak = Ak @ WA
     X = 0.5 * Hk + 0.5 * Hk.mT
     # An overflowing norm counts as divergence: entries beyond ~1e154 are garbage anyway.
     finite = torch.isfinite(X.square().sum((-2, -1)))
     return X, iters, ~live & finite, finite
+
+
+def _refine(A, B, Q, R, X, max_iter, tol):
+    """Newton steps in defect-correction form from a doubling result (flat, `(N, ., .)`).
+
+    ``X <- X + E`` with ``E = Acl^T E Acl + DARE(X)``, ``Acl = A - B K(X)``: the Newton step
+    of the DARE, solved for the small correction so that the result is accurate to the
+    residual's round-off. It repairs what doubling loses when W = I + G H is ill-conditioned
+    (cheap control, R/Q <= 1e-10: doubling alone stalls at a relative residual of 1e-7).
+    Stops an element when ``||E||_F <= tol ||X||_F`` (quadratic convergence: the result is
+    then accurate to about ``tol^2``) or when its closed loop is not stable (Stein fails).
+    Returns ``(X, steps)`` with steps `(N)` int64.
+    """
+    steps = torch.zeros(A.shape[0], dtype=torch.int64, device=A.device)
+    live = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
+    for _ in range(max_iter):
+        K, BtXA = _gain(A, B, R, X)
+        res = A.mT @ X @ A - BtXA.mT @ K + Q - X
+        E, stein_ok = solve_stein((A - B @ K).mT, 0.5 * (res + res.mT))
+        live = live & stein_ok
+        X = torch.where(live[:, None, None], X + E, X)
+        steps += live
+        live = live & (E.square().sum((-2, -1)) > tol * tol * X.square().sum((-2, -1)))
+        if not bool(live.any()):
+            break
+    return X, steps
 
 
 def _newton_hewer(A, B, Q, R, K, max_iter, tol):
@@ -298,15 +364,8 @@ def _verify(A, B, Q, R, X):
     """
     N, n = X.shape[0], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
-    K, BtXA = _gain(A, B, R, X)
-    XA = X @ A
-    AtXA = A.mT @ XA
-    res = AtXA - BtXA.mT @ K + Q - X
-    scale = (Q.square().sum((-2, -1)).sqrt() + AtXA.square().sum((-2, -1)).sqrt()
-             + X.square().sum((-2, -1)).sqrt())
-    residual = res.square().sum((-2, -1)).sqrt() / scale.clamp_min(torch.finfo(X.dtype).tiny)
+    residual, K, XA = _residual(A, B, Q, R, X)
     finite = torch.isfinite(residual)
-    residual = torch.where(finite, residual, torch.inf)
 
     Acl = A - B @ K
     D = X - Acl.mT @ (XA - X @ B @ K)  # X - Acl^T X Acl
@@ -321,6 +380,18 @@ def _verify(A, B, Q, R, X):
         rho = torch.linalg.eigvals(Acl[unsure]).abs().amax(-1)
         stable[unsure] = rho < 1 - 10 * eps
     return K, residual, stable
+
+
+def _residual(A, B, Q, R, X):
+    """Relative residual `(N)` (inf where non-finite), and K and X A for reuse (flat)."""
+    K, BtXA = _gain(A, B, R, X)
+    XA = X @ A
+    AtXA = A.mT @ XA
+    res = AtXA - BtXA.mT @ K + Q - X
+    scale = (Q.square().sum((-2, -1)).sqrt() + AtXA.square().sum((-2, -1)).sqrt()
+             + X.square().sum((-2, -1)).sqrt())
+    residual = res.square().sum((-2, -1)).sqrt() / scale.clamp_min(torch.finfo(X.dtype).tiny)
+    return torch.where(torch.isfinite(residual), residual, torch.inf), K, XA
 
 
 class _ImplicitDare(torch.autograd.Function):

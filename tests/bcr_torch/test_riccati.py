@@ -103,6 +103,63 @@ def test_unstabilizable_element_is_flagged_and_leaves_others_intact():
         solve_dare(A_bad, B_bad, Q, R, throw=True)
 
 
+def numpy_residual_and_rho(A, B, Q, R, X):
+    """Relative DARE residual (the solver's definition) and rho(A - B K), computed in numpy."""
+    K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+    AtXA = A.T @ X @ A
+    res = AtXA - A.T @ X @ B @ K + Q - X
+    scale = np.linalg.norm(Q) + np.linalg.norm(AtXA) + np.linalg.norm(X)
+    return np.linalg.norm(res) / scale, np.abs(np.linalg.eigvals(A - B @ K)).max()
+
+
+def assert_solved_like_scipy(A, B, Q, R, rtol):
+    """Every element scipy solves to a small residual with a stabilizing gain must be ok,
+    agree with scipy to ``rtol`` and have a residual near round-off and a stable closed loop.
+
+    ``rtol`` allows for scipy's own error: on ill-conditioned data its residual reaches 1e-9.
+    """
+    sol = solve_dare(A, B, Q, R)
+    X_ref = scipy_dare(A, B, Q, R)
+    flat = [t.reshape(-1, *t.shape[-2:]).numpy() for t in (A, B, Q, R, X_ref, sol.X)]
+    solvable = 0
+    for a, b, q, r, x_ref, x in zip(*flat, strict=True):
+        res_ref, rho_ref = numpy_residual_and_rho(a, b, q, r, x_ref)
+        if not (res_ref < 1e-9 and rho_ref < 1):
+            continue
+        solvable += 1
+        res, rho = numpy_residual_and_rho(a, b, q, r, x)
+        assert res < 1e-11 and rho < 1
+        assert np.linalg.norm(x - x_ref) <= rtol * np.linalg.norm(x_ref)
+    assert solvable == A.shape[0]  # scipy solves all of them; none may be flagged
+    assert bool(sol.ok.all()), torch.bincount(sol.status, minlength=len(DareStatus))
+
+
+def test_ill_conditioned_q_is_not_flagged():
+    # Issue 10: the relative change of X, dominated by Q's largest eigenvalue, stopped doubling
+    # after one step; hundreds of 1000 such systems were flagged though scipy solves them.
+    A, B, _, R = random_systems((1000,), 4, 2, seed=21)
+    g = torch.Generator().manual_seed(22)
+    U, _ = torch.linalg.qr(torch.randn(1000, 4, 4, generator=g, dtype=F64))
+    Q = U @ torch.diag(torch.logspace(0, 10, 4, dtype=F64)) @ U.mT  # cond(Q) = 1e10
+    Q = 0.5 * (Q + Q.mT)
+    assert_solved_like_scipy(A, B, Q, R, rtol=1e-7)
+
+
+def test_cheap_control_limit_is_solved():
+    # Issue 10: with R = 1e-10 Q, 63 of 64 were flagged LARGE_RESIDUAL.
+    A, B, Q, R = random_systems((64,), 4, 2, seed=23)
+    assert_solved_like_scipy(A, B, Q, 1e-10 * R, rtol=1e-10)
+
+
+def test_partly_undetectable_system_is_flagged():
+    # The unstable mode 2 is invisible to Q: doubling stalls at a solution that ignores it.
+    A = torch.diag(torch.tensor([0.5, 2.0], dtype=F64))
+    B = torch.ones(2, 1, dtype=F64)
+    Q = torch.diag(torch.tensor([1.0, 0.0], dtype=F64))
+    sol = solve_dare(A, B, Q, torch.eye(1, dtype=F64))
+    assert int(sol.status) == DareStatus.NOT_STABILIZING
+
+
 def test_not_converged_is_flagged():
     A, B, Q, R = random_systems((3,), 4, 2, seed=2)
     sol = solve_dare(A, B, Q, R, max_iter=1)
