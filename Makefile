@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-slow demo reproduce lint install bench clean
+.PHONY: test test-slow demo reproduce lint install kernel bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,7 +18,12 @@ install: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: lint
+# Builds (or loads from the cache) the compiled Riccati kernel first, so the suite runs both
+# solver backends and a broken kernel build fails here instead of falling back quietly.
+kernel: $(STAMP)
+	$(BIN)/python -c 'import bcr_torch.riccati_kernel as k; k.load()'
+
+test: lint kernel
 	$(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)

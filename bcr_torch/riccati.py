@@ -15,15 +15,17 @@ Python over a batch (about 0.3-0.5 ms per small solve) and is not differentiable
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import torch
 
+from bcr_torch import riccati_kernel
 from bcr_torch.errors import InputError, SolverError
 from bcr_torch.stein import solve_stein
 from bcr_torch.validation import (
     broadcast_batch,
-    check_finite,
+    check_all_finite,
     check_matrix,
     check_psd,
     check_tensor,
@@ -122,21 +124,54 @@ def solve_dare(
         >>> bool(sol.ok)
         True
     """
-    A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0, validate)
+    A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0)
+    n, m = B.shape[-2:]
+    args = dict(max_iter=max_iter, newton_iter=newton_iter, tol=tol, residual_tol=residual_tol,
+                validate=validate)
+    if _kernel_applies(A, n, m):
+        X, K, status, residual, iters = _solve_kernel(A, B, Q, R, X0, K0, batch, **args)
+    else:
+        X, K, status, residual, iters = _solve_torch(A, B, Q, R, X0, K0, batch, **args)
+    ok = status == 0
+
+    if any(t.requires_grad for t in (A, B, Q, R)):
+        # One flat batch (N, ., .); Q and R symmetrised so that their gradients are symmetric.
+        A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
+                      for t in (A, B, Q, R))
+        Q, R = 0.5 * (Q + Q.mT), 0.5 * (R + R.mT)
+        X = _ImplicitDare.apply(A, B, Q, R, X, ok)
+        K = _gain(A, B, R, X)[0]
+
+    def unflat(t, *core):
+        return t.reshape((*batch, *core))
+
+    result = DareSolution(X=unflat(X, n, n), K=unflat(K, m, n), ok=unflat(ok),
+                          status=unflat(status), residual=unflat(residual),
+                          iterations=unflat(iters))
+    if throw and not bool(ok.all()):
+        counts = {s.name: int((status == s).sum()) for s in DareStatus if s != DareStatus.OK}
+        raise SolverError(f"solve_dare failed for {int((~ok).sum())} of {ok.numel()} "
+                          f"elements: {', '.join(f'{k}={v}' for k, v in counts.items() if v)}")
+    return result
+
+
+def _solve_torch(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, residual_tol,
+                 validate):
+    """The pure-torch solve, vectorised over the flat batch; returns flat, detached
+    ``(X, K, status, residual, iterations)``."""
+    if validate:
+        check_all_finite({"A": A, "B": B, "Q": Q, "R": R, "X0": X0, "K0": K0})
+        check_psd(Q, "Q", strict=False)
+        check_psd(R, "R", strict=True)
     n, m = B.shape[-2:]
     eps = torch.finfo(A.dtype).eps
     tol = eps**0.5 if tol is None else tol
     residual_tol = eps**0.5 if residual_tol is None else residual_tol
     polish_tol = min(eps**0.75, residual_tol)
-    # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
-    A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
-                  for t in (A, B, Q, R))
-    needs_grad = any(t.requires_grad for t in (A, B, Q, R))
-    if needs_grad:  # symmetrised so that the gradients in Q and R come out symmetric
-        Q, R = 0.5 * (Q + Q.mT), 0.5 * (R + R.mT)
-
     with torch.no_grad():
-        Ad, Bd, Qd, Rd = A.detach(), B.detach(), Q.detach(), R.detach()
+        # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
+        Ad, Bd, Qd, Rd = (t.detach().expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
+                          for t in (A, B, Q, R))
         if K0 is None and X0 is not None:
             K0 = _gain(Ad, Bd, Rd, X0.detach().expand(*batch, n, n).reshape(-1, n, n))[0]
         if K0 is not None:
@@ -168,23 +203,69 @@ def solve_dare(
     status = torch.where(stable, status, int(DareStatus.NOT_STABILIZING))
     status = torch.where(converged, status, int(DareStatus.NOT_CONVERGED))
     status = torch.where(finite, status, int(DareStatus.NON_FINITE))
-    ok = status == 0
+    return X, K, status, residual, iters
 
-    if needs_grad:
-        X = _ImplicitDare.apply(A, B, Q, R, X, ok)
-        K = _gain(A, B, R, X)[0]
 
-    def unflat(t, *core):
-        return t.reshape((*batch, *core))
+# --------------------------------------------------------------------------- compiled kernel
+def _kernel_applies(A, n, m) -> bool:
+    """The kernel runs on CPU for n, m <= 16 unless switched off or unbuildable."""
+    return (A.device.type == "cpu" and n <= riccati_kernel.MAX_SIZE
+            and m <= riccati_kernel.MAX_SIZE and riccati_kernel.available())
 
-    result = DareSolution(X=unflat(X, n, n), K=unflat(K, m, n), ok=unflat(ok),
-                          status=unflat(status), residual=unflat(residual),
-                          iterations=unflat(iters))
-    if throw and not bool(ok.all()):
-        counts = {s.name: int((status == s).sum()) for s in DareStatus if s != DareStatus.OK}
-        raise SolverError(f"solve_dare failed for {int((~ok).sum())} of {ok.numel()} "
-                          f"elements: {', '.join(f'{k}={v}' for k, v in counts.items() if v)}")
-    return result
+
+def _solve_kernel(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, residual_tol,
+                  validate):
+    """The compiled solve (``bcr_torch::dare``), same algorithm and statuses as
+    :func:`_solve_torch`; returns flat ``(X, K, status, residual, iterations)``.
+
+    It computes in float64 with float64's default tolerances whatever the input dtype (a
+    float32 input is solved in float64 and X, K, residual cast back); the input checks use
+    the input dtype's round-off, as on the torch path. They run inside the kernel in the same
+    pass (finiteness, symmetry, Cholesky definiteness); only a failure costs Python time.
+    """
+    N = math.prod(batch)
+
+    def flat(t):  # (N or 1, r, c) contiguous float64 views where possible: no broadcast copy
+        core = t.shape[-2:]
+        lead = t.shape[:-2]
+        if lead != batch and math.prod(lead) != 1:
+            t = t.expand(*batch, *core)
+        return t.detach().reshape(-1, *core).to(torch.float64).contiguous()
+
+    eps = torch.finfo(torch.float64).eps
+    X, K, status, residual, iters, invalid = torch.ops.bcr_torch.dare(
+        flat(A), flat(B), flat(Q), flat(R), None if X0 is None else flat(X0),
+        None if K0 is None else flat(K0), N, max_iter, newton_iter,
+        eps**0.5 if tol is None else tol, eps**0.5 if residual_tol is None else residual_tol,
+        validate, torch.finfo(A.dtype).eps)
+    if validate and bool(invalid.any()):
+        bits = 0
+        for value in torch.unique(invalid).tolist():
+            bits |= value
+        _raise_invalid(bits, A, B, Q, R, X0, K0)
+    if A.dtype != torch.float64:
+        X, K, residual = X.to(A.dtype), K.to(A.dtype), residual.to(A.dtype)
+    return X, K, status, residual, iters
+
+
+# The kernel's input-check bits (csrc/dare.cpp, enum Invalid).
+_NONFINITE_BITS = {"A": 1, "B": 2, "Q": 4, "R": 8, "X0": 256, "K0": 512}
+_Q_ASYMMETRIC, _Q_NOT_PSD, _R_ASYMMETRIC, _R_NOT_PD = 16, 32, 64, 128
+
+
+def _raise_invalid(bits, A, B, Q, R, X0, K0):
+    """Raise the InputError of the torch path for the kernel's check bits (same order, and
+    the same message, computed on this failure path only)."""
+    tensors = {"A": A, "B": B, "Q": Q, "R": R, "X0": X0, "K0": K0}
+    for name, bit in _NONFINITE_BITS.items():
+        if bits & bit:
+            raise InputError(f"{name} has non-finite entries (nan or inf)")
+    for name, asym, indef, strict in (("Q", _Q_ASYMMETRIC, _Q_NOT_PSD, False),
+                                      ("R", _R_ASYMMETRIC, _R_NOT_PD, True)):
+        if bits & (asym | indef):
+            check_psd(tensors[name], name, strict=strict)  # raises with the details
+            kind = "positive definite" if strict else "symmetric positive semi-definite"
+            raise InputError(f"{name} must be {kind} (within round-off)")
 
 
 def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -194,8 +275,9 @@ def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # --------------------------------------------------------------------------- input checks
-def _check_inputs(A, B, Q, R, X0, K0, validate):
-    """Bring the arguments into one canonical form or raise naming the culprit."""
+def _check_inputs(A, B, Q, R, X0, K0):
+    """Check types, shapes and dtypes (no tensor ops: cheap) or raise naming the culprit;
+    the value checks (finiteness, definiteness) are the backends' own."""
     for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         check_tensor(t, name)
     check_matrix(A, "A", None, None, ("n", "n"))
@@ -217,11 +299,6 @@ def _check_inputs(A, B, Q, R, X0, K0, validate):
         desc = ", ".join(f"{k} {v.dtype}" for k, v in tensors.items())
         raise InputError(f"A, B, Q, R (and warm starts) must share one dtype, got {desc}")
     batch = broadcast_batch(tensors)
-    if validate:
-        for name, t in tensors.items():
-            check_finite(t, name)
-        check_psd(Q, "Q", strict=False)
-        check_psd(R, "R", strict=True)
     return A, B, Q, R, X0, K0, batch
 
 
@@ -258,6 +335,7 @@ def _sda(A, B, Q, R, max_iter, tol, res_tol):
     eye = torch.eye(n, dtype=A.dtype, device=A.device)
     Ak, Hk = A, Q
     Gk = B @ torch.linalg.solve(R, B.mT)
+    Gk = 0.5 * (Gk + Gk.mT)
     iters = torch.zeros(A.shape[0], dtype=torch.int64, device=A.device)
     live = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
     tol2 = tol * tol
@@ -359,8 +437,8 @@ def _verify(A, B, Q, R, X):
 
     Stability's fast path is a Lyapunov certificate: if ``X > 0`` and ``X - Acl^T X Acl > 0``
     (both with a round-off margin, checked by one batched Cholesky) then ``rho(Acl) < 1``.
-    Where it is inconclusive (singular X, as for undetectable systems) the eigenvalues decide;
-    they cost ten times more, so they run only on those elements.
+    Where it is inconclusive (singular X, as for undetectable systems) repeated squaring of
+    Acl decides (:func:`_stable_by_squaring`), on those elements only.
     """
     N, n = X.shape[0], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
@@ -377,9 +455,27 @@ def _verify(A, B, Q, R, X):
     stable = finite & (info[:N] == 0) & (info[N:] == 0)
     unsure = finite & ~stable
     if bool(unsure.any()):
-        rho = torch.linalg.eigvals(Acl[unsure]).abs().amax(-1)
-        stable[unsure] = rho < 1 - 10 * eps
+        stable[unsure] = _stable_by_squaring(Acl[unsure])
     return K, residual, stable
+
+
+def _stable_by_squaring(P):
+    """`(N)` bool: a certificate of ``rho(P) < 1``, some ``||P^(2^k)||_F < 1`` with k < 64.
+
+    Rigorous where True (``rho(P)^(2^k) <= ||P^(2^k)||``); False where the powers overflow or
+    64 squarings (``rho^(2^64)``) do not get below 1, i.e. rho within ~1e-17 of 1 or above.
+    Cheaper than eigenvalues, and the compiled kernel does the same.
+    """
+    stable = torch.zeros(P.shape[0], dtype=torch.bool, device=P.device)
+    undecided = torch.ones_like(stable)
+    for _ in range(64):
+        size = P.square().sum((-2, -1))
+        stable |= undecided & (size < 1)
+        undecided &= torch.isfinite(size) & (size >= 1)
+        if not bool(undecided.any()):
+            break
+        P = P @ P
+    return stable
 
 
 def _residual(A, B, Q, R, X):
@@ -416,6 +512,7 @@ class _ImplicitDare(torch.autograd.Function):
         Acl_safe = torch.where(mask, Acl, torch.zeros_like(Acl))
         S, _ = solve_stein(Acl_safe, 0.5 * (grad_X + grad_X.mT))
         S = torch.where(mask, S, torch.zeros_like(S))
+        X = torch.where(mask, X, torch.zeros_like(X))  # a failed X may be nan: 0 * nan = nan
         XAS = X @ Acl_safe @ S
         dA = 2 * XAS
         dB = -2 * XAS @ K.mT

@@ -34,6 +34,16 @@ def check_finite(value: torch.Tensor, name: str) -> None:
         raise InputError(f"{name} has non-finite entries (nan or inf)")
 
 
+def check_all_finite(tensors: dict[str, torch.Tensor | None]) -> None:
+    """One fused finiteness check of several tensors (one sync); on failure, name the first
+    culprit as :func:`check_finite` does. ``None`` entries are skipped."""
+    present = {k: v for k, v in tensors.items() if v is not None}
+    if bool(torch.isfinite(torch.cat([v.detach().reshape(-1) for v in present.values()])).all()):
+        return
+    for name, t in present.items():
+        check_finite(t, name)
+
+
 def broadcast_batch(names_and_tensors: dict[str, torch.Tensor], core_dims: int = 2) -> torch.Size:
     """Broadcast the leading dims of several tensors; raise naming them if they do not broadcast."""
     shapes = {k: v.shape[: v.dim() - core_dims] for k, v in names_and_tensors.items()}
@@ -60,11 +70,18 @@ def check_symmetric(M: torch.Tensor, name: str) -> None:
 
 
 def check_psd(M: torch.Tensor, name: str, strict: bool) -> None:
-    """Symmetric positive (semi-)definite up to round-off scaled by the matrix norm."""
+    """Symmetric positive (semi-)definite up to round-off scaled by the matrix norm.
+
+    Decided by one batched Cholesky of ``sym(M) -+ tol I`` (it exists iff the smallest
+    eigenvalue is above ``+tol`` for strict, ``-tol`` otherwise), several times cheaper than
+    an eigenvalue solve; the eigenvalues are computed only for the message of a failure.
+    """
     check_symmetric(M, name)
-    low = torch.linalg.eigvalsh(0.5 * (M + M.mT)).min(dim=-1).values
     tol = _round_off_tol(M)
-    bad = (low <= tol) if strict else (low < -tol)
-    if bad.any():
+    S = 0.5 * (M + M.mT)
+    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+    _, info = torch.linalg.cholesky_ex(S + (-tol if strict else tol)[..., None, None] * eye)
+    if bool((info != 0).any()):
+        low = torch.linalg.eigvalsh(S).min(dim=-1).values
         kind = "positive definite" if strict else "positive semi-definite"
         raise InputError(f"{name} must be {kind}; smallest eigenvalue {low.min().item():.3g}")

@@ -1,21 +1,27 @@
 """``bcr bench riccati``: batched ``solve_dare`` against a loop of scipy solves, same run.
 
-Prints microseconds per solve, the speed-up, the largest relative error against scipy, the
-cost of a warm-started solve, and backward cost relative to forward.
+Prints microseconds per solve of the backend in use (the compiled kernel unless switched off)
+and of the pure-torch path, the speed-up over scipy beside its target (issue 12), the largest
+relative error against scipy, the cost of a warm-started solve, and backward cost relative to
+forward. numpy/scipy BLAS threads are pinned to torch's thread count; both are printed.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import scipy.linalg
 import torch
 
-from bcr_torch.benchmarks.timing import best_time
+from bcr_torch import riccati_kernel
+from bcr_torch.benchmarks.timing import best_time, pinned_threads
 from bcr_torch.riccati import solve_dare
 
 SIZES = [(4, 2), (2, 2), (12, 4)]
 BATCHES = [1, 64, 1024, 16384]
 SCIPY_SAMPLE = 128  # the scipy loop costs the same per solve at any batch size
+TARGETS = {(4, 2, 1): 1.0, (4, 2, 64): 100.0, (4, 2, 1024): 300.0}  # speed-up over scipy
 
 
 def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
@@ -29,10 +35,32 @@ def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
     return A, B, torch.eye(n, dtype=torch.float64), torch.eye(m, dtype=torch.float64)
 
 
+def torch_path_time(A, B, Q, R, min_seconds: float) -> float:
+    """Seconds per call of the pure-torch path (``BCR_RICCATI_BACKEND=torch``)."""
+    before = os.environ.get("BCR_RICCATI_BACKEND")
+    os.environ["BCR_RICCATI_BACKEND"] = "torch"
+    try:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return best_time(lambda: solve_dare(A, B, Q, R), min_seconds)
+    finally:
+        if before is None:
+            del os.environ["BCR_RICCATI_BACKEND"]
+        else:
+            os.environ["BCR_RICCATI_BACKEND"] = before
+
+
 def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
     A, B, Q, R = well_conditioned_systems(batch, n, m)
+    if batch == 1:  # a user's single solve: unbatched matrices
+        A, B = A[0], B[0]
     sol = solve_dare(A, B, Q, R)
     fwd = best_time(lambda: solve_dare(A, B, Q, R), min_seconds)
+    torch_fwd = torch_path_time(A, B, Q, R, min_seconds)
+    A, B = A.reshape(batch, n, n), B.reshape(batch, n, m)
+    sol = solve_dare(A, B, Q, R)
 
     k = min(batch, SCIPY_SAMPLE)
     An, Bn, Qn, Rn = A[:k].numpy(), B[:k].numpy(), Q.numpy(), R.numpy()
@@ -63,6 +91,7 @@ def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
     both = best_time(forward_backward, min_seconds)
     return {
         "fwd_us": 1e6 * fwd / batch,
+        "torch_us": 1e6 * torch_fwd / batch,
         "scipy_us": 1e6 * scipy_per,
         "speedup": scipy_per * batch / fwd,
         "rel_err": float(rel),
@@ -77,20 +106,26 @@ def main(quick: bool = False) -> None:
     sizes = SIZES[:1] if quick else SIZES
     batches = [1, 64, 1024] if quick else BATCHES
     min_seconds = 0.05 if quick else 0.2
-    print(f"solve_dare vs scipy.linalg.solve_discrete_are loop, float64, "
-          f"torch threads={torch.get_num_threads()}")
-    print("systems: random A with spectral radius in [0.5, 1.2], random B, Q = I, R = I; "
-          f"scipy timed on up to {SCIPY_SAMPLE} of them")
-    header = (f"{'n':>3} {'m':>3} {'batch':>6} {'bcr us':>9} {'scipy us':>9} {'speedup':>8} "
-              f"{'max rel err':>12} {'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
-    print(header)
-    print("-" * len(header))
-    for n, m in sizes:
-        for batch in batches:
-            r = measure(n, m, batch, min_seconds)
-            print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>9.2f} {r['scipy_us']:>9.1f} "
-                  f"{r['speedup']:>7.1f}x {r['rel_err']:>12.2e} {r['warm_us']:>8.2f} "
-                  f"{r['bwd_over_fwd']:>8.2f} {r['iters']:>6.1f} {r['ok_frac']:>5.2f}",
-                  flush=True)
+    kernel = riccati_kernel.available()
+    with pinned_threads() as threads:
+        print(f"solve_dare vs scipy.linalg.solve_discrete_are loop, float64, {threads}")
+        print(f"backend: {'compiled kernel (bcr_torch::dare)' if kernel else 'pure torch'}; "
+              "torch us: the pure-torch path (BCR_RICCATI_BACKEND=torch)")
+        print("systems: random A with spectral radius in [0.5, 1.2], random B, Q = I, R = I; "
+              f"scipy timed on up to {SCIPY_SAMPLE} of them")
+        header = (f"{'n':>3} {'m':>3} {'batch':>6} {'bcr us':>8} {'torch us':>9} "
+                  f"{'scipy us':>9} {'speedup':>8} {'target':>7} {'max rel err':>12} "
+                  f"{'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
+        print(header)
+        print("-" * len(header))
+        for n, m in sizes:
+            for batch in batches:
+                r = measure(n, m, batch, min_seconds)
+                target = TARGETS.get((n, m, batch))
+                mark = "" if target is None else f">={target:.0f}x"
+                print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>8.2f} {r['torch_us']:>9.2f} "
+                      f"{r['scipy_us']:>9.1f} {r['speedup']:>7.1f}x {mark:>7} "
+                      f"{r['rel_err']:>12.2e} {r['warm_us']:>8.2f} {r['bwd_over_fwd']:>8.2f} "
+                      f"{r['iters']:>6.1f} {r['ok_frac']:>5.2f}", flush=True)
     print("bcr us / warm us: microseconds per solve (cold doubling / warm-started Newton); "
-          "bwd/fwd: backward time over forward time")
+          "bwd/fwd: backward time over forward time; speedup: scipy us / bcr us")

@@ -1,13 +1,33 @@
-"""solve_dare: agreement with scipy, properties, flagged failures, gradients, bad input."""
+"""solve_dare: agreement with scipy, properties, flagged failures, gradients, bad input.
+
+Every test runs on both backends: the compiled kernel and the pure-torch path.
+"""
+
+import warnings
 
 import numpy as np
 import pytest
 import scipy.linalg
 import torch
 
-from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, solve_dare
+from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, riccati_kernel, solve_dare
 
 F64 = torch.float64
+
+
+@pytest.fixture(autouse=True, params=["cpp", "torch"])
+def backend(request, monkeypatch):
+    """Run the test with ``BCR_RICCATI_BACKEND`` set to each backend (cpp skips where the
+    kernel cannot be built here; `make test` builds it first, so there it runs)."""
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", request.param)
+    if request.param == "cpp":
+        try:
+            riccati_kernel.load()
+        except Exception as exc:  # no compiler
+            pytest.skip(f"compiled Riccati kernel unavailable: {exc}")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "bcr_torch: BCR_RICCATI_BACKEND=torch")
+        yield request.param
 
 
 def random_systems(batch, n, m, seed=0, dtype=F64):
@@ -292,3 +312,50 @@ def test_symmetry_tolerance_scales_with_the_matrix():
     Q[0, 1] = 1e-9
     sol = solve_dare(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), Q, torch.eye(2, dtype=F64))
     assert bool(sol.ok)
+
+
+def test_large_systems_run_on_the_torch_path(backend):
+    # n = 17 exceeds the kernel's fixed-size arrays; the torch path solves it either way.
+    A, B, Q, R = random_systems((2,), 17, 2, seed=31)
+    sol = solve_dare(0.3 * A, B, Q, R)
+    assert bool(sol.ok.all())
+    assert torch.allclose(sol.X, scipy_dare(0.3 * A, B, Q, R), rtol=1e-9)
+
+
+def test_backend_switch_and_fallback_warn_once(backend, monkeypatch):
+    A, B, Q, R = random_systems((3,), 2, 1, seed=32)
+    X_ref = scipy_dare(A, B, Q, R)
+    monkeypatch.setattr(riccati_kernel, "_state", {"loaded": False, "warned": set(),
+                                                   "error": RuntimeError("no compiler")})
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "auto")
+    with pytest.warns(RuntimeWarning, match="kernel unavailable .no compiler.; solve_dare runs "
+                                            "the pure-torch solver"):
+        sol = solve_dare(A, B, Q, R)
+    assert torch.allclose(sol.X, X_ref, rtol=1e-10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: the second solve is silent
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "cpp")
+    with pytest.raises(RuntimeError, match="BCR_RICCATI_BACKEND=cpp but the Riccati kernel"):
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
+    with pytest.warns(RuntimeWarning, match="BCR_RICCATI_BACKEND=torch"):
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "fortran")
+    with pytest.raises(InputError, match="BCR_RICCATI_BACKEND must be one of auto, torch, cpp"):
+        solve_dare(A, B, Q, R)
+
+
+def test_float32_and_broadcast_shared_costs(backend):
+    # Shared (unbatched) Q and R and a batch-1 B reach the kernel without copies; float32
+    # inputs come back as float32.
+    A, B, _, _ = random_systems((4, 3), 3, 2, seed=33)
+    Q, R = torch.eye(3, dtype=F64), torch.eye(2, dtype=F64)
+    sol = solve_dare(0.5 * A, B[:1, :1], Q, R)
+    assert sol.X.shape == (4, 3, 3, 3) and bool(sol.ok.all())
+    X_ref = scipy_dare(0.5 * A, B[:1, :1].expand(4, 3, 3, 2), Q.expand(4, 3, 3, 3),
+                       R.expand(4, 3, 2, 2))
+    assert torch.allclose(sol.X, X_ref, rtol=1e-10)
+    s32 = solve_dare(*(t.float() for t in (0.5 * A, B[:1, :1], Q, R)))
+    assert s32.X.dtype == s32.K.dtype == torch.float32 and bool(s32.ok.all())
+    assert torch.allclose(s32.X.double(), X_ref, rtol=1e-4)
