@@ -8,6 +8,12 @@ where its residual is above round-off, optionally replaced by Newton-Hewer refin
 warm start. Gradients come from the implicit function theorem
 (one Stein solve per backward), never from unrolling the iteration.
 
+Two backends run the same algorithm with the same statuses, tolerances and iteration counts:
+a compiled CPU kernel (``bcr_torch::dare``, ``csrc/dare.cpp``, built on first use by
+:mod:`bcr_torch.riccati_kernel`; about 1-2 us per 4x4 solve) for n, m <= 16, and the
+vectorised torch path below (any size, any device, and the fallback when no compiler is
+available or ``BCR_RICCATI_BACKEND=torch``).
+
 Hand-written because no maintained library does this: scipy's ``solve_discrete_are`` loops in
 Python over a batch (about 0.3-0.5 ms per small solve) and is not differentiable.
 """
