@@ -3,9 +3,16 @@
     X = A^T X A - A^T X B (R + B^T X B)^{-1} B^T X A + Q,     K = (R + B^T X B)^{-1} B^T X A
 
 so that ``u = -K x`` is the LQR feedback. The forward solve is the structure-preserving doubling
-algorithm (SDA; Chu, Fan, Lin & Wang 2004), vectorised over the batch, optionally replaced by
-Newton-Hewer refinement from a warm start. Gradients come from the implicit function theorem
+algorithm (SDA; Chu, Fan, Lin & Wang 2004), vectorised over the batch, polished by Newton steps
+where its residual is above round-off, optionally replaced by Newton-Hewer refinement from a
+warm start. Gradients come from the implicit function theorem
 (one Stein solve per backward), never from unrolling the iteration.
+
+Two backends run the same algorithm with the same statuses, tolerances and iteration counts:
+a compiled CPU kernel (``bcr_torch::dare``, ``csrc/dare.cpp``, built on first use by
+:mod:`bcr_torch.riccati_kernel`; about 1-2 us per 4x4 solve) for n, m <= 16, and the
+vectorised torch path below (any size, any device, and the fallback when no compiler is
+available or ``BCR_RICCATI_BACKEND=torch``).
 
 Hand-written because no maintained library does this: scipy's ``solve_discrete_are`` loops in
 Python over a batch (about 0.3-0.5 ms per small solve) and is not differentiable.
@@ -14,15 +21,17 @@ Python over a batch (about 0.3-0.5 ms per small solve) and is not differentiable
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import torch
 
+from bcr_torch import riccati_kernel
 from bcr_torch.errors import InputError, SolverError
 from bcr_torch.stein import solve_stein
 from bcr_torch.validation import (
     broadcast_batch,
-    check_finite,
+    check_all_finite,
     check_matrix,
     check_psd,
     check_tensor,
@@ -49,7 +58,7 @@ class DareSolution:
         ok: `(*batch)` bool, True where X is a verified stabilizing solution.
         status: `(*batch)` int64 :class:`DareStatus` codes.
         residual: `(*batch)` relative residual ``||DARE(X)|| / (||Q|| + ||A^T X A|| + ||X||)``.
-        iterations: `(*batch)` int64 doubling (or Newton) steps the element took.
+        iterations: `(*batch)` int64 doubling plus Newton steps the element took.
     """
 
     X: torch.Tensor
@@ -94,11 +103,17 @@ def solve_dare(
             Elements whose warm start is not stabilizing, or whose Newton steps do not
             converge within ``newton_iter``, are re-solved from scratch by doubling.
         max_iter: doubling steps at most (about 31 suffice within 1e-8 of the unit circle).
-        newton_iter: Newton-Hewer steps at most when warm-started.
-        tol: relative change of X that counts as converged (default ``sqrt(eps)``: doubling
-            converges quadratically, so the iterate after such a change is accurate to
-            round-off; measured against scipy: relative error ~1e-14).
-        residual_tol: largest accepted relative residual (default ``sqrt(eps)``).
+        newton_iter: Newton steps at most, when warm-started and when polishing.
+        tol: convergence tolerance (default ``sqrt(eps)``). Doubling stops an element when
+            ``||A_k||_F <= tol``; since ``0 <= X - X_k <= A_k^T X A_k`` its relative error is
+            then below ``tol^2`` whatever the scaling of Q (measured against scipy: ~1e-14).
+            Newton steps (warm start, polish) stop when the step is below ``tol`` relative
+            to X, which by quadratic convergence leaves an error of about ``tol^2``.
+        residual_tol: largest accepted relative residual (default ``sqrt(eps)``). Elements
+            whose residual exceeds ``min(eps^0.75, residual_tol)`` (round-off; happens for
+            ill-conditioned Q or cheap control, R/Q <= 1e-10) or that fail verification get
+            up to ``newton_iter`` Newton steps from the doubling result; these replace it
+            only where they verify with a smaller residual, and count in ``iterations``.
         validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
             dtypes are always checked; turn the rest off in hot loops with trusted inputs.
         throw: raise :class:`SolverError` if any element is not ``ok``.
@@ -115,43 +130,21 @@ def solve_dare(
         >>> bool(sol.ok)
         True
     """
-    A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0, validate)
+    A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0)
     n, m = B.shape[-2:]
-    eps = torch.finfo(A.dtype).eps
-    tol = eps**0.5 if tol is None else tol
-    residual_tol = eps**0.5 if residual_tol is None else residual_tol
-    # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
-    A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
-                  for t in (A, B, Q, R))
-    needs_grad = any(t.requires_grad for t in (A, B, Q, R))
-    if needs_grad:  # symmetrised so that the gradients in Q and R come out symmetric
-        Q, R = 0.5 * (Q + Q.mT), 0.5 * (R + R.mT)
-
-    with torch.no_grad():
-        Ad, Bd, Qd, Rd = A.detach(), B.detach(), Q.detach(), R.detach()
-        if K0 is None and X0 is not None:
-            K0 = _gain(Ad, Bd, Rd, X0.detach().expand(*batch, n, n).reshape(-1, n, n))[0]
-        if K0 is not None:
-            K0 = K0.detach().expand(*batch, m, n).reshape(-1, m, n)
-            X, iters, converged = _newton_hewer(Ad, Bd, Qd, Rd, K0, newton_iter, tol)
-            finite = torch.isfinite(X.square().sum((-2, -1)))
-            retry = ~converged
-            if bool(retry.any()):
-                X_s, it_s, conv_s, fin_s = _sda(Ad[retry], Bd[retry], Qd[retry], Rd[retry],
-                                                max_iter, tol)
-                X[retry], iters[retry], converged[retry], finite[retry] = X_s, it_s, conv_s, fin_s
-        else:
-            X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol)
-        K, residual, stable = _verify(Ad, Bd, Qd, Rd, X)
-
-    # Later codes win: a non-finite element is reported as such, not as "large residual".
-    status = torch.where(residual > residual_tol, int(DareStatus.LARGE_RESIDUAL), 0)
-    status = torch.where(stable, status, int(DareStatus.NOT_STABILIZING))
-    status = torch.where(converged, status, int(DareStatus.NOT_CONVERGED))
-    status = torch.where(finite, status, int(DareStatus.NON_FINITE))
+    args = dict(max_iter=max_iter, newton_iter=newton_iter, tol=tol, residual_tol=residual_tol,
+                validate=validate)
+    if _kernel_applies(A, n, m):
+        X, K, status, residual, iters = _solve_kernel(A, B, Q, R, X0, K0, batch, **args)
+    else:
+        X, K, status, residual, iters = _solve_torch(A, B, Q, R, X0, K0, batch, **args)
     ok = status == 0
 
-    if needs_grad:
+    if any(t.requires_grad for t in (A, B, Q, R)):
+        # One flat batch (N, ., .); Q and R symmetrised so that their gradients are symmetric.
+        A, B, Q, R = (t.expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
+                      for t in (A, B, Q, R))
+        Q, R = 0.5 * (Q + Q.mT), 0.5 * (R + R.mT)
         X = _ImplicitDare.apply(A, B, Q, R, X, ok)
         K = _gain(A, B, R, X)[0]
 
@@ -168,6 +161,119 @@ def solve_dare(
     return result
 
 
+def _solve_torch(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, residual_tol,
+                 validate):
+    """The pure-torch solve, vectorised over the flat batch; returns flat, detached
+    ``(X, K, status, residual, iterations)``."""
+    if validate:
+        check_all_finite({"A": A, "B": B, "Q": Q, "R": R, "X0": X0, "K0": K0})
+        check_psd(Q, "Q", strict=False)
+        check_psd(R, "R", strict=True)
+    n, m = B.shape[-2:]
+    eps = torch.finfo(A.dtype).eps
+    tol = eps**0.5 if tol is None else tol
+    residual_tol = eps**0.5 if residual_tol is None else residual_tol
+    polish_tol = min(eps**0.75, residual_tol)
+    with torch.no_grad():
+        # One flat batch (N, ., .) inside: batched BLAS calls need 3-D operands.
+        Ad, Bd, Qd, Rd = (t.detach().expand(*batch, *t.shape[-2:]).reshape(-1, *t.shape[-2:])
+                          for t in (A, B, Q, R))
+        if K0 is None and X0 is not None:
+            K0 = _gain(Ad, Bd, Rd, X0.detach().expand(*batch, n, n).reshape(-1, n, n))[0]
+        if K0 is not None:
+            K0 = K0.detach().expand(*batch, m, n).reshape(-1, m, n)
+            X, iters, converged = _newton_hewer(Ad, Bd, Qd, Rd, K0, newton_iter, tol)
+            finite = torch.isfinite(X.square().sum((-2, -1)))
+            retry = ~converged
+            if bool(retry.any()):
+                X_s, it_s, conv_s, fin_s = _sda(Ad[retry], Bd[retry], Qd[retry], Rd[retry],
+                                                max_iter, tol, residual_tol)
+                X[retry], iters[retry], converged[retry], finite[retry] = X_s, it_s, conv_s, fin_s
+        else:
+            X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol, residual_tol)
+        K, residual, stable = _verify(Ad, Bd, Qd, Rd, X)
+        # Where doubling's answer fails verification or its residual is above round-off
+        # (ill-conditioned W = I + G H: large cond(Q), cheap control), Newton steps from it
+        # polish it; they replace it only where the result verifies with a smaller residual.
+        fix = converged & finite & ~(stable & (residual <= polish_tol))
+        if bool(fix.any()):
+            X_f, steps = _refine(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X[fix], newton_iter, tol)
+            K_f, res_f, stab_f = _verify(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X_f)
+            good = stab_f & (res_f <= residual_tol) & ~(stable[fix] & (res_f >= residual[fix]))
+            idx = fix.nonzero().squeeze(-1)[good]
+            X[idx], K[idx], residual[idx], stable[idx] = X_f[good], K_f[good], res_f[good], True
+            iters[idx] += steps[good]
+
+    # Later codes win: a non-finite element is reported as such, not as "large residual".
+    status = torch.where(residual > residual_tol, int(DareStatus.LARGE_RESIDUAL), 0)
+    status = torch.where(stable, status, int(DareStatus.NOT_STABILIZING))
+    status = torch.where(converged, status, int(DareStatus.NOT_CONVERGED))
+    status = torch.where(finite, status, int(DareStatus.NON_FINITE))
+    return X, K, status, residual, iters
+
+
+# --------------------------------------------------------------------------- compiled kernel
+def _kernel_applies(A, n, m) -> bool:
+    """The kernel runs on CPU for n, m <= 16 unless switched off or unbuildable."""
+    return (A.device.type == "cpu" and n <= riccati_kernel.MAX_SIZE
+            and m <= riccati_kernel.MAX_SIZE and riccati_kernel.available())
+
+
+def _solve_kernel(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, residual_tol,
+                  validate):
+    """The compiled solve (``bcr_torch::dare``), same algorithm and statuses as
+    :func:`_solve_torch`; returns flat ``(X, K, status, residual, iterations)``.
+
+    It computes in float64 with float64's default tolerances whatever the input dtype (a
+    float32 input is solved in float64 and X, K, residual cast back); the input checks use
+    the input dtype's round-off, as on the torch path. They run inside the kernel in the same
+    pass (finiteness, symmetry, Cholesky definiteness); only a failure costs Python time.
+    """
+    N = math.prod(batch)
+
+    def flat(t):  # (N or 1, r, c) contiguous float64 views where possible: no broadcast copy
+        core = t.shape[-2:]
+        lead = t.shape[:-2]
+        if lead != batch and math.prod(lead) != 1:
+            t = t.expand(*batch, *core)
+        return t.detach().reshape(-1, *core).to(torch.float64).contiguous()
+
+    eps = torch.finfo(torch.float64).eps
+    X, K, status, residual, iters, invalid = torch.ops.bcr_torch.dare(
+        flat(A), flat(B), flat(Q), flat(R), None if X0 is None else flat(X0),
+        None if K0 is None else flat(K0), N, max_iter, newton_iter,
+        eps**0.5 if tol is None else tol, eps**0.5 if residual_tol is None else residual_tol,
+        validate, torch.finfo(A.dtype).eps)
+    if validate and bool(invalid.any()):
+        bits = 0
+        for value in torch.unique(invalid).tolist():
+            bits |= value
+        _raise_invalid(bits, A, B, Q, R, X0, K0)
+    if A.dtype != torch.float64:
+        X, K, residual = X.to(A.dtype), K.to(A.dtype), residual.to(A.dtype)
+    return X, K, status, residual, iters
+
+
+# The kernel's input-check bits (csrc/dare.cpp, enum Invalid).
+_NONFINITE_BITS = {"A": 1, "B": 2, "Q": 4, "R": 8, "X0": 256, "K0": 512}
+_Q_ASYMMETRIC, _Q_NOT_PSD, _R_ASYMMETRIC, _R_NOT_PD = 16, 32, 64, 128
+
+
+def _raise_invalid(bits, A, B, Q, R, X0, K0):
+    """Raise the InputError of the torch path for the kernel's check bits (same order, and
+    the same message, computed on this failure path only)."""
+    tensors = {"A": A, "B": B, "Q": Q, "R": R, "X0": X0, "K0": K0}
+    for name, bit in _NONFINITE_BITS.items():
+        if bits & bit:
+            raise InputError(f"{name} has non-finite entries (nan or inf)")
+    for name, asym, indef, strict in (("Q", _Q_ASYMMETRIC, _Q_NOT_PSD, False),
+                                      ("R", _R_ASYMMETRIC, _R_NOT_PD, True)):
+        if bits & (asym | indef):
+            check_psd(tensors[name], name, strict=strict)  # raises with the details
+            kind = "positive definite" if strict else "symmetric positive semi-definite"
+            raise InputError(f"{name} must be {kind} (within round-off)")
+
+
 def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
     """Convenience: ``(K, ok)`` of :func:`solve_dare`; ``u = -K x``. Same arguments."""
     sol = solve_dare(A, B, Q, R, **kwargs)
@@ -175,8 +281,9 @@ def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # --------------------------------------------------------------------------- input checks
-def _check_inputs(A, B, Q, R, X0, K0, validate):
-    """Bring the arguments into one canonical form or raise naming the culprit."""
+def _check_inputs(A, B, Q, R, X0, K0):
+    """Check types, shapes and dtypes (no tensor ops: cheap) or raise naming the culprit;
+    the value checks (finiteness, definiteness) are the backends' own."""
     for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         check_tensor(t, name)
     check_matrix(A, "A", None, None, ("n", "n"))
@@ -198,11 +305,6 @@ def _check_inputs(A, B, Q, R, X0, K0, validate):
         desc = ", ".join(f"{k} {v.dtype}" for k, v in tensors.items())
         raise InputError(f"A, B, Q, R (and warm starts) must share one dtype, got {desc}")
     batch = broadcast_batch(tensors)
-    if validate:
-        for name, t in tensors.items():
-            check_finite(t, name)
-        check_psd(Q, "Q", strict=False)
-        check_psd(R, "R", strict=True)
     return A, B, Q, R, X0, K0, batch
 
 
@@ -214,13 +316,23 @@ def _gain(A, B, R, X):
     return torch.linalg.solve(R + BtX @ B, BtXA), BtXA
 
 
-def _sda(A, B, Q, R, max_iter, tol):
+def _sda(A, B, Q, R, max_iter, tol, res_tol):
     """Structure-preserving doubling, vectorised; returns ``(X, iterations, converged, finite)``.
 
     All arguments are flat, `(N, ., .)`. The iteration:
     A_0 = A, G_0 = B R^-1 B^T, H_0 = Q;  W = I + G H;
     A' = A W^-1 A,  G' = G + A W^-1 G A^T,  H' = H + A^T H W^-1 A;  H -> X quadratically.
-    A converged element is frozen by zeroing its A_k (then H and G stop moving, and A_k cannot
+
+    Convergence is judged on A_k, not on the change of H: ``0 <= X - H_k <= A_k^T X A_k``, so
+    ``||A_k||_F <= tol`` bounds the relative error of H_k by ``tol^2`` whatever the scaling of
+    Q. (A relative change of H is blind to the small directions of an ill-conditioned Q: with
+    cond(Q) = 1e10 it stopped after one step, far from X.) An element whose H stops moving
+    (relative change <= tol) while A_k grows past ``1/tol`` and whose relative residual is
+    below ``res_tol`` has found a fixed point that is not stabilizing (e.g. X = 0 for the
+    undetectable A = 2, B = 1, Q = 0); it stops there and the verification flags it. (Without
+    the residual, a large H that barely moves in relative terms would pass for one.)
+
+    A stopped element is frozen by zeroing its A_k (then H and G stop moving, and A_k cannot
     sink into slow denormals); a diverged one turns non-finite and stays so. Neither touches
     the others, and freezing by a multiply is cheaper than compacting the batch, since at these
     sizes every tensor op costs microseconds of dispatch whatever it computes.
@@ -229,6 +341,7 @@ def _sda(A, B, Q, R, max_iter, tol):
     eye = torch.eye(n, dtype=A.dtype, device=A.device)
     Ak, Hk = A, Q
     Gk = B @ torch.linalg.solve(R, B.mT)
+    Gk = 0.5 * (Gk + Gk.mT)
     iters = torch.zeros(A.shape[0], dtype=torch.int64, device=A.device)
     live = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
     tol2 = tol * tol
@@ -241,19 +354,56 @@ def _sda(A, B, Q, R, max_iter, tol):
         sol, _ = torch.linalg.solve_ex(W, rhs)
         WA, WG = sol[..., :n], sol[..., n:]
         dH = Ak.mT @ (Hk @ WA)
+        # H and G are kept exactly symmetric: W is built from them transposed (above), and
+        # with cond(W) ~ 1e11 (cond(Q) = 1e10) their round-off asymmetry cost 4-7 digits.
         Hk = Hk + dH
+        Hk = 0.5 * (Hk + Hk.mT)
         iters += live
+        Gk = torch.baddbmm(Gk, Ak @ WG, Ak.mT)
+        Gk = 0.5 * (Gk + Gk.mT)
+        Ak = Ak @ WA
+        a2 = Ak.square().sum((-2, -1))
+        h2 = Hk.square().sum((-2, -1))
+        stalled = live & (dH.square().sum((-2, -1)) <= tol2 * h2) & (a2 * tol2 >= 1)
+        if bool(stalled.any()):  # rare: only then is the residual worth its cost
+            Xs = Hk[stalled]
+            stalled[stalled.clone()] = _residual(A[stalled], B[stalled], Q[stalled],
+                                                 R[stalled], 0.5 * (Xs + Xs.mT))[0] <= res_tol
         # nan compares False, so a diverged element stops being live here too.
-        live = dH.square().sum((-2, -1)) > tol2 * Hk.square().sum((-2, -1))
+        live = live & (a2 > tol2) & ~stalled & torch.isfinite(h2)
         if not bool(live.any()):
             break
         Ak = Ak * live[:, None, None].to(Ak.dtype)
-        Gk = torch.baddbmm(Gk, Ak @ WG, Ak.mT)
-        Ak = Ak @ WA
     X = 0.5 * Hk + 0.5 * Hk.mT
     # An overflowing norm counts as divergence: entries beyond ~1e154 are garbage anyway.
     finite = torch.isfinite(X.square().sum((-2, -1)))
     return X, iters, ~live & finite, finite
+
+
+def _refine(A, B, Q, R, X, max_iter, tol):
+    """Newton steps in defect-correction form from a doubling result (flat, `(N, ., .)`).
+
+    ``X <- X + E`` with ``E = Acl^T E Acl + DARE(X)``, ``Acl = A - B K(X)``: the Newton step
+    of the DARE, solved for the small correction so that the result is accurate to the
+    residual's round-off. It repairs what doubling loses when W = I + G H is ill-conditioned
+    (cheap control, R/Q <= 1e-10: doubling alone stalls at a relative residual of 1e-7).
+    Stops an element when ``||E||_F <= tol ||X||_F`` (quadratic convergence: the result is
+    then accurate to about ``tol^2``) or when its closed loop is not stable (Stein fails).
+    Returns ``(X, steps)`` with steps `(N)` int64.
+    """
+    steps = torch.zeros(A.shape[0], dtype=torch.int64, device=A.device)
+    live = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
+    for _ in range(max_iter):
+        K, BtXA = _gain(A, B, R, X)
+        res = A.mT @ X @ A - BtXA.mT @ K + Q - X
+        E, stein_ok = solve_stein((A - B @ K).mT, 0.5 * (res + res.mT))
+        live = live & stein_ok
+        X = torch.where(live[:, None, None], X + E, X)
+        steps += live
+        live = live & (E.square().sum((-2, -1)) > tol * tol * X.square().sum((-2, -1)))
+        if not bool(live.any()):
+            break
+    return X, steps
 
 
 def _newton_hewer(A, B, Q, R, K, max_iter, tol):
@@ -293,20 +443,13 @@ def _verify(A, B, Q, R, X):
 
     Stability's fast path is a Lyapunov certificate: if ``X > 0`` and ``X - Acl^T X Acl > 0``
     (both with a round-off margin, checked by one batched Cholesky) then ``rho(Acl) < 1``.
-    Where it is inconclusive (singular X, as for undetectable systems) the eigenvalues decide;
-    they cost ten times more, so they run only on those elements.
+    Where it is inconclusive (singular X, as for undetectable systems) repeated squaring of
+    Acl decides (:func:`_stable_by_squaring`), on those elements only.
     """
     N, n = X.shape[0], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
-    K, BtXA = _gain(A, B, R, X)
-    XA = X @ A
-    AtXA = A.mT @ XA
-    res = AtXA - BtXA.mT @ K + Q - X
-    scale = (Q.square().sum((-2, -1)).sqrt() + AtXA.square().sum((-2, -1)).sqrt()
-             + X.square().sum((-2, -1)).sqrt())
-    residual = res.square().sum((-2, -1)).sqrt() / scale.clamp_min(torch.finfo(X.dtype).tiny)
+    residual, K, XA = _residual(A, B, Q, R, X)
     finite = torch.isfinite(residual)
-    residual = torch.where(finite, residual, torch.inf)
 
     Acl = A - B @ K
     D = X - Acl.mT @ (XA - X @ B @ K)  # X - Acl^T X Acl
@@ -318,9 +461,39 @@ def _verify(A, B, Q, R, X):
     stable = finite & (info[:N] == 0) & (info[N:] == 0)
     unsure = finite & ~stable
     if bool(unsure.any()):
-        rho = torch.linalg.eigvals(Acl[unsure]).abs().amax(-1)
-        stable[unsure] = rho < 1 - 10 * eps
+        stable[unsure] = _stable_by_squaring(Acl[unsure])
     return K, residual, stable
+
+
+def _stable_by_squaring(P):
+    """`(N)` bool: a certificate of ``rho(P) < 1``, some ``||P^(2^k)||_F < 1`` with k < 64.
+
+    Rigorous where True (``rho(P)^(2^k) <= ||P^(2^k)||``); False where the powers overflow or
+    64 squarings (``rho^(2^64)``) do not get below 1, i.e. rho within ~1e-17 of 1 or above.
+    Cheaper than eigenvalues, and the compiled kernel does the same.
+    """
+    stable = torch.zeros(P.shape[0], dtype=torch.bool, device=P.device)
+    undecided = torch.ones_like(stable)
+    for _ in range(64):
+        size = P.square().sum((-2, -1))
+        stable |= undecided & (size < 1)
+        undecided &= torch.isfinite(size) & (size >= 1)
+        if not bool(undecided.any()):
+            break
+        P = P @ P
+    return stable
+
+
+def _residual(A, B, Q, R, X):
+    """Relative residual `(N)` (inf where non-finite), and K and X A for reuse (flat)."""
+    K, BtXA = _gain(A, B, R, X)
+    XA = X @ A
+    AtXA = A.mT @ XA
+    res = AtXA - BtXA.mT @ K + Q - X
+    scale = (Q.square().sum((-2, -1)).sqrt() + AtXA.square().sum((-2, -1)).sqrt()
+             + X.square().sum((-2, -1)).sqrt())
+    residual = res.square().sum((-2, -1)).sqrt() / scale.clamp_min(torch.finfo(X.dtype).tiny)
+    return torch.where(torch.isfinite(residual), residual, torch.inf), K, XA
 
 
 class _ImplicitDare(torch.autograd.Function):
@@ -345,6 +518,7 @@ class _ImplicitDare(torch.autograd.Function):
         Acl_safe = torch.where(mask, Acl, torch.zeros_like(Acl))
         S, _ = solve_stein(Acl_safe, 0.5 * (grad_X + grad_X.mT))
         S = torch.where(mask, S, torch.zeros_like(S))
+        X = torch.where(mask, X, torch.zeros_like(X))  # a failed X may be nan: 0 * nan = nan
         XAS = X @ Acl_safe @ S
         dA = 2 * XAS
         dB = -2 * XAS @ K.mT

@@ -1,13 +1,33 @@
-"""solve_dare: agreement with scipy, properties, flagged failures, gradients, bad input."""
+"""solve_dare: agreement with scipy, properties, flagged failures, gradients, bad input.
+
+Every test runs on both backends: the compiled kernel and the pure-torch path.
+"""
+
+import warnings
 
 import numpy as np
 import pytest
 import scipy.linalg
 import torch
 
-from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, solve_dare
+from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, riccati_kernel, solve_dare
 
 F64 = torch.float64
+
+
+@pytest.fixture(autouse=True, params=["cpp", "torch"])
+def backend(request, monkeypatch):
+    """Run the test with ``BCR_RICCATI_BACKEND`` set to each backend (cpp skips where the
+    kernel cannot be built here; `make test` builds it first, so there it runs)."""
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", request.param)
+    if request.param == "cpp":
+        try:
+            riccati_kernel.load()
+        except Exception as exc:  # no compiler
+            pytest.skip(f"compiled Riccati kernel unavailable: {exc}")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "bcr_torch: BCR_RICCATI_BACKEND=torch")
+        yield request.param
 
 
 def random_systems(batch, n, m, seed=0, dtype=F64):
@@ -101,6 +121,63 @@ def test_unstabilizable_element_is_flagged_and_leaves_others_intact():
     assert torch.equal(sol.X[keep], good.X[keep])
     with pytest.raises(SolverError, match="1 of 4"):
         solve_dare(A_bad, B_bad, Q, R, throw=True)
+
+
+def numpy_residual_and_rho(A, B, Q, R, X):
+    """Relative DARE residual (the solver's definition) and rho(A - B K), computed in numpy."""
+    K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+    AtXA = A.T @ X @ A
+    res = AtXA - A.T @ X @ B @ K + Q - X
+    scale = np.linalg.norm(Q) + np.linalg.norm(AtXA) + np.linalg.norm(X)
+    return np.linalg.norm(res) / scale, np.abs(np.linalg.eigvals(A - B @ K)).max()
+
+
+def assert_solved_like_scipy(A, B, Q, R, rtol):
+    """Every element scipy solves to a small residual with a stabilizing gain must be ok,
+    agree with scipy to ``rtol`` and have a residual near round-off and a stable closed loop.
+
+    ``rtol`` allows for scipy's own error: on ill-conditioned data its residual reaches 1e-9.
+    """
+    sol = solve_dare(A, B, Q, R)
+    X_ref = scipy_dare(A, B, Q, R)
+    flat = [t.reshape(-1, *t.shape[-2:]).numpy() for t in (A, B, Q, R, X_ref, sol.X)]
+    solvable = 0
+    for a, b, q, r, x_ref, x in zip(*flat, strict=True):
+        res_ref, rho_ref = numpy_residual_and_rho(a, b, q, r, x_ref)
+        if not (res_ref < 1e-9 and rho_ref < 1):
+            continue
+        solvable += 1
+        res, rho = numpy_residual_and_rho(a, b, q, r, x)
+        assert res < 1e-11 and rho < 1
+        assert np.linalg.norm(x - x_ref) <= rtol * np.linalg.norm(x_ref)
+    assert solvable == A.shape[0]  # scipy solves all of them; none may be flagged
+    assert bool(sol.ok.all()), torch.bincount(sol.status, minlength=len(DareStatus))
+
+
+def test_ill_conditioned_q_is_not_flagged():
+    # Issue 10: the relative change of X, dominated by Q's largest eigenvalue, stopped doubling
+    # after one step; hundreds of 1000 such systems were flagged though scipy solves them.
+    A, B, _, R = random_systems((1000,), 4, 2, seed=21)
+    g = torch.Generator().manual_seed(22)
+    U, _ = torch.linalg.qr(torch.randn(1000, 4, 4, generator=g, dtype=F64))
+    Q = U @ torch.diag(torch.logspace(0, 10, 4, dtype=F64)) @ U.mT  # cond(Q) = 1e10
+    Q = 0.5 * (Q + Q.mT)
+    assert_solved_like_scipy(A, B, Q, R, rtol=1e-7)
+
+
+def test_cheap_control_limit_is_solved():
+    # Issue 10: with R = 1e-10 Q, 63 of 64 were flagged LARGE_RESIDUAL.
+    A, B, Q, R = random_systems((64,), 4, 2, seed=23)
+    assert_solved_like_scipy(A, B, Q, 1e-10 * R, rtol=1e-10)
+
+
+def test_partly_undetectable_system_is_flagged():
+    # The unstable mode 2 is invisible to Q: doubling stalls at a solution that ignores it.
+    A = torch.diag(torch.tensor([0.5, 2.0], dtype=F64))
+    B = torch.ones(2, 1, dtype=F64)
+    Q = torch.diag(torch.tensor([1.0, 0.0], dtype=F64))
+    sol = solve_dare(A, B, Q, torch.eye(1, dtype=F64))
+    assert int(sol.status) == DareStatus.NOT_STABILIZING
 
 
 def test_not_converged_is_flagged():
@@ -235,3 +312,50 @@ def test_symmetry_tolerance_scales_with_the_matrix():
     Q[0, 1] = 1e-9
     sol = solve_dare(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), Q, torch.eye(2, dtype=F64))
     assert bool(sol.ok)
+
+
+def test_large_systems_run_on_the_torch_path(backend):
+    # n = 17 exceeds the kernel's fixed-size arrays; the torch path solves it either way.
+    A, B, Q, R = random_systems((2,), 17, 2, seed=31)
+    sol = solve_dare(0.3 * A, B, Q, R)
+    assert bool(sol.ok.all())
+    assert torch.allclose(sol.X, scipy_dare(0.3 * A, B, Q, R), rtol=1e-9)
+
+
+def test_backend_switch_and_fallback_warn_once(backend, monkeypatch):
+    A, B, Q, R = random_systems((3,), 2, 1, seed=32)
+    X_ref = scipy_dare(A, B, Q, R)
+    monkeypatch.setattr(riccati_kernel, "_state", {"loaded": False, "warned": set(),
+                                                   "error": RuntimeError("no compiler")})
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "auto")
+    with pytest.warns(RuntimeWarning, match="kernel unavailable .no compiler.; solve_dare runs "
+                                            "the pure-torch solver"):
+        sol = solve_dare(A, B, Q, R)
+    assert torch.allclose(sol.X, X_ref, rtol=1e-10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: the second solve is silent
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "cpp")
+    with pytest.raises(RuntimeError, match="BCR_RICCATI_BACKEND=cpp but the Riccati kernel"):
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
+    with pytest.warns(RuntimeWarning, match="BCR_RICCATI_BACKEND=torch"):
+        solve_dare(A, B, Q, R)
+    monkeypatch.setenv("BCR_RICCATI_BACKEND", "fortran")
+    with pytest.raises(InputError, match="BCR_RICCATI_BACKEND must be one of auto, torch, cpp"):
+        solve_dare(A, B, Q, R)
+
+
+def test_float32_and_broadcast_shared_costs(backend):
+    # Shared (unbatched) Q and R and a batch-1 B reach the kernel without copies; float32
+    # inputs come back as float32.
+    A, B, _, _ = random_systems((4, 3), 3, 2, seed=33)
+    Q, R = torch.eye(3, dtype=F64), torch.eye(2, dtype=F64)
+    sol = solve_dare(0.5 * A, B[:1, :1], Q, R)
+    assert sol.X.shape == (4, 3, 3, 3) and bool(sol.ok.all())
+    X_ref = scipy_dare(0.5 * A, B[:1, :1].expand(4, 3, 3, 2), Q.expand(4, 3, 3, 3),
+                       R.expand(4, 3, 2, 2))
+    assert torch.allclose(sol.X, X_ref, rtol=1e-10)
+    s32 = solve_dare(*(t.float() for t in (0.5 * A, B[:1, :1], Q, R)))
+    assert s32.X.dtype == s32.K.dtype == torch.float32 and bool(s32.ok.all())
+    assert torch.allclose(s32.X.double(), X_ref, rtol=1e-4)
