@@ -14,6 +14,7 @@ traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
 import os
@@ -37,11 +38,16 @@ class _Parser(argparse.ArgumentParser):
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bcr", description="Bayesian control rule for adaptive LQR.")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads (default: $BCR_NUM_THREADS or 1; the "
-                             "batched small-matrix work here gains nothing from more, and "
-                             "several threads fighting for two cores are many times slower)")
+    threads_help = ("torch intra-op threads (default: $BCR_NUM_THREADS or 1; the batched "
+                    "small-matrix work here gains nothing from more, and several threads "
+                    "fighting for two cores are many times slower)")
+    parser.add_argument("--threads", type=int, default=None, help=threads_help)
+    # --threads is accepted after the subcommand too (SUPPRESS: absent there, the top-level
+    # value stands).
+    common = _Parser(add_help=False)
+    common.add_argument("--threads", type=int, default=argparse.SUPPRESS, help=threads_help)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser = functools.partial(sub.add_parser, parents=[common])
 
     sub.add_parser("list", help="the experiments, plant types and controllers, one line each")
 
@@ -166,6 +172,10 @@ def _warn_undefined(res: dict) -> None:
         elif r["diverged_runs"] * 2 >= runs:
             print(f"bcr: warning: {res['experiment']}: {key} diverged in {r['diverged_runs']} "
                   f"of {runs} runs; its means cover the rest only", file=sys.stderr)
+        if r.get("failed_solve_fraction", 0) > 0.5:
+            print(f"bcr: warning: {res['experiment']}: {key} found no stabilizing gain in "
+                  f"{100 * r['failed_solve_fraction']:.0f}% of its steps (failed_solve_fraction "
+                  "in results.json)", file=sys.stderr)
 
 
 def _ratio(res: dict):
@@ -244,7 +254,11 @@ def main(argv: list[str] | None = None) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("always", UserWarning)
         warnings.showwarning = _one_line_warning  # restored when the block ends
-        return _dispatch(args)
+        try:
+            return _dispatch(args)
+        except BrokenPipeError:  # `bcr list | head`: the reader left; not an error of ours
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

@@ -8,6 +8,7 @@ key, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import types
 import typing
@@ -24,7 +25,10 @@ from bcr_torch.tasks import START_KINDS
 
 __all__ = ["ConfigError", "ExperimentConfig", "list_experiments", "load_config"]
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
+def _experiments():
+    """The shipped experiment TOMLs: the top-level ``experiments/`` folder, installed as the
+    package data ``bcr_torch.experiments`` (so a wheel install finds them too)."""
+    return importlib.resources.files("bcr_torch.experiments")
 
 
 @dataclass
@@ -333,8 +337,8 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     overrides, validate."""
     path = Path(name_or_path)
     if not path.suffix == ".toml":
-        path = EXPERIMENTS_DIR / f"{name_or_path}.toml"
-        if not path.exists():
+        path = _experiments() / f"{name_or_path}.toml"
+        if not path.is_file():
             raise ConfigError(f"unknown experiment {name_or_path!r}; valid: "
                               f"{', '.join(list_experiments())}")
     elif not path.is_file():
@@ -364,4 +368,5 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
 
 
 def list_experiments() -> list[str]:
-    return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml"))
+    return sorted(p.name.removesuffix(".toml") for p in _experiments().iterdir()
+                  if p.name.endswith(".toml"))

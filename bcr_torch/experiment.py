@@ -121,9 +121,10 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
     Returns:
         Every metric as :func:`~bcr_torch.metrics.run_stats` over the runs that did not
         diverge (diverged runs are out wherever they diverged; ``median_all`` counts them as
-        +inf), plus ``failed_solves``, ``diverged_runs``, ``unstable_steps`` and
-        ``new_models`` (mean per run). ``expected_regret`` leaves unstable steps out (they are
-        counted in ``unstable_steps``) and is undefined (NaN) for a run that was never stable.
+        +inf), plus ``failed_solves``, ``failed_solve_fraction`` (per run-step),
+        ``diverged_runs``, ``reference_failed``, ``unstable_steps`` and ``new_models`` (mean
+        per run). ``expected_regret`` leaves unstable steps out (they are counted in
+        ``unstable_steps``) and is undefined (NaN) for a run that was never stable.
         ``regret_slope`` is a :func:`~bcr_torch.metrics.regret_slope` summary.
     """
     keep = ~trace.diverged  # a run that diverged anywhere is out, not just its late steps
@@ -158,6 +159,9 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
     summary["max_state_norm"] = run_stats(trace.max_state_norm, keep)
     summary["failed_solves"] = int(trace.failed_solves[-1]) if len(trace.failed_solves) else 0
     summary["diverged_runs"] = int(trace.diverged.sum())
+    # Share of run-steps that had no stabilizing gain (the controller kept an older one).
+    run_steps = trace.cost.shape[0] * trace.cost.shape[1]
+    summary["failed_solve_fraction"] = summary["failed_solves"] / run_steps if run_steps else 0.0
     summary["reference_failed"] = 0 if reference_ok is None else int((~reference_ok).sum())
     summary["new_models"] = float(trace.new_models.double().mean())
     if bool(torch.isfinite(trace.ess).any()):  # a particle-filter posterior
@@ -243,7 +247,7 @@ def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path |
     try:
         trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed,
                          checkpoint and str(checkpoint), cfg.checkpoint_every,
-                         bar.update if bar else None)
+                         bar.update if bar else False)
     finally:
         if bar:
             bar.close()

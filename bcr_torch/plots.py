@@ -6,16 +6,13 @@ import json
 import warnings
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # files only; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from bcr_torch.config import ExperimentConfig, from_dict  # noqa: E402
-from bcr_torch.errors import InputError  # noqa: E402
-from bcr_torch.output import TraceBroken, atomic_path, load_trace  # noqa: E402
-from bcr_torch.plant_types import get_plant_type  # noqa: E402
+from bcr_torch.config import ExperimentConfig, from_dict
+from bcr_torch.errors import InputError
+from bcr_torch.output import TraceBroken, atomic_path, load_trace
+from bcr_torch.plant_types import get_plant_type
 
 COLORS = {"ce": "tab:blue", "ce-explore": "tab:cyan", "ts": "tab:purple", "bcr": "tab:red",
           "ofu": "tab:orange", "pi": "tab:green", "oracle": "black"}
@@ -69,12 +66,16 @@ def plot_folder(folder: str | Path) -> list[Path]:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    try:
-        with atomic_path(path) as tmp:  # a figure is whole or absent, never half-written
-            fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
-    finally:
-        plt.close(fig)
+    with atomic_path(path) as tmp:  # a figure is whole or absent, never half-written
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
     return path
+
+
+def _subplots(*grid, figsize, **kwargs):
+    """``(fig, axes)`` like ``pyplot.subplots``, from a bare Figure: no pyplot state and no
+    backend switch, so importing or plotting never changes the caller's matplotlib setup."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **kwargs)
 
 
 def _indirect_panels(folder, cfg, traces, optimal):
@@ -87,7 +88,7 @@ def _indirect_panels(folder, cfg, traces, optimal):
         early = min(len(bcr["param_mean"]), 1500)  # learning happens early: show it
         t = np.arange(early) * dt
         mean, std = bcr["param_mean"][:early, 0], bcr["param_std"][:early, 0]
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig, ax = _subplots(figsize=(6, 3.5))
         ax.plot(t, mean, color="tab:red", label="posterior mean")
         ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
                         label="+- 2 std")
@@ -99,7 +100,7 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.legend(fontsize=8)
         out.append(_save(fig, folder / "fig1a_parameter_estimate.png"))
 
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig, ax = _subplots(figsize=(6, 3.5))
         sampled = bcr["gain_first"][:early, 0]
         ax.plot(t, sampled, color="tab:red", lw=0.6, label="sampled L[0, 0]")
         ax.axhline(optimal[0, 0, 0], color="black", lw=1, label="optimal L*[0, 0]")
@@ -113,7 +114,7 @@ def _indirect_panels(folder, cfg, traces, optimal):
         out.append(_trajectory_panels(folder, cfg, bcr, "bcr", "fig1cd_trajectories.png",
                                       "(c, d)"))
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, axes = _subplots(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         t = np.arange(len(tr["gain_mean"])) * dt
         axes[0].plot(t, tr["gain_mean"][:, 0, 0], color=COLORS.get(key), label=LABELS.get(key))
@@ -143,7 +144,7 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
     (xi, xlabel), (yi, ylabel) = plant_type.plot_axes
     if max(xi, yi) >= states.shape[-1]:  # a one-state plant: the state against time
         (xi, xlabel), (yi, ylabel) = (0, "x"), (0, "x")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = _subplots(1, 2, figsize=(10, 4))
     for last, color, label in ((False, "tab:blue", "first 5 trials"),
                                (True, "black", "last 5 trials")):
         for i, sl in enumerate(_trial_slices(len(states), trial, 5, last)):
@@ -183,7 +184,7 @@ def _learning_curves(folder, cfg, traces):
 
 
 def _draw_learning_curves(folder, cfg, traces):
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, axes = _subplots(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         err = tr["gain_error"]
         mean = np.nanmean(err, axis=1)
@@ -221,7 +222,7 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
                        "sum of (c_t - c_t of the oracle), same noise"))
     if not panels:
         return None
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    fig, axes = _subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
     for ax, (baseline, baseline_lost, what) in zip(axes[0], panels, strict=True):
         drawn = False
         for key, tr in traces.items():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 import typing
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from bcr_torch.checkpoint import CheckpointStore
 from bcr_torch.controllers.base import Controller, feedback
 from bcr_torch.errors import InputError
 from bcr_torch.metrics import stationary_cost
+from bcr_torch.runtime import flush_denormal, intra_op_threads
 from bcr_torch.tasks import LQTask
 
 # Offsets that separate the random streams of one experiment seed.
@@ -114,15 +116,8 @@ def _deferred_interrupt():
     thread (where signals cannot be caught) it yields a flag that never flips.
     """
     flag = [False]
-    # Long runs breed denormal numbers (covariance entries of very well-known parameters,
-    # converged doubling terms); denormal arithmetic is 10-100x slower on CPUs and carries
-    # no information at these scales, so flush it to zero while simulating.
-    flush = torch.set_flush_denormal(True)
-    try:
+    with flush_denormal():  # subnormal arithmetic is slow; the caller's setting comes back
         yield from _signals(flag)
-    finally:
-        if flush:
-            torch.set_flush_denormal(False)
 
 
 def _signals(flag):
@@ -142,7 +137,7 @@ def _signals(flag):
 
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
              checkpoint_path: str | None = None, checkpoint_every: int = 500,
-             progress=None, expected_cost: bool = True) -> Trace:
+             progress=None, expected_cost: bool = True, threads: int | None = 1) -> Trace:
     """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
     priming, see :func:`prime`).
 
@@ -157,9 +152,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             records since the last save are added, so a save does not grow with the run);
             if it holds a checkpoint the run resumes from the newest good one and ends with
             the same numbers as an uninterrupted run.
-        progress: optional callable ``progress(steps_done)`` (e.g. a tqdm ``update``).
+        progress: a callable ``progress(steps_done)`` (e.g. a tqdm ``update``), True for a
+            tqdm bar, False for none; None (default) shows a bar when running interactively
+            (a terminal or a notebook).
         expected_cost: record J(L_t) per step (linear plants; a Lyapunov solve for every run
             whose gain changed); False leaves ``trace.expected_cost`` NaN.
+        threads: torch intra-op threads while simulating (the caller's count is restored);
+            one is fastest for these small matrices. None leaves the count as it is.
 
     Returns:
         The :class:`Trace`. A run whose state diverges (non-finite or beyond
@@ -167,6 +166,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         held at the origin; the other runs are untouched.
     """
     steps = _check_steps(steps, checkpoint_every)
+    with intra_op_threads(threads), _progress_bar(progress, steps) as report:
+        return _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every,
+                         report, expected_cost)
+
+
+def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, progress,
+              expected_cost) -> Trace:
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
     ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
     controller.start(task, ctrl_gen)
@@ -251,6 +257,23 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     if diagnostics is not None:
         trace.resamples = diagnostics["resamples"].clone()
     return trace
+
+
+@contextlib.contextmanager
+def _progress_bar(progress, steps: int):
+    """The ``progress`` argument of :func:`simulate` as a callable (or None)."""
+    if progress is None:
+        progress = sys.stderr.isatty() or "ipykernel" in sys.modules
+    if callable(progress) or not progress:
+        yield progress or None
+        return
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=steps, unit="step", leave=False, mininterval=0.5)
+    try:
+        yield bar.update
+    finally:
+        bar.close()
 
 
 def _check_steps(steps, checkpoint_every) -> int:

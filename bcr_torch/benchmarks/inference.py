@@ -184,23 +184,23 @@ def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float,
                                     f'posterior.backend="{backend}"'])
     task = build_task(cfg)
     start = time.perf_counter()
-    trace = simulate(task, build_controller("bcr", cfg), cfg.steps, cfg.seed)
+    trace = simulate(task, build_controller("bcr", cfg), cfg.steps, cfg.seed, progress=False,
+                     threads=None)
     seconds = time.perf_counter() - start
     return summarise(trace, cfg.window)["gain_error"]["mean"], seconds
 
 
 def main(quick: bool = False) -> None:
     from bcr_torch.benchmarks.timing import pinned_threads
+    from bcr_torch.runtime import flush_denormal
 
-    with pinned_threads() as threads:
+    # The point-mass posterior's tiny position variances produce subnormal floats, which are
+    # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.
+    with pinned_threads() as threads, flush_denormal():
         _main(quick, threads)
 
 
 def _main(quick: bool, threads: str) -> None:
-    torch.set_default_dtype(torch.float64)
-    # The point-mass posterior's tiny position variances produce subnormal floats, which are
-    # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.
-    torch.set_flush_denormal(True)
     start = time.perf_counter()
     steps = 30 if quick else 60
     drift_steps = 30 if quick else 200

@@ -69,9 +69,11 @@ def main(quick: bool = False) -> None:
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}"])
     task = build_task(cfg)
     # The numpy loop does not price the executed gains: neither does this side.
-    simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False)  # warm up
+    simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False,
+             progress=False, threads=None)  # warm up
     start = time.perf_counter()
-    simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False)
+    simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False,
+             progress=False, threads=None)
     ours = time.perf_counter() - start
     base = sum(baseline_run(base_steps, seed, cfg) for seed in range(base_runs))
     ours_rate = runs * steps / ours

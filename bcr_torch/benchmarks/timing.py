@@ -31,7 +31,7 @@ def best_time(fn: Callable[[], object], min_seconds: float = 0.2, repeats: int =
 @contextlib.contextmanager
 def pinned_threads():
     """Pin numpy/scipy BLAS threads to torch's intra-op thread count for a benchmark, restore
-    them (and torch's default dtype) afterwards; yields a line naming both counts.
+    them afterwards; yields a line naming both counts.
 
     An unpinned BLAS on a loaded machine is many times slower than a pinned one and distorts
     any comparison; threadpoolctl is the maintained way to set it from Python.
@@ -39,11 +39,7 @@ def pinned_threads():
     from threadpoolctl import threadpool_info, threadpool_limits
 
     torch_threads = torch.get_num_threads()
-    dtype = torch.get_default_dtype()
     with threadpool_limits(limits=torch_threads):
         blas = sorted({pool["num_threads"] for pool in threadpool_info()}) or [torch_threads]
-        try:
-            yield (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
-                   f"{','.join(map(str, blas))}")
-        finally:
-            torch.set_default_dtype(dtype)
+        yield (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
+               f"{','.join(map(str, blas))}")

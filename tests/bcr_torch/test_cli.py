@@ -23,6 +23,10 @@ def test_list(capsys):
     (["run", "pointmass", "--set", "posterior.prior_std=0"], "posterior.prior_std must be > 0"),
     (["run", "direct-massless", "--set", "task.cost_noise_std=0"], "cost_noise_std"),
     (["--threads", "0", "list"], "must be >= 1"),
+    (["run", "pointmass", "--threads", "0"], "must be >= 1"),
+    (["run", "pointmass", "--seed", "-3"], "seed must be an integer in [0, "),
+    (["run", "pointmass", "--set", "task.divergence_bound=nan"], "task.divergence_bound"),
+    (["run", "pointmass", "--runs", "1000000", "--controllers", "ce"], "GiB of memory"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, match, capsys):
     with pytest.raises(SystemExit) as stop:
@@ -101,3 +105,29 @@ def test_results_json_is_strict_json_and_diverged_runs_are_excluded(tmp_path, ca
     assert res["diverged_runs"] >= 1
     if res["diverged_runs"] == 3:
         assert res["gain_error"]["mean"] is None
+
+
+def test_threads_flag_is_accepted_after_the_subcommand(capsys):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert main(["list", "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_controller_without_stabilizing_gains_says_so(tmp_path, capsys):
+    # Unstable plant, CE with the default prior: its estimates rarely have a stabilizing gain.
+    config = tmp_path / "unstable.toml"
+    config.write_text('name = "unstable"\nkind = "indirect"\nruns = 4\nsteps = 100\n'
+                      'controllers = ["ce"]\n[plant]\ntype = "linear"\n'
+                      'F = [[1.05, 0.1], [0.0, 1.02]]\nG = [[0.0], [0.1]]\nnoise_std = 0.01\n'
+                      '[cost]\nQ = 1.0\nR = 1.0\n')
+    assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    res = json.loads((tmp_path / "r" / "results.json").read_text())["controllers"]["ce"]
+    assert res["failed_solve_fraction"] == res["failed_solves"] / (4 * 100)
+    warned = [line for line in capsys.readouterr().err.splitlines() if "stabilizing gain" in line]
+    assert (len(warned) == 1) == (res["failed_solve_fraction"] > 0.5)
+    assert res["failed_solve_fraction"] > 0.5  # this plant and prior: about 0.75

@@ -1,0 +1,1 @@
+"""Experiment configs (TOML), shipped inside the package as ``bcr_torch.experiments``."""

@@ -1,0 +1,47 @@
+"""A non-editable install works: the wheel carries the experiments and the kernel source."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_wheel_install_lists_and_runs_experiments(tmp_path):
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps",
+                    "--no-build-isolation", "-w", str(wheels), str(ROOT)], check=True)
+    (wheel,) = wheels.glob("bcr_torch-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    shipped = sorted(Path(n).name for n in names if n.startswith("bcr_torch/experiments/")
+                     and n.endswith(".toml"))
+    assert shipped == sorted(p.name for p in (ROOT / "experiments").glob("*.toml"))
+    assert "bcr_torch/csrc/dare.cpp" in names
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    site = Path(subprocess.run([str(venv / "bin" / "python"), "-c",
+                                "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               check=True, capture_output=True, text=True).stdout.strip())
+    # torch, pyro and the rest come from this environment through a .pth line (its own .pth
+    # files, the editable install of this checkout among them, are not processed there).
+    (site / "dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"),
+                    "install", "--quiet", "--no-deps", "--no-index", str(wheel)], check=True)
+    work = tmp_path / "elsewhere"  # not the checkout: nothing importable from the cwd
+    work.mkdir()
+    bcr = str(venv / "bin" / "bcr")
+    where = subprocess.run([str(venv / "bin" / "python"), "-c",
+                            "import bcr_torch; print(bcr_torch.__file__)"], cwd=work,
+                           check=True, capture_output=True, text=True).stdout
+    assert str(site) in where  # the installed copy, not this checkout
+    listed = subprocess.run([bcr, "list"], cwd=work, capture_output=True, text=True)
+    assert listed.returncode == 0, listed.stderr
+    assert "pointmass" in listed.stdout and "direct-random" in listed.stdout
+    run = subprocess.run([bcr, "run", "pointmass", "--runs", "2", "--steps", "5", "--quiet",
+                          "--controllers", "ce,bcr"], cwd=work, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "bcr" in run.stdout
