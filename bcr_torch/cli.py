@@ -17,6 +17,7 @@ import argparse
 import functools
 import importlib
 import json
+import math
 import os
 import sys
 import warnings
@@ -115,8 +116,8 @@ def _print_table(all_results: list[dict]) -> None:
           "bootstrap CI] over the runs that did not diverge (diverged runs are left out); "
           "median all: over all runs, a diverged run counted as inf")
     print(f"{'experiment':<16} {'controller':<10} {'mean +- s.e.':>18} {'paper':>16} "
-          f"{'median':>8} {'median 95% CI':>19} {'median all':>10} {'cost':>10} {'failed':>7} "
-          f"{'diverged':>8}")
+          f"{'median':>8} {'median 95% CI':>19} {'median all':>10} {'cost':>10} "
+          f"{'cost/oracle':>11} {'failed':>7} {'diverged':>8}")
     for res in all_results:
         for key, r in res["controllers"].items():
             g = r["gain_error"]
@@ -126,11 +127,16 @@ def _print_table(all_results: list[dict]) -> None:
             print(f"{res['experiment']:<16} {key:<10} "
                   f"{_fmt(g['mean'], 9)} +- {_fmt(g['sem'], -6)} {ptxt:>16} "
                   f"{_fmt(g['median'], 8)} {ci:>19} {_fmt(g['median_all'], 10)} "
-                  f"{_fmt(r['cost']['mean'], 10, '.4g')} {r['failed_solves']:>7} "
+                  f"{_fmt(r['cost']['mean'], 10, '.4g')} "
+                  f"{_fmt(r.get('cost_over_oracle'), 11, '.6g')} {r['failed_solves']:>7} "
                   f"{r['diverged_runs']:>8}")
         ratio = _ratio(res)
         if ratio:
-            print(f"{'':<16} {'ratio':<10} {ratio[0]:>9.2f}x{'':>8} {ratio[1]:>16}")
+            ours, low, high, paper, conclusive = ratio
+            note = "" if conclusive else ("  <- not conclusive at this size: the 2 s.e. "
+                                          "interval contains 1")
+            print(f"{'':<16} {'ratio':<10} {ours:>9.2f}x [{low:.2f}, {high:.2f}] "
+                  f"{paper:>7}{note}")
     if any("regret" in r or "regret_vs_oracle" in r
            for res in all_results for r in res["controllers"].values()):
         _print_regret_table(all_results)
@@ -186,11 +192,20 @@ def _ratio(res: dict):
     denominator = c["bcr"]["gain_error"]["mean"]
     if not denominator or denominator != denominator:  # zero or NaN: no ratio to show
         return None
-    ours = c[base]["gain_error"]["mean"] / denominator
+    numerator = c[base]["gain_error"]["mean"]
+    ours = numerator / denominator
+    # Delta-method s.e. of the ratio of two independent means (sem NaN with one run: no CI).
+    sems = [c[k]["gain_error"]["sem"] for k in (base, "bcr")]
+    rel = math.hypot(sems[0] / numerator, sems[1] / denominator) if None not in sems \
+        and numerator else math.nan
+    low, high = ours * (1 - 2 * rel), ours * (1 + 2 * rel)
     paper = res.get("paper", {})
-    ptxt = f"{paper[base][0] / paper['bcr'][0]:.2f}x" if base in paper and "bcr" in paper \
-        else "-"
-    return ours, ptxt
+    paper_ratio = paper[base][0] / paper["bcr"][0] if base in paper and "bcr" in paper \
+        else None
+    ptxt = f"{paper_ratio:.2f}x" if paper_ratio else "-"
+    # Is the direction (BCR better or worse than the baseline) resolved by this run?
+    conclusive = low > 1 or high < 1
+    return ours, low, high, ptxt, conclusive
 
 
 QUICK_RUNS = 20
@@ -215,6 +230,12 @@ def _reproduce(args) -> int:
     _print_table(all_results)
     for res in all_results:
         _warn_undefined(res)
+    if args.quick:
+        print(f"\nquick sizes ({QUICK_RUNS} runs, {min(QUICK_STEPS.values())}-"
+              f"{max(QUICK_STEPS.values())} steps) are a smoke test of the pipeline, not the "
+              "paper's sizes: a ratio can differ from the full run's (direct-massless above all: "
+              "BCR's Q-function posterior needs the full run's steps); `bcr reproduce` runs the "
+              "paper's sizes, whose numbers are in docs/reproduction.md")
     print(f"\nfigures and results.json in {Path(args.out) / ('quick' if args.quick else 'full')}")
     return 0
 
