@@ -1,5 +1,7 @@
 """Controllers on small problems: each learns what it should, fallbacks are counted."""
 
+import numpy as np
+import scipy.linalg
 import torch
 
 from bcr_torch.controllers import (
@@ -36,20 +38,36 @@ def test_ce_keeps_the_last_gain_when_the_mean_model_is_unstabilizable(scalar_tas
 
 
 def test_oracle_gain_is_the_dare_gain(scalar_task):
+    """Reference: scipy's DARE of each true plant, K = (R + B'XB)^-1 B'XA, computed here."""
     oracle = Oracle()
     oracle.start(scalar_task, torch.Generator().manual_seed(0))
-    u, gain = oracle.act(torch.ones(8, 1, dtype=F64))
-    assert torch.equal(gain, scalar_task.optimal.K)
-    assert torch.allclose(u, -scalar_task.optimal.K[:, :, 0])
+    x = torch.linspace(-2.0, 3.0, 8, dtype=F64)[:, None]
+    u, gain = oracle.act(x)
+    plant = scalar_task.plant
+    for run in range(8):
+        A = plant.F.expand(8, 1, 1)[run].numpy()
+        B = plant.G.expand(8, 1, 1)[run].numpy()
+        Q, R = scalar_task.Q.numpy(), scalar_task.R.numpy()
+        X = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+        np.testing.assert_allclose(gain[run].numpy(), K, rtol=1e-10)
+        np.testing.assert_allclose(u[run].numpy(), -K @ x[run].numpy(), rtol=1e-10)
 
 
 def test_quadratic_features_reproduce_the_quadratic_form():
     g = torch.Generator().manual_seed(0)
     z = torch.randn(5, 4, generator=g, dtype=F64)
     theta = torch.randn(5, 10, generator=g, dtype=F64)
-    H = symmetric_from_upper(theta, 4)
+    # Reference H built by hand: row-major upper triangle, mirrored below the diagonal.
+    H = torch.zeros(5, 4, 4, dtype=F64)
+    index = 0
+    for i in range(4):
+        for j in range(i, 4):
+            H[:, i, j] = H[:, j, i] = theta[:, index]
+            index += 1
+    assert torch.equal(symmetric_from_upper(theta, 4), H)
     direct = torch.einsum("bi,bij,bj->b", z, H, z)
-    assert torch.allclose((quadratic_features(z) * theta).sum(-1), direct)
+    assert torch.allclose((quadratic_features(z) * theta).sum(-1), direct, rtol=1e-12)
 
 
 def massless_task(runs=6):
