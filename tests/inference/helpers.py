@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from inference import LinearObservation
@@ -27,3 +28,51 @@ def random_linear_problem(
         observations.shape, generator=gen, dtype=torch.float64
     ).to(dtype)
     return model, contexts, observations
+
+
+# ---------------------------------------------------------------- independent references
+# Written in numpy, float64, from the textbook formulas; they share no code with ``inference``.
+def information_form_posterior(h, y, noise_cov, prior_mean, prior_cov):
+    """Exact posterior of a static parameter from all observations at once.
+
+    ``P^-1 = P0^-1 + sum_t H_t' R^-1 H_t``, ``m = P (P0^-1 m0 + sum_t H_t' R^-1 y_t)``.
+    h `(T, *batch, k, d)`, y `(T, *batch, k)`, noise_cov R `(k, k)`, prior `(d,)`, `(d, d)`
+    (numpy arrays). Returns (mean `(*batch, d)`, cov `(*batch, d, d)`).
+    """
+    h, y = np.asarray(h, np.float64), np.asarray(y, np.float64)
+    r_inv = np.linalg.inv(np.asarray(noise_cov, np.float64))
+    p0_inv = np.linalg.inv(np.asarray(prior_cov, np.float64))
+    precision = p0_inv + np.einsum("t...ki,kl,t...lj->...ij", h, r_inv, h)
+    info = p0_inv @ np.asarray(prior_mean, np.float64) + np.einsum(
+        "t...ki,kl,t...l->...i", h, r_inv, y
+    )
+    cov = np.linalg.inv(precision)
+    return np.einsum("...ij,...j->...i", cov, info), cov
+
+
+def textbook_kalman(h, y, noise_cov, prior_mean, prior_cov, drift_cov=None, rm_alpha=None):
+    """Textbook Kalman filter, loop over time: predict ``P + Omega``, gain ``K = P H' S^-1``,
+    ``m + K nu``, ``P - K S K'``. ``rm_alpha``: adapt Omega per run by Robbins-Monro,
+    ``Omega <- (1 - alpha) Omega + alpha (K nu)(K nu)'`` after each update.
+    Shapes as :func:`information_form_posterior`; drift_cov `(d, d)`.
+    """
+    h, y = np.asarray(h, np.float64), np.asarray(y, np.float64)
+    batch, d = h.shape[1:-2], h.shape[-1]
+    r = np.asarray(noise_cov, np.float64)
+    mean = np.broadcast_to(np.asarray(prior_mean, np.float64), (*batch, d)).copy()
+    cov = np.broadcast_to(np.asarray(prior_cov, np.float64), (*batch, d, d)).copy()
+    omega = None
+    if drift_cov is not None:
+        omega = np.broadcast_to(np.asarray(drift_cov, np.float64), (*batch, d, d)).copy()
+    for t in range(h.shape[0]):
+        if omega is not None:
+            cov = cov + omega
+        ht = h[t]
+        s = ht @ cov @ np.swapaxes(ht, -1, -2) + r
+        gain = cov @ np.swapaxes(ht, -1, -2) @ np.linalg.inv(s)
+        shift = np.einsum("...ik,...k->...i", gain, y[t] - np.einsum("...ki,...i->...k", ht, mean))
+        mean = mean + shift
+        cov = cov - gain @ s @ np.swapaxes(gain, -1, -2)
+        if rm_alpha is not None:
+            omega = (1 - rm_alpha) * omega + rm_alpha * shift[..., :, None] * shift[..., None, :]
+    return mean, cov

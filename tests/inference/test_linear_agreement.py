@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 import inference as inf
-from tests.inference.helpers import random_linear_problem
+from tests.inference.helpers import (
+    information_form_posterior,
+    random_linear_problem,
+    textbook_kalman,
+)
 
 RUNS = 8
 
@@ -27,6 +32,27 @@ def _run(name, d, k, steps, noise, drift=False, **options):
         exact.update(y[t], z[t])
         approx.update(y[t], z[t])
     return exact, approx
+
+
+@pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
+@pytest.mark.parametrize("drift", [False, True])
+def test_the_kalman_reference_is_the_closed_form_posterior(d, k, drift):
+    """The ``exact`` filter every backend below is held to, against numpy: the information
+    form from all 300 observations at once (no drift) or a textbook Kalman loop with the same
+    Robbins-Monro drift (Omega_0 = 1e-4 I, alpha = 0.05). Round-off only: 1e-8 sd / 1e-8."""
+    exact, _ = _run("kalman", d, k, 300, 0.5, drift=drift)
+    model, z, y = random_linear_problem(d, k, 300, (RUNS,), noise=0.5, seed=1)
+    args = (z.reshape(300, RUNS, k, d).numpy(), y.numpy(), 0.25 * np.eye(k), np.zeros(d),
+            np.eye(d))
+    if drift:
+        mean, cov = textbook_kalman(*args, drift_cov=1e-4 * np.eye(d), rm_alpha=0.05)
+    else:
+        mean, cov = information_form_posterior(*args)
+    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+    assert float(np.abs((exact.mean.numpy() - mean) / sd).max()) < 1e-8
+    rel = np.linalg.norm(exact.covariance.numpy() - cov, axis=(-2, -1)) / np.linalg.norm(
+        cov, axis=(-2, -1))
+    assert float(rel.max()) < 1e-8
 
 
 @pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
@@ -150,35 +176,48 @@ def test_particle_filter_with_drift_matches_kalman_d24(drift):
     assert pf.effective_sample_size.shape == (RUNS,)
 
 
-def test_kalman_stays_symmetric_psd_long_run():
-    steps = 10_000
+def _long_kalman_run(steps, drift_var):
+    """4 runs, d = 3, k = 1, noise sd 0.1: the Kalman filter and the independent numpy
+    reference (information form without drift, the textbook Kalman loop with it)."""
     model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
-    f = inf.KalmanFilter(
-        model,
-        torch.zeros(3, dtype=torch.float64),
-        torch.eye(3, dtype=torch.float64),
-        drift=inf.RandomWalkDrift(1e-8 * torch.eye(3, dtype=torch.float64)),
-        batch_shape=(4,),
-    )
+    eye = torch.eye(3, dtype=torch.float64)
+    drift = inf.RandomWalkDrift(drift_var * eye) if drift_var else None
+    f = inf.KalmanFilter(model, torch.zeros(3, dtype=torch.float64), eye, drift=drift,
+                         batch_shape=(4,))
     for t in range(steps):
         f.update(y[t], z[t])
-    cov = f.covariance
-    assert torch.equal(cov, cov.mT)
-    assert bool((torch.linalg.eigvalsh(cov) > 0).all())
+    h = z.reshape(steps, 4, 1, 3).numpy()  # H(z) = z.view(k, d), written out here
+    args = (h, y.numpy(), 0.01 * np.eye(1), np.zeros(3), np.eye(3))
+    if drift_var:
+        ref_mean, ref_cov = textbook_kalman(*args, drift_cov=drift_var * np.eye(3))
+    else:
+        ref_mean, ref_cov = information_form_posterior(*args)
+    return f, ref_mean, ref_cov
 
 
-@pytest.mark.slow
-def test_kalman_stays_symmetric_psd_1e5_steps():
-    steps = 100_000
-    model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
-    f = inf.KalmanFilter(
-        model, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
-        batch_shape=(4,),
-    )
-    for t in range(steps):
-        f.update(y[t], z[t])
-    assert torch.equal(f.covariance, f.covariance.mT)
+def _assert_matches_reference(f, ref_mean, ref_cov):
+    """The two computations differ by round-off only: mean within 1e-6 posterior sd and the
+    covariance within 1e-6 relative (Frobenius). A modelling slip (drift applied at the
+    wrong time, a dropped term) is orders of magnitude larger: the 1e-8 drift alone is ~1%
+    of the posterior variance after 10^4 steps. PSD is checked on the filter's own matrix."""
+    sd = np.sqrt(np.diagonal(ref_cov, axis1=-2, axis2=-1))
+    assert float(np.abs((f.mean.numpy() - ref_mean) / sd).max()) < 1e-6
+    rel = np.linalg.norm(f.covariance.numpy() - ref_cov, axis=(-2, -1)) / np.linalg.norm(
+        ref_cov, axis=(-2, -1))
+    assert float(rel.max()) < 1e-6
     assert bool((torch.linalg.eigvalsh(f.covariance) > 0).all())
+
+
+@pytest.mark.parametrize("drift_var", [0.0, 1e-8], ids=["static", "random_walk"])
+def test_kalman_long_run_matches_the_closed_form_posterior(drift_var):
+    f, ref_mean, ref_cov = _long_kalman_run(10_000, drift_var)
+    _assert_matches_reference(f, ref_mean, ref_cov)
+
+
+@pytest.mark.slow  # ~40 s on the shared 2-core machine (10^5 Python-level updates)
+def test_kalman_1e5_steps_matches_the_information_form_posterior():
+    f, ref_mean, ref_cov = _long_kalman_run(100_000, 0.0)
+    _assert_matches_reference(f, ref_mean, ref_cov)
 
 
 def test_linearized_proposal_is_exact_on_a_linear_model_seen_as_nonlinear():
