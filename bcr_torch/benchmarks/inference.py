@@ -1,7 +1,9 @@
 """``bcr bench inference``: per-update time for 100 runs and posterior error, per backend.
 
-Two problems: the point mass (indirect, d = 24, linear; reference = the exact Kalman filter)
-and the mass-less particle (direct, d = 10, nonlinear cost model; reference = the exact
+Two problems: the point mass (indirect, d = 24, linear; reference = the exact posterior in
+closed form, computed in numpy float64 independently of every backend: the information form
+from all observations at once without drift, a textbook Kalman loop with the Robbins-Monro
+drift) and the mass-less particle (direct, d = 10, nonlinear cost model; reference = the exact
 posterior per run by importance sampling around its MAP, which the Pyro NUTS comparison in
 ``tests/inference/test_direct_problem.py -m slow`` confirms on one data set). Error = mean
 over runs and coordinates of |mean - reference mean| / reference posterior sd; sd ratio = mean
@@ -13,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import scipy.linalg
 import torch
 
@@ -80,6 +83,47 @@ class _Reference:
 
     def __init__(self, mean, covariance):
         self.mean, self.covariance = mean, covariance
+
+
+def _observation_matrices(contexts, n: int) -> np.ndarray:
+    """H_t = kron(I_n, z_t') `(T, R, n, n(n+m))` for w = row-major vec([F G]), in numpy."""
+    z = np.stack([c.numpy() for c in contexts])  # (T, R, n+m)
+    return np.einsum("ij,trk->trijk", np.eye(n), z).reshape(*z.shape[:2], n, -1)
+
+
+def _linear_reference(model, prior_mean, prior_cov, data, rm_alpha=None, drift_cov=None):
+    """Exact posterior of the linear (indirect) problem, in numpy float64, sharing no code
+    with the backends: without drift the information form from all observations at once,
+    ``P^-1 = P0^-1 + sum_t H_t' R^-1 H_t``, ``m = P (P0^-1 m0 + sum_t H_t' R^-1 y_t)``; with
+    the Robbins-Monro drift a textbook Kalman loop (predict ``P + Omega``, ``K = P H' S^-1``,
+    ``m + K nu``, ``P - K S K'``, ``Omega <- (1 - a) Omega + a (K nu)(K nu)'``)."""
+    contexts, observations = data
+    n = observations[0].shape[-1]
+    h = _observation_matrices(contexts, n)
+    y = np.stack([o.numpy() for o in observations])  # (T, R, n)
+    r = model.noise_cov.numpy().astype(np.float64)
+    m0, p0 = prior_mean.numpy().astype(np.float64), prior_cov.numpy().astype(np.float64)
+    if rm_alpha is None:
+        r_inv, p0_inv = np.linalg.inv(r), np.linalg.inv(p0)
+        precision = p0_inv + np.einsum("trki,kl,trlj->rij", h, r_inv, h, optimize=True)
+        info = p0_inv @ m0 + np.einsum("trki,kl,trl->ri", h, r_inv, y, optimize=True)
+        cov = np.linalg.inv(precision)
+        mean = np.einsum("rij,rj->ri", cov, info)
+    else:
+        runs, d = h.shape[1], h.shape[-1]
+        mean = np.broadcast_to(m0, (runs, d)).copy()
+        cov = np.broadcast_to(p0, (runs, d, d)).copy()
+        omega = np.broadcast_to(drift_cov.numpy(), (runs, d, d)).copy()
+        for ht, yt in zip(h, y, strict=True):
+            cov = cov + omega
+            ht_t = np.swapaxes(ht, -1, -2)
+            s = ht @ cov @ ht_t + r
+            gain = cov @ ht_t @ np.linalg.inv(s)
+            shift = np.einsum("rik,rk->ri", gain, yt - np.einsum("rki,ri->rk", ht, mean))
+            mean, cov = mean + shift, cov - gain @ s @ np.swapaxes(gain, -1, -2)
+            omega = (1 - rm_alpha) * omega + rm_alpha * shift[:, :, None] * shift[:, None, :]
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return _Reference(torch.from_numpy(mean), torch.from_numpy(cov))
 
 
 def _importance_reference(
@@ -168,9 +212,12 @@ def _compare(f, reference):
     return error, ratio
 
 
+RM_OMEGA0, RM_ALPHA = 1e-6 * torch.eye(24, dtype=torch.float64), 0.05
+
+
 def _robbins_monro():
     """The paper's drift for the point mass: Omega_0 = (1e-3)^2 I, alpha = 0.05."""
-    return inf.RobbinsMonroDrift(1e-6 * torch.eye(24, dtype=torch.float64), 0.05)
+    return inf.RobbinsMonroDrift(RM_OMEGA0, RM_ALPHA)
 
 
 def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float, float]:
@@ -223,7 +270,7 @@ def _main(quick: bool, threads: str) -> None:
             rows.append((problem, name, ms * RUNS / runs, runs, *_compare(f, reference)))
 
     problem_data = _point_mass_data(steps, gen)
-    reference, _ = _run("kalman", *problem_data)
+    reference = _linear_reference(*problem_data)
     measure("point mass (d=24)", problem_data, reference, [
         ("kalman", {}),
         ("ukf", {"preset": "unweighted"}),
@@ -232,8 +279,9 @@ def _main(quick: bool, threads: str) -> None:
         ("ngvi", {"num_steps": 1}),
     ])
     drift_data = _point_mass_data(drift_steps, torch.Generator().manual_seed(1))
-    drift_reference, _ = _run("kalman", *drift_data, drift=_robbins_monro())
+    drift_reference = _linear_reference(*drift_data, rm_alpha=RM_ALPHA, drift_cov=RM_OMEGA0)
     measure("point mass, RM drift", drift_data, drift_reference, [
+        ("kalman", {}),
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {}),
@@ -250,8 +298,9 @@ def _main(quick: bool, threads: str) -> None:
     loop = {name: _closed_loop_gain_error(name, loop_runs, loop_steps)
             for name in ("kalman", "pf", "svi", "ngvi")}
     print(f"inference backends, {RUNS} runs, float64, {threads}")
-    print(f"point mass: {steps} updates, reference = exact Kalman filter; with Robbins-Monro "
-          f"drift: {drift_steps} updates, reference = the Kalman filter with the same drift")
+    print(f"point mass: {steps} updates, reference = exact posterior in closed form (numpy "
+          f"information form); with Robbins-Monro drift: {drift_steps} updates, reference = a "
+          "numpy textbook Kalman loop with the same drift")
     print(
         f"direct: {direct_steps} updates, reference = exact posterior by importance sampling "
         f"({ref_draws} draws per run, 3 adaptive rounds; ESS min {ess[0]:.0%}, "
