@@ -99,13 +99,14 @@ def test_near_unit_circle_converges():
 
 
 def test_undetectable_system_is_flagged_not_silently_wrong():
-    # Stabilizing X is 3; doubling from Q = 0 finds the non-stabilizing X = 0.
+    # scipy finds the stabilizing root X = 3; doubling from Q = 0 converges to the
+    # non-stabilizing X = 0 (rho(A - BK) = 2), which both backends must flag, not return as ok.
+    assert scipy.linalg.solve_discrete_are(*[np.array([[v]]) for v in (2.0, 1.0, 0.0, 1.0)]) \
+        == pytest.approx(3.0, rel=1e-12)
     one = torch.ones(1, 1, dtype=F64)
     sol = solve_dare(2 * one, one, 0 * one, one)
-    if bool(sol.ok):
-        assert torch.allclose(sol.X, 3 * one)
-    else:
-        assert int(sol.status) == DareStatus.NOT_STABILIZING
+    assert not bool(sol.ok)
+    assert int(sol.status) == DareStatus.NOT_STABILIZING
 
 
 def test_unstabilizable_element_is_flagged_and_leaves_others_intact():

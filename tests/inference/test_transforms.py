@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -16,8 +17,19 @@ def test_round_trip_and_positive_diagonal(positive, dtype):
     theta = 3.0 * torch.randn(5, 2, 10, generator=torch.Generator().manual_seed(0)).to(dtype)
     m = t.to_factor(theta)
     assert m.shape == (5, 2, 4, 4) and m.dtype == dtype
-    assert torch.equal(m, m.triu())
-    assert bool((m.diagonal(dim1=-2, dim2=-1) > 0).all())
+    # Reference factor built by hand: theta fills the upper triangle row by row, the diagonal
+    # through exp or softplus (log(1 + e^x), written out here), zeros below.
+    ref = torch.zeros(5, 2, 4, 4, dtype=torch.float64)
+    flat = theta.double()
+    index = 0
+    for i in range(4):
+        for j in range(i, 4):
+            v = flat[..., index]
+            if i == j:
+                v = v.exp() if positive == "exp" else torch.log1p(v.exp())
+            ref[..., i, j] = v
+            index += 1
+    assert torch.allclose(m.double(), ref, rtol=10 * torch.finfo(dtype).eps, atol=0)
     tol = 1e-10 if dtype == torch.float64 else 1e-4
     assert torch.allclose(t.from_factor(m), theta, atol=tol, rtol=tol)
     assert torch.allclose(t.to_factor(t.from_factor(m)), m, atol=tol, rtol=tol)
@@ -32,8 +44,14 @@ def test_matrix_is_symmetric_positive_definite(positive):
     big = t.to_matrix(theta)
     m = t.to_factor(theta)
     assert torch.allclose(big, m.mT @ m)
-    assert torch.allclose(big, big.mT)
-    assert bool((torch.linalg.eigvalsh(big) > 0).all())
+    # M is positive definite and m is its Cholesky factor (unique with a positive diagonal):
+    # numpy's Cholesky of M gives back m^T, to the forward error of a Cholesky factorisation,
+    # ~ eps cond(M) |m| (small diagonals in some draws give cond(M) up to ~1e10).
+    chol = np.linalg.cholesky(big.numpy())
+    err = np.abs(chol - m.mT.numpy()).max(axis=(-2, -1))
+    bound = 10 * np.finfo(np.float64).eps * np.linalg.cond(big.numpy()) * np.abs(
+        m.numpy()).max(axis=(-2, -1))
+    assert bool((err <= bound).all()), float((err / bound).max())
 
 
 def test_ordering_is_triu_indices():
