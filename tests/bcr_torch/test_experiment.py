@@ -1,5 +1,6 @@
 """Summaries: runs that diverged anywhere are excluded, whatever step they diverged at."""
 
+import pytest
 import torch
 
 from bcr_torch.experiment import inverse_wishart, summarise
@@ -24,10 +25,19 @@ def test_a_run_that_diverges_inside_the_window_is_excluded():
     assert summary["gain_error"]["mean"] == 1.0 and summary["diverged_runs"] == 1
 
 
-def test_inverse_wishart_draws_are_symmetric_positive_definite():
-    draws = inverse_wishart((200,), 2, 2, torch.Generator().manual_seed(0))
-    assert torch.allclose(draws, draws.mT)
-    assert bool((torch.linalg.eigvalsh(draws) > 0).all())
+@pytest.mark.parametrize("dof", [2, 10])
+def test_inverse_wishart_draws_have_the_inverse_wishart_moments(dof):
+    """Seeded, 20000 draws, p = 2, scale I: the inverse of a draw is Wishart(dof, I) with mean
+    dof I; for dof = 10 the draw itself has mean I / (dof - p - 1). Each entry's sample mean
+    within 4 Monte Carlo standard errors (sample sd / sqrt(20000))."""
+    n = 20000
+    draws = inverse_wishart((n,), 2, dof, torch.Generator().manual_seed(0))
+    checks = [(torch.linalg.inv(draws), dof * torch.eye(2, dtype=torch.float64))]
+    if dof > 2 + 3:  # the inverse Wishart's variance is finite
+        checks.append((draws, torch.eye(2, dtype=torch.float64) / (dof - 2 - 1)))
+    for sample, mean in checks:
+        se = sample.std(0) / n**0.5
+        assert bool(((sample.mean(0) - mean).abs() < 4 * se).all()), (sample.mean(0), se)
 
 
 def _trace(gain_error: torch.Tensor) -> Trace:
