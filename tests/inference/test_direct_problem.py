@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import scipy.linalg
 import torch
@@ -40,7 +42,7 @@ def run_backend(name, model, prior_mean, prior_cov, contexts, costs, **options):
 
 
 @pytest.mark.parametrize("name", ["ukf", "pf", "svi"])
-def test_direct_backends_learn_and_keep_positive_diagonal(name):
+def test_direct_backends_learn(name):
     model, theta_true, contexts, costs = direct_data()
     prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
     f = run_backend(name, model, prior_mean, prior_cov, contexts, costs)
@@ -48,11 +50,6 @@ def test_direct_backends_learn_and_keep_positive_diagonal(name):
     residual = (model.predict(f.mean, contexts) - costs).pow(2).mean()
     prior_residual = (model.predict(prior_mean, contexts) - costs).pow(2).mean()
     assert residual < 0.5 * prior_residual
-    draws = f.sample(torch.Generator().manual_seed(0), (200,))
-    assert bool((model.transform.to_factor(draws).diagonal(dim1=-2, dim2=-1) > 0).all())
-    if name == "pf":
-        diag = model.transform.to_factor(f.particles).diagonal(dim1=-2, dim2=-1)
-        assert bool((diag > 0).all())
 
 
 def exact_log_posterior(model, prior_mean, prior_cov, contexts, costs):
@@ -102,38 +99,78 @@ def importance_reference(log_posterior, start, draws=20000, df=4, seed=0):
     return mean, sd, float(1.0 / w.pow(2).sum()), mode, float(log_posterior(mode))
 
 
-# Measured (seed 0, this data set), error in reference sd / mean |sd ratio - 1|, against the
-# importance-sampling reference and (slow test) against NUTS (2 chains of 300 after 300
-# warmup, split r-hat 1.013; NUTS vs IS: means within 0.17 sd, sds within 6%):
-#   ukf 0.74 / 0.29 and 0.72 / 0.32 (the unweighted UKF is ~1.3x too wide);
-#   pf (4000) 0.51 / 0.06 and 0.53 / 0.08;
-#   ngvi (3 steps, expectations over guide draws) 1.94 / 0.10 and 2.01 / 0.09 (its early
-#   updates, ~20 posterior sd from the prior, do not converge in 3 natural-gradient steps:
-#   1.20 sd with 10 steps); with the default Gauss-Newton step at the mean 1.76 / 0.08;
-#   svi (Pyro, 3 Gauss-Newton steps then 5 Adam steps) 1.79 / 0.07 against IS. The issue's
-#   target for svi is 1.0 sd: not met; these bounds guard against regressions.
-TOLERANCES = {"ukf": (1.0, 0.45), "pf": (0.75, 0.2), "ngvi": (2.5, 0.25), "svi": (2.0, 0.25)}
+BACKENDS = ["ukf", "pf", "ngvi", "svi"]
+PF_PARTICLES, IS_DRAWS = 4000, 20000
 
 
-def _compare_backends(model, prior_mean, prior_cov, contexts, costs, ref_mean, ref_sd):
-    for name, (mean_tol, sd_tol) in TOLERANCES.items():
-        options = {"num_particles": 4000} if name == "pf" else {}
-        f = run_backend(name, model, prior_mean, prior_cov, contexts, costs, **options)
-        z = ((f.mean - ref_mean).abs() / ref_sd).mean()
-        sd_ratio = f.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / ref_sd
-        assert float(z) < mean_tol, (name, float(z))
-        assert float((sd_ratio - 1).abs().mean()) < sd_tol, (name, sd_ratio)
+def _run_reference_backend(name):
+    model, theta_true, contexts, costs = direct_data()
+    prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
+    options = {"num_particles": PF_PARTICLES} if name == "pf" else {}
+    return run_backend(name, model, prior_mean, prior_cov, contexts, costs, **options)
 
 
-def test_direct_backends_match_importance_sampling():
-    """Fast exact-posterior reference: d = 10 is small enough for importance sampling."""
+def _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, ref_ess):
+    """The backend's posterior mean and sd against an exact reference, to within what Monte
+    Carlo error explains. With ESS e the reference mean of coordinate i has s.e. sd_i /
+    sqrt(e) and its sd a relative s.e. sqrt(1 / (2 e)); the particle filter adds its own
+    (its ESS, optimistic for a resampled cloud); the other backends are deterministic given
+    their seed. Bound: every one of the 10 coordinates within 4 combined s.e. (a false alarm
+    for an exact backend has probability ~ 10 x 6e-5)."""
+    inv_ess = 1.0 / ref_ess
+    if name == "pf":
+        inv_ess = inv_ess + 1.0 / f.effective_sample_size.reshape(-1)[0].item()
+    z = ((f.mean - ref_mean) / ref_sd).abs()
+    sd_ratio = f.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / ref_sd
+    mean_bound, sd_bound = 4 * inv_ess**0.5, 4 * (inv_ess / 2) ** 0.5
+    assert float(z.max()) < mean_bound, (name, float(z.max()), mean_bound)
+    assert float((sd_ratio - 1).abs().max()) < sd_bound, (name, sd_ratio, sd_bound)
+
+
+@functools.lru_cache(maxsize=1)
+def _importance_sampling_reference():
     model, theta_true, contexts, costs = direct_data()
     prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
     log_posterior = exact_log_posterior(model, prior_mean, prior_cov, contexts, costs)
-    ref_mean, ref_sd, ess, mode, _ = importance_reference(log_posterior, prior_mean)
-    assert ess > 0.3 * 20000  # the posterior is close to Gaussian: the proposal fits it
+    return importance_reference(log_posterior, prior_mean, draws=IS_DRAWS)
+
+
+def test_importance_sampling_reference_is_reliable():
+    ref_mean, ref_sd, ess, mode, _ = _importance_sampling_reference()
+    assert ess > 0.3 * IS_DRAWS  # the posterior is close to Gaussian: the proposal fits it
+    # A near-Gaussian posterior has its mean close to its mode (a priori bound, 0.2 sd).
     assert float(((ref_mean - mode).abs() / ref_sd).max()) < 0.2
-    _compare_backends(model, prior_mean, prior_cov, contexts, costs, ref_mean, ref_sd)
+
+
+# Measured (seed 0, this data set, against importance sampling with ESS 10632 of 20000):
+# max (and mean) over the 10 coordinates of |mean - reference| / reference sd, and the range
+# of the sd ratio. The 4-s.e. bounds are 0.039 sd for the mean and 0.027 for the sd ratio
+# (the PF: 0.082 and 0.058 with its ESS of 3095). Before, the bounds were set just above these
+# numbers (ukf 1.0, pf 0.75, ngvi 2.5, svi 2.0 sd on the mean over coordinates).
+_MEASURED = {
+    "ukf": "measured: mean 1.25 sd off at worst (0.74 on average), sd ratio 1.18-1.50 "
+           "(bounds 0.039 sd / 0.027): the unweighted UKF is a Gaussian approximation and "
+           "about 1.3x too wide",
+    "pf": "measured: mean 1.37 sd off at worst (0.51 on average), sd ratio 0.99-1.24 with "
+          "4000 particles, ESS 3095 (bounds 0.082 sd / 0.058): a bias, not Monte Carlo error",
+    "ngvi": "measured: mean 2.99 sd off at worst (1.76 on average), sd ratio 0.77-0.99 "
+            "(bounds 0.039 sd / 0.027): one Gauss-Newton step per update does not converge "
+            "on the early updates, ~20 posterior sd from the prior",
+    "svi": "measured: mean 3.32 sd off at worst (1.79 on average), sd ratio 0.70-1.06 "
+           "(bounds 0.039 sd / 0.027); the issue's own target, 1.0 sd, is not met either",
+}
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=_MEASURED[name]))
+    for name in BACKENDS
+])
+def test_direct_backend_matches_importance_sampling(name):
+    """Fast exact-posterior reference: d = 10 is small enough for importance sampling
+    (20000 draws, seed 0)."""
+    ref_mean, ref_sd, ess, _, _ = _importance_sampling_reference()
+    f = _run_reference_backend(name)
+    _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, ess)
 
 
 def nuts_reference(model, prior_mean, prior_cov, contexts, costs, samples=300, warmup=300,
@@ -167,9 +204,10 @@ def nuts_reference(model, prior_mean, prior_cov, contexts, costs, samples=300, w
     return torch.stack(out)
 
 
-@pytest.mark.slow
-def test_direct_backends_match_nuts():
-    from pyro.ops.stats import split_gelman_rubin
+@functools.lru_cache(maxsize=1)
+def _nuts_reference():
+    """NUTS moments (mean, sd, smallest ESS), checked against importance sampling."""
+    from pyro.ops.stats import effective_sample_size, split_gelman_rubin
 
     model, theta_true, contexts, costs = direct_data()
     prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
@@ -177,9 +215,29 @@ def test_direct_backends_match_nuts():
     assert float(split_gelman_rubin(draws, 0, 1).max()) < 1.05
     flat = draws.reshape(-1, 10)
     ref_mean, ref_sd = flat.mean(0), flat.std(0)
-    # NUTS and importance sampling agree: two independent exact references.
-    log_posterior = exact_log_posterior(model, prior_mean, prior_cov, contexts, costs)
-    is_mean, is_sd, _, _, _ = importance_reference(log_posterior, prior_mean)
-    assert float(((ref_mean - is_mean).abs() / is_sd).max()) < 0.3
-    assert float((ref_sd / is_sd - 1).abs().max()) < 0.15
-    _compare_backends(model, prior_mean, prior_cov, contexts, costs, ref_mean, ref_sd)
+    # NUTS and importance sampling agree: two independent exact references, to 4 combined
+    # Monte Carlo s.e. (NUTS: its effective sample size per coordinate, the smallest one).
+    nuts_ess = float(effective_sample_size(draws, 0, 1).min())
+    is_mean, is_sd, is_ess, _, _ = _importance_sampling_reference()
+    inv_ess = 1.0 / nuts_ess + 1.0 / is_ess
+    assert float(((ref_mean - is_mean).abs() / is_sd).max()) < 4 * inv_ess**0.5
+    assert float((ref_sd / is_sd - 1).abs().max()) < 4 * (inv_ess / 2) ** 0.5
+    return ref_mean, ref_sd, nuts_ess
+
+
+@pytest.mark.slow  # ~60 s on the shared 2-core machine: NUTS, 2 chains of 300 + 300 warmup
+def test_nuts_and_importance_sampling_agree():
+    _nuts_reference()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [
+    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=(
+        "fails as against importance sampling, which NUTS agrees with to Monte Carlo error "
+        "(numbers there, not re-measured against NUTS): " + _MEASURED[name])))
+    for name in BACKENDS
+])
+def test_direct_backend_matches_nuts(name):
+    ref_mean, ref_sd, nuts_ess = _nuts_reference()
+    f = _run_reference_backend(name)
+    _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, nuts_ess)

@@ -113,14 +113,23 @@ def test_natural_gradient_filter_with_damped_steps_stays_close():
     assert bool(((ratio - 1).abs() < 0.05).all())
 
 
+def _assert_within_monte_carlo_error(exact, pf):
+    """The particle filter against the exact posterior, per run, to 4 Monte Carlo standard
+    errors of a weighted cloud with effective sample size e (the filter's own, at the end):
+    the mean of each coordinate has s.e. sd / sqrt(e), a variance the relative s.e.
+    sqrt(2 / e). Every coordinate of every run must be inside."""
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    ess = pf.effective_sample_size[..., None]
+    z_score = (pf.mean - exact.mean).abs() / sd
+    assert bool((z_score < 4 / ess.sqrt()).all()), float((z_score * ess.sqrt() / 4).max())
+    var_ratio = pf.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
+    bound = 4 * (2 / ess).sqrt()
+    assert bool(((var_ratio - 1).abs() < bound).all()), float(((var_ratio - 1).abs() / bound).max())
+
+
 def test_particle_filter_matches_kalman_d3():
     exact, pf = _run("pf", 3, 1, 300, 0.5, num_particles=2000, seed=3)
-    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    z_score = (pf.mean - exact.mean).abs() / sd
-    # Pure Monte Carlo error would be ~ sd / sqrt(ESS) ~ 0.03 sd; repeated resampling and the
-    # Liu-West jitter add to it (measured: ~0.08 sd on average, 0.34 sd at worst).
-    assert float(z_score.mean()) < 0.2
-    assert float(z_score.max()) < 1.0
+    _assert_within_monte_carlo_error(exact, pf)
     rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
         exact.covariance
     )
@@ -131,15 +140,7 @@ def test_particle_filter_matches_kalman_d24():
     # Tempering + resample-move with exact (sufficient-statistic) MH moves, 1000 particles.
     exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=1000)
     assert isinstance(pf.move, inf.ExactGaussianMH)
-    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    z_score = (pf.mean - exact.mean).abs() / sd
-    # Monte Carlo s.e. ~ sd / sqrt(ESS) ~ 0.04 sd (ESS ~ 700); measured mean 0.04, max 0.17.
-    assert float(z_score.mean()) < 0.12
-    assert float(z_score.max()) < 0.5
-    # Variances: measured 0.83-1.12 of the exact ones (mean 0.96).
-    ratio = pf.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
-    assert abs(float(ratio.mean()) - 1) < 0.1
-    assert bool(((ratio - 1).abs() < 0.25).all())
+    _assert_within_monte_carlo_error(exact, pf)
     # Whole matrix: the Monte Carlo floor of a 24-d sample covariance with ESS ~ 700 is
     # ~ sqrt(d / ESS) ~ 0.19 in relative Frobenius norm; measured 0.16-0.22.
     rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
