@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 import inference as inf
-from tests.inference.helpers import random_linear_problem
+from tests.inference.helpers import (
+    information_form_posterior,
+    random_linear_problem,
+    textbook_kalman,
+)
 
 RUNS = 8
 
@@ -27,6 +32,27 @@ def _run(name, d, k, steps, noise, drift=False, **options):
         exact.update(y[t], z[t])
         approx.update(y[t], z[t])
     return exact, approx
+
+
+@pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
+@pytest.mark.parametrize("drift", [False, True])
+def test_the_kalman_reference_is_the_closed_form_posterior(d, k, drift):
+    """The ``exact`` filter every backend below is held to, against numpy: the information
+    form from all 300 observations at once (no drift) or a textbook Kalman loop with the same
+    Robbins-Monro drift (Omega_0 = 1e-4 I, alpha = 0.05). Round-off only: 1e-8 sd / 1e-8."""
+    exact, _ = _run("kalman", d, k, 300, 0.5, drift=drift)
+    model, z, y = random_linear_problem(d, k, 300, (RUNS,), noise=0.5, seed=1)
+    args = (z.reshape(300, RUNS, k, d).numpy(), y.numpy(), 0.25 * np.eye(k), np.zeros(d),
+            np.eye(d))
+    if drift:
+        mean, cov = textbook_kalman(*args, drift_cov=1e-4 * np.eye(d), rm_alpha=0.05)
+    else:
+        mean, cov = information_form_posterior(*args)
+    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+    assert float(np.abs((exact.mean.numpy() - mean) / sd).max()) < 1e-8
+    rel = np.linalg.norm(exact.covariance.numpy() - cov, axis=(-2, -1)) / np.linalg.norm(
+        cov, axis=(-2, -1))
+    assert float(rel.max()) < 1e-8
 
 
 @pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
@@ -87,14 +113,23 @@ def test_natural_gradient_filter_with_damped_steps_stays_close():
     assert bool(((ratio - 1).abs() < 0.05).all())
 
 
+def _assert_within_monte_carlo_error(exact, pf):
+    """The particle filter against the exact posterior, per run, to 4 Monte Carlo standard
+    errors of a weighted cloud with effective sample size e (the filter's own, at the end):
+    the mean of each coordinate has s.e. sd / sqrt(e), a variance the relative s.e.
+    sqrt(2 / e). Every coordinate of every run must be inside."""
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    ess = pf.effective_sample_size[..., None]
+    z_score = (pf.mean - exact.mean).abs() / sd
+    assert bool((z_score < 4 / ess.sqrt()).all()), float((z_score * ess.sqrt() / 4).max())
+    var_ratio = pf.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
+    bound = 4 * (2 / ess).sqrt()
+    assert bool(((var_ratio - 1).abs() < bound).all()), float(((var_ratio - 1).abs() / bound).max())
+
+
 def test_particle_filter_matches_kalman_d3():
     exact, pf = _run("pf", 3, 1, 300, 0.5, num_particles=2000, seed=3)
-    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    z_score = (pf.mean - exact.mean).abs() / sd
-    # Pure Monte Carlo error would be ~ sd / sqrt(ESS) ~ 0.03 sd; repeated resampling and the
-    # Liu-West jitter add to it (measured: ~0.08 sd on average, 0.34 sd at worst).
-    assert float(z_score.mean()) < 0.2
-    assert float(z_score.max()) < 1.0
+    _assert_within_monte_carlo_error(exact, pf)
     rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
         exact.covariance
     )
@@ -105,15 +140,7 @@ def test_particle_filter_matches_kalman_d24():
     # Tempering + resample-move with exact (sufficient-statistic) MH moves, 1000 particles.
     exact, pf = _run("pf", 24, 4, 300, 1.0, num_particles=1000)
     assert isinstance(pf.move, inf.ExactGaussianMH)
-    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
-    z_score = (pf.mean - exact.mean).abs() / sd
-    # Monte Carlo s.e. ~ sd / sqrt(ESS) ~ 0.04 sd (ESS ~ 700); measured mean 0.04, max 0.17.
-    assert float(z_score.mean()) < 0.12
-    assert float(z_score.max()) < 0.5
-    # Variances: measured 0.83-1.12 of the exact ones (mean 0.96).
-    ratio = pf.covariance.diagonal(dim1=-2, dim2=-1) / sd**2
-    assert abs(float(ratio.mean()) - 1) < 0.1
-    assert bool(((ratio - 1).abs() < 0.25).all())
+    _assert_within_monte_carlo_error(exact, pf)
     # Whole matrix: the Monte Carlo floor of a 24-d sample covariance with ESS ~ 700 is
     # ~ sqrt(d / ESS) ~ 0.19 in relative Frobenius norm; measured 0.16-0.22.
     rel = torch.linalg.matrix_norm(pf.covariance - exact.covariance) / torch.linalg.matrix_norm(
@@ -150,35 +177,48 @@ def test_particle_filter_with_drift_matches_kalman_d24(drift):
     assert pf.effective_sample_size.shape == (RUNS,)
 
 
-def test_kalman_stays_symmetric_psd_long_run():
-    steps = 10_000
+def _long_kalman_run(steps, drift_var):
+    """4 runs, d = 3, k = 1, noise sd 0.1: the Kalman filter and the independent numpy
+    reference (information form without drift, the textbook Kalman loop with it)."""
     model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
-    f = inf.KalmanFilter(
-        model,
-        torch.zeros(3, dtype=torch.float64),
-        torch.eye(3, dtype=torch.float64),
-        drift=inf.RandomWalkDrift(1e-8 * torch.eye(3, dtype=torch.float64)),
-        batch_shape=(4,),
-    )
+    eye = torch.eye(3, dtype=torch.float64)
+    drift = inf.RandomWalkDrift(drift_var * eye) if drift_var else None
+    f = inf.KalmanFilter(model, torch.zeros(3, dtype=torch.float64), eye, drift=drift,
+                         batch_shape=(4,))
     for t in range(steps):
         f.update(y[t], z[t])
-    cov = f.covariance
-    assert torch.equal(cov, cov.mT)
-    assert bool((torch.linalg.eigvalsh(cov) > 0).all())
+    h = z.reshape(steps, 4, 1, 3).numpy()  # H(z) = z.view(k, d), written out here
+    args = (h, y.numpy(), 0.01 * np.eye(1), np.zeros(3), np.eye(3))
+    if drift_var:
+        ref_mean, ref_cov = textbook_kalman(*args, drift_cov=drift_var * np.eye(3))
+    else:
+        ref_mean, ref_cov = information_form_posterior(*args)
+    return f, ref_mean, ref_cov
 
 
-@pytest.mark.slow
-def test_kalman_stays_symmetric_psd_1e5_steps():
-    steps = 100_000
-    model, z, y = random_linear_problem(3, 1, steps, (4,), noise=0.1, seed=2)
-    f = inf.KalmanFilter(
-        model, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
-        batch_shape=(4,),
-    )
-    for t in range(steps):
-        f.update(y[t], z[t])
-    assert torch.equal(f.covariance, f.covariance.mT)
+def _assert_matches_reference(f, ref_mean, ref_cov):
+    """The two computations differ by round-off only: mean within 1e-6 posterior sd and the
+    covariance within 1e-6 relative (Frobenius). A modelling slip (drift applied at the
+    wrong time, a dropped term) is orders of magnitude larger: the 1e-8 drift alone is ~1%
+    of the posterior variance after 10^4 steps. PSD is checked on the filter's own matrix."""
+    sd = np.sqrt(np.diagonal(ref_cov, axis1=-2, axis2=-1))
+    assert float(np.abs((f.mean.numpy() - ref_mean) / sd).max()) < 1e-6
+    rel = np.linalg.norm(f.covariance.numpy() - ref_cov, axis=(-2, -1)) / np.linalg.norm(
+        ref_cov, axis=(-2, -1))
+    assert float(rel.max()) < 1e-6
     assert bool((torch.linalg.eigvalsh(f.covariance) > 0).all())
+
+
+@pytest.mark.parametrize("drift_var", [0.0, 1e-8], ids=["static", "random_walk"])
+def test_kalman_long_run_matches_the_closed_form_posterior(drift_var):
+    f, ref_mean, ref_cov = _long_kalman_run(10_000, drift_var)
+    _assert_matches_reference(f, ref_mean, ref_cov)
+
+
+@pytest.mark.slow  # ~40 s on the shared 2-core machine (10^5 Python-level updates)
+def test_kalman_1e5_steps_matches_the_information_form_posterior():
+    f, ref_mean, ref_cov = _long_kalman_run(100_000, 0.0)
+    _assert_matches_reference(f, ref_mean, ref_cov)
 
 
 def test_linearized_proposal_is_exact_on_a_linear_model_seen_as_nonlinear():
