@@ -8,6 +8,21 @@ where its residual is above round-off, optionally replaced by Newton-Hewer refin
 warm start. Gradients come from the implicit function theorem
 (one Stein solve per backward), never from unrolling the iteration.
 
+Doubling needs (A, Q) detectable: with an unstable mode that Q does not see (A = 2, B = 1,
+Q = 0) it stalls at a non-stabilizing solution (X = 0) although a stabilizing one exists
+(X = 3, scipy's answer). So every element that fails (any status but OK) gets one retry:
+doubling on ``Q + eps_reg I``, ``eps_reg = sqrt(eps) (||Q||_F + 1 / ||B R^-1 B^T||_F)``
+(detectable by construction; ``1 / ||G||`` is the scale of X along an unseen unstable mode)
+gives a stabilizing gain, and Newton-Hewer steps on the original Q from it converge to the
+stabilizing solution where one exists (Hewer 1971), 2-3 steps here. The result replaces the
+failure only where it verifies: Hewer converged within ``newton_iter``, relative residual
+``<= residual_tol``, and a stability margin ``||(A - BK)^(2^k)||_F < 1/2`` for some k <= 30
+(``1 - rho > 6e-10``, which round-off cannot fake). Elsewhere the original status stays:
+unstabilizable systems (A = 2, B = 0; the regularised doubling diverges) and systems without
+a stabilizing solution (an unobservable mode on the unit circle, A = 1, B = 1, Q = 0: the
+Hewer gain tends to the marginal one, halving each step). The retry runs on the failed
+elements only, so solved batches pay nothing for it.
+
 Two backends run the same algorithm with the same statuses, tolerances and iteration counts:
 a compiled CPU kernel (``bcr_torch::dare``, ``csrc/dare.cpp``, built on first use by
 :mod:`bcr_torch.riccati_kernel`; about 1-2 us per 4x4 solve) for n, m <= 16, and the
@@ -44,7 +59,8 @@ class DareStatus(enum.IntEnum):
     OK = 0
     NOT_CONVERGED = 1  # iteration budget spent
     NON_FINITE = 2  # the iteration diverged (unstabilizable, or numerically broken)
-    NOT_STABILIZING = 3  # converged, but rho(A - B K) >= 1 (e.g. undetectable systems)
+    NOT_STABILIZING = 3  # converged, but rho(A - B K) >= 1, and the regularised retry failed
+    #                      (e.g. an unobservable mode on the unit circle)
     LARGE_RESIDUAL = 4  # converged, but the relative residual exceeds ``residual_tol``
 
 
@@ -114,6 +130,9 @@ def solve_dare(
             ill-conditioned Q or cheap control, R/Q <= 1e-10) or that fail verification get
             up to ``newton_iter`` Newton steps from the doubling result; these replace it
             only where they verify with a smaller residual, and count in ``iterations``.
+            Elements that still fail get one regularised retry (module docstring: doubling
+            on ``Q + eps_reg I``, then up to ``newton_iter`` Newton-Hewer steps on Q), kept
+            where it verifies with a stability margin; its steps count in ``iterations``.
         validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
             dtypes are always checked; turn the rest off in hot loops with trusted inputs.
         throw: raise :class:`SolverError` if any element is not ``ok``.
@@ -184,32 +203,113 @@ def _solve_torch(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, resid
             K0 = K0.detach().expand(*batch, m, n).reshape(-1, m, n)
             X, iters, converged = _newton_hewer(Ad, Bd, Qd, Rd, K0, newton_iter, tol)
             finite = torch.isfinite(X.square().sum((-2, -1)))
-            retry = ~converged
-            if bool(retry.any()):
-                X_s, it_s, conv_s, fin_s = _sda(Ad[retry], Bd[retry], Qd[retry], Rd[retry],
+            cold = ~converged
+            if bool(cold.any()):
+                X_s, it_s, conv_s, fin_s = _sda(Ad[cold], Bd[cold], Qd[cold], Rd[cold],
                                                 max_iter, tol, residual_tol)
-                X[retry], iters[retry], converged[retry], finite[retry] = X_s, it_s, conv_s, fin_s
+                X[cold], iters[cold], converged[cold], finite[cold] = X_s, it_s, conv_s, fin_s
         else:
             X, iters, converged, finite = _sda(Ad, Bd, Qd, Rd, max_iter, tol, residual_tol)
         K, residual, stable = _verify(Ad, Bd, Qd, Rd, X)
-        # Where doubling's answer fails verification or its residual is above round-off
-        # (ill-conditioned W = I + G H: large cond(Q), cheap control), Newton steps from it
-        # polish it; they replace it only where the result verifies with a smaller residual.
-        fix = converged & finite & ~(stable & (residual <= polish_tol))
-        if bool(fix.any()):
-            X_f, steps = _refine(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X[fix], newton_iter, tol)
-            K_f, res_f, stab_f = _verify(Ad[fix], Bd[fix], Qd[fix], Rd[fix], X_f)
-            good = stab_f & (res_f <= residual_tol) & ~(stable[fix] & (res_f >= residual[fix]))
-            idx = fix.nonzero().squeeze(-1)[good]
-            X[idx], K[idx], residual[idx], stable[idx] = X_f[good], K_f[good], res_f[good], True
-            iters[idx] += steps[good]
+        _polish(Ad, Bd, Qd, Rd, X, K, residual, stable, converged & finite, iters, newton_iter,
+                tol, residual_tol, polish_tol)
+        status = _status(converged, finite, stable, residual, residual_tol)
+        # Doubling needs detectability (an unstable mode unseen by Q leaves it at a
+        # non-stabilizing fixed point); failed elements get one retry that does not.
+        failed = (status != 0).nonzero().squeeze(-1)
+        if failed.numel():
+            X_r, K_r, res_r, it_r, good = _retry_regularised(
+                Ad[failed], Bd[failed], Qd[failed], Rd[failed], max_iter, newton_iter, tol,
+                residual_tol)
+            idx = failed[good]
+            X[idx], K[idx], residual[idx], status[idx] = X_r[good], K_r[good], res_r[good], 0
+            iters[idx] += it_r[good]
+    return X, K, status, residual, iters
 
-    # Later codes win: a non-finite element is reported as such, not as "large residual".
+
+def _status(converged, finite, stable, residual, residual_tol):
+    """`(N)` int64 DareStatus codes. Later codes win: a non-finite element is reported as
+    such, not as "large residual"."""
     status = torch.where(residual > residual_tol, int(DareStatus.LARGE_RESIDUAL), 0)
     status = torch.where(stable, status, int(DareStatus.NOT_STABILIZING))
     status = torch.where(converged, status, int(DareStatus.NOT_CONVERGED))
-    status = torch.where(finite, status, int(DareStatus.NON_FINITE))
-    return X, K, status, residual, iters
+    return torch.where(finite, status, int(DareStatus.NON_FINITE))
+
+
+def _polish(A, B, Q, R, X, K, residual, stable, eligible, iters, newton_iter, tol,
+            residual_tol, polish_tol):
+    """Newton polish of candidate solutions, in place (all flat, `(N, ...)`).
+
+    Where a candidate (``eligible``: converged and finite) fails verification or its residual
+    is above round-off (ill-conditioned W = I + G H: large cond(Q), cheap control), Newton
+    steps from it polish it; they replace X, K, residual, stable and add to ``iters`` only
+    where the result verifies with a smaller residual.
+    """
+    fix = eligible & ~(stable & (residual <= polish_tol))
+    if bool(fix.any()):
+        X_f, steps = _refine(A[fix], B[fix], Q[fix], R[fix], X[fix], newton_iter, tol)
+        K_f, res_f, stab_f = _verify(A[fix], B[fix], Q[fix], R[fix], X_f)
+        good = stab_f & (res_f <= residual_tol) & ~(stable[fix] & (res_f >= residual[fix]))
+        idx = fix.nonzero().squeeze(-1)[good]
+        X[idx], K[idx], residual[idx], stable[idx] = X_f[good], K_f[good], res_f[good], True
+        iters[idx] += steps[good]
+
+
+def _regularisation(B, Q, R):
+    """`(N)` ``eps_reg = sqrt(eps) (||Q||_F + 1 / ||B R^-1 B^T||_F)`` (inf where B R^-1 B^T = 0).
+
+    ``1 / ||G||`` is the scale of X along an unstable mode that Q does not see (scalar:
+    X = (a^2 - 1) / g), ``||Q||`` its scale along the others, so ``Q + eps_reg I`` perturbs
+    the solution by about ``sqrt(eps)`` relative while making every mode detectable.
+    """
+    G = B @ torch.linalg.solve(R, B.mT)
+    G = 0.5 * (G + G.mT)
+    g = torch.linalg.matrix_norm(G)
+    scale = torch.linalg.matrix_norm(Q) + 1 / g
+    return torch.finfo(Q.dtype).eps ** 0.5 * scale
+
+
+# The retry's stability margin: ||Acl^(2^k)||_F < 1/2 for some k <= 30, 1 - rho > 6e-10.
+_RETRY_MARGIN = (31, 0.5)
+
+
+def _retry_regularised(A, B, Q, R, max_iter, newton_iter, tol, residual_tol):
+    """Second chance for failed elements (flat, `(N, ., .)`), for systems that are
+    stabilizable but not detectable through Q.
+
+    Doubling on ``Q + eps_reg I`` (:func:`_regularisation`; detectable by construction) gives
+    a stabilizing gain; Newton-Hewer steps on the original Q from it converge to the
+    stabilizing solution when one exists (Hewer 1971: from any stabilizing gain, monotonically,
+    quadratically near it; here 2-3 steps, the gain being sqrt(eps)-close). Where there is
+    none the retry fails by itself: unstabilizable systems make the regularised doubling
+    diverge; an unobservable mode on the unit circle (A = 1, B = 1, Q = 0) makes the Hewer
+    steps converge only linearly towards a closed loop with rho = 1 (the gain halves every
+    step), so they never meet the relative step test within ``newton_iter``; where they do
+    (coupled modes can drive that gain to round-off), the stability margin
+    (:data:`_RETRY_MARGIN`) rejects the marginal closed loop.
+
+    Returns ``(X, K, residual, iterations, good)``; ``good`` `(N)` bool marks the elements
+    whose result verifies (Newton-Hewer converged, residual <= residual_tol, and
+    ``||(A - BK)^(2^k)||_F < 1/2`` for some k <= 30).
+    """
+    Q_reg = Q + _regularisation(B, Q, R)[:, None, None] * torch.eye(
+        Q.shape[-1], dtype=Q.dtype, device=Q.device)
+    X_reg, it_reg, conv_reg, fin_reg = _sda(A, B, Q_reg, R, max_iter, tol, residual_tol)
+    start = conv_reg & fin_reg
+    K_reg = _gain(A, B, R, torch.where(start[:, None, None], X_reg, 0.0))[0]
+    X, it_nh, conv_nh = _newton_hewer(A, B, Q, R, K_reg, newton_iter, tol)
+    iters = it_reg + it_nh
+    eligible = start & conv_nh
+    X = torch.where(eligible[:, None, None], X, 0.0)  # keep non-finite values out of LAPACK
+    K, residual, stable = _verify(A, B, Q, R, X)
+    # Always polished (threshold 0): these elements are few, and the Stein solves inside the
+    # Hewer steps stop at a relative term of tol, leaving residuals of ~1e-12.
+    _polish(A, B, Q, R, X, K, residual, stable, eligible, iters, newton_iter, tol, residual_tol,
+            0.0)
+    good = eligible & stable & (residual <= residual_tol)
+    if bool(good.any()):  # and a stability margin that round-off cannot fake
+        good[good.clone()] = _stable_by_squaring(A[good] - B[good] @ K[good], *_RETRY_MARGIN)
+    return X, K, residual, iters, good
 
 
 # --------------------------------------------------------------------------- compiled kernel
@@ -465,19 +565,22 @@ def _verify(A, B, Q, R, X):
     return K, residual, stable
 
 
-def _stable_by_squaring(P):
-    """`(N)` bool: a certificate of ``rho(P) < 1``, some ``||P^(2^k)||_F < 1`` with k < 64.
+def _stable_by_squaring(P, squarings=64, bound=1.0):
+    """`(N)` bool: a certificate of ``rho(P) < 1``, some ``||P^(2^k)||_F < bound`` with
+    ``k < squarings``.
 
     Rigorous where True (``rho(P)^(2^k) <= ||P^(2^k)||``); False where the powers overflow or
     64 squarings (``rho^(2^64)``) do not get below 1, i.e. rho within ~1e-17 of 1 or above.
+    With ``bound=0.5, squarings=31`` it certifies a margin, ``1 - rho > ln 2 / 2^30 ~ 6e-10``,
+    which round-off cannot fake for a closed loop with an eigenvalue on the unit circle.
     Cheaper than eigenvalues, and the compiled kernel does the same.
     """
     stable = torch.zeros(P.shape[0], dtype=torch.bool, device=P.device)
     undecided = torch.ones_like(stable)
-    for _ in range(64):
+    for _ in range(squarings):
         size = P.square().sum((-2, -1))
-        stable |= undecided & (size < 1)
-        undecided &= torch.isfinite(size) & (size >= 1)
+        stable |= undecided & (size < bound * bound)
+        undecided &= torch.isfinite(size) & (size >= bound * bound)
         if not bool(undecided.any()):
             break
         P = P @ P

@@ -189,16 +189,18 @@ inline double residual(const Problem& p, const double* X, double* K, double* XA,
   return std::isfinite(r) ? r : kInf;
 }
 
-// Certificate that rho(P) < 1: some ||P^(2^k)||_F < 1 for k < 64 (repeated squaring).
+// Certificate that rho(P) < 1: some ||P^(2^k)||_F < bound for k < squarings (repeated
+// squaring), as _stable_by_squaring in riccati.py.
 template <int NT>
-inline bool stable_by_squaring(const double* Acl, int64_t n_) {
+inline bool stable_by_squaring(const double* Acl, int64_t n_, int squarings = 64,
+                               double bound = 1.0) {
   const int64_t n = dim<NT>(n_);
   double P[kMax2], T[kMax2];
   std::memcpy(P, Acl, sizeof(double) * n * n);
-  for (int k = 0; k < 64; ++k) {
+  for (int k = 0; k < squarings; ++k) {
     const double s = sq_norm(P, n * n);
     if (!std::isfinite(s)) return false;
-    if (s < 1.0) return true;
+    if (s < bound * bound) return true;
     mm(T, P, P, n, n, n);
     std::memcpy(P, T, sizeof(double) * n * n);
   }
@@ -263,7 +265,7 @@ inline bool stein(const double* F, const double* C, double* X, int64_t n_, doubl
 
 struct Options {
   int64_t max_iter, newton_iter;
-  double tol, residual_tol, polish_tol, stein_tol;
+  double tol, residual_tol, polish_tol, stein_tol, reg_delta;
 };
 
 struct Outcome {
@@ -415,6 +417,73 @@ int64_t check_inputs(const Problem& p, const double* X0, const double* K0, doubl
   return bad;
 }
 
+// Newton polish of a converged, finite candidate X (K and verdict v in and out), as _polish
+// in riccati.py: where X fails verification or its residual is above threshold, Newton steps
+// from it replace it only where they verify with a smaller residual; returns the steps kept.
+template <int NT>
+inline int64_t polish(const Problem& p, const Options& o, double* X, double* K, Verdict& v,
+                      double threshold) {
+  const int64_t n = dim<NT>(p.n), m = p.m;
+  if (v.stable && v.residual <= threshold) return 0;
+  double Xf[kMax2], Kf[kMax2];
+  std::memcpy(Xf, X, sizeof(double) * n * n);
+  const int64_t steps = refine<NT>(p, o, Xf);
+  const Verdict vf = verify<NT>(p, Xf, Kf);
+  if (!(vf.stable && vf.residual <= o.residual_tol && !(v.stable && vf.residual >= v.residual)))
+    return 0;
+  std::memcpy(X, Xf, sizeof(double) * n * n);
+  std::memcpy(K, Kf, sizeof(double) * m * n);
+  v = vf;
+  return steps;
+}
+
+// Second chance for a failed element, as _retry_regularised in riccati.py: doubling on
+// Q + eps_reg I, eps_reg = sqrt(eps) (||Q||_F + 1 / ||B R^-1 B^T||_F) (detectable by
+// construction), gives a stabilizing gain; Newton-Hewer steps on the original Q from it
+// converge to the stabilizing solution where one exists. X, K, v and iterations are replaced
+// only where the result verifies (Hewer converged, stable, residual <= residual_tol, and
+// ||Acl^(2^k)||_F < 1/2 for some k <= 30).
+template <int NT>
+inline bool retry_regularised(const Problem& p, const Options& o, double* X, double* K,
+                              Verdict& v, int64_t& iterations) {
+  const int64_t n = dim<NT>(p.n), m = p.m;
+  double G[kMax2], Qr[kMax2], Xr[kMax2], Kr[kMax2], BtXA[kMax2], Xh[kMax2], Kh[kMax2];
+  {  // G = B R^{-1} B^T, as in sda
+    double Rc[kMax2], RiBt[kMax2];
+    std::memcpy(Rc, p.R, sizeof(double) * m * m);
+    for (int64_t i = 0; i < m; ++i)
+      for (int64_t j = 0; j < n; ++j) RiBt[i * n + j] = p.B[j * m + i];
+    lu_solve(Rc, RiBt, m, n);
+    mm(G, p.B, RiBt, n, m, n);
+    symmetrize(G, n);
+  }
+  const double eps_reg = o.reg_delta * (std::sqrt(sq_norm(p.Q, n * n)) +
+                                        1.0 / std::sqrt(sq_norm(G, n * n)));
+  if (!std::isfinite(eps_reg)) return false;  // B R^-1 B^T = 0: nothing to stabilize with
+  std::memcpy(Qr, p.Q, sizeof(double) * n * n);
+  for (int64_t i = 0; i < n; ++i) Qr[i * n + i] += eps_reg;
+  const Problem pr{p.A, p.B, Qr, p.R, p.n, p.m};
+  const Outcome reg = sda<NT>(pr, o, Xr);
+  if (!(reg.converged && reg.finite)) return false;
+  gain<NT>(p, Xr, Kr, BtXA);
+  const Outcome nh = newton_hewer<NT>(p, o, Kr, Xh);
+  if (!nh.converged) return false;
+  Verdict vh = verify<NT>(p, Xh, Kh);
+  const int64_t steps = polish<NT>(p, o, Xh, Kh, vh, 0.0);  // always, as on the torch path
+  if (!(vh.stable && vh.residual <= o.residual_tol)) return false;
+  {  // and a stability margin that round-off cannot fake: 1 - rho > ln 2 / 2^30 ~ 6e-10
+    double T[kMax2], Acl[kMax2];
+    mm(T, p.B, Kh, n, m, n);
+    for (int64_t i = 0; i < n * n; ++i) Acl[i] = p.A[i] - T[i];
+    if (!stable_by_squaring<NT>(Acl, n, 31, 0.5)) return false;
+  }
+  std::memcpy(X, Xh, sizeof(double) * n * n);
+  std::memcpy(K, Kh, sizeof(double) * m * n);
+  v = vh;
+  iterations += reg.iterations + nh.iterations + steps;
+  return true;
+}
+
 // One element: X (n x n), K (m x n) out; returns the status; iterations and residual out.
 template <int NT>
 int64_t solve_one(const Problem& p, const Options& o, const double* X0, const double* K0,
@@ -429,26 +498,18 @@ int64_t solve_one(const Problem& p, const Options& o, const double* X0, const do
   }
   if (!out.converged) out = sda<NT>(p, o, X);  // cold start, or the warm start failed
   Verdict v = verify<NT>(p, X, K);
-  if (out.converged && out.finite && !(v.stable && v.residual <= o.polish_tol)) {
-    double Xf[kMax2], Kf[kMax2];
-    std::memcpy(Xf, X, sizeof(double) * n * n);
-    const int64_t steps = refine<NT>(p, o, Xf);
-    const Verdict vf = verify<NT>(p, Xf, Kf);
-    if (vf.stable && vf.residual <= o.residual_tol && !(v.stable && vf.residual >= v.residual)) {
-      std::memcpy(X, Xf, sizeof(double) * n * n);
-      std::memcpy(K, Kf, sizeof(double) * m * n);
-      v = vf;
-      out.iterations += steps;
-    }
-  }
+  if (out.converged && out.finite) out.iterations += polish<NT>(p, o, X, K, v, o.polish_tol);
+  // Later codes win, as on the torch path.
+  int64_t status = OK;
+  if (!out.finite) status = NON_FINITE;
+  else if (!out.converged) status = NOT_CONVERGED;
+  else if (!v.stable) status = NOT_STABILIZING;
+  else if (v.residual > o.residual_tol) status = LARGE_RESIDUAL;
+  // Doubling needs detectability; a failed element gets one retry that does not.
+  if (status != OK && retry_regularised<NT>(p, o, X, K, v, out.iterations)) status = OK;
   *res_out = v.residual;
   *iters_out = out.iterations;
-  // Later codes win, as on the torch path.
-  if (!out.finite) return NON_FINITE;
-  if (!out.converged) return NOT_CONVERGED;
-  if (!v.stable) return NOT_STABILIZING;
-  if (v.residual > o.residual_tol) return LARGE_RESIDUAL;
-  return OK;
+  return status;
 }
 
 // A batch operand: (1 or N, r, c) contiguous float64; batch 1 is shared by every element.
@@ -489,7 +550,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
           *vp = invalid.data_ptr<int64_t>();
   const double eps = kEps;
   const Options o{max_iter, newton_iter, tol, residual_tol, std::min(std::pow(eps, 0.75),
-                  residual_tol), std::pow(eps, 0.75)};
+                  residual_tol), std::pow(eps, 0.75), std::sqrt(eps)};
   // Each element is independent; at::parallel_for follows torch.set_num_threads.
   at::parallel_for(0, N, 16, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {

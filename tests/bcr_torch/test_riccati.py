@@ -98,14 +98,102 @@ def test_near_unit_circle_converges():
     assert int(sol.iterations) > 10
 
 
-def test_undetectable_system_is_flagged_not_silently_wrong():
-    # Stabilizing X is 3; doubling from Q = 0 finds the non-stabilizing X = 0.
+def test_undetectable_system_is_solved_like_scipy():
+    # Issue 10, item 5: doubling from Q = 0 finds the non-stabilizing X = 0; the stabilizing
+    # solution (scipy) is X = 3, K = 1.5, closed loop 0.5. The regularised retry finds it.
     one = torch.ones(1, 1, dtype=F64)
-    sol = solve_dare(2 * one, one, 0 * one, one)
-    if bool(sol.ok):
-        assert torch.allclose(sol.X, 3 * one)
-    else:
-        assert int(sol.status) == DareStatus.NOT_STABILIZING
+    A, B, Q, R = 2 * one, one, 0 * one, one
+    sol = solve_dare(A, B, Q, R)
+    X_ref = scipy_dare(A, B, Q, R)
+    assert bool(sol.ok) and int(sol.status) == DareStatus.OK
+    assert torch.allclose(X_ref, 3 * one, rtol=1e-12)
+    assert torch.allclose(sol.X, X_ref, rtol=1e-12)
+    assert torch.allclose(sol.K, 1.5 * one, rtol=1e-12)
+
+
+def test_unobservable_mode_on_the_unit_circle_is_flagged():
+    # A = 1, B = 1, Q = 0: every X = 0 solution leaves the closed loop at 1, and no stabilizing
+    # solution exists (the regularised retry's Newton-Hewer gain halves every step).
+    one = torch.ones(1, 1, dtype=F64)
+    for newton_iter in (8, 100):
+        sol = solve_dare(one, one, 0 * one, one, newton_iter=newton_iter)
+        assert not bool(sol.ok)
+        assert int(sol.status) != DareStatus.OK
+
+
+def test_unstabilizable_system_is_flagged():
+    one = torch.ones(1, 1, dtype=F64)
+    for Q in (0 * one, one):
+        sol = solve_dare(2 * one, 0 * one, Q, one)  # B = 0: the unstable mode is out of reach
+        assert not bool(sol.ok)
+    A = torch.diag(torch.tensor([2.0, 0.5], dtype=F64))
+    B = torch.tensor([[0.0], [1.0]], dtype=F64)
+    sol = solve_dare(A, B, torch.diag(torch.tensor([0.0, 1.0], dtype=F64)), torch.eye(1, dtype=F64))
+    assert not bool(sol.ok)
+
+
+def partly_undetectable_systems(batch, n, m, hidden, seed):
+    """Stabilizable systems whose first ``hidden`` coordinates span an unstable mode (or
+    modes) that Q does not see, exactly: ``A = [[A_h, A_hv], [0, A_v]]`` (so that span is
+    A-invariant) with eigenvalues of A_h of modulus in [1.5, 2.5] and of A_v in [0.2, 0.8],
+    ``Q = diag(0, Q_v)`` with Q_v PD; R PD; random B whose hidden rows are orthonormal
+    (``hidden <= m``), so that the hidden modes are well controllable and scipy, the
+    reference, is accurate (a near-singular B_h gives X ~ 1e5 and scipy residuals ~ 1e-8)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def block(k, low, high):  # V diag(+-lam) V^T, V orthogonal
+        V, _ = torch.linalg.qr(torch.randn(batch, k, k, generator=g, dtype=F64))
+        sign = torch.where(torch.rand(batch, k, generator=g) < 0.5, -1.0, 1.0).to(F64)
+        lam = low + (high - low) * torch.rand(batch, k, generator=g, dtype=F64)
+        return V @ torch.diag_embed(sign * lam) @ V.mT
+
+    v = n - hidden
+    A = torch.zeros(batch, n, n, dtype=F64)
+    A[:, :hidden, :hidden] = block(hidden, 1.5, 2.5)
+    A[:, hidden:, hidden:] = block(v, 0.2, 0.8)
+    A[:, :hidden, hidden:] = 0.5 * torch.randn(batch, hidden, v, generator=g, dtype=F64)
+    B = torch.randn(batch, n, m, generator=g, dtype=F64)
+    B[:, :hidden] = torch.linalg.qr(torch.randn(batch, m, m, generator=g, dtype=F64))[0][
+        :, :hidden]
+    Lq = torch.randn(batch, v, v, generator=g, dtype=F64)
+    Q = torch.zeros(batch, n, n, dtype=F64)
+    Q[:, hidden:, hidden:] = Lq @ Lq.mT / v + 0.1 * torch.eye(v, dtype=F64)
+    Lr = torch.randn(batch, m, m, generator=g, dtype=F64)
+    R = Lr @ Lr.mT / m + 0.1 * torch.eye(m, dtype=F64)
+    return A, B, Q, R
+
+
+@pytest.mark.parametrize("n,m,hidden", [(2, 1, 1), (3, 2, 2), (4, 2, 1), (6, 3, 2)])
+def test_partly_undetectable_systems_are_solved_like_scipy(n, m, hidden):
+    # Issue 10, item 5: an unstable mode unseen by Q stalls doubling at a non-stabilizing
+    # solution; scipy finds the stabilizing one, and so must solve_dare.
+    A, B, Q, R = partly_undetectable_systems(64, n, m, hidden, seed=40 + n)
+    sol = solve_dare(A, B, Q, R)
+    assert bool(sol.ok.all()), torch.bincount(sol.status, minlength=len(DareStatus))
+    X_ref = scipy_dare(A, B, Q, R)
+    rel = torch.linalg.matrix_norm(sol.X - X_ref) / torch.linalg.matrix_norm(X_ref)
+    assert rel.max() < 1e-8
+    for a, b, q, r, x in zip(*(t.numpy() for t in (A, B, Q, R, sol.X)), strict=True):
+        res, rho = numpy_residual_and_rho(a, b, q, r, x)
+        assert res < 1e-12 and rho < 1
+
+
+def test_retried_element_leaves_its_neighbours_identical():
+    # A failing element (undetectable, retried) and an unstabilizable one beside good ones:
+    # the good ones' X, K and iteration counts equal solving them alone, bit for bit.
+    A, B, Q, R = random_systems((3,), 2, 1, seed=41)
+    U, P, W, _ = partly_undetectable_systems(1, 2, 1, 1, seed=42)
+    A = torch.stack([A[0], U[0], A[1], torch.diag(torch.tensor([2.0, 0.5], dtype=F64)), A[2]])
+    B = torch.stack([B[0], P[0], B[1], torch.tensor([[0.0], [1.0]], dtype=F64), B[2]])
+    Q = torch.stack([Q[0], W[0], Q[1], Q[1], Q[2]])
+    R = torch.stack([R[0], R[0], R[1], R[1], R[2]])
+    sol = solve_dare(A, B, Q, R)
+    assert sol.ok.tolist() == [True, True, True, False, True]
+    for i in (0, 1, 2, 4):
+        alone = solve_dare(A[i], B[i], Q[i], R[i])
+        assert torch.equal(sol.X[i], alone.X) and torch.equal(sol.K[i], alone.K)
+        assert int(sol.iterations[i]) == int(alone.iterations)
+    assert torch.allclose(sol.X[1], scipy_dare(A[1], B[1], Q[1], R[1]), rtol=1e-10)
 
 
 def test_unstabilizable_element_is_flagged_and_leaves_others_intact():
@@ -171,13 +259,17 @@ def test_cheap_control_limit_is_solved():
     assert_solved_like_scipy(A, B, Q, 1e-10 * R, rtol=1e-10)
 
 
-def test_partly_undetectable_system_is_flagged():
-    # The unstable mode 2 is invisible to Q: doubling stalls at a solution that ignores it.
+def test_partly_undetectable_system_is_solved_like_scipy():
+    # The unstable mode 2 is invisible to Q: doubling stalls at a solution that ignores it
+    # (NOT_STABILIZING before the regularised retry); scipy's stabilizing X is the answer.
     A = torch.diag(torch.tensor([0.5, 2.0], dtype=F64))
     B = torch.ones(2, 1, dtype=F64)
     Q = torch.diag(torch.tensor([1.0, 0.0], dtype=F64))
-    sol = solve_dare(A, B, Q, torch.eye(1, dtype=F64))
-    assert int(sol.status) == DareStatus.NOT_STABILIZING
+    R = torch.eye(1, dtype=F64)
+    sol = solve_dare(A, B, Q, R)
+    assert int(sol.status) == DareStatus.OK
+    assert torch.allclose(sol.X, scipy_dare(A, B, Q, R), rtol=1e-10)
+    assert float(torch.linalg.eigvals(A - B @ sol.K).abs().max()) < 1
 
 
 def test_not_converged_is_flagged():
