@@ -88,12 +88,16 @@ def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> Linea
 
 # ---------------------------------------------------------------------- direct
 def gain_from_q_matrix(q: torch.Tensor, n: int) -> torch.Tensor:
-    """L = M22^{-1} M21 `(*batch, m, n)` from M `(*batch, n+m, n+m)`; the control is u = -L x."""
+    """L = M22^{-1} M21 `(*batch, m, n)` from M `(*batch, n+m, n+m)`; the control is u = -L x.
+
+    An element whose M22 is numerically singular (an overflowing draw of a far too broad
+    posterior) gets NaN, so the filter rejects that run alone instead of the whole batch."""
     if q.dim() < 2 or q.shape[-1] != q.shape[-2] or not 0 < n < q.shape[-1]:
         raise InputError(
             f"M: expected shape (*batch, n+m, n+m) with n={n} < n+m, got {tuple(q.shape)}"
         )
-    return torch.linalg.solve(q[..., n:, n:], q[..., n:, :n])
+    gain, info = torch.linalg.solve_ex(q[..., n:, n:], q[..., n:, :n])
+    return torch.where((info != 0)[..., None, None], torch.nan, gain)
 
 
 def q_matrix(

@@ -23,6 +23,8 @@ user's own parameters are untouched and no state leaks between filters.
 
 from __future__ import annotations
 
+import warnings
+
 import pyro
 import pyro.distributions as dist
 import pyro.optim
@@ -156,8 +158,12 @@ class SVIFilter(NaturalGradientFilter):
         with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad(), \
                 pyro.validation_enabled(False):
             torch.manual_seed(seed)
-            for _ in range(self.num_steps):
-                svi.step(y, z, prior_loc, prior_tril, init_loc, init_tril)
+            with warnings.catch_warnings():
+                # A run whose ELBO is NaN is rejected and flagged by Filter.update (ok[run]);
+                # Pyro's batch-wide "Encountered NaN" warning would only blame the whole batch.
+                warnings.filterwarnings("ignore", message="Encountered NaN")
+                for _ in range(self.num_steps):
+                    svi.step(y, z, prior_loc, prior_tril, init_loc, init_tril)
             delta = pyro.param("delta").detach()
             factor = pyro.param("T").detach()
         loc = init_loc + (init_tril @ delta.unsqueeze(-1)).squeeze(-1)

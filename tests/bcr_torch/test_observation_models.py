@@ -109,3 +109,14 @@ def test_q_function_matrix_gain_is_the_dare_gain_and_satisfies_bellman(plant):
     ctx = torch.from_numpy(np.concatenate([z, x_next], -1))
     np.testing.assert_allclose(model.predict(theta, ctx)[..., 0].numpy(), stage, rtol=1e-8,
                                atol=1e-10 * float(np.abs(stage).max()))
+
+
+def test_a_singular_control_block_gives_nan_for_that_element_only():
+    from bcr_torch.observation_models import gain_from_q_matrix
+
+    m = torch.eye(3, dtype=torch.float64).repeat(2, 1, 1)
+    m[1, 1:, 1:] = 0.0  # M22 singular in element 1
+    m[0, 1:, 0] = torch.tensor([0.5, -1.0], dtype=torch.float64)
+    gain = gain_from_q_matrix(m, 1)
+    assert torch.equal(gain[0], torch.tensor([[0.5], [-1.0]], dtype=torch.float64))
+    assert bool(torch.isnan(gain[1]).all())
