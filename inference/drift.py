@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 
+from inference._checks import number_in
 from inference.errors import InferenceInputError
 
 __all__ = ["Drift", "RandomWalkDrift", "RobbinsMonroDrift"]
@@ -96,9 +97,7 @@ class RobbinsMonroDrift(Drift):
 
     def __init__(self, initial_cov: torch.Tensor, alpha: float = 0.05):
         self.initial_cov = _as_cov(initial_cov, "initial_cov")
-        if not (isinstance(alpha, (int, float)) and 0.0 < float(alpha) <= 1.0):
-            raise InferenceInputError(f"alpha: expected a number in (0, 1], got {alpha!r}")
-        self.alpha = float(alpha)
+        self.alpha = number_in(alpha, "alpha", 0.0, 1.0)
 
     def __repr__(self) -> str:
         return f"RobbinsMonroDrift(alpha={self.alpha})"

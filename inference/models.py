@@ -16,6 +16,7 @@ import pyro.distributions as dist
 import torch
 from pyro import poutine
 
+from inference._checks import int_at_least
 from inference._linalg import is_positive_definite
 from inference.errors import InferenceInputError
 
@@ -23,9 +24,7 @@ __all__ = ["ObservationModel", "LinearObservation", "FunctionObservation"]
 
 
 def _check_positive_int(value: int, name: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise InferenceInputError(f"{name}: expected a positive int, got {value!r}")
-    return value
+    return int_at_least(value, name, 1)
 
 
 def _has_particle_dim(theta: torch.Tensor, context: torch.Tensor) -> bool:

@@ -26,6 +26,7 @@ import pyro.distributions as dist
 import torch
 from pyro import poutine
 
+from inference._checks import generator_or_none, int_at_least, number_in, one_of
 from inference._linalg import robust_cholesky, symmetrize
 from inference.base import GaussianFilter
 from inference.errors import InferenceInputError
@@ -66,25 +67,15 @@ class NaturalGradientFilter(GaussianFilter):
         seed: int = 0,
         generator: torch.Generator | None = None,
     ):
-        if expectation not in ("samples", "mean"):
-            raise InferenceInputError(
-                f"expectation: expected 'samples' or 'mean', got {expectation!r}")
-        self.expectation = expectation
-        if not isinstance(num_steps, int) or num_steps < 1:
-            raise InferenceInputError(f"num_steps: expected an int >= 1, got {num_steps!r}")
-        if not isinstance(num_samples, int) or num_samples < 2 or num_samples % 2:
+        self.expectation = one_of(expectation, "expectation", ("samples", "mean"))
+        self.num_steps = int_at_least(num_steps, "num_steps", 1)
+        if int_at_least(num_samples, "num_samples", 2) % 2:
             raise InferenceInputError(
                 f"num_samples: expected an even int >= 2 (antithetic pairs), got {num_samples!r}"
             )
-        if not 0.0 < float(step_size) <= 1.0:
-            raise InferenceInputError(f"step_size: expected in (0, 1], got {step_size!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise InferenceInputError(
-                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
-            )
-        self.num_steps = num_steps
         self.num_samples = num_samples
-        self.step_size = float(step_size)
+        self.step_size = number_in(step_size, "step_size", 0.0, 1.0)
+        generator_or_none(generator)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
 

@@ -11,6 +11,7 @@ import math
 
 import torch
 
+from inference._checks import generator_or_none, int_at_least, number_in, one_of
 from inference._linalg import robust_cholesky
 from inference.base import Filter
 from inference.errors import InferenceInputError
@@ -162,19 +163,11 @@ class ParticleFilter(Filter):
     ):
         from inference.models import LinearObservation
 
-        if not isinstance(num_particles, int) or num_particles < 2:
-            raise InferenceInputError(f"num_particles: expected an int >= 2, got {num_particles!r}")
-        if not 0.0 < float(ess_threshold) < 1.0:
-            raise InferenceInputError(f"ess_threshold: expected in (0, 1), got {ess_threshold!r}")
-        if not isinstance(max_stages, int) or max_stages < 1:
-            raise InferenceInputError(f"max_stages: expected an int >= 1, got {max_stages!r}")
-        if not 0.0 < float(ess_floor) <= 1.0:
-            raise InferenceInputError(f"ess_floor: expected in (0, 1], got {ess_floor!r}")
-        self.ess_floor = float(ess_floor)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise InferenceInputError(
-                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
-            )
+        int_at_least(num_particles, "num_particles", 2)
+        ess_threshold = number_in(ess_threshold, "ess_threshold", 0.0, 1.0, high_open=True)
+        int_at_least(max_stages, "max_stages", 1)
+        self.ess_floor = number_in(ess_floor, "ess_floor", 0.0, 1.0)
+        generator_or_none(generator)
         from inference.models import ObservationModel
 
         exact = _has_quadratic_likelihood(model)
@@ -183,9 +176,7 @@ class ParticleFilter(Filter):
         optimal = isinstance(model, LinearObservation) and drift is not None
         gaussian = type(model).observe is ObservationModel.observe
         linearizable = gaussian and drift is not None
-        if proposal not in _PROPOSALS:
-            raise InferenceInputError(f"proposal: expected one of {list(_PROPOSALS)}, "
-                                      f"got {proposal!r}")
+        one_of(proposal, "proposal", _PROPOSALS)
         if proposal == "locally-optimal" and not optimal:
             raise InferenceInputError(
                 "proposal: 'locally-optimal' needs a LinearObservation model and a drift "

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from inference.errors import InferenceInputError
+from inference._checks import int_at_least, number_in
 
 __all__ = ["ConditionalRandomWalkMH", "ExactGaussianMH", "GaussianTarget", "LiuWest", "Move",
            "MOVES"]
@@ -95,9 +95,7 @@ class ExactGaussianMH(Move):
     name = "exact-mh"
 
     def __init__(self, steps: int = 2):
-        if not isinstance(steps, int) or steps < 1:
-            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {steps!r}")
-        self.steps = steps
+        self.steps = int_at_least(steps, "mh_steps", 1)
 
     def __repr__(self):
         return f"ExactGaussianMH(steps={self.steps})"
@@ -150,9 +148,7 @@ class LiuWest(Move):
     name = "liu-west"
 
     def __init__(self, discount: float = 0.8):
-        if not 1.0 / 3.0 < float(discount) <= 1.0:
-            raise InferenceInputError(f"discount: expected in (1/3, 1], got {discount!r}")
-        self.discount = float(discount)
+        self.discount = number_in(discount, "discount", 1.0 / 3.0, 1.0, low_text="1/3")
         self.shrinkage = (3.0 * self.discount - 1.0) / (2.0 * self.discount)
 
     def __repr__(self):
@@ -195,10 +191,9 @@ class ConditionalRandomWalkMH:
     name = "conditional-mh"
 
     def __init__(self, steps: int = 2, scale: float | None = None):
-        if not isinstance(steps, int) or steps < 1:
-            raise InferenceInputError(f"mh_steps: expected an int >= 1, got {steps!r}")
-        if scale is not None and not scale > 0:
-            raise InferenceInputError(f"scale: expected a positive number, got {scale!r}")
+        int_at_least(steps, "mh_steps", 1)
+        if scale is not None:
+            scale = number_in(scale, "scale", 0.0, math.inf)
         self.steps, self.scale = steps, scale
 
     def __repr__(self):

@@ -23,6 +23,7 @@ user's own parameters are untouched and no state leaks between filters.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import pyro
@@ -32,8 +33,8 @@ import torch
 from pyro.infer import SVI, Trace_ELBO, TraceMeanField_ELBO
 from torch.distributions import constraints
 
+from inference._checks import int_at_least, number_in, one_of
 from inference._linalg import robust_cholesky
-from inference.errors import InferenceInputError
 from inference.ngvi import NaturalGradientFilter
 
 __all__ = ["SVIFilter"]
@@ -70,18 +71,12 @@ class SVIFilter(NaturalGradientFilter):
                  elbo: str = "meanfield", init: str = "gauss-newton", init_steps: int = 3,
                  num_samples: int = 8, step_size: float = 1.0, expectation: str = "mean",
                  seed: int = 0, generator: torch.Generator | None = None):
-        if not isinstance(num_particles, int) or num_particles < 1:
-            raise InferenceInputError(
-                f"num_particles: expected an int >= 1, got {num_particles!r}")
-        if not (isinstance(lr, (int, float)) and lr > 0):
-            raise InferenceInputError(f"lr: expected a positive number, got {lr!r}")
-        if elbo not in ELBOS:
-            raise InferenceInputError(f"elbo: expected one of {list(ELBOS)}, got {elbo!r}")
-        if init not in INITS:
-            raise InferenceInputError(f"init: expected one of {list(INITS)}, got {init!r}")
-        if not isinstance(init_steps, int) or init_steps < 1:
-            raise InferenceInputError(f"init_steps: expected an int >= 1, got {init_steps!r}")
-        self.num_particles, self.lr = num_particles, float(lr)
+        int_at_least(num_particles, "num_particles", 1)
+        lr = number_in(lr, "lr", 0.0, math.inf)
+        one_of(elbo, "elbo", ELBOS)
+        one_of(init, "init", INITS)
+        int_at_least(init_steps, "init_steps", 1)
+        self.num_particles, self.lr = num_particles, lr
         self.elbo_name, self.init, self.init_steps = elbo, init, init_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape,
                          num_steps=num_steps, num_samples=num_samples, step_size=step_size,
