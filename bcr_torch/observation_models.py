@@ -20,7 +20,7 @@ import math
 import torch
 
 from bcr_torch.errors import InputError
-from inference import CholeskyTransform, FunctionObservation, LinearObservation
+from inference import CholeskyTransform, FunctionObservation, KroneckerObservation
 
 __all__ = [
     "DirectCostObservation",
@@ -63,17 +63,11 @@ def pack_dynamics(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     return fg.reshape(*batch, -1)
 
 
-def _kron_identity(n: int):
-    def matrix_fn(z: torch.Tensor) -> torch.Tensor:
-        """z `(*batch, n+m)` -> H = kron(I_n, z^T) `(*batch, n, n(n+m))`."""
-        eye = torch.eye(n, dtype=z.dtype, device=z.device)
-        return (eye[:, :, None] * z[..., None, None, :]).reshape(*z.shape[:-1], n, -1)
-
-    return matrix_fn
-
-
-def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> LinearObservation:
+def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> KroneckerObservation:
     """x_{t+1} ~ N([F G] z_t, noise_cov) as a linear model in w (paper eq. 3).
+
+    A :class:`~inference.KroneckerObservation` (``H = kron(I_n, z^T)``, ``z = (x_t, u_t)``):
+    the Kalman filter computes ``H P`` from P's rows weighted by z instead of building H.
 
     Args:
         n, m: state and control sizes.
@@ -81,9 +75,7 @@ def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> Linea
             point mass's singular sqrt(dt) diag(0, 1/4, 0, 1/4), e.g. by a small diagonal).
     """
     _check_sizes(n, m)
-    return LinearObservation(
-        _kron_identity(n), noise_cov, param_dim=n * (n + m), obs_dim=n, context_dim=n + m
-    )
+    return KroneckerObservation(noise_cov, obs_dim=n, context_dim=n + m)
 
 
 # ---------------------------------------------------------------------- direct

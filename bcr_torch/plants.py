@@ -6,6 +6,7 @@ The batch is the independent runs of an experiment. Noise is drawn only from an 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -98,10 +99,11 @@ class LinearGaussianPlant:
     def dtype(self) -> torch.dtype:
         return self.F.dtype
 
-    @property
+    @functools.cached_property
     def noise_factor(self) -> torch.Tensor:
         """`(*batch, n, n)` S with ``S S^T = Omega_xi``, from an eigendecomposition so that a
-        singular covariance works (Cholesky would fail on it)."""
+        singular covariance works (Cholesky would fail on it). Computed once per plant (the
+        plant is frozen): :meth:`sample_noise` runs every step of a simulation."""
         evals, evecs = torch.linalg.eigh(self.noise_cov)
         return evecs * evals.clamp_min(0).sqrt()[..., None, :]
 

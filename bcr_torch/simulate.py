@@ -223,14 +223,17 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
             u = torch.where(live[:, None], u, 0.0)
             x_next = task.plant.step(x, u, noise)
             cost = task.stage_cost(x, u)
-            fine = torch.isfinite(x_next).all(-1) & (x_next.norm(dim=-1) < task.divergence_bound)
+            norm = x_next.norm(dim=-1)
+            # False for a NaN or infinite norm, i.e. exactly where x_next is not finite (or
+            # so large that its norm overflows) or beyond the bound.
+            fine = norm < task.divergence_bound
             alive = live & fine
             controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
             trace.diverged |= ~fine
             _record(trace, t, gain, optimal, cost, x, controller)
             trace.max_state_norm = torch.where(
-                live, torch.maximum(trace.max_state_norm, x_next.norm(dim=-1).nan_to_num(
-                    nan=torch.inf)), trace.max_state_norm)
+                live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
+                trace.max_state_norm)
             if expected is not None:
                 value = expected(gain)
                 trace.expected_cost[t] = torch.where(live & torch.isfinite(value), value,
@@ -238,7 +241,7 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
             # Fresh starts are drawn every step, used or not, so that the random stream does
             # not depend on which runs end a trial early.
             fresh = task.initial_states(plant_gen)
-            restart = x_next.norm(dim=-1) > task.reset_bound
+            restart = norm > task.reset_bound
             if (t + 1) % task.trial_length == 0:
                 restart = torch.ones_like(restart)
             x = torch.where(restart[:, None], fresh, x_next)
@@ -347,14 +350,28 @@ class _ExpectedCost:
 
 
 def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:
+    """Write step t's records for the runs not diverged (up to and including this step).
+
+    No boolean indexing (a data-dependent copy and a sync per use): when every run is live
+    (the usual case) the statistics are plain reductions, else masked sums.
+    """
     live = ~trace.diverged
-    nan = torch.tensor(float("nan"), dtype=torch.float64)
     err = (gain - optimal).abs().mean((-2, -1))
-    trace.gain_error[t] = torch.where(live, err, nan)
-    trace.cost[t] = torch.where(live, cost, nan)
     trace.gain_first[t] = gain[:, 0, 0]
-    trace.gain_mean[t] = gain[live].mean(0) if bool(live.any()) else nan
-    trace.gain_var[t] = gain[live].var(0) if int(live.sum()) > 1 else nan
+    if bool(live.all()):
+        trace.gain_error[t] = err
+        trace.cost[t] = cost
+        trace.gain_mean[t] = gain.mean(0)
+        trace.gain_var[t] = gain.var(0) if gain.shape[0] > 1 else torch.nan
+    else:
+        trace.gain_error[t] = torch.where(live, err, torch.nan)
+        trace.cost[t] = torch.where(live, cost, torch.nan)
+        count = live.sum().to(gain.dtype)
+        keep = live[:, None, None]
+        mean = torch.where(keep, gain, 0.0).sum(0) / count  # NaN when no run is live
+        spread = torch.where(keep, (gain - mean).square(), 0.0).sum(0)
+        trace.gain_mean[t] = mean
+        trace.gain_var[t] = torch.where(count > 1, spread / (count - 1), torch.nan)
     trace.states[t] = x[: trace.states.shape[1]]
     params = controller.parameter_trace()
     if params is not None:
@@ -362,4 +379,4 @@ def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:
     diagnostics = controller.filter_diagnostics()
     if diagnostics is not None:
         trace.ess[t] = diagnostics["ess"]
-    trace.failed_solves[t] = int(controller.failed_solves.sum())
+    trace.failed_solves[t] = controller.failed_solves.sum()

@@ -47,6 +47,9 @@ def check_all_finite(tensors: dict[str, torch.Tensor | None]) -> None:
 def broadcast_batch(names_and_tensors: dict[str, torch.Tensor], core_dims: int = 2) -> torch.Size:
     """Broadcast the leading dims of several tensors; raise naming them if they do not broadcast."""
     shapes = {k: v.shape[: v.dim() - core_dims] for k, v in names_and_tensors.items()}
+    distinct = {s for s in shapes.values() if len(s)}
+    if len(distinct) <= 1:  # one batch shape (or none): torch.broadcast_shapes costs ~50 us
+        return next(iter(distinct), torch.Size())
     try:
         return torch.broadcast_shapes(*shapes.values())
     except RuntimeError:

@@ -9,7 +9,12 @@ from inference.base import Filter, GaussianFilter
 from inference.drift import Drift, RandomWalkDrift, RobbinsMonroDrift
 from inference.errors import InferenceInputError
 from inference.kalman import KalmanFilter
-from inference.models import FunctionObservation, LinearObservation, ObservationModel
+from inference.models import (
+    FunctionObservation,
+    KroneckerObservation,
+    LinearObservation,
+    ObservationModel,
+)
 from inference.ngvi import NaturalGradientFilter
 from inference.particle import ParticleFilter, systematic_resample
 from inference.particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
@@ -31,6 +36,7 @@ __all__ = [
     "GaussianTarget",
     "InferenceInputError",
     "KalmanFilter",
+    "KroneckerObservation",
     "LinearObservation",
     "LiuWest",
     "Move",

@@ -9,6 +9,7 @@ mask and commits. A step is computed functionally and committed at the end, so a
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 
 import torch
@@ -197,15 +198,50 @@ class Filter(ABC):
         observation, context, mask = self._check_inputs(observation, context, mask)
         if mask is not None and not bool(mask.any()):
             return
+        self._commit_step(observation, context, mask)
+
+    def trusted_update(
+        self,
+        observation: torch.Tensor,
+        context: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        """:meth:`update` for a caller that checked its inputs once, at its own boundary (a
+        controller feeding the filter from a simulation loop): no shape, dtype or finiteness
+        checks and no canonicalisation.
+
+        Args:
+            observation: `(*batch, k)` with exactly the filter's ``batch_shape``, dtype and
+                device.
+            context: `(*batch, c)`, likewise.
+            mask: `(*batch,)` bool or None, as in :meth:`update`.
+
+        The per-run failure semantics are those of :meth:`update`: a run whose update gives
+        non-finite numbers (a non-finite input included) keeps its state and gets ``ok``
+        False; masked-out runs are untouched.
+        """
+        if mask is not None:
+            if bool(mask.all()):
+                mask = None
+            elif not bool(mask.any()):
+                return
+            else:  # masked-out runs may carry NaN/inf; no kernel should see them
+                observation = torch.where(mask[..., None], observation, 0.0)
+                context = torch.where(mask[..., None], context, 0.0)
+        self._commit_step(observation, context, mask)
+
+    def _commit_step(self, observation, context, mask) -> None:
+        """Step every run on canonical inputs, then commit the finite, unmasked runs."""
         drift_state = {k: self._state[k] for k in self._drift_keys()}
         drift_cov = None if self.drift is None else self.drift.covariance(drift_state)
         with torch.no_grad():
             new_state, mean_shift = self._step(self._state, observation, context, drift_cov)
             if self.drift is not None:
                 new_state.update(self.drift.adapt(drift_state, mean_shift))
-            # A sum is non-finite iff some entry is (inf - inf is NaN); cheaper than isfinite.
-            total = sum(v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values())
-            finite = torch.isfinite(total)
+            # A sum is non-finite iff some entry is (inf - inf is NaN) or it overflows (then
+            # the run is rejected too); cheaper than isfinite on every entry.
+            sums = [v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values()]
+            finite = torch.isfinite(functools.reduce(torch.add, sums))
             keep = finite if mask is None else finite & mask
             if bool(keep.all()):
                 self._state = {key: new_state[key] for key in self._state}

@@ -112,5 +112,12 @@ class RobbinsMonroDrift(Drift):
         return state["drift_cov"]
 
     def adapt(self, state, mean_shift):
+        cov = state["drift_cov"]
+        if cov.dim() == 3 and mean_shift.dim() == 2 and self.alpha < 1.0:
+            # One fused op on the usual flat batch (B, d, d) instead of four full passes (beta
+            # = 0 at alpha = 1 would make baddbmm ignore cov, NaN included: the general path).
+            return {"drift_cov": torch.baddbmm(cov, mean_shift.unsqueeze(-1),
+                                               mean_shift.unsqueeze(-2), beta=1.0 - self.alpha,
+                                               alpha=self.alpha)}
         outer = mean_shift.unsqueeze(-1) * mean_shift.unsqueeze(-2)
-        return {"drift_cov": (1.0 - self.alpha) * state["drift_cov"] + self.alpha * outer}
+        return {"drift_cov": (1.0 - self.alpha) * cov + self.alpha * outer}

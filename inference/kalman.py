@@ -7,7 +7,7 @@ import torch
 from inference._linalg import batched_mv, symmetrize
 from inference.base import GaussianFilter
 from inference.errors import InferenceInputError
-from inference.models import LinearObservation
+from inference.models import KroneckerObservation, LinearObservation
 
 __all__ = ["KalmanFilter"]
 
@@ -19,7 +19,9 @@ class KalmanFilter(GaussianFilter):
     ``S = L L^T`` (equal to ``P - K S K^T``), then symmetrised: it stays symmetric positive
     definite over long runs (tested over 10^4 steps by default, 10^5 with ``-m slow``).
     Same constructor and protocol as every :class:`~inference.base.Filter`; ``model``
-    must be a :class:`~inference.models.LinearObservation`.
+    must be a :class:`~inference.models.LinearObservation`. A
+    :class:`~inference.models.KroneckerObservation` takes a structured path that never
+    builds H (same numbers to round-off).
     """
 
     name = "kalman"
@@ -36,14 +38,21 @@ class KalmanFilter(GaussianFilter):
         mean, cov = state["mean"], state["cov"]
         if drift_cov is not None:
             cov = cov + drift_cov
-        h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
         r = self.model.noise_covariance(self.dtype, self.device)
-        hp = h @ cov  # (*b, k, d); P is symmetric so (P H^T)^T = H P
-        innovation = observation - batched_mv(h, mean)
+        if isinstance(self.model, KroneckerObservation):
+            # H = kron(I_k, z^T): H P, H P H^T and H mean from P's rows weighted by z.
+            z = context.to(self.dtype)
+            hp, hph = self.model.project(cov, z)
+            innovation = observation - self.model.predict_mean(mean, z)
+        else:
+            h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
+            hp = h @ cov  # (*b, k, d); P is symmetric so (P H^T)^T = H P
+            hph = hp @ h.transpose(-1, -2)
+            innovation = observation - batched_mv(h, mean)
         # S = L L^T, (*b, k, k). cholesky_ex: a run whose S is not numerically positive
         # definite (an extreme context, a blown-up drift) gets NaN, so the commit in
         # Filter.update rejects that run alone and flags ok[run]; the others are untouched.
-        chol, info = torch.linalg.cholesky_ex(hp @ h.transpose(-1, -2) + r)
+        chol, info = torch.linalg.cholesky_ex(hph + r)
         chol = torch.where((info != 0)[..., None, None], torch.nan, chol)
         # One triangular solve gives the whitened gain factor W = L^-1 H P and the whitened
         # innovation; then K nu = W^T L^-1 nu and K S K^T = W^T W (a symmetric rank-k downdate,

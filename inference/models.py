@@ -19,7 +19,7 @@ from pyro import poutine
 from inference._linalg import is_positive_definite
 from inference.errors import InferenceInputError
 
-__all__ = ["ObservationModel", "LinearObservation", "FunctionObservation"]
+__all__ = ["ObservationModel", "LinearObservation", "KroneckerObservation", "FunctionObservation"]
 
 
 def _check_positive_int(value: int, name: str) -> int:
@@ -246,6 +246,48 @@ class LinearObservation(ObservationModel):
         if _has_particle_dim(theta, context):
             h = h.unsqueeze(-3)
         return h.expand(*theta.shape[:-1], self.obs_dim, self.param_dim)
+
+
+class KroneckerObservation(LinearObservation):
+    """``y = Theta z + xi`` with ``theta = vec(Theta)`` row-major, ``Theta`` `(k, c)`: a linear
+    regression of every output on one shared regressor ``z`` (the context).
+
+    It is a :class:`LinearObservation` with ``H(z) = kron(I_k, z^T)`` `(*batch, k, k c)`, so
+    every backend treats it as one (``matrix`` builds H). The Kalman filter uses the structure
+    instead of H: row ``i`` of ``H P`` is ``z^T`` times the ``c`` rows of P that belong to
+    output i (:meth:`project`), and ``H theta`` is ``Theta z`` (:meth:`predict_mean`), which
+    for ``d = k c`` parameters costs ``k c d`` multiplications instead of ``k d^2``.
+
+    Args:
+        noise_cov: `(k, k)` or `(*batch, k, k)`, positive definite.
+        obs_dim: k, the number of outputs.
+        context_dim: c, the size of the regressor z (d = k c).
+    """
+
+    def __init__(self, noise_cov: torch.Tensor, obs_dim: int, context_dim: int):
+        k = _check_positive_int(obs_dim, "obs_dim")
+        c = _check_positive_int(context_dim, "context_dim")
+        super().__init__(self._kron_matrix, noise_cov, param_dim=k * c, obs_dim=k,
+                         context_dim=c)
+
+    def _kron_matrix(self, z: torch.Tensor) -> torch.Tensor:
+        """z `(*batch, c)` -> H = kron(I_k, z^T) `(*batch, k, k c)`."""
+        eye = torch.eye(self.obs_dim, dtype=z.dtype, device=z.device)
+        return (eye[:, :, None] * z[..., None, None, :]).reshape(*z.shape[:-1], self.obs_dim, -1)
+
+    def project(
+        self, cov: torch.Tensor, context: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(H P, H P H^T)`` for P = ``cov`` `(*batch, d, d)` and z = ``context``
+        `(*batch, c)`, without building H: `(*batch, k, d)` and `(*batch, k, k)`."""
+        k, c = self.obs_dim, self.context_dim
+        hp = torch.einsum("...j,...ijd->...id", context, cov.unflatten(-2, (k, c)))
+        hph = torch.einsum("...ilj,...j->...il", hp.unflatten(-1, (k, c)), context)
+        return hp, hph
+
+    def predict_mean(self, theta: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``H(z) theta = Theta z`` `(*batch, k)` for theta `(*batch, d)`, z `(*batch, c)`."""
+        return torch.einsum("...ij,...j->...i", theta.unflatten(-1, (self.obs_dim, -1)), context)
 
 
 class FunctionObservation(ObservationModel):

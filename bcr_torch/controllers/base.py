@@ -38,6 +38,7 @@ class Controller(ABC):
         self.gain = torch.zeros(B, m, n, dtype=task.dtype)
         self.failed_solves = torch.zeros(B, dtype=torch.int64)
         self.new_models = torch.zeros(B, dtype=torch.int64)
+        self._inputs_checked = False  # a new task: check the first update's inputs again
         self._start()
 
     def _start(self) -> None:  # noqa: B027 - optional hook
@@ -91,6 +92,20 @@ class PosteriorController(Controller):
     (None for one that does not learn): figures and checkpoints come from the filter."""
 
     filter = None
+    _inputs_checked = False
+
+    def _learn(self, observation: torch.Tensor, context: torch.Tensor,
+               alive: torch.Tensor) -> None:
+        """Update the filter with observation `(B, k)`, context `(B, c)` and mask ``alive``
+        `(B,)`: the first call goes through the checked :meth:`~inference.Filter.update`
+        (shapes, dtypes, finiteness), later ones through ``trusted_update`` since the
+        simulator hands over the same kind of tensors every step. Failure stays per run: a
+        run whose update is not finite is rejected and flagged in ``filter.ok``."""
+        if self._inputs_checked:
+            self.filter.trusted_update(observation, context, alive)
+        else:
+            self.filter.update(observation, context, mask=alive)
+            self._inputs_checked = True
 
     def parameter_trace(self):
         if self.filter is None:

@@ -47,7 +47,7 @@ class DirectBayesianControlRule(PosteriorController):
         return feedback(self.gain, x), self.gain
 
     def observe(self, x, u, x_next, cost, alive):
-        self.filter.update(cost[:, None], torch.cat([x, u, x_next], dim=-1), mask=alive)
+        self._learn(cost[:, None], torch.cat([x, u, x_next], dim=-1), alive)
 
 
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:

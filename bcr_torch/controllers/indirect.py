@@ -58,7 +58,7 @@ class IndirectController(PosteriorController):
         self.steps = 0  # act calls after priming: the clock of exploration and schedules
 
     def observe(self, x, u, x_next, cost, alive):
-        self.filter.update(x_next, torch.cat([x, u], dim=-1), mask=alive)
+        self._learn(x_next, torch.cat([x, u], dim=-1), alive)
 
     def act(self, x):
         self._update_gain()

@@ -64,4 +64,4 @@ class LinearizedLQR(PosteriorController):
 
     def observe(self, x, u, x_next, cost, alive):
         if self.filter is not None:
-            self.filter.update(x_next, torch.cat([x, u], dim=-1), mask=alive)
+            self._learn(x_next, torch.cat([x, u], dim=-1), alive)

@@ -81,3 +81,48 @@ def test_bad_steps_and_task_arguments_raise_naming_them(scalar_task):
     with pytest.raises(InputError, match="divergence_bound"):
         LQTask(plant, eye, eye, num_runs=3, trial_length=10, divergence_bound=float("nan"))
     assert simulate(scalar_task, Oracle(), 0, seed=0).cost.shape[0] == 0
+
+
+def test_records_after_a_divergence_match_boolean_indexing():
+    """The masked statistics of _record (no boolean indexing) against gain[live]."""
+    from bcr_torch.simulate import Trace, _record
+
+    class _Stub:
+        failed_solves = torch.zeros(4, dtype=torch.int64)
+
+        def parameter_trace(self):
+            return None
+
+        def filter_diagnostics(self):
+            return None
+
+    plant = LinearGaussianPlant(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64),
+                                torch.eye(2, dtype=F64))
+    task = LQTask(plant, torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), num_runs=4,
+                  trial_length=10)
+    gain = torch.randn(4, 2, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    cost, x = torch.rand(4, dtype=F64), torch.zeros(4, 2, dtype=F64)
+    for dead in ([], [1], [0, 2, 3], [0, 1, 2, 3]):
+        trace = Trace.empty(1, task)
+        trace.diverged[dead] = True
+        _record(trace, 0, gain, task.optimal.K, cost, x, _Stub())
+        live = ~trace.diverged
+        if int(live.sum()) >= 1:
+            torch.testing.assert_close(trace.gain_mean[0], gain[live].mean(0), rtol=1e-14,
+                                       atol=1e-15)
+        else:
+            assert bool(trace.gain_mean[0].isnan().all())
+        if int(live.sum()) >= 2:
+            torch.testing.assert_close(trace.gain_var[0], gain[live].var(0), rtol=1e-13,
+                                       atol=1e-15)
+        else:
+            assert bool(trace.gain_var[0].isnan().all())
+        assert trace.cost[0].isnan().tolist() == (~live).tolist()
+
+
+def test_noise_factor_is_computed_once():
+    plant = LinearGaussianPlant(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64),
+                                torch.diag(torch.tensor([0.0, 4.0], dtype=F64)))
+    factor = plant.noise_factor
+    assert plant.noise_factor is factor
+    torch.testing.assert_close(factor @ factor.mT, plant.noise_cov)
