@@ -9,7 +9,7 @@ __all__ = ["symmetrize", "robust_cholesky", "is_positive_definite", "batched_mv"
 
 def symmetrize(a: torch.Tensor) -> torch.Tensor:
     """(A + A^T) / 2 for `(*batch, d, d)`; keeps round-off from breaking symmetry."""
-    return 0.5 * (a + a.transpose(-1, -2))
+    return torch.add(a, a.transpose(-1, -2)).mul_(0.5)  # the same numbers, one temporary less
 
 
 def is_positive_definite(a: torch.Tensor) -> bool:

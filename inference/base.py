@@ -41,6 +41,8 @@ def _as_float_tensor(x, name: str, dtype: torch.dtype | None = None) -> torch.Te
 
 
 def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
+    if shape == target:  # the usual case; torch.broadcast_shapes costs ~50 us in Python
+        return True
     try:
         return torch.broadcast_shapes(shape, target) == target
     except RuntimeError:

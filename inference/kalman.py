@@ -36,7 +36,8 @@ class KalmanFilter(GaussianFilter):
 
     def _step(self, state, observation, context, drift_cov):
         mean, cov = state["mean"], state["cov"]
-        if drift_cov is not None:
+        owned = drift_cov is not None  # cov is then a temporary of ours: downdate it in place
+        if owned:
             cov = cov + drift_cov
         r = self.model.noise_covariance(self.dtype, self.device)
         if isinstance(self.model, KroneckerObservation):
@@ -61,5 +62,14 @@ class KalmanFilter(GaussianFilter):
         solved = torch.linalg.solve_triangular(chol, rhs, upper=False)
         white, white_nu = solved[..., :-1], solved[..., -1:]
         shift = (white_nu.transpose(-1, -2) @ white).squeeze(-2)
-        new_cov = cov - white.transpose(-1, -2) @ white
+        # P - W^T W. This update is memory-bound (each pass over the (B, d, d) covariances
+        # costs more than all the small products together): fused, and in place where P is
+        # our own temporary.
+        wtw = (white.transpose(-1, -2), white)
+        if cov.dim() != 3:
+            new_cov = cov - wtw[0] @ wtw[1]
+        elif owned:
+            new_cov = cov.baddbmm_(*wtw, alpha=-1)
+        else:
+            new_cov = torch.baddbmm(cov, *wtw, alpha=-1)
         return {"mean": mean + shift, "cov": symmetrize(new_cov)}, shift

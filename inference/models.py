@@ -255,8 +255,8 @@ class KroneckerObservation(LinearObservation):
     It is a :class:`LinearObservation` with ``H(z) = kron(I_k, z^T)`` `(*batch, k, k c)`, so
     every backend treats it as one (``matrix`` builds H). The Kalman filter uses the structure
     instead of H: row ``i`` of ``H P`` is ``z^T`` times the ``c`` rows of P that belong to
-    output i (:meth:`project`), and ``H theta`` is ``Theta z`` (:meth:`predict_mean`), which
-    for ``d = k c`` parameters costs ``k c d`` multiplications instead of ``k d^2``.
+    output i (:meth:`project`), and ``H theta`` is ``Theta z`` (:meth:`predict_mean`): ``k c d``
+    multiplications instead of ``k d^2`` for ``d = k c`` parameters.
 
     Args:
         noise_cov: `(k, k)` or `(*batch, k, k)`, positive definite.
@@ -279,7 +279,13 @@ class KroneckerObservation(LinearObservation):
         self, cov: torch.Tensor, context: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(H P, H P H^T)`` for P = ``cov`` `(*batch, d, d)` and z = ``context``
-        `(*batch, c)`, without building H: `(*batch, k, d)` and `(*batch, k, k)`."""
+        `(*batch, c)`, without building H: `(*batch, k, d)` and `(*batch, k, k)`.
+
+        Row i of ``H P`` is z^T times P's rows ``i c ... i c + c - 1``; ``H P H^T`` weights
+        the columns of ``H P`` the same way. (Measured at d = 24 and d = 192 with 100 runs: as
+        fast as the dense ``H @ P``, which reads P once too; a Kalman update here is bound by
+        its passes over the `(B, d, d)` covariances, not by these products.)
+        """
         k, c = self.obs_dim, self.context_dim
         hp = torch.einsum("...j,...ijd->...id", context, cov.unflatten(-2, (k, c)))
         hph = torch.einsum("...ilj,...j->...il", hp.unflatten(-1, (k, c)), context)
