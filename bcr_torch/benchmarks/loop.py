@@ -1,10 +1,16 @@
 """``bcr bench loop``: closed-loop BCR throughput, batched library vs a one-run-at-a-time loop.
 
 Both sides do the same work per run and step on the point mass (Table 1 settings): sample w
-from the Gaussian posterior, solve the Riccati equation of the sampled (F, G), act, step the
-plant, and update the posterior with an exact Kalman step under Robbins-Monro drift. The
-library runs 100 runs in one batch; the baseline is the straightforward numpy/scipy code a
-researcher would write for one run, looped over runs.
+from the Gaussian posterior (a Cholesky factor of its covariance), solve the Riccati equation
+of the sampled (F, G) and keep the gain only if it stabilises the sampled model (redrawing a
+failing sample up to ``max_resamples`` times, else keeping the previous gain), act, step the
+plant, record the gain error and the cost, update the posterior with the same exact Kalman
+step (whitened downdate ``P - W^T W``, symmetrised) under the Robbins-Monro drift, and restart
+trials. The library runs 100 runs in one batch; the baseline is the straightforward
+numpy/scipy code a researcher would write for one run (``scipy.linalg.solve_discrete_are``),
+looped over runs. Common random numbers: the baseline consumes the library's own random
+numbers (starts, plant noise, posterior draws) for the runs it times. numpy/scipy BLAS threads
+are pinned to torch's thread count; both are printed. Timing ratios come from one process.
 """
 
 from __future__ import annotations
@@ -17,72 +23,144 @@ import torch
 
 from bcr_torch.config import load_config
 from bcr_torch.experiment import build_controller, build_task
-from bcr_torch.simulate import simulate
+from bcr_torch.simulate import CONTROLLER_STREAM, PLANT_STREAM, simulate
+
+TARGET = 100.0  # issue 12: the batched loop >= 100x the numpy/scipy loop, 100 runs
 
 
-def baseline_run(steps: int, seed: int, cfg) -> float:
-    """One run of indirect BCR in plain numpy/scipy; returns seconds spent."""
-    rng = np.random.default_rng(seed)
+def library_random_numbers(runs: int, steps: int, n: int, d: int, seed: int) -> dict:
+    """The random numbers the library's loop draws, in its order (for common random numbers).
+
+    Returns numpy arrays: ``angle`` `(steps + 1, runs)` start angles (row 0: the first start,
+    row t + 1: the fresh start drawn at step t), ``noise`` `(steps, runs, n)` standard normals
+    of the plant noise, ``draw`` `(steps, runs, d)` the posterior sample's standard normals
+    (the first draw of each step).
+    """
+    plant = torch.Generator().manual_seed(seed + PLANT_STREAM)
+    ctrl = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
+    f64 = torch.float64
+    angle = [2 * np.pi * torch.rand(runs, generator=plant, dtype=f64).numpy()]
+    noise, draw = [], []
+    for _ in range(steps):
+        draw.append(torch.randn(runs, d, generator=ctrl, dtype=f64).numpy())
+        noise.append(torch.randn(runs, n, generator=plant, dtype=f64).numpy())
+        torch.randn(runs, generator=plant, dtype=f64)  # the cost noise (unused here)
+        angle.append(2 * np.pi * torch.rand(runs, generator=plant, dtype=f64).numpy())
+    return {"angle": np.stack(angle), "noise": np.stack(noise), "draw": np.stack(draw)}
+
+
+def baseline_run(cfg, numbers: dict, run: int, steps: int) -> tuple[float, np.ndarray]:
+    """One run of indirect BCR in plain numpy/scipy on the library's random numbers.
+
+    Returns the seconds spent and the gain error per step `(steps,)`.
+    """
+    rng = np.random.default_rng(run)  # redraws only (the library's come from its stream)
     dt, n, m = cfg.plant.dt, 4, 2
+    k, d = n + m, n * (n + m)
     F = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1.0]])
-    G = np.array([[0, 0], [dt, 0], [0, 0], [0, dt]])
-    noise_cov = np.sqrt(dt) * np.diag([0, 0.25, 0, 0.25])
-    noise_sd = np.sqrt(np.diag(noise_cov))
+    G = np.array([[0, 0], [dt, 0], [0, 0], [0, dt]]) / cfg.plant.mass
+    scale = dt if cfg.plant.noise_reading == "std" else np.sqrt(dt)
+    noise_cov = scale * cfg.plant.noise_scale * np.diag([0, 1.0, 0, 1.0])
+    evals, evecs = np.linalg.eigh(noise_cov)
+    noise_factor = evecs * np.sqrt(np.clip(evals, 0, None))
     Q, R = np.array(cfg.cost.Q), np.array(cfg.cost.R)
+    X = scipy.linalg.solve_discrete_are(F, G, Q, R)
+    optimal = np.linalg.solve(R + G.T @ X @ G, G.T @ X @ F)
     obs_cov = noise_cov + cfg.bcr.noise_floor * np.eye(n)
-    d = n * (n + m)
-    mean = np.zeros(d)
+    mean = np.full(d, float(cfg.posterior.prior_mean))
     cov = cfg.posterior.prior_std**2 * np.eye(d)
     omega = cfg.posterior.drift_std**2 * np.eye(d)
-    alpha = cfg.posterior.alpha
-    x = np.array([cfg.task.start_radius, 0, 0, 0])
-    gain = np.zeros((m, n))
-    start = time.perf_counter()
-    for t in range(steps):
-        w = mean + np.linalg.cholesky(cov + 1e-12 * np.eye(d)) @ rng.standard_normal(d)
-        fg = w.reshape(n, n + m)
+    alpha, radius = cfg.posterior.alpha, cfg.task.start_radius
+    angle, noise, draw = numbers["angle"][:, run], numbers["noise"][:, run], numbers["draw"][:, run]
+
+    def start(a):
+        return np.array([radius * np.cos(a), 0.0, radius * np.sin(a), 0.0])
+
+    def stabilising_gain(w):
+        fg = w.reshape(n, k)
+        A, B = fg[:, :n], fg[:, n:]
         try:
-            X = scipy.linalg.solve_discrete_are(fg[:, :n], fg[:, n:], Q, R)
-            gain = np.linalg.solve(R + fg[:, n:].T @ X @ fg[:, n:], fg[:, n:].T @ X @ fg[:, :n])
+            X = scipy.linalg.solve_discrete_are(A, B, Q, R)
         except (np.linalg.LinAlgError, ValueError):
-            pass  # keep the previous gain
+            return None
+        K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+        if not (np.isfinite(K).all() and np.abs(np.linalg.eigvals(A - B @ K)).max() < 1):
+            return None
+        return K
+
+    x = start(angle[0])
+    gain = np.zeros((m, n))
+    gain_error, cost = np.zeros(steps), np.zeros(steps)
+    begin = time.perf_counter()
+    for t in range(steps):
+        tril = np.linalg.cholesky(cov)
+        new = stabilising_gain(mean + tril @ draw[t])
+        for _ in range(cfg.bcr.max_resamples):
+            if new is not None:
+                break
+            new = stabilising_gain(mean + tril @ rng.standard_normal(d))
+        if new is not None:
+            gain = new
         u = -gain @ x
-        x_next = F @ x + G @ u + noise_sd * rng.standard_normal(n)
-        # Kalman step on w: predict with drift, correct with x_next = H w + noise.
-        cov = cov + omega
+        x_next = F @ x + G @ u + noise_factor @ noise[t]
+        gain_error[t] = np.abs(gain - optimal).mean()
+        cost[t] = x @ Q @ x + u @ R @ u
+        # Kalman step on w, as the library does it: predict with the drift, then the
+        # whitened downdate with H = kron(I_n, z^T).
+        P = cov + omega
         H = np.kron(np.eye(n), np.concatenate([x, u])[None, :])
-        S = H @ cov @ H.T + obs_cov
-        K = np.linalg.solve(S, H @ cov).T
-        shift = K @ (x_next - H @ mean)
+        HP = H @ P
+        L = np.linalg.cholesky(HP @ H.T + obs_cov)
+        W = scipy.linalg.solve_triangular(L, HP, lower=True)
+        white_nu = scipy.linalg.solve_triangular(L, x_next - H @ mean, lower=True)
+        shift = W.T @ white_nu
         mean = mean + shift
-        IKH = np.eye(d) - K @ H
-        cov = IKH @ cov @ IKH.T + K @ obs_cov @ K.T
+        cov = P - W.T @ W
+        cov = 0.5 * (cov + cov.T)
         omega = (1 - alpha) * omega + alpha * np.outer(shift, shift)
-        x = x_next if (t + 1) % cfg.task.trial_length else np.array([cfg.task.start_radius,
-                                                                      0, 0, 0])
-    return time.perf_counter() - start
+        restart = np.linalg.norm(x_next) > cfg.task.reset_bound
+        x = start(angle[t + 1]) if restart or (t + 1) % cfg.task.trial_length == 0 else x_next
+    return time.perf_counter() - begin, gain_error
 
 
 def main(quick: bool = False) -> None:
+    from bcr_torch.benchmarks.timing import pinned_threads
+
+    with pinned_threads() as threads:
+        _main(quick, threads)
+
+
+def _main(quick: bool, threads: str) -> None:
     runs, steps = 100, (100 if quick else 300)
-    base_runs, base_steps = (2, 100) if quick else (5, 300)
+    base_runs = 2 if quick else 5
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}"])
     task = build_task(cfg)
-    # The numpy loop does not price the executed gains: neither does this side.
+    # The numpy loop does not price the executed gains (J(L_t)): neither does this side.
     simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False,
              progress=False, threads=None)  # warm up
     start = time.perf_counter()
-    simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False,
-             progress=False, threads=None)
+    trace = simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False,
+                     progress=False, threads=None)
     ours = time.perf_counter() - start
-    base = sum(baseline_run(base_steps, seed, cfg) for seed in range(base_runs))
+    numbers = library_random_numbers(runs, steps, 4, 24, seed=0)
+    base, agree = 0.0, 0
+    for run in range(base_runs):
+        seconds, gain_error = baseline_run(cfg, numbers, run, steps)
+        base += seconds
+        # Same random numbers, same algorithm: the two agree until the early, chaotic steps
+        # of BCR amplify round-off (see tests/bcr_torch/test_loop_reference.py).
+        close = np.isclose(gain_error, trace.gain_error[:, run].numpy(), rtol=1e-6)
+        agree += int(np.argmin(close)) if not close.all() else steps
     ours_rate = runs * steps / ours
-    base_rate = base_runs * base_steps / base
-    print(f"indirect BCR on the point mass (Kalman, Robbins-Monro drift), float64, "
-          f"torch threads={torch.get_num_threads()}")
+    base_rate = base_runs * steps / base
+    speedup = ours_rate / base_rate
+    print(f"indirect BCR on the point mass (Kalman, Robbins-Monro drift), float64, {threads}")
     print(f"{'implementation':<44} {'run-steps/s':>12} {'ms per step':>12}")
     print(f"{'bcr_torch, ' + str(runs) + ' runs in one batch':<44} {ours_rate:>12.0f} "
           f"{1e3 * ours / steps:>12.2f}")
     print(f"{'numpy/scipy loop, one run at a time':<44} {base_rate:>12.0f} "
-          f"{1e3 * base / (base_runs * base_steps):>12.3f}")
-    print(f"speed-up: {ours_rate / base_rate:.1f}x")
+          f"{1e3 * base / (base_runs * steps):>12.3f}")
+    print(f"common random numbers: the {base_runs} timed baseline runs follow the library's "
+          f"gain error for {agree / base_runs:.0f} of {steps} steps on average (rtol 1e-6)")
+    print(f"speed-up: {speedup:.1f}x   target: >= {TARGET:.0f}x   "
+          f"met: {'yes' if speedup >= TARGET else 'NO'}")
