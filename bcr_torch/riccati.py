@@ -280,6 +280,40 @@ def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
     return sol.K, sol.ok
 
 
+def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, *,
+                       max_iter: int = 100) -> DareSolution:
+    """:func:`solve_dare` with ``validate=False`` for a controller's hot loop, without the
+    Python-side shape checks and reshapes (about 0.15 ms a call, as much as the kernel's own
+    work on 100 point-mass models).
+
+    Args:
+        A: `(N, n, n)`, B: `(N, n, m)`; Q: `(n, n)` or `(N, n, n)`, R: `(m, m)` or
+            `(N, m, m)`; float64, CPU, the caller's checked inputs (not re-checked here).
+        max_iter: as in :func:`solve_dare`.
+
+    Returns:
+        The :class:`DareSolution` of ``solve_dare(A, B, Q, R, validate=False,
+        max_iter=max_iter)``, the same numbers. Inputs the compiled kernel does not take
+        (other dtypes or devices, n or m > 16, gradients) go through :func:`solve_dare`.
+    """
+    n, m = B.shape[-2:]
+    simple = (A.dim() == 3 and all(t.dtype == torch.float64 and not t.requires_grad
+                                   for t in (A, B, Q, R)))
+    if not (simple and _kernel_applies(A, n, m)):
+        return solve_dare(A, B, Q, R, validate=False, max_iter=max_iter)
+    N = A.shape[0]
+    eps = torch.finfo(torch.float64).eps
+
+    def flat(t):
+        return t.reshape(-1, *t.shape[-2:]).contiguous()
+
+    X, K, status, residual, iters, _ = torch.ops.bcr_torch.dare(
+        flat(A), flat(B), flat(Q), flat(R), None, None, N, max_iter, 8, eps**0.5, eps**0.5,
+        False, eps)
+    return DareSolution(X=X, K=K, ok=status == 0, status=status, residual=residual,
+                        iterations=iters)
+
+
 # --------------------------------------------------------------------------- input checks
 def _check_inputs(A, B, Q, R, X0, K0):
     """Check types, shapes and dtypes (no tensor ops: cheap) or raise naming the culprit;

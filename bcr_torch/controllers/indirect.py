@@ -24,7 +24,7 @@ from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.errors import InputError
 from bcr_torch.observation_models import indirect_observation_model, unpack_dynamics
-from bcr_torch.riccati import solve_dare
+from bcr_torch.riccati import solve_dare, solve_dare_trusted
 
 
 class IndirectController(PosteriorController):
@@ -83,6 +83,8 @@ class IndirectController(PosteriorController):
         Q, R = self._cost_matrices(index)
         # 50 doubling steps cover closed loops within 1e-12 of the unit circle; more would only
         # prolong the failure of unstabilizable models (the prior mean G = 0 is one).
+        if w.dim() == 2:  # one model per run: the lean entry (the task's Q, R were checked)
+            return solve_dare_trusted(F, G, Q, R, max_iter=50)
         return solve_dare(F, G, Q, R, validate=False, max_iter=50)
 
     def _sampled_gains(self, index: torch.Tensor | None = None):
