@@ -120,14 +120,18 @@ class DirectCostObservation(FunctionObservation):
         n, k = self.n, self.n + self.m
         q = self.transform.to_matrix(theta)
         z, x_next = context[..., :k], context[..., k:]
-        batch = torch.broadcast_shapes(q.shape[:-2], context.shape[:-1])
+        batch = q.shape[:-2]
+        if batch != context.shape[:-1]:  # torch.broadcast_shapes costs ~50 us in Python
+            batch = torch.broadcast_shapes(batch, context.shape[:-1])
         q = q.expand(*batch, k, k)
         z, x_next = z.expand(*batch, k), x_next.expand(*batch, n)
         gain = gain_from_q_matrix(q, n)
         z_next = torch.cat([x_next, -(gain @ x_next.unsqueeze(-1)).squeeze(-1)], dim=-1)
-        now = torch.einsum("...i,...ij,...j->...", z, q, z)
-        later = torch.einsum("...i,...ij,...j->...", z_next, q, z_next)
-        return (now - later).unsqueeze(-1)
+        # z^T M z as (z^T M) z: the pairwise order einsum chose, without its per-call path
+        # search (opt_einsum planned both contractions at every call: 0.5 ms of a 3 ms step).
+        now = z.unsqueeze(-2) @ q @ z.unsqueeze(-1)
+        later = z_next.unsqueeze(-2) @ q @ z_next.unsqueeze(-1)
+        return (now - later)[..., 0]
 
 
 def direct_cost_observation_model(

@@ -144,17 +144,23 @@ def _importance_reference(
     return _Reference(mean, cov), (float(ess.min()), float(ess.median()))
 
 
-def _run(name, model, prior_mean, prior_cov, data, runs=RUNS, drift=None, **options):
-    """Run a backend on the first ``runs`` runs; returns it and its ms per update."""
+def _run(name, model, prior_mean, prior_cov, data, runs=RUNS, drift=None, trusted=False,
+         **options):
+    """Run a backend on the first ``runs`` runs; returns it and its ms per update.
+
+    ``trusted``: time ``Filter.trusted_update`` (the path the controllers take after
+    checking their first update) instead of ``update``.
+    """
     f = inf.make_filter(name, model, prior_mean, prior_cov, drift=drift, batch_shape=(runs,),
                         **options)
+    step = f.trusted_update if trusted else f.update
     contexts, observations = data
     if runs < RUNS:
         contexts, observations = [z[:runs] for z in contexts], [y[:runs] for y in observations]
     elapsed = 0.0
     for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
         start = time.perf_counter()
-        f.update(y, z)
+        step(y, z)
         if t >= 2:  # the first updates warm up allocators
             elapsed += time.perf_counter() - start
     return f, 1e3 * elapsed / max(1, len(contexts) - 2)
@@ -220,12 +226,14 @@ def _main(quick: bool, threads: str) -> None:
             runs = options.pop("runs", RUNS)
             f, ms = _run(name, *problem_data, runs=runs, drift=drift() if drift else None,
                          **options)
-            rows.append((problem, name, ms * RUNS / runs, runs, *_compare(f, reference)))
+            label = name + ("*" if options.get("trusted") else "")
+            rows.append((problem, label, ms * RUNS / runs, runs, *_compare(f, reference)))
 
     problem_data = _point_mass_data(steps, gen)
     reference, _ = _run("kalman", *problem_data)
     measure("point mass (d=24)", problem_data, reference, [
         ("kalman", {}),
+        ("kalman", {"trusted": True}),
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {}),
@@ -234,6 +242,7 @@ def _main(quick: bool, threads: str) -> None:
     drift_data = _point_mass_data(drift_steps, torch.Generator().manual_seed(1))
     drift_reference, _ = _run("kalman", *drift_data, drift=_robbins_monro())
     measure("point mass, RM drift", drift_data, drift_reference, [
+        ("kalman", {"trusted": True}),
         ("ukf", {"preset": "unweighted"}),
         ("pf", {"num_particles": particles, "runs": pf_runs}),
         ("svi", {}),
@@ -257,6 +266,7 @@ def _main(quick: bool, threads: str) -> None:
         f"({ref_draws} draws per run, 3 adaptive rounds; ESS min {ess[0]:.0%}, "
         f"median {ess[1]:.0%})"
     )
+    print("kalman*: Filter.trusted_update, the controllers' path (no per-step input checks)")
     if pf_runs < RUNS:
         print(
             f"pf ({particles} particles): measured on {pf_runs} runs, ms/update scaled "
@@ -281,7 +291,10 @@ def _print_targets(rows, loop) -> None:
     """The issue's targets beside what this run measured."""
     got = {(problem, name): (ms, error, ratio) for problem, name, ms, _, error, ratio in rows}
     drift_pf = got["point mass, RM drift", "pf"]
+    kalman, trusted = got["point mass (d=24)", "kalman"][0], got["point mass (d=24)", "kalman*"][0]
     targets = [
+        ("Kalman update, 100 runs, d=24, ms (update / *)", f"{kalman:.2f} / {trusted:.2f}",
+         "<= 0.3", kalman <= 0.3),
         ("PF, point mass, RM drift, ms per update", f"{drift_pf[0]:.0f}", "<= 20",
          drift_pf[0] <= 20),
         ("PF error vs Kalman (sd) / sd ratio, RM drift", f"{drift_pf[1]:.3f} / {drift_pf[2]:.3f}",
