@@ -65,7 +65,9 @@ def _stationary_covariance(closed: torch.Tensor, noise_cov: torch.Tensor):
     n = closed.shape[-1]
     if n > KRONECKER_MAX_STATES:
         return solve_stein(closed, noise_cov)
-    batch = torch.broadcast_shapes(closed.shape[:-2], noise_cov.shape[:-2])
+    # Usually noise_cov is shared or per run: skip torch.broadcast_shapes (~50 us in Python).
+    lead, noise_lead = closed.shape[:-2], noise_cov.shape[:-2]
+    batch = lead if noise_lead in (lead, ()) else torch.broadcast_shapes(lead, noise_lead)
     closed = closed.expand(*batch, n, n)
     kron = (closed[..., :, None, :, None] * closed[..., None, :, None, :]).reshape(
         *batch, n * n, n * n)

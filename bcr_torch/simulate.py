@@ -341,7 +341,10 @@ class _ExpectedCost:
 
     def __call__(self, gain: torch.Tensor) -> torch.Tensor:
         changed = (gain != self.gain).any(-1).any(-1)
-        if bool(changed.any()):
+        if bool(changed.all()):  # BCR: a new gain every step; no gathers and scatters
+            self.value = stationary_cost(self.F, self.G, self.Q, self.R, gain, self.noise)
+            self.gain = gain.clone()
+        elif bool(changed.any()):
             i = changed.nonzero()[:, 0]
             self.value[i] = stationary_cost(self.F[i], self.G[i], self.Q[i], self.R[i],
                                             gain[i], self.noise[i])

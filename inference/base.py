@@ -41,7 +41,7 @@ def _as_float_tensor(x, name: str, dtype: torch.dtype | None = None) -> torch.Te
 
 
 def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
-    if shape == target:  # the usual case; torch.broadcast_shapes costs ~50 us in Python
+    if shape == target or not shape:  # the usual cases; torch.broadcast_shapes: ~50 us
         return True
     try:
         return torch.broadcast_shapes(shape, target) == target
