@@ -20,7 +20,7 @@ import math
 import torch
 
 from bcr_torch.errors import InputError
-from inference import CholeskyTransform, FunctionObservation, LinearObservation
+from inference import CholeskyTransform, FunctionObservation, KroneckerObservation
 
 __all__ = [
     "DirectCostObservation",
@@ -63,17 +63,11 @@ def pack_dynamics(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     return fg.reshape(*batch, -1)
 
 
-def _kron_identity(n: int):
-    def matrix_fn(z: torch.Tensor) -> torch.Tensor:
-        """z `(*batch, n+m)` -> H = kron(I_n, z^T) `(*batch, n, n(n+m))`."""
-        eye = torch.eye(n, dtype=z.dtype, device=z.device)
-        return (eye[:, :, None] * z[..., None, None, :]).reshape(*z.shape[:-1], n, -1)
-
-    return matrix_fn
-
-
-def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> LinearObservation:
+def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> KroneckerObservation:
     """x_{t+1} ~ N([F G] z_t, noise_cov) as a linear model in w (paper eq. 3).
+
+    A :class:`~inference.KroneckerObservation` (``H = kron(I_n, z^T)``, ``z = (x_t, u_t)``):
+    the Kalman filter computes ``H P`` from P's rows weighted by z instead of building H.
 
     Args:
         n, m: state and control sizes.
@@ -81,9 +75,7 @@ def indirect_observation_model(n: int, m: int, noise_cov: torch.Tensor) -> Linea
             point mass's singular sqrt(dt) diag(0, 1/4, 0, 1/4), e.g. by a small diagonal).
     """
     _check_sizes(n, m)
-    return LinearObservation(
-        _kron_identity(n), noise_cov, param_dim=n * (n + m), obs_dim=n, context_dim=n + m
-    )
+    return KroneckerObservation(noise_cov, obs_dim=n, context_dim=n + m)
 
 
 # ---------------------------------------------------------------------- direct
@@ -132,14 +124,18 @@ class DirectCostObservation(FunctionObservation):
         n, k = self.n, self.n + self.m
         q = self.transform.to_matrix(theta)
         z, x_next = context[..., :k], context[..., k:]
-        batch = torch.broadcast_shapes(q.shape[:-2], context.shape[:-1])
+        batch = q.shape[:-2]
+        if batch != context.shape[:-1]:  # torch.broadcast_shapes costs ~50 us in Python
+            batch = torch.broadcast_shapes(batch, context.shape[:-1])
         q = q.expand(*batch, k, k)
         z, x_next = z.expand(*batch, k), x_next.expand(*batch, n)
         gain = gain_from_q_matrix(q, n)
         z_next = torch.cat([x_next, -(gain @ x_next.unsqueeze(-1)).squeeze(-1)], dim=-1)
-        now = torch.einsum("...i,...ij,...j->...", z, q, z)
-        later = torch.einsum("...i,...ij,...j->...", z_next, q, z_next)
-        return (now - later).unsqueeze(-1)
+        # z^T M z as (z^T M) z: the pairwise order einsum chose, without its per-call path
+        # search (opt_einsum planned both contractions at every call: 0.5 ms of a 3 ms step).
+        now = z.unsqueeze(-2) @ q @ z.unsqueeze(-1)
+        later = z_next.unsqueeze(-2) @ q @ z_next.unsqueeze(-1)
+        return (now - later)[..., 0]
 
 
 def direct_cost_observation_model(
