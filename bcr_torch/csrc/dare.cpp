@@ -273,6 +273,17 @@ struct Outcome {
   bool converged, finite;
 };
 
+// G = B R^{-1} B^T `(n, n)`, symmetrised: the input weight of doubling and of the retry.
+inline void input_weight(const Problem& p, int64_t n, int64_t m, double* G) {
+  double Rc[kMax2], RiBt[kMax2];
+  std::memcpy(Rc, p.R, sizeof(double) * m * m);
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = 0; j < n; ++j) RiBt[i * n + j] = p.B[j * m + i];
+  lu_solve(Rc, RiBt, m, n);
+  mm(G, p.B, RiBt, n, m, n);
+  symmetrize(G, n);
+}
+
 // Structure-preserving doubling; see _sda in riccati.py for the convergence judgement.
 template <int NT>
 inline Outcome sda(const Problem& p, const Options& o, double* X) {
@@ -281,15 +292,7 @@ inline Outcome sda(const Problem& p, const Options& o, double* X) {
   double dH[kMax2], K[kMax2], XA[kMax2], Res[kMax2];
   std::memcpy(Ak, p.A, sizeof(double) * n * n);
   std::memcpy(X, p.Q, sizeof(double) * n * n);  // H_k, in place
-  {  // G = B R^{-1} B^T
-    double Rc[kMax2], RiBt[kMax2];
-    std::memcpy(Rc, p.R, sizeof(double) * m * m);
-    for (int64_t i = 0; i < m; ++i)
-      for (int64_t j = 0; j < n; ++j) RiBt[i * n + j] = p.B[j * m + i];
-    lu_solve(Rc, RiBt, m, n);
-    mm(G, p.B, RiBt, n, m, n);
-    symmetrize(G, n);
-  }
+  input_weight(p, n, m, G);
   const double tol2 = o.tol * o.tol;
   Outcome out{0, false, true};
   bool live = true;
@@ -448,15 +451,7 @@ inline bool retry_regularised(const Problem& p, const Options& o, double* X, dou
                               Verdict& v, int64_t& iterations) {
   const int64_t n = dim<NT>(p.n), m = p.m;
   double G[kMax2], Qr[kMax2], Xr[kMax2], Kr[kMax2], BtXA[kMax2], Xh[kMax2], Kh[kMax2];
-  {  // G = B R^{-1} B^T, as in sda
-    double Rc[kMax2], RiBt[kMax2];
-    std::memcpy(Rc, p.R, sizeof(double) * m * m);
-    for (int64_t i = 0; i < m; ++i)
-      for (int64_t j = 0; j < n; ++j) RiBt[i * n + j] = p.B[j * m + i];
-    lu_solve(Rc, RiBt, m, n);
-    mm(G, p.B, RiBt, n, m, n);
-    symmetrize(G, n);
-  }
+  input_weight(p, n, m, G);
   const double eps_reg = o.reg_delta * (std::sqrt(sq_norm(p.Q, n * n)) +
                                         1.0 / std::sqrt(sq_norm(G, n * n)));
   if (!std::isfinite(eps_reg)) return false;  // B R^-1 B^T = 0: nothing to stabilize with

@@ -120,11 +120,10 @@ def test_threads_flag_is_accepted_after_the_subcommand(capsys):
 
 def test_a_controller_without_stabilizing_gains_says_so(tmp_path, capsys):
     # Unstable plant, CE with the default prior: its estimates rarely have a stabilizing gain.
-    config = tmp_path / "unstable.toml"
-    config.write_text('name = "unstable"\nkind = "indirect"\nruns = 4\nsteps = 100\n'
-                      'controllers = ["ce"]\n[plant]\ntype = "linear"\n'
-                      'F = [[1.05, 0.1], [0.0, 1.02]]\nG = [[0.0], [0.1]]\nnoise_std = 0.01\n'
-                      '[cost]\nQ = 1.0\nR = 1.0\n')
+    from tests.bcr_torch.helpers import linear_plant_config
+
+    config = linear_plant_config(tmp_path, "unstable", "[[1.05, 0.1], [0.0, 1.02]]",
+                                 "[[0.0], [0.1]]", runs=4, steps=100, controllers='["ce"]')
     assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
     res = json.loads((tmp_path / "r" / "results.json").read_text())["controllers"]["ce"]
     assert res["failed_solve_fraction"] == res["failed_solves"] / (4 * 100)

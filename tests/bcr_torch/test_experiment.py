@@ -67,12 +67,10 @@ def test_an_unstabilizable_true_plant_is_flagged_not_scored(tmp_path, capsys):
     import json
 
     from bcr_torch.cli import main
+    from tests.bcr_torch.helpers import linear_plant_config
 
-    config = tmp_path / "unstab.toml"
-    config.write_text('name = "unstab"\nkind = "indirect"\nruns = 3\nsteps = 20\n'
-                      'controllers = ["ce", "bcr"]\n[plant]\ntype = "linear"\n'
-                      'F = [[1.2, 0.0], [0.0, 0.5]]\nG = [[0.0], [1.0]]\nnoise_std = 0.1\n'
-                      '[cost]\nQ = 1.0\nR = 1.0\n')
+    config = linear_plant_config(tmp_path, "unstab", "[[1.2, 0.0], [0.0, 0.5]]",
+                                 "[[0.0], [1.0]]", runs=3, steps=20, controllers='["ce", "bcr"]')
     assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "reference gain L*" in err and "failed in 3 of 3" in err
