@@ -5,6 +5,8 @@
             [--controllers ce,bcr] [--out DIR] [--set key=value ...] [--quiet]
     bcr reproduce [--quick] [--out DIR] [--quiet]
     bcr plot DIR
+    bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
+            [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
     bcr bench riccati|inference|loop [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
@@ -62,7 +64,11 @@ def _build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="results/reproduce", help="output folder")
     rep.add_argument("--quiet", action="store_true")
 
-    plot = sub.add_parser("plot", help="figures from a saved run folder")
+    from bcr_torch.sweep.command import add_sweep_parser
+
+    add_sweep_parser(sub)
+
+    plot = sub.add_parser("plot", help="figures from a saved run or sweep folder")
     plot.add_argument("folder")
 
     bench = sub.add_parser("bench", help="speed benchmarks (print a table)")
@@ -275,10 +281,16 @@ def _dispatch(args) -> int:
             return _run(args)
         if args.command == "reproduce":
             return _reproduce(args)
+        if args.command == "sweep":
+            from bcr_torch.sweep.command import main as sweep_main
+
+            return sweep_main(args)
         if args.command == "plot":
             from bcr_torch.plots import plot_folder
+            from bcr_torch.sweep.plots import is_sweep_folder, plot_sweep
 
-            for path in plot_folder(args.folder):
+            plot = plot_sweep if is_sweep_folder(args.folder) else plot_folder
+            for path in plot(args.folder):
                 print(path)
             return 0
         module = importlib.import_module(BENCHMARKS[args.which])

@@ -1,0 +1,144 @@
+"""One cell of a sweep: run it as ``bcr run`` would, and report how it ended as plain data.
+
+Everything here runs on a worker (a local process or a Ray task), so it takes and returns
+picklable values only. A cell never raises out of :func:`execute`: an exception, a Ctrl-C or a
+missing result becomes a :class:`CellOutcome`, so one bad cell never stops the others.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+import traceback
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["CellOutcome", "CellTask", "execute", "read_tree", "run_cell", "write_tree"]
+
+DONE, FAILED, INTERRUPTED = "done", "failed", "interrupted"
+
+
+@dataclass
+class CellTask:
+    """What a worker needs to run a cell.
+
+    Attributes:
+        cell_id: the cell's folder name under ``DIR/cells``.
+        config: the resolved experiment config (``ExperimentConfig.to_dict()``).
+        folder: the cell folder on the driver's filesystem (the local engine runs there).
+        attempt: 1 for the first try, counting up on retries.
+    """
+
+    cell_id: str
+    config: dict
+    folder: str
+    attempt: int = 1
+
+
+@dataclass
+class CellOutcome:
+    """How a cell attempt ended.
+
+    Attributes:
+        status: ``done``, ``failed`` or ``interrupted`` (Ctrl-C; checkpoints were kept).
+        error: one line for a failure (``ValueError: ...``), else ``None``.
+        detail: the traceback of a failure, for ``summary.json``.
+        seconds: wall time of the attempt on the worker.
+        warnings: the warning messages the cell raised, for the driver to show once.
+        files: the cell folder's files by relative path (Ray: results travel as data).
+    """
+
+    status: str
+    error: str | None = None
+    detail: str | None = None
+    seconds: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    files: dict[str, bytes] | None = None
+
+
+def run_cell(config: dict, folder: Path) -> None:
+    """The default cell runner: the experiment ``config`` into ``folder``, exactly as
+    ``bcr run --out folder`` runs it (config.json, results.json, traces, resumable
+    checkpoints); figures are left to ``bcr plot`` on the cell folder."""
+    from bcr_torch.config import ExperimentConfig, from_dict
+    from bcr_torch.experiment import run_experiment
+
+    run_experiment(from_dict(ExperimentConfig, config).validate(), folder, quiet=True)
+
+
+def execute(runner: Callable[[dict, Path], None], task: CellTask, folder: Path) -> CellOutcome:
+    """Run ``runner(task.config, folder)`` with one torch and BLAS thread and turn however it
+    ends into a :class:`CellOutcome`; thread settings are restored afterwards."""
+    from bcr_torch.simulate import Interrupted
+
+    started = time.perf_counter()
+    with _one_thread(), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            runner(task.config, folder)
+            outcome = CellOutcome(DONE)
+        except (Interrupted, KeyboardInterrupt):
+            outcome = CellOutcome(INTERRUPTED, error="interrupted")
+        except Exception as error:  # a failing cell is data, not a crash
+            outcome = CellOutcome(FAILED, error=_one_line(error),
+                                  detail=traceback.format_exc(limit=-8))
+    outcome.seconds = time.perf_counter() - started
+    outcome.warnings = sorted({str(w.message) for w in caught
+                               if issubclass(w.category, UserWarning)})
+    return outcome
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split()) or "(no message)"
+    return f"{type(error).__name__}: {text}"
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """Several cells share the cores: each uses one torch and one BLAS thread (more threads
+    fighting for two cores are many times slower)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+# Files that belong to whoever holds the folder at the moment, not to the cell's results.
+_TRANSIENT = (".tmp", ".lock")
+
+
+def read_tree(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` by relative POSIX path (locks and temp files left out)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return {}
+    return {path.relative_to(folder).as_posix(): path.read_bytes()
+            for path in sorted(folder.rglob("*"))
+            if path.is_file() and not path.name.endswith(_TRANSIENT)}
+
+
+def write_tree(folder: Path, files: dict[str, bytes], mirror: bool = False) -> None:
+    """Write ``files`` under ``folder``, each atomically (temp name in the same folder, then
+    ``os.replace``); ``results.json`` goes last, so its presence means the cell is complete.
+    With ``mirror``, files under ``folder`` that ``files`` lacks (a checkpoint the worker
+    deleted once its trace was saved) are removed."""
+    folder = Path(folder)
+    order = sorted(files, key=lambda name: (name == "results.json", name))
+    for name in order:
+        target = folder / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(files[name])
+        os.replace(tmp, target)
+    if mirror:
+        for name in set(read_tree(folder)) - set(files):
+            (folder / name).unlink()

@@ -1,0 +1,156 @@
+"""Run a planned sweep on an engine: skip finished cells, retry failures, aggregate.
+
+The sweep folder holds ``sweep.json`` (the plan), ``cells/<id>/`` (one ``bcr run`` folder per
+cell), ``sweep.csv`` and ``summary.json``. Running the same sweep again skips every cell with a
+``results.json`` and lets ``run_experiment`` resume the others from their traces and
+checkpoints, so a crash, a Ctrl-C or a failed cell costs only the work not yet saved.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bcr_torch.simulate import Interrupted
+from bcr_torch.sweep.aggregate import aggregate, write_atomic
+from bcr_torch.sweep.cell import DONE, FAILED, CellTask, run_cell
+from bcr_torch.sweep.engines import LocalEngine
+from bcr_torch.sweep.grid import SweepError, SweepPlan
+
+__all__ = ["SweepReport", "run_sweep"]
+
+
+@dataclass
+class SweepReport:
+    """What one call of :func:`run_sweep` did.
+
+    Attributes:
+        skipped: ids of the cells already finished before this call.
+        ran: ids of the cells finished by this call.
+        failed: one dict per cell that failed its last attempt (``cell``, ``seed``,
+            ``settings``, ``attempts``, ``error``, ``traceback``).
+        summary: the contents of ``summary.json``.
+    """
+
+    skipped: list[str] = field(default_factory=list)
+    ran: list[str] = field(default_factory=list)
+    failed: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+
+def run_sweep(plan: SweepPlan, out: str | Path, engine=None, retries: int = 1,
+              quiet: bool = False, runner=run_cell) -> SweepReport:
+    """Run every unfinished cell of ``plan`` into ``out/cells/<id>/`` and aggregate.
+
+    Args:
+        plan: from :func:`~bcr_torch.sweep.plan_sweep`.
+        out: the sweep folder (created; reused to resume).
+        engine: a :class:`LocalEngine` (default, one worker per core) or :class:`RayEngine`.
+        retries: extra attempts for a cell that raises or whose worker dies; after the last
+            one it is recorded in ``summary.json`` and the others go on.
+        quiet: no progress bar.
+        runner: ``runner(config_dict, folder)`` runs one cell on a worker; it must be
+            importable there (a module-level function). The default is ``bcr run``'s path.
+
+    Returns:
+        a :class:`SweepReport`.
+
+    Raises:
+        SweepError: a cell folder holds a run of a different config.
+        Interrupted: after Ctrl-C, once the running cells saved their checkpoints and the
+            aggregate of the finished cells was written; the same call continues.
+    """
+    if retries < 0:
+        raise SweepError(f"--retries must be >= 0, got {retries}")
+    out = Path(out)
+    engine = engine or LocalEngine()
+    report = SweepReport()
+    todo = []
+    for cell in plan.cells:
+        folder = out / "cells" / cell.id
+        if _finished(folder, cell.config):
+            report.skipped.append(cell.id)
+        else:
+            todo.append(CellTask(cell.id, cell.config, str(folder)))
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    plan_dict = plan.to_dict()
+    write_atomic(out / "sweep.json", json.dumps(plan_dict, indent=2))
+    cells = {c.id: c for c in plan.cells}
+    cell_warnings: dict[str, list[str]] = {}
+    bar = _progress(len(plan.cells), len(report.skipped), quiet)
+
+    def settle(task: CellTask, outcome, pending) -> None:
+        for message in outcome.warnings:
+            cell_warnings.setdefault(message, []).append(task.cell_id)
+        if outcome.status == DONE:
+            report.ran.append(task.cell_id)
+        elif outcome.status == FAILED and pending is not None and task.attempt <= retries:
+            pending.append(CellTask(task.cell_id, task.config, task.folder, task.attempt + 1))
+            return
+        elif outcome.status == FAILED:
+            cell = cells[task.cell_id]
+            report.failed.append({"cell": cell.id, "seed": cell.seed,
+                                  "settings": dict(cell.settings), "attempts": task.attempt,
+                                  "error": outcome.error, "traceback": outcome.detail})
+        else:  # interrupted: its checkpoints stay for the next call
+            return
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=len(report.failed), refresh=False)
+
+    interrupted = False
+    try:
+        if todo:
+            with engine:
+                pending, running = deque(todo), 0
+                try:
+                    while pending or running:
+                        while pending and running < engine.slots:
+                            engine.submit(pending.popleft(), runner)
+                            running += 1
+                        task, outcome = engine.wait()
+                        running -= 1
+                        settle(task, outcome, pending)
+                except KeyboardInterrupt:
+                    interrupted = True
+                    for task, outcome in engine.interrupt():
+                        settle(task, outcome, None)
+    finally:
+        if bar is not None:
+            bar.close()
+    for message, ids in cell_warnings.items():
+        where = ids[0] if len(ids) == 1 else f"{len(ids)} cells, e.g. {ids[0]}"
+        warnings.warn(f"{message} ({where})", stacklevel=2)
+    report.summary = aggregate(out, plan_dict, report.failed)
+    if interrupted:
+        done = len(report.skipped) + len(report.ran)
+        raise Interrupted(f"sweep interrupted with {done} of {len(plan.cells)} cells finished "
+                          f"(sweep.csv and summary.json cover those)")
+    return report
+
+
+def _finished(folder: Path, config: dict) -> bool:
+    """Whether ``folder`` holds this cell's finished run; raises if it holds another config's."""
+    saved = folder / "config.json"
+    if not saved.exists():
+        return False
+    try:
+        same = json.loads(saved.read_text())["config"] == json.loads(json.dumps(config))
+    except (OSError, ValueError, KeyError):
+        same = False
+    others = [p.name for p in folder.iterdir() if p.name != "config.json"]
+    if not same and others:
+        raise SweepError(f"{folder} holds a run of a different config than this sweep plans for "
+                         "it; use another --out or delete that cell folder")
+    return same and (folder / "results.json").exists()
+
+
+def _progress(total: int, initial: int, quiet: bool):
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="sweep", unit="cell", mininterval=0.5)

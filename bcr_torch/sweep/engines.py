@@ -1,0 +1,294 @@
+"""Where cells run: strategy objects with one small protocol, used by :func:`run_sweep`.
+
+An engine is a context manager with ``slots`` (how many cells may run at once) and three
+calls: ``submit(task, runner)`` starts a cell, ``wait()`` blocks until one submitted cell ends
+and returns ``(task, outcome)`` with the cell folder already written, and ``interrupt()`` stops
+the running cells after Ctrl-C and returns their outcomes. Retries, skipping finished cells and
+aggregation live in the driver, so every engine behaves the same way.
+
+- :class:`LocalEngine`: a pool of worker processes on this machine, writing cell folders in
+  place. A worker that dies is noticed at once (its process sentinel), its cell is reported as
+  failed and a fresh worker takes the next cell.
+- :class:`RayEngine`: one Ray task per cell (``num_cpus=1``) on a local instance or a cluster.
+  The task runs in a temporary folder on its node and returns the folder's files as data; the
+  driver writes them, so the nodes need no shared filesystem.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from multiprocessing import connection as mp_connection
+from multiprocessing import get_context
+from pathlib import Path
+
+from bcr_torch.errors import InputError
+from bcr_torch.sweep.cell import (
+    FAILED,
+    INTERRUPTED,
+    CellOutcome,
+    CellTask,
+    execute,
+    read_tree,
+    write_tree,
+)
+
+__all__ = ["LocalEngine", "RayEngine", "default_workers"]
+
+# Seconds that running cells get after Ctrl-C to save a checkpoint and report.
+INTERRUPT_GRACE = 60.0
+
+
+def default_workers() -> int:
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+class LocalEngine:
+    """Cells in ``workers`` processes on this machine (default: one per core).
+
+    Workers are started with ``spawn`` (a fresh interpreter: no torch state or threads
+    inherited from the driver) and reused from cell to cell; each cell runs with one torch
+    thread. Workers sit in their own process group, so a Ctrl-C in the terminal reaches the
+    driver alone, which then sends one SIGINT to each busy worker: the cell saves its
+    checkpoint and reports, never half a step.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        if workers is not None and workers < 1:
+            raise InputError(f"workers must be >= 1, got {workers}")
+        self.slots = workers or default_workers()
+        self._context = get_context("spawn")
+        self._idle: list[_Worker] = []
+        self._busy: dict[_Worker, CellTask] = {}
+
+    def __enter__(self) -> LocalEngine:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for worker in [*self._idle, *self._busy]:
+            worker.stop()
+        self._idle.clear()
+        self._busy.clear()
+
+    def submit(self, task: CellTask, runner) -> None:
+        worker = self._idle.pop() if self._idle else _Worker(self._context)
+        try:
+            worker.conn.send((runner, task))
+        except (BrokenPipeError, EOFError, OSError):  # it died while idle: start another
+            worker.stop()
+            worker = _Worker(self._context)
+            worker.conn.send((runner, task))
+        self._busy[worker] = task
+
+    def wait(self, timeout: float | None = None) -> tuple[CellTask, CellOutcome] | None:
+        """The next cell to end (``None`` only if ``timeout`` passes first)."""
+        if not self._busy:
+            raise RuntimeError("wait() with no cell running")
+        handles = {}
+        for worker in self._busy:
+            handles[worker.conn] = worker
+            handles[worker.process.sentinel] = worker
+        ready = mp_connection.wait(list(handles), timeout)
+        if not ready:
+            return None
+        # A result on the pipe counts before a dead process: it may have exited just after.
+        pipes = [handles[r] for r in ready if r is handles[r].conn]
+        worker = pipes[0] if pipes else handles[ready[0]]
+        task = self._busy.pop(worker)
+        outcome = worker.receive()
+        if outcome is None:
+            outcome = CellOutcome(FAILED, error=f"the worker process died ({worker.death()}) "
+                                                "while running the cell")
+            worker.stop()
+        else:
+            self._idle.append(worker)
+        return task, outcome
+
+    def interrupt(self) -> list[tuple[CellTask, CellOutcome]]:
+        for worker in self._busy:
+            worker.signal(signal.SIGINT)
+        ended = []
+        deadline = time.monotonic() + INTERRUPT_GRACE
+        while self._busy and (left := deadline - time.monotonic()) > 0:
+            result = self.wait(timeout=left)
+            if result is None:
+                break
+            ended.append(result)
+        for worker, task in list(self._busy.items()):  # past the grace period: stop them
+            worker.stop()
+            ended.append((task, CellOutcome(INTERRUPTED, error="stopped after Ctrl-C")))
+        self._busy.clear()
+        return ended
+
+
+class _Worker:
+    """One worker process and the driver's end of its pipe."""
+
+    def __init__(self, context):
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=_worker_main, args=(child,), daemon=True,
+                                       name="bcr-sweep-worker")
+        self.process.start()
+        child.close()  # the driver keeps one end: the pipe reports EOF when the worker dies
+
+    def receive(self) -> CellOutcome | None:
+        try:
+            return self.conn.recv() if self.conn.poll() else None
+        except (EOFError, OSError):
+            return None
+
+    def death(self) -> str:
+        self.process.join(timeout=5)
+        code = self.process.exitcode
+        if code is not None and code < 0:
+            return f"killed by {signal.Signals(-code).name}"
+        return f"exit code {code}"
+
+    def signal(self, signum: int) -> None:
+        try:
+            os.kill(self.process.pid, signum)
+        except ProcessLookupError:
+            pass
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, EOFError, OSError):
+            pass
+        self.process.join(timeout=2)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
+
+
+def _worker_main(conn) -> None:
+    """A local worker: run the cells the driver sends until it sends ``None`` or goes away."""
+    os.setpgrp()  # the terminal's Ctrl-C goes to the driver only; it forwards one SIGINT
+    while True:
+        try:
+            message = conn.recv()
+        except KeyboardInterrupt:  # the driver's SIGINT arrived just after the cell ended
+            continue
+        except EOFError:
+            return
+        if message is None:
+            return
+        runner, task = message
+        conn.send(execute(runner, task, Path(task.folder)))
+
+
+class RayEngine:
+    """Cells as Ray tasks (``num_cpus=1`` each).
+
+    Args:
+        address: ``"auto"`` or ``"HOST:PORT"`` joins a running cluster (``ray start --head``);
+            ``None`` starts a local Ray instance with ``workers`` CPUs and shuts it down at the
+            end. If Ray is already initialised in this process, that instance is used as it
+            is and left running.
+        workers: cells in flight at once; default the cluster's CPUs.
+
+    Every node needs the same bcr-torch installed (``pip install 'bcr-torch[ray]'``). A task
+    gets the cell folder's files (checkpoints of an interrupted run) as data, runs in a
+    temporary folder on its node and returns every file, which the driver writes.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int | None = None):
+        if workers is not None and workers < 1:
+            raise InputError(f"workers must be >= 1, got {workers}")
+        self.address = address
+        self.workers = workers
+        self.slots = workers or 1
+        self._started = False
+        self._refs: dict = {}
+
+    def __enter__(self) -> RayEngine:
+        import ray
+
+        if not ray.is_initialized():
+            if self.address:
+                ray.init(address=self.address)
+            else:
+                ray.init(num_cpus=self.workers or default_workers(), include_dashboard=False)
+            self._started = True
+        if self.workers is None:
+            self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        # Ray retries tasks of dead workers on its own by default; the driver's --retries
+        # counts attempts instead, the same for every engine.
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(_portable_cell)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import ray
+
+        for ref in self._refs:
+            ray.cancel(ref, force=True)
+        self._refs.clear()
+        if self._started:
+            ray.shutdown()
+            self._started = False
+
+    def submit(self, task: CellTask, runner) -> None:
+        self._refs[self._remote.remote(runner, task, read_tree(Path(task.folder)))] = task
+
+    def wait(self, timeout: float | None = None) -> tuple[CellTask, CellOutcome] | None:
+        import ray
+
+        if not self._refs:
+            raise RuntimeError("wait() with no cell running")
+        done, _ = ray.wait(list(self._refs), num_returns=1, timeout=timeout)
+        if not done:
+            return None
+        task = self._refs.pop(done[0])
+        try:
+            outcome = ray.get(done[0])
+        except ray.exceptions.TaskCancelledError:
+            outcome = CellOutcome(INTERRUPTED, error="cancelled after Ctrl-C")
+        except ray.exceptions.RayError as error:  # the worker died, a node was lost, ...
+            text = " ".join(str(error).split())[:300]
+            outcome = CellOutcome(FAILED, error=f"the Ray task failed ({type(error).__name__}: "
+                                                f"{text})")
+        if outcome.files is not None:
+            write_tree(Path(task.folder), outcome.files, mirror=True)
+            outcome.files = None
+        return task, outcome
+
+    def interrupt(self) -> list[tuple[CellTask, CellOutcome]]:
+        import ray
+
+        for ref in self._refs:
+            ray.cancel(ref)  # a KeyboardInterrupt in the task: it returns its checkpoints
+        ended = []
+        deadline = time.monotonic() + INTERRUPT_GRACE
+        while self._refs and (left := deadline - time.monotonic()) > 0:
+            result = self.wait(timeout=left)
+            if result is None:
+                break
+            ended.append(result)
+        for ref, task in list(self._refs.items()):
+            ray.cancel(ref, force=True)
+            ended.append((task, CellOutcome(INTERRUPTED, error="stopped after Ctrl-C")))
+        self._refs.clear()
+        return ended
+
+
+def _portable_cell(runner, task: CellTask, files: dict[str, bytes]) -> CellOutcome:
+    """A Ray task: the cell in a temporary folder seeded with ``files``; returns its files."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bcr-cell-") as tmp:
+        folder = Path(tmp) / task.cell_id
+        folder.mkdir()
+        write_tree(folder, files)
+        outcome = execute(runner, task, folder)
+        outcome.files = read_tree(folder)
+    return outcome
