@@ -16,7 +16,7 @@ from pathlib import Path
 
 from bcr_torch.simulate import Interrupted
 from bcr_torch.sweep.aggregate import aggregate, write_atomic
-from bcr_torch.sweep.cell import DONE, FAILED, CellTask, run_cell
+from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
 from bcr_torch.sweep.engines import LocalEngine
 from bcr_torch.sweep.grid import SweepError, SweepPlan
 
@@ -85,6 +85,10 @@ def run_sweep(plan: SweepPlan, out: str | Path, engine=None, retries: int = 1,
     def settle(task: CellTask, outcome, pending) -> None:
         for message in outcome.warnings:
             cell_warnings.setdefault(message, []).append(task.cell_id)
+        if outcome.status == INTERRUPTED and pending is not None:
+            # A SIGINT that reached one cell but not the driver: a failed attempt, whose
+            # checkpoints the next attempt resumes from.
+            outcome.status, outcome.error = FAILED, "the cell was interrupted (SIGINT) on its own"
         if outcome.status == DONE:
             report.ran.append(task.cell_id)
         elif outcome.status == FAILED and pending is not None and task.attempt <= retries:
