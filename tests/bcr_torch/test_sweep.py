@@ -184,8 +184,8 @@ def test_failed_cells_are_recorded_and_a_rerun_completes_only_the_missing_one(tm
     # posterior.prior_mean = [1.0, 2.0] passes the config check but not the controller's
     # (random plants have 24 parameters): those cells raise. Seed 1's worker dies mid-cell,
     # after its first checkpoint.
-    plan, fixed = _fault_plan("0.0,[1.0, 2.0]")
-    ok, doomed, *bad = [c.id for c in plan.cells]
+    plan, fixed = _fault_plan("[1.0, 2.0],0.0")  # the doomed cell last: no worker to restart
+    *bad, ok, doomed = [c.id for c in plan.cells]
     first = run_sweep(plan, tmp_path, LocalEngine(workers=1), retries=0, quiet=True,
                       runner=sweep_hooks.exit_after_checkpoint)
     assert first.ran == [ok]
@@ -221,10 +221,13 @@ def test_sweep_toml_one_worker_same_numbers_and_plot(local_sweep, tmp_path, caps
     assert "4 of 4 cells finished (4 now, 0 before)" in capsys.readouterr().out
     for cell in _plan().cells:
         assert _results(tmp_path / "s" / "cells" / cell.id) == _results(out / "cells" / cell.id)
-    assert main(["sweep", str(spec), "--quiet"]) == 0  # everything is there: nothing runs
-    assert "(0 now, 4 before)" in capsys.readouterr().out
+    figure = tmp_path / "s" / "sweep_gain_error_mean.png"
+    figure.unlink()  # drawn by bcr sweep; bcr plot on the sweep folder draws it again
     assert main(["plot", str(tmp_path / "s")]) == 0
-    assert (tmp_path / "s" / "sweep_gain_error_mean.png").stat().st_size > 0
+    assert figure.stat().st_size > 0
+    plan = plan_sweep("random-plants", [parse_grid(GRID)], parse_seeds(SEEDS), FIXED)
+    again = run_sweep(plan, tmp_path / "s", LocalEngine(workers=1), quiet=True)
+    assert len(again.skipped) == 4 and not again.ran  # everything is there: nothing runs
 
 
 def test_a_cell_folder_of_another_config_is_an_error(local_sweep, tmp_path):
