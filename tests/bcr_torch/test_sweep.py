@@ -236,3 +236,17 @@ def test_a_cell_folder_of_another_config_is_an_error(local_sweep, tmp_path):
                       [*FIXED, "window=5"])
     with pytest.raises(SweepError, match="holds a run of a different config"):
         run_sweep(plan, out, LocalEngine(workers=1), quiet=True)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('experiment = "random-plants"\nbogus = 1\n', "unknown sweep key 'bogus'"),
+    ('experiment = "random-plants"\n[grid]\n"posterior.alpha" = []\n', "non-empty list"),
+    ('experiment = "random-plants"\nseeds = []\n', "non-empty list of integers"),
+    ('experiment = "random-plants"\nruns = "many"\n', "runs in"),
+])
+def test_bad_sweep_files_exit_2_with_one_line(text, match, tmp_path, capsys):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(f'out = "{tmp_path / "s"}"\n{text}')  # top-level keys before [grid]
+    assert main(["sweep", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
