@@ -5,7 +5,9 @@
             [--controllers ce,bcr] [--out DIR] [--set key=value ...] [--quiet]
     bcr reproduce [--quick] [--out DIR] [--quiet]
     bcr plot DIR
-    bcr bench riccati|inference|loop [--quick]
+    bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
+            [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
+    bcr bench riccati|inference|loop|sweep [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
 traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
@@ -27,6 +29,7 @@ BENCHMARKS = {
     "riccati": "bcr_torch.benchmarks.riccati",
     "inference": "bcr_torch.benchmarks.inference",
     "loop": "bcr_torch.benchmarks.loop",
+    "sweep": "bcr_torch.benchmarks.sweep",
 }
 
 
@@ -69,7 +72,11 @@ def _build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="results/reproduce", help="output folder")
     rep.add_argument("--quiet", action="store_true")
 
-    plot = sub.add_parser("plot", help="figures from a saved run folder")
+    from bcr_torch.sweep.command import add_sweep_parser
+
+    add_sweep_parser(sub)
+
+    plot = sub.add_parser("plot", help="figures from a saved run or sweep folder")
     plot.add_argument("folder")
 
     bench = sub.add_parser("bench", help="speed benchmarks (print a table)")
@@ -313,10 +320,16 @@ def _dispatch(args) -> int:
             return _run(args)
         if args.command == "reproduce":
             return _reproduce(args)
+        if args.command == "sweep":
+            from bcr_torch.sweep.command import main as sweep_main
+
+            return sweep_main(args)
         if args.command == "plot":
             from bcr_torch.plots import plot_folder
+            from bcr_torch.sweep.plots import is_sweep_folder, plot_sweep
 
-            for path in plot_folder(args.folder):
+            plot = plot_sweep if is_sweep_folder(args.folder) else plot_folder
+            for path in plot(args.folder):
                 print(path)
             return 0
         module = importlib.import_module(BENCHMARKS[args.which])
