@@ -17,10 +17,12 @@ def test_wheel_install_lists_and_runs_experiments(tmp_path):
                     "--no-build-isolation", "-w", str(wheels), str(ROOT)], check=True)
     (wheel,) = wheels.glob("bcr_torch-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    shipped = sorted(Path(n).name for n in names if n.startswith("bcr_torch/experiments/")
-                     and n.endswith(".toml"))
-    assert shipped == sorted(p.name for p in (ROOT / "experiments").glob("*.toml"))
+    shipped = sorted(n.removeprefix("bcr_torch/experiments/") for n in names
+                     if n.startswith("bcr_torch/experiments/") and n.endswith(".toml"))
+    assert shipped == sorted(p.relative_to(ROOT / "experiments").as_posix()
+                             for p in (ROOT / "experiments").rglob("*.toml"))
     assert "bcr_torch/csrc/dare.cpp" in names
+    assert "bcr_torch/sweep/engines.py" in names
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     site = Path(subprocess.run([str(venv / "bin" / "python"), "-c",
@@ -45,3 +47,5 @@ def test_wheel_install_lists_and_runs_experiments(tmp_path):
                           "--controllers", "ce,bcr"], cwd=work, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "bcr" in run.stdout
+    sweep = subprocess.run([bcr, "sweep", "--help"], cwd=work, capture_output=True, text=True)
+    assert sweep.returncode == 0 and "--grid" in sweep.stdout

@@ -113,7 +113,9 @@ def _one_thread():
 
 
 # Files that belong to whoever holds the folder at the moment, not to the cell's results.
+# Lock files and the temporary files of atomic writes (bcr_torch.output) never travel.
 _TRANSIENT = (".tmp", ".lock")
+_TRANSIENT_PREFIX = ".tmp-"
 
 
 def read_tree(folder: Path) -> dict[str, bytes]:
@@ -123,7 +125,8 @@ def read_tree(folder: Path) -> dict[str, bytes]:
         return {}
     return {path.relative_to(folder).as_posix(): path.read_bytes()
             for path in sorted(folder.rglob("*"))
-            if path.is_file() and not path.name.endswith(_TRANSIENT)}
+            if path.is_file() and not path.name.endswith(_TRANSIENT)
+            and not path.name.startswith(_TRANSIENT_PREFIX)}
 
 
 def write_tree(folder: Path, files: dict[str, bytes], mirror: bool = False) -> None:
