@@ -19,7 +19,7 @@ def exit_after_checkpoint(config: dict, folder: Path) -> None:
 
     def watch():
         while not done.is_set():
-            if any(Path(folder).glob("checkpoint*")):
+            if any(Path(folder).glob("checkpoint*/state_*.pt")):  # a complete save
                 os._exit(3)
             time.sleep(0.005)
 
