@@ -18,10 +18,12 @@ install: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-# Builds (or loads from the cache) the compiled Riccati kernel first, so the suite runs both
-# solver backends and a broken kernel build fails here instead of falling back quietly.
+# Builds (or loads from the cache) the compiled Riccati and Kalman kernels first, so the suite
+# runs both backends of each and a broken kernel build fails here instead of falling back
+# quietly.
 kernel: $(STAMP)
 	$(BIN)/python -c 'import bcr_torch.riccati_kernel as k; k.load()'
+	$(BIN)/python -c 'import inference._kalman_kernel as k; k.load()'
 
 test: lint kernel
 	$(BIN)/python -m pytest -q

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from inference import _kalman_kernel
 from inference._linalg import batched_mv, symmetrize
 from inference.base import GaussianFilter
 from inference.errors import InferenceInputError
@@ -21,7 +22,9 @@ class KalmanFilter(GaussianFilter):
     Same constructor and protocol as every :class:`~inference.base.Filter`; ``model``
     must be a :class:`~inference.models.LinearObservation`. A
     :class:`~inference.models.KroneckerObservation` takes a structured path that never
-    builds H (same numbers to round-off).
+    builds H (same numbers to round-off); in float64 on the CPU that path runs as one
+    compiled kernel (:mod:`inference._kalman_kernel`, ``BCR_KALMAN_BACKEND``), with this
+    pure-torch step as the fallback.
     """
 
     name = "kalman"
@@ -36,6 +39,12 @@ class KalmanFilter(GaussianFilter):
 
     def _step(self, state, observation, context, drift_cov):
         mean, cov = state["mean"], state["cov"]
+        if (isinstance(self.model, KroneckerObservation) and self.dtype == torch.float64
+                and self.device.type == "cpu" and _kalman_kernel.available()):
+            r = self.model.noise_covariance(self.dtype, self.device)
+            new_mean, new_cov, shift = _kalman_kernel.kron_step(
+                mean, cov, drift_cov, r, context.to(self.dtype), observation)
+            return {"mean": new_mean, "cov": new_cov}, shift
         owned = drift_cov is not None  # cov is then a temporary of ours: downdate it in place
         if owned:
             cov = cov + drift_cov

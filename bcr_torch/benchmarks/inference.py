@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import scipy.linalg
@@ -25,6 +26,7 @@ from bcr_torch.observation_models import (
     indirect_observation_model,
     q_matrix,
 )
+from inference import _kalman_kernel
 
 RUNS = 100
 
@@ -316,6 +318,7 @@ def _main(quick: bool, threads: str) -> None:
         f"median {ess[1]:.0%})"
     )
     print("kalman*: Filter.trusted_update, the controllers' path (no per-step input checks)")
+    print(f"kalman step: {_kalman_backend()} (BCR_KALMAN_BACKEND={_kalman_kernel.backend()})")
     if pf_runs < RUNS:
         print(
             f"pf ({particles} particles): measured on {pf_runs} runs, ms/update scaled "
@@ -334,6 +337,15 @@ def _main(quick: bool, threads: str) -> None:
         print(f"  {name:<7} {gain:8.3f}   ({seconds:.0f} s)   / kalman {ratio:.2f}x")
     _print_targets(rows, loop)
     print(f"total {time.perf_counter() - start:.1f} s")
+
+
+def _kalman_backend() -> str:
+    """Which step the float64 KroneckerObservation Kalman rows above ran."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the torch-path warning was printed at first use
+        if _kalman_kernel.available():
+            return "compiled kernel (inference/csrc/kalman.cpp)"
+    return "pure-torch step"
 
 
 def _print_targets(rows, loop) -> None:

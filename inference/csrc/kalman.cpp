@@ -1,0 +1,178 @@
+// Compiled CPU kernel of the Kalman filter's KroneckerObservation step (inference/kalman.py):
+// predict P + Omega, H P and S = H P H^T + R from P's rows weighted by z (H = kron(I_k, z^T)
+// is never built), the innovation, Cholesky of S, the whitened gain W = L^-1 H P, the mean
+// shift W^T L^-1 nu and the symmetric downdate P - W^T W, symmetrised -- one run at a time.
+//
+// Hand-written because no maintained library fuses this: torch runs each of these steps as
+// a batched op that makes its own pass over the (B, d, d) covariances (the update is bound by
+// those passes, not by flops), and LAPACK/BLAS solve one small problem per call. Here one
+// run's P (d = 24: 4.6 kB) stays in L1 from the predict to the symmetrised result. Runs never
+// touch each other: a run whose S is not numerically positive definite gets NaN in all its
+// outputs (the torch path does the same), so Filter.update rejects it alone and flags ok.
+//
+// Registered as the torch operator inference_kalman::kron_step (torch.library); built on
+// first use by inference/_kalman_kernel.py with torch.utils.cpp_extension.
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+namespace {
+
+constexpr double kNan = std::numeric_limits<double>::quiet_NaN();
+
+// A batch operand: (1 or N, ...) contiguous float64; batch 1 is shared by every run.
+struct Operand {
+  const double* data;
+  int64_t step;
+  const double* at(int64_t i) const { return data + i * step; }
+};
+
+Operand operand(const at::Tensor& t, int64_t N, int64_t rows, int64_t cols, const char* name) {
+  TORCH_CHECK(t.scalar_type() == at::kDouble && t.dim() == 3 && t.is_contiguous() &&
+                  t.size(1) == rows && t.size(2) == cols,
+              "inference_kalman::kron_step: ", name, " must be a contiguous float64 (batch, ",
+              rows, ", ", cols, ") tensor");
+  TORCH_CHECK(t.size(0) == N || t.size(0) == 1, "inference_kalman::kron_step: ", name,
+              " has batch ", t.size(0), ", expected 1 or ", N);
+  return Operand{t.data_ptr<double>(), t.size(0) == 1 ? 0 : rows * cols};
+}
+
+// One run. P (d x d) is the predicted covariance, written in place into Pn; HP, W (k x d) and
+// S (k x k), nu (k) are scratch. Returns false when S's Cholesky fails.
+bool step_one(const double* mean, const double* cov, const double* drift, const double* R,
+              const double* z, const double* y, int64_t k, int64_t c, double* mean_out,
+              double* cov_out, double* shift_out, double* HP, double* S, double* nu) {
+  const int64_t d = k * c;
+  // Predict: P = cov + Omega (into cov_out, which is then downdated in place).
+  double* P = cov_out;
+  if (drift) {
+    for (int64_t a = 0; a < d * d; ++a) P[a] = cov[a] + drift[a];
+  } else {
+    for (int64_t a = 0; a < d * d; ++a) P[a] = cov[a];
+  }
+  // H P: row i is sum_j z_j P[i c + j, :].
+  for (int64_t i = 0; i < k; ++i) {
+    double* row = HP + i * d;
+    for (int64_t b = 0; b < d; ++b) row[b] = 0.0;
+    for (int64_t j = 0; j < c; ++j) {
+      const double w = z[j];
+      const double* prow = P + (i * c + j) * d;
+      for (int64_t b = 0; b < d; ++b) row[b] += w * prow[b];
+    }
+  }
+  // S = H P H^T + R and the innovation nu = y - Theta z.
+  for (int64_t i = 0; i < k; ++i) {
+    for (int64_t l = 0; l < k; ++l) {
+      double s = 0.0;
+      for (int64_t j = 0; j < c; ++j) s += HP[i * d + l * c + j] * z[j];
+      S[i * k + l] = s + R[i * k + l];
+    }
+    double pred = 0.0;
+    for (int64_t j = 0; j < c; ++j) pred += mean[i * c + j] * z[j];
+    nu[i] = y[i] - pred;
+  }
+  // Cholesky S = L L^T in place (lower triangle; reads S's lower triangle like LAPACK).
+  for (int64_t j = 0; j < k; ++j) {
+    double diag = S[j * k + j];
+    for (int64_t l = 0; l < j; ++l) diag -= S[j * k + l] * S[j * k + l];
+    if (!(diag > 0.0) || !std::isfinite(diag)) return false;
+    const double ljj = std::sqrt(diag);
+    S[j * k + j] = ljj;
+    for (int64_t i = j + 1; i < k; ++i) {
+      double s = S[i * k + j];
+      for (int64_t l = 0; l < j; ++l) s -= S[i * k + l] * S[j * k + l];
+      S[i * k + j] = s / ljj;
+    }
+  }
+  // Forward substitution, in place: W = L^-1 H P, nu <- L^-1 nu.
+  for (int64_t i = 0; i < k; ++i) {
+    double* row = HP + i * d;
+    double v = nu[i];
+    for (int64_t l = 0; l < i; ++l) {
+      const double s = S[i * k + l];
+      const double* prev = HP + l * d;
+      for (int64_t b = 0; b < d; ++b) row[b] -= s * prev[b];
+      v -= s * nu[l];
+    }
+    const double inv = S[i * k + i];
+    for (int64_t b = 0; b < d; ++b) row[b] /= inv;
+    nu[i] = v / inv;
+  }
+  // Mean: shift = W^T (L^-1 nu).
+  for (int64_t b = 0; b < d; ++b) shift_out[b] = 0.0;
+  for (int64_t i = 0; i < k; ++i)
+    for (int64_t b = 0; b < d; ++b) shift_out[b] += nu[i] * HP[i * d + b];
+  for (int64_t b = 0; b < d; ++b) mean_out[b] = mean[b] + shift_out[b];
+  // Covariance: P - W^T W row by row (the inner loop runs along a row, so it vectorises; the
+  // products of entry (a, b) and (b, a) are the same in the same order), then symmetrised.
+  for (int64_t a = 0; a < d; ++a) {
+    double* row = P + a * d;
+    for (int64_t i = 0; i < k; ++i) {
+      const double w = HP[i * d + a];
+      const double* wrow = HP + i * d;
+      for (int64_t b = 0; b < d; ++b) row[b] -= w * wrow[b];
+    }
+  }
+  for (int64_t a = 0; a < d; ++a)
+    for (int64_t b = a + 1; b < d; ++b) {
+      const double v = 0.5 * (P[a * d + b] + P[b * d + a]);
+      P[a * d + b] = v;
+      P[b * d + a] = v;
+    }
+  return true;
+}
+
+// mean (N, d), cov (N, d, d), drift (1 or N, d, d) or none, R (1 or N, k, k), z (N, c),
+// y (N, k), all contiguous float64 -> (new mean (N, d), new cov (N, d, d), shift (N, d)).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> kron_step_cpu(
+    const at::Tensor& mean, const at::Tensor& cov, const std::optional<at::Tensor>& drift,
+    const at::Tensor& R, const at::Tensor& z, const at::Tensor& y) {
+  TORCH_CHECK(mean.dim() == 2 && z.dim() == 2 && y.dim() == 2,
+              "inference_kalman::kron_step: mean, z and y must be (batch, size) tensors");
+  const int64_t N = mean.size(0), d = mean.size(1), c = z.size(1), k = y.size(1);
+  TORCH_CHECK(k * c == d && z.size(0) == N && y.size(0) == N,
+              "inference_kalman::kron_step: expected d = k c and one z, y per run");
+  for (const at::Tensor* t : {&mean, &z, &y})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->is_contiguous(),
+                "inference_kalman::kron_step: mean, z and y must be contiguous float64");
+  const Operand p = operand(cov, N, d, d, "cov"), r = operand(R, N, k, k, "R");
+  TORCH_CHECK(p.step != 0 || N == 1, "inference_kalman::kron_step: cov needs one per run");
+  Operand q{nullptr, 0};
+  if (drift) q = operand(*drift, N, d, d, "drift");
+  at::Tensor mean_out = at::empty({N, d}, mean.options());
+  at::Tensor cov_out = at::empty({N, d, d}, mean.options());
+  at::Tensor shift = at::empty({N, d}, mean.options());
+  const double *mp = mean.data_ptr<double>(), *zp = z.data_ptr<double>(),
+               *yp = y.data_ptr<double>();
+  double *mo = mean_out.data_ptr<double>(), *co = cov_out.data_ptr<double>(),
+         *so = shift.data_ptr<double>();
+  // Each run is independent; at::parallel_for follows torch.set_num_threads.
+  at::parallel_for(0, N, 8, [&](int64_t begin, int64_t end) {
+    std::vector<double> scratch(k * d + k * k + k);
+    double *HP = scratch.data(), *S = HP + k * d, *nu = S + k * k;
+    for (int64_t i = begin; i < end; ++i) {
+      double *m_i = mo + i * d, *c_i = co + i * d * d, *s_i = so + i * d;
+      if (!step_one(mp + i * d, p.at(i), q.data ? q.at(i) : nullptr, r.at(i), zp + i * c,
+                    yp + i * k, k, c, m_i, c_i, s_i, HP, S, nu)) {
+        for (int64_t a = 0; a < d; ++a) m_i[a] = s_i[a] = kNan;
+        for (int64_t a = 0; a < d * d; ++a) c_i[a] = kNan;
+      }
+    }
+  });
+  return {mean_out, cov_out, shift};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(inference_kalman, m) {
+  m.def("kron_step(Tensor mean, Tensor cov, Tensor? drift, Tensor R, Tensor z, Tensor y) -> "
+        "(Tensor mean, Tensor cov, Tensor shift)");
+}
+
+TORCH_LIBRARY_IMPL(inference_kalman, CPU, m) { m.impl("kron_step", &kron_step_cpu); }

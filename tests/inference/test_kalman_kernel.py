@@ -1,0 +1,196 @@
+"""The compiled Kalman step (``inference._kalman_kernel``) against the pure-torch step of the
+KroneckerObservation path and against the independent numpy references; the backend switch.
+
+Every test with the ``backend`` fixture runs with ``BCR_KALMAN_BACKEND`` set to each backend
+(cpp skips where the kernel cannot be built here; `make test` builds it first, so there it
+runs)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import inference as inf
+from inference import _kalman_kernel
+from tests.inference.helpers import information_form_posterior, textbook_kalman
+
+F64 = torch.float64
+
+
+@pytest.fixture(params=["cpp", "torch"])
+def backend(request, monkeypatch):
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", request.param)
+    if request.param == "cpp":
+        try:
+            _kalman_kernel.load()
+        except Exception as exc:  # no compiler
+            pytest.skip(f"compiled Kalman kernel unavailable: {exc}")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "inference: BCR_KALMAN_BACKEND=torch")
+        yield request.param
+
+
+@pytest.fixture
+def kernel():
+    try:
+        _kalman_kernel.load()
+    except Exception as exc:  # no compiler
+        pytest.skip(f"compiled Kalman kernel unavailable: {exc}")
+
+
+def _problem(batch, k, c, steps, seed=0, noise=0.3, dtype=F64):
+    """A KroneckerObservation (random PD noise), contexts `(steps, *batch, c)` and
+    observations `(steps, *batch, k)`."""
+    gen = torch.Generator().manual_seed(seed)
+    a = torch.randn(k, k, generator=gen, dtype=F64)
+    model = inf.KroneckerObservation((noise**2 * (a @ a.T / k + torch.eye(k, dtype=F64))).to(dtype),
+                                     k, c)
+    truth = torch.randn(*batch, k, c, generator=gen, dtype=F64)
+    z = torch.randn(steps, *batch, c, generator=gen, dtype=F64)
+    y = (truth @ z[..., None])[..., 0] + noise * torch.randn(steps, *batch, k, generator=gen,
+                                                              dtype=F64)
+    return model, z.to(dtype), y.to(dtype)
+
+
+def _drift(kind, d, dtype=F64):
+    if kind == "rm":
+        return inf.RobbinsMonroDrift(1e-3 * torch.eye(d, dtype=dtype), alpha=0.05)
+    if kind == "rw":
+        gen = torch.Generator().manual_seed(5)
+        a = torch.randn(d, d, generator=gen, dtype=F64)
+        return inf.RandomWalkDrift((1e-4 * a @ a.T / d).to(dtype))
+    return None
+
+
+def _filter(model, batch, drift, dtype=F64):
+    d = model.param_dim
+    return inf.KalmanFilter(model, torch.zeros(d, dtype=dtype), torch.eye(d, dtype=dtype),
+                            drift=_drift(drift, d, dtype), batch_shape=batch)
+
+
+def _run(monkeypatch, choice, model, z, y, batch, drift, masks=None, trusted=False):
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", choice)
+    f = _filter(model, batch, drift)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "inference: BCR_KALMAN_BACKEND=torch")
+        for t in range(z.shape[0]):
+            mask = None if masks is None else masks[t]
+            (f.trusted_update if trusted else f.update)(y[t], z[t], mask)
+    return f
+
+
+@pytest.mark.parametrize("batch", [(1,), (7,), (2, 3)], ids=str)
+@pytest.mark.parametrize("drift", [None, "rm", "rw"])
+@pytest.mark.parametrize("kc", [(4, 6), (1, 3), (3, 1)], ids=str)
+@pytest.mark.parametrize("masked", [False, True])
+def test_compiled_step_equals_the_torch_step(kernel, monkeypatch, batch, drift, kc, masked):
+    k, c = kc
+    steps = 60
+    model, z, y = _problem(batch, k, c, steps, seed=len(batch) + k)
+    masks = None
+    if masked:
+        gen = torch.Generator().manual_seed(3)
+        masks = torch.rand(steps, *batch, generator=gen) < 0.7
+        z = torch.where(masks[..., None], z, torch.nan)  # masked-out runs may carry NaN
+        y = torch.where(masks[..., None], y, torch.inf)
+    for trusted in (False, True):
+        fast = _run(monkeypatch, "cpp", model, z, y, batch, drift, masks, trusted)
+        slow = _run(monkeypatch, "torch", model, z, y, batch, drift, masks, trusted)
+        assert bool(fast.ok.all()) and bool(slow.ok.all())
+        for a, b in ((fast.mean, slow.mean), (fast.covariance, slow.covariance)):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+        assert torch.equal(fast.covariance, fast.covariance.mT)
+        if drift == "rm":
+            torch.testing.assert_close(fast._state["drift_cov"], slow._state["drift_cov"],
+                                       rtol=0, atol=1e-12)
+
+
+def test_extreme_context_flags_only_its_run(backend):
+    """A run fed a huge finite context (S overflows) is flagged and keeps its state; the others
+    end bit-equal to a batch without it (the Kronecker twin of the contract test)."""
+    batch, k, c = (2, 3), 2, 3
+    model, z, y = _problem(batch, k, c, 4, seed=9)
+    clean, poisoned = _filter(model, batch, "rm"), _filter(model, batch, "rm")
+    others = torch.ones(batch, dtype=torch.bool)
+    others.view(-1)[1] = False
+    for t in range(4):
+        clean.update(y[t], z[t])
+        ctx = z[t].clone()
+        if t == 1:
+            ctx.view(-1, c)[1] = 1e200
+            before = poisoned.mean.clone()
+        poisoned.update(y[t], ctx)
+        if t == 1:
+            assert not bool(poisoned.ok.view(-1)[1]) and bool(poisoned.ok[others].all())
+            assert torch.equal(poisoned.mean.view(-1, k * c)[1], before.view(-1, k * c)[1])
+    assert bool(torch.isfinite(poisoned.mean).all())
+    assert torch.equal(poisoned.mean[others], clean.mean[others])
+    assert torch.equal(poisoned.covariance[others], clean.covariance[others])
+    assert torch.equal(poisoned._state["drift_cov"][others], clean._state["drift_cov"][others])
+
+
+@pytest.mark.parametrize("kc", [(1, 3), (4, 6)], ids=str)
+@pytest.mark.parametrize("drift", [False, True])
+def test_the_compiled_step_is_the_closed_form_posterior(backend, kc, drift):
+    """Against numpy: the information form (no drift) or a textbook Kalman loop with the same
+    Robbins-Monro drift, 300 steps; round-off only."""
+    k, c = kc
+    d, runs, steps = k * c, 8, 300
+    model, z, y = _problem((runs,), k, c, steps, seed=1, noise=0.5)
+    f = _filter(model, (runs,), "rm" if drift else None)
+    for t in range(steps):
+        f.update(y[t], z[t])
+    args = (model.matrix(z).numpy(), y.numpy(), model.noise_cov.numpy(), np.zeros(d), np.eye(d))
+    if drift:
+        mean, cov = textbook_kalman(*args, drift_cov=1e-3 * np.eye(d), rm_alpha=0.05)
+    else:
+        mean, cov = information_form_posterior(*args)
+    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+    assert float(np.abs((f.mean.numpy() - mean) / sd).max()) < 1e-8
+    rel = np.linalg.norm(f.covariance.numpy() - cov, axis=(-2, -1)) / np.linalg.norm(
+        cov, axis=(-2, -1))
+    assert float(rel.max()) < 1e-8
+
+
+def test_float32_and_other_models_run_the_torch_step(kernel, monkeypatch):
+    calls = []
+    real = _kalman_kernel.kron_step
+    monkeypatch.setattr(_kalman_kernel, "kron_step", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    model32, z, y = _problem((3,), 2, 3, 2, dtype=torch.float32)
+    f = _filter(model32, (3,), "rm", dtype=torch.float32)
+    f.update(y[0], z[0])
+    assert calls == [] and f.mean.dtype == torch.float32 and bool(f.ok.all())
+    model, z, y = _problem((3,), 2, 3, 2)
+    f = _filter(model, (3,), "rm")
+    f.update(y[0], z[0])
+    assert calls == [1]
+
+
+def test_backend_switch_and_fallback_warn_once(monkeypatch):
+    model, z, y = _problem((3,), 2, 3, 1)
+    reference = _filter(model, (3,), None)
+    monkeypatch.setitem(_kalman_kernel._state, "warned", set())  # earlier tests warned already
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "torch")
+    with pytest.warns(RuntimeWarning, match="BCR_KALMAN_BACKEND=torch"):
+        reference.update(y[0], z[0])
+    monkeypatch.setattr(_kalman_kernel, "_state", {"loaded": False, "warned": set(),
+                                                   "error": RuntimeError("no compiler")})
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "auto")
+    f = _filter(model, (3,), None)
+    with pytest.warns(RuntimeWarning, match="Kalman kernel unavailable .no compiler.; the "
+                                            "Kalman filter runs its pure-torch step"):
+        f.update(y[0], z[0])
+    assert torch.equal(f.mean, reference.mean)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once: the second update is silent
+        _filter(model, (3,), None).update(y[0], z[0])
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    with pytest.raises(RuntimeError, match="BCR_KALMAN_BACKEND=cpp but the Kalman kernel"):
+        _filter(model, (3,), None).update(y[0], z[0])
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "fortran")
+    with pytest.raises(inf.InferenceInputError, match="BCR_KALMAN_BACKEND must be one of"):
+        _filter(model, (3,), None).update(y[0], z[0])
