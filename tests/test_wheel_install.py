@@ -21,7 +21,7 @@ def test_wheel_install_lists_and_runs_experiments(tmp_path):
                      if n.startswith("bcr_torch/experiments/") and n.endswith(".toml"))
     assert shipped == sorted(p.relative_to(ROOT / "experiments").as_posix()
                              for p in (ROOT / "experiments").rglob("*.toml"))
-    assert "bcr_torch/csrc/dare.cpp" in names
+    assert "bcr_torch/csrc/dare.cpp" in names and "inference/csrc/kalman.cpp" in names
     assert "bcr_torch/sweep/engines.py" in names
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
