@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from bcr_torch.errors import OutputError
 from bcr_torch.output import atomic_path
 
 __all__ = ["CheckpointStore"]
@@ -56,7 +57,11 @@ class CheckpointStore:
             state: plain data (tensors, numbers, strings; nested dicts, lists, tuples).
             steps: the full per-step records `(T, ...)`; only ``[last save, t)`` is written.
         """
-        self.folder.mkdir(parents=True, exist_ok=True)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise OutputError(f"cannot create checkpoint folder {self.folder}: "
+                              f"{error.strerror or error}") from None
         if t > self._saved_until:
             a, b = self._saved_until, t
             chunk = {k: steps[k][a:b].clone() for k in self.step_fields}
@@ -105,16 +110,18 @@ class CheckpointStore:
         """Remove the checkpoint's files and folder (after the run's trace is saved)."""
         if not self.folder.is_dir():
             return
-        for path in self.folder.iterdir():
-            path.unlink(missing_ok=True)
+        for path in self.folder.iterdir():  # only our own files; anything else stays
+            if _STATE.match(path.name) or _CHUNK.match(path.name) or path.name.startswith(".tmp-"):
+                with contextlib.suppress(OSError):
+                    path.unlink()
         with contextlib.suppress(OSError):
-            self.folder.rmdir()
+            self.folder.rmdir()  # fails, harmlessly, if a foreign file is left
 
     def _states(self) -> list[tuple[int, Path]]:
         if not self.folder.is_dir():
             return []
         found = [(int(m.group(1)), p) for p in self.folder.iterdir()
-                 if (m := _STATE.match(p.name))]
+                 if (m := _STATE.match(p.name)) and p.is_file()]
         return sorted(found)
 
     def _chunks(self) -> list[tuple[tuple[int, int], Path]]:

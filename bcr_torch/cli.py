@@ -140,8 +140,9 @@ def _print_table(all_results: list[dict]) -> None:
         ratio = _ratio(res)
         if ratio:
             ours, low, high, paper, conclusive = ratio
-            note = "" if conclusive else ("  <- not conclusive at this size: the 2 s.e. "
-                                          "interval contains 1")
+            note = "" if conclusive else (
+                "  <- not conclusive at this size: the 2 s.e. interval contains 1"
+                if low == low else "  <- not conclusive: one run has no interval")
             print(f"{'':<16} {'ratio':<10} {ours:>9.2f}x [{low:.2f}, {high:.2f}] "
                   f"{paper:>7}{note}")
     if any("regret" in r or "regret_vs_oracle" in r
@@ -200,6 +201,8 @@ def _ratio(res: dict):
     if not denominator or denominator != denominator:  # zero or NaN: no ratio to show
         return None
     numerator = c[base]["gain_error"]["mean"]
+    if numerator is None or numerator != numerator:
+        return None
     ours = numerator / denominator
     # Delta-method s.e. of the ratio of two independent means (sem NaN with one run: no CI).
     sems = [c[k]["gain_error"]["sem"] for k in (base, "bcr")]
@@ -208,7 +211,7 @@ def _ratio(res: dict):
     low, high = ours * (1 - 2 * rel), ours * (1 + 2 * rel)
     paper = res.get("paper", {})
     paper_ratio = paper[base][0] / paper["bcr"][0] if base in paper and "bcr" in paper \
-        else None
+        and paper["bcr"][0] else None
     ptxt = f"{paper_ratio:.2f}x" if paper_ratio else "-"
     # Is the direction (BCR better or worse than the baseline) resolved by this run?
     conclusive = low > 1 or high < 1
@@ -231,7 +234,7 @@ def _reproduce(args) -> int:
         over = [f"runs={QUICK_RUNS}", f"steps={QUICK_STEPS[name]}"] if args.quick else []
         cfg = load_config(name, over)
         folder = Path(args.out) / ("quick" if args.quick else "full") / name
-        all_results.append(run_experiment(cfg, folder, quiet=args.quiet))
+        all_results.append(run_experiment(cfg, folder, quiet=args.quiet, threads=None))
         plot_folder(folder)
     print()
     _print_table(all_results)
@@ -252,7 +255,7 @@ def _run(args) -> int:
     from bcr_torch.experiment import run_experiment
 
     cfg = load_config(args.experiment, _overrides(args))
-    res = run_experiment(cfg, args.out, quiet=args.quiet)
+    res = run_experiment(cfg, args.out, quiet=args.quiet, threads=None)
     if args.out:
         from bcr_torch.plots import plot_folder
 
@@ -341,6 +344,10 @@ def _dispatch(args) -> int:
         return 2
     except Interrupted as stop:
         print(f"bcr: {stop}; run the same command again to resume", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:  # Ctrl-C outside the step loop (set-up, saving, figures)
+        print("bcr: interrupted; every file written is whole, run the same command again to "
+              "resume", file=sys.stderr)
         return 130
 
 

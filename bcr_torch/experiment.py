@@ -19,7 +19,7 @@ import torch
 from bcr_torch.checkpoint import CheckpointStore
 from bcr_torch.config import ExperimentConfig
 from bcr_torch.controllers.registry import build_controller
-from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.errors import ConfigError, InputError, OutputError
 from bcr_torch.metrics import regret_slope
 from bcr_torch.metrics import run_stats as _run_stats
 from bcr_torch.output import (
@@ -180,7 +180,7 @@ def versions() -> dict:
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
-                   quiet: bool = False) -> dict:
+                   quiet: bool = False, threads: int | None = 1) -> dict:
     """Simulate every controller of ``cfg`` on the same task; return the results dict.
 
     With ``out_dir`` the folder gets ``config.json`` (resolved config, seed, versions),
@@ -189,26 +189,31 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     whole time; every file is written atomically. Calling again with the same folder resumes:
     a controller whose trace verifies is loaded, one with a broken trace or a checkpoint is
     recomputed from its newest good checkpoint, ending with the numbers of an uninterrupted run.
+    ``threads``: torch intra-op threads while simulating (see :func:`simulate`).
     """
     check_memory(cfg)  # a run that clearly cannot fit is refused before it allocates
     task = build_task(cfg)
     _preflight(task, cfg)  # every bad value raises here, before anything is written
+    if out_dir is not None and not str(out_dir):
+        raise OutputError("--out must name a folder, got an empty path")
     if not out_dir:
-        return _run_all(cfg, task, None, quiet)
+        return _run_all(cfg, task, None, quiet, threads)
     out = make_folder(out_dir)
     with FolderLock(out):
         _check_same_config(out, cfg)
         clean_temporaries(out)
         write_json(out / "config.json", {"config": cfg.to_dict(), "versions": versions()},
                    strict=False)  # infinite bounds are valid config values
-        return _run_all(cfg, task, out, quiet)
+        return _run_all(cfg, task, out, quiet, threads)
 
 
-def _run_all(cfg: ExperimentConfig, task: LQTask, out: Path | None, quiet: bool) -> dict:
+def _run_all(cfg: ExperimentConfig, task: LQTask, out: Path | None, quiet: bool,
+             threads: int | None) -> dict:
     started = time.perf_counter()
     results = {"experiment": cfg.name, "config": cfg.to_dict(), "controllers": {},
                "paper": cfg.paper, "paper_table": cfg.paper_table}
-    traces = {key: _controller_trace(cfg, task, key, out, quiet) for key in cfg.controllers}
+    traces = {key: _controller_trace(cfg, task, key, out, quiet, threads)
+              for key in cfg.controllers}
     optimal_cost = task.optimal_cost if task.is_linear else None
     reference_ok = task.optimal.ok
     if not bool(reference_ok.all()):
@@ -232,7 +237,7 @@ def _run_all(cfg: ExperimentConfig, task: LQTask, out: Path | None, quiet: bool)
 
 
 def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path | None,
-                      quiet: bool) -> Trace:
+                      quiet: bool, threads: int | None) -> Trace:
     """The trace of controller ``key``: loaded if its file verifies, else simulated (resuming
     from its checkpoint folder where one is good)."""
     trace_file = out / f"trace_{key}.npz" if out else None
@@ -247,7 +252,7 @@ def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path |
     try:
         trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed,
                          checkpoint and str(checkpoint), cfg.checkpoint_every,
-                         bar.update if bar else False)
+                         bar.update if bar else False, threads=threads)
     finally:
         if bar:
             bar.close()

@@ -1,22 +1,22 @@
 """An experiment's output folder: one writer at a time, files that are whole or absent.
 
-* :class:`FolderLock` makes a process the folder's only writer (a lock file created with
-  ``O_EXCL`` holding the owner's pid and host; a lock left by a dead process is taken over).
+* :class:`FolderLock` makes a process the folder's only writer (``fcntl.flock`` on a lock
+  file holding the owner's pid and host; the kernel releases it when the owner dies).
 * :func:`atomic_path` and the writers built on it write to a temporary name in the same folder
   and rename (``os.replace`` is atomic on POSIX), so a kill mid-write leaves the old file or
   none, never half of one.
 * :func:`load_trace` verifies a trace (every field present, CRCs of the zip members, the
   expected shapes) so a broken file is reported and recomputed, never half-used.
 
-Hand-written: the standard library has the primitives (``os.open(O_EXCL)``, ``os.replace``)
-but no lock with stale-pid recovery; a third-party lock package would add a dependency for
-forty lines.
+Hand-written: the standard library has the primitives (``fcntl.flock``, ``os.replace``); a
+third-party lock package would add a dependency for thirty lines.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import socket
@@ -61,70 +61,58 @@ def make_folder(folder: str | Path) -> Path:
 class FolderLock:
     """Exclusive lock on an output folder for the lifetime of a ``with`` block.
 
-    The lock file ``.bcr.lock`` is created atomically (``O_CREAT | O_EXCL``) with
-    ``pid host`` inside. A second process raises :class:`FolderBusy` naming the holder. A lock
-    whose pid is dead on this host is stale (the holder was killed) and is taken over. A lock
-    from another host is never assumed stale. Re-entrant within one process.
+    ``fcntl.flock`` on the lock file ``.bcr.lock``: the kernel releases it when its holder
+    exits, however it exits (kill -9 included), so a lock is never stale and two processes
+    can never both hold it. The holder writes ``pid host`` into the file so a second process
+    can raise :class:`FolderBusy` naming it. Re-entrant within one process.
     """
 
-    _held: dict[Path, int] = {}  # folder -> depth, for nested use in one process
+    _held: dict[Path, list] = {}  # folder -> [depth, fd], for nested use in one process
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder).resolve()
         self.path = self.folder / LOCK_NAME
 
     def __enter__(self) -> FolderLock:
-        if self._held.get(self.folder):
-            self._held[self.folder] += 1
+        held = self._held.get(self.folder)
+        if held:
+            held[0] += 1
             return self
-        for _ in range(3):  # a stale lock removed by us or by a racing process: try again
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                holder = self._holder()
-                if holder is None or not self._stale(holder):
-                    who = f"pid {holder[0]} on {holder[1]}" if holder else "another process"
-                    raise FolderBusy(f"--out {str(self.folder)!r} is in use by {who} (lock "
-                                     f"file {self.path.name}); wait for it or use another "
-                                     "--out") from None
-                with contextlib.suppress(FileNotFoundError):
-                    self.path.unlink()
-                continue
-            except OSError as error:
-                raise OutputError(f"cannot lock --out folder {str(self.folder)!r}: "
-                                  f"{error.strerror or error}") from None
-            with os.fdopen(fd, "w") as handle:
-                handle.write(f"{os.getpid()} {socket.gethostname()}\n")
-            self._held[self.folder] = 1
-            return self
-        raise FolderBusy(f"--out {str(self.folder)!r}: could not take its lock")
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as error:
+            raise OutputError(f"cannot lock --out folder {str(self.folder)!r}: "
+                              f"{error.strerror or error}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = self._holder()
+            os.close(fd)
+            who = f"pid {holder[0]} on {holder[1]}" if holder else "another process"
+            raise FolderBusy(f"--out {str(self.folder)!r} is in use by {who} (lock file "
+                             f"{self.path.name}); wait for it or use another --out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
+        self._held[self.folder] = [1, fd]
+        return self
 
     def __exit__(self, *exc) -> None:
-        self._held[self.folder] -= 1
-        if self._held[self.folder] == 0:
+        held = self._held[self.folder]
+        held[0] -= 1
+        if held[0] == 0:
             del self._held[self.folder]
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
+            # The file stays (unlinking a locked file lets a newcomer lock a fresh inode
+            # while a waiter holds the old one); emptied, it names no holder.
+            with contextlib.suppress(OSError):
+                os.ftruncate(held[1], 0)
+            os.close(held[1])  # releases the flock
 
     def _holder(self) -> tuple[int, str] | None:
         try:
             pid, host = self.path.read_text().split()
             return int(pid), host
         except (OSError, ValueError):
-            return None  # being written this instant, or garbage: not provably stale
-
-    @staticmethod
-    def _stale(holder: tuple[int, str]) -> bool:
-        pid, host = holder
-        if host != socket.gethostname():
-            return False
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return True
-        except PermissionError:
-            return False  # alive, owned by someone else
-        return False
+            return None  # being written this instant
 
 
 @contextlib.contextmanager

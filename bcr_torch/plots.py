@@ -64,14 +64,14 @@ def plot_folder(folder: str | Path) -> list[Path]:
     return written
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     fig.tight_layout()
     with atomic_path(path) as tmp:  # a figure is whole or absent, never half-written
         fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
     return path
 
 
-def _subplots(*grid, figsize, **kwargs):
+def figure_grid(*grid, figsize, **kwargs):
     """``(fig, axes)`` like ``pyplot.subplots``, from a bare Figure: no pyplot state and no
     backend switch, so importing or plotting never changes the caller's matplotlib setup."""
     fig = Figure(figsize=figsize)
@@ -88,7 +88,7 @@ def _indirect_panels(folder, cfg, traces, optimal):
         early = min(len(bcr["param_mean"]), 1500)  # learning happens early: show it
         t = np.arange(early) * dt
         mean, std = bcr["param_mean"][:early, 0], bcr["param_std"][:early, 0]
-        fig, ax = _subplots(figsize=(6, 3.5))
+        fig, ax = figure_grid(figsize=(6, 3.5))
         ax.plot(t, mean, color="tab:red", label="posterior mean")
         ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
                         label="+- 2 std")
@@ -98,9 +98,9 @@ def _indirect_panels(folder, cfg, traces, optimal):
                title=f"(a) estimate of F[0, 0], run 0, first {early} steps")
         ax.set_ylim(np.nanmin(mean[len(mean) // 20:]) - 0.5, np.nanmax(mean) + 0.5)
         ax.legend(fontsize=8)
-        out.append(_save(fig, folder / "fig1a_parameter_estimate.png"))
+        out.append(save_figure(fig, folder / "fig1a_parameter_estimate.png"))
 
-        fig, ax = _subplots(figsize=(6, 3.5))
+        fig, ax = figure_grid(figsize=(6, 3.5))
         sampled = bcr["gain_first"][:early, 0]
         ax.plot(t, sampled, color="tab:red", lw=0.6, label="sampled L[0, 0]")
         ax.axhline(optimal[0, 0, 0], color="black", lw=1, label="optimal L*[0, 0]")
@@ -109,12 +109,12 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.set(xlabel=unit, ylabel="gain",
                title=f"(b) sampled feedback gain, run 0, first {early} steps")
         ax.legend(fontsize=8)
-        out.append(_save(fig, folder / "fig1b_sampled_gain.png"))
+        out.append(save_figure(fig, folder / "fig1b_sampled_gain.png"))
 
         out.append(_trajectory_panels(folder, cfg, bcr, "bcr", "fig1cd_trajectories.png",
                                       "(c, d)"))
 
-    fig, axes = _subplots(1, 2, figsize=(10, 3.5))
+    fig, axes = figure_grid(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         t = np.arange(len(tr["gain_mean"])) * dt
         axes[0].plot(t, tr["gain_mean"][:, 0, 0], color=COLORS.get(key), label=LABELS.get(key))
@@ -126,7 +126,7 @@ def _indirect_panels(folder, cfg, traces, optimal):
     axes[1].set(xlabel=unit, ylabel="variance", title="(f) variance of executed gain over runs")
     for ax in axes:
         ax.legend(fontsize=8)
-    out.append(_save(fig, folder / "fig1ef_gain_over_runs.png"))
+    out.append(save_figure(fig, folder / "fig1ef_gain_over_runs.png"))
     return out
 
 
@@ -144,7 +144,7 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
     (xi, xlabel), (yi, ylabel) = plant_type.plot_axes
     if max(xi, yi) >= states.shape[-1]:  # a one-state plant: the state against time
         (xi, xlabel), (yi, ylabel) = (0, "x"), (0, "x")
-    fig, axes = _subplots(1, 2, figsize=(10, 4))
+    fig, axes = figure_grid(1, 2, figsize=(10, 4))
     for last, color, label in ((False, "tab:blue", "first 5 trials"),
                                (True, "black", "last 5 trials")):
         for i, sl in enumerate(_trial_slices(len(states), trial, 5, last)):
@@ -165,7 +165,7 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
     for ax in axes:
         if ax.get_legend_handles_labels()[0]:  # a run shorter than one trial has no lines
             ax.legend(fontsize=8)
-    return _save(fig, folder / name)
+    return save_figure(fig, folder / name)
 
 
 def _direct_panels(folder, cfg, traces):
@@ -184,7 +184,7 @@ def _learning_curves(folder, cfg, traces):
 
 
 def _draw_learning_curves(folder, cfg, traces):
-    fig, axes = _subplots(1, 2, figsize=(10, 3.5))
+    fig, axes = figure_grid(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         err = tr["gain_error"]
         mean = np.nanmean(err, axis=1)
@@ -205,7 +205,7 @@ def _draw_learning_curves(folder, cfg, traces):
     axes[1].set(xlabel=block, ylabel="mean stage cost", title=f"cost per {block}")
     for ax in axes:
         ax.legend(fontsize=8)
-    return _save(fig, folder / "learning_curves.png")
+    return save_figure(fig, folder / "learning_curves.png")
 
 
 def _regret_figure(folder, cfg, traces, optimal_cost):
@@ -222,7 +222,7 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
                        "sum of (c_t - c_t of the oracle), same noise"))
     if not panels:
         return None
-    fig, axes = _subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    fig, axes = figure_grid(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
     for ax, (baseline, baseline_lost, what) in zip(axes[0], panels, strict=True):
         drawn = False
         for key, tr in traces.items():
@@ -248,4 +248,4 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
         else:
             ax.text(0.5, 0.5, "no run with a positive regret to draw", ha="center",
                     transform=ax.transAxes)
-    return _save(fig, folder / "regret.png")
+    return save_figure(fig, folder / "regret.png")

@@ -3,7 +3,8 @@
 The estimate is calibrated on measured peaks (``/usr/bin/time -f %M`` of ``bcr run``, float64,
 one thread): the point mass (d = 24) with Kalman/UKF/CE takes about 80 d^2 numbers per run
 (posterior covariance, its temporaries, the per-run Riccati batch), a particle filter about
-11 P d more, the trace 7 numbers per run and step, plus about 350 MB for the interpreter, torch
+11 P d more, each controller's trace 7 numbers per run and step (all are kept until the
+summary, which adds about 4 more), plus about 350 MB for the interpreter, torch
 and Pyro. It is an estimate, within a factor of about 2: it refuses only what clearly cannot
 fit.
 """
@@ -22,7 +23,8 @@ __all__ = ["available_memory", "check_memory", "estimate_memory"]
 _BASE_BYTES = 350 * 2**20
 _PER_RUN_COV = 80  # numbers per run per d^2 (Gaussian posteriors and their temporaries)
 _PER_RUN_PARTICLE = 11  # numbers per run per P d (particles, weights, proposals)
-_PER_RUN_STEP = 7  # trace records per run and step
+_PER_RUN_STEP = 7  # trace records per run and step, per controller
+_SUMMARY_COPIES = 4  # (T, B) temporaries of the summary (excess, cumulative sums, masks)
 
 
 class MemoryRefused(InputError):
@@ -38,7 +40,10 @@ def estimate_memory(cfg) -> int:
     n, m = plant.state_dim, plant.control_dim
     d = {"indirect": n * (n + m), "direct": (n + m) * (n + m + 1) // 2}.get(cfg.kind,
                                                                            (n + m) ** 2)
-    numbers = _PER_RUN_COV * d * d + _PER_RUN_STEP * cfg.steps
+    # Every controller's trace stays in memory until the summary, which adds a few (T, B)
+    # temporaries of its own.
+    traces = _PER_RUN_STEP * cfg.steps * len(cfg.controllers) + _SUMMARY_COPIES * cfg.steps
+    numbers = _PER_RUN_COV * d * d + traces
     if cfg.posterior.backend == "pf":
         numbers += _PER_RUN_PARTICLE * _particles(cfg) * d
     return _BASE_BYTES + 8 * cfg.runs * numbers

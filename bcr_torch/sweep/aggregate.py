@@ -13,11 +13,12 @@ import csv
 import io
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from bcr_torch.output import atomic_path
 
 __all__ = ["METRICS", "aggregate", "cell_rows", "seed_stats", "write_atomic"]
 
@@ -36,11 +37,9 @@ OPTIONAL = ("regret_mean", "regret_vs_oracle_mean")
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temp name in the same folder, then rename over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Write ``text`` atomically (:func:`bcr_torch.output.atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def _metric(entry: dict, path: tuple[str, ...]):

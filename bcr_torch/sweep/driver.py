@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bcr_torch.output import FolderLock, make_folder
 from bcr_torch.simulate import Interrupted
 from bcr_torch.sweep.aggregate import aggregate, write_atomic
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
@@ -65,8 +66,12 @@ def run_sweep(plan: SweepPlan, out: str | Path, engine=None, retries: int = 1,
     """
     if retries < 0:
         raise SweepError(f"--retries must be >= 0, got {retries}")
-    out = Path(out)
-    engine = engine or LocalEngine()
+    out = make_folder(out)
+    with FolderLock(out):  # one driver per sweep folder; cells lock their own folders too
+        return _run_sweep(plan, out, engine or LocalEngine(), retries, quiet, runner)
+
+
+def _run_sweep(plan, out: Path, engine, retries: int, quiet: bool, runner) -> SweepReport:
     report = SweepReport()
     todo = []
     for cell in plan.cells:

@@ -155,6 +155,9 @@ def _split_top_level(text: str) -> list[str]:
     return parts
 
 
+MAX_SEEDS = 10_000  # every seed is a cell per setting, each loaded and validated up front
+
+
 def parse_seeds(text: str) -> list[int]:
     """``"0-9"`` -> 0..9, ``"0,3,7"`` -> [0, 3, 7]; items may mix (``"0-4,9"``)."""
     seeds = []
@@ -166,6 +169,9 @@ def parse_seeds(text: str) -> list[int]:
         high = int(match.group(2)) if match.group(2) is not None else low
         if high < low:
             raise SweepError(f"--seeds {text!r}: the range {item} is empty (A-B needs A <= B)")
+        if high - low + 1 + len(seeds) > MAX_SEEDS:
+            raise SweepError(f"--seeds {text!r}: more than {MAX_SEEDS} seeds; a sweep that "
+                             "large should be split")
         seeds.extend(range(low, high + 1))
     if len(set(seeds)) != len(seeds):
         raise SweepError(f"--seeds {text!r}: a seed repeats; each seed must be given once")

@@ -12,10 +12,8 @@ import json
 import math
 from pathlib import Path
 
-import matplotlib.pyplot as plt
-
 from bcr_torch.errors import InputError
-from bcr_torch.plots import COLORS, LABELS  # also selects the file-only Agg backend
+from bcr_torch.plots import COLORS, LABELS, figure_grid, save_figure
 
 __all__ = ["is_sweep_folder", "plot_sweep"]
 
@@ -60,8 +58,8 @@ def plot_sweep(folder: str | Path) -> list[Path]:
             continue
         columns = min(len(panels), 3)
         rows = math.ceil(len(panels) / columns)
-        fig, grid = plt.subplots(rows, columns, figsize=(4.6 * columns, 3.6 * rows),
-                                 squeeze=False, sharey=True)
+        fig, grid = figure_grid(rows, columns, figsize=(4.6 * columns, 3.6 * rows),
+                                squeeze=False, sharey=True)
         for ax, panel in zip(grid.flat, panels, strict=False):
             fixed = {a["key"]: label for a, label in zip(others, panel, strict=True)}
             _panel(ax, summary, metric, x_axis, fixed)
@@ -72,10 +70,7 @@ def plot_sweep(folder: str | Path) -> list[Path]:
         grid[0][0].set_ylabel(TITLES[metric])
         grid[0][0].legend(fontsize=8)
         fig.suptitle(f"{summary['experiment']} sweep: mean over seeds, 95% CI band", fontsize=10)
-        fig.tight_layout()
-        fig.savefig(folder / f"sweep_{metric}.png", dpi=110)
-        plt.close(fig)
-        written.append(folder / f"sweep_{metric}.png")
+        written.append(save_figure(fig, folder / f"sweep_{metric}.png"))
     return written
 
 

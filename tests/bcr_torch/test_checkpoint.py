@@ -129,3 +129,21 @@ def test_store_round_trip_and_clear(tmp_path):
     assert torch.equal(loaded["a"][:7], torch.arange(7.0)) and bool((loaded["a"][7:] == -1).all())
     store.clear()
     assert not (tmp_path / "ck").exists()
+
+
+def test_clear_removes_only_its_own_files(tmp_path):
+    store = CheckpointStore(tmp_path / "ck", ("a",))
+    store.save(2, {"x": torch.ones(1)}, {"a": torch.arange(4.0)})
+    (tmp_path / "ck" / "notes.txt").write_text("mine")
+    store.clear()
+    assert sorted(p.name for p in (tmp_path / "ck").iterdir()) == ["notes.txt"]
+
+
+def test_memory_estimate_counts_every_controllers_trace():
+    from bcr_torch.resources import estimate_memory
+
+    one = load_config("pointmass", ["runs=100", "steps=10000", 'controllers=["ce"]'])
+    four = load_config("pointmass", ["runs=100", "steps=10000"])
+    assert len(four.controllers) == 4
+    grow = estimate_memory(four) - estimate_memory(one)
+    assert grow == 8 * 100 * 7 * 10000 * 3  # three more traces of 7 numbers per run-step

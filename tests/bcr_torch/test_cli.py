@@ -27,6 +27,7 @@ def test_list(capsys):
     (["run", "pointmass", "--seed", "-3"], "seed must be an integer in [0, "),
     (["run", "pointmass", "--set", "task.divergence_bound=nan"], "task.divergence_bound"),
     (["run", "pointmass", "--runs", "1000000", "--controllers", "ce"], "GiB of memory"),
+    (["run", "pointmass", "--runs", "2", "--steps", "5", "--out", ""], "--out must name"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, match, capsys):
     with pytest.raises(SystemExit) as stop:
@@ -130,3 +131,45 @@ def test_a_controller_without_stabilizing_gains_says_so(tmp_path, capsys):
     warned = [line for line in capsys.readouterr().err.splitlines() if "stabilizing gain" in line]
     assert (len(warned) == 1) == (res["failed_solve_fraction"] > 0.5)
     assert res["failed_solve_fraction"] > 0.5  # this plant and prior: about 0.75
+
+
+def test_threads_flag_reaches_the_simulation(monkeypatch):
+    import sys
+
+    import torch
+
+    simulate_module = sys.modules["bcr_torch.simulate"]  # the package re-exports the function
+    seen = []
+    real = simulate_module._simulate
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(simulate_module, "_simulate", spy)
+    before = torch.get_num_threads()
+    try:
+        assert main(["run", "pointmass", "--runs", "2", "--steps", "3", "--quiet",
+                     "--controllers", "ce", "--threads", "2"]) == 0
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [2]
+
+
+def test_ctrl_c_outside_the_step_loop_is_one_line(monkeypatch, capsys):
+    import bcr_torch.experiment as experiment
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiment, "_preflight", interrupted)
+    assert main(["run", "pointmass", "--runs", "2", "--steps", "3", "--quiet"]) == 130
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "run the same command again" in err
+
+
+def test_a_zero_paper_mean_gives_no_ratio_instead_of_a_crash(capsys):
+    assert main(["run", "pointmass", "--runs", "2", "--steps", "5", "--quiet",
+                 "--controllers", "ce,bcr", "--set", "paper.bcr=[0.0, 0.1]",
+                 "--set", "paper.ce=[1.0, 0.1]"]) == 0
+    assert "ratio" in capsys.readouterr().out

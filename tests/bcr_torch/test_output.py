@@ -28,29 +28,45 @@ def _bcr(*args, **kwargs):
 
 
 def test_lock_refuses_a_second_process_and_names_the_holder(tmp_path):
+    code = ("from bcr_torch.output import FolderLock\n"
+            f"FolderLock({str(tmp_path)!r}).__enter__()")
     with FolderLock(tmp_path):
-        code = ("from bcr_torch.output import FolderLock\n"
-                f"FolderLock({str(tmp_path)!r}).__enter__()")
         other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         assert other.returncode != 0
         assert "FolderBusy" in other.stderr and f"pid {os.getpid()}" in other.stderr
         with FolderLock(tmp_path):  # re-entrant in the holding process
             pass
-        assert (tmp_path / ".bcr.lock").exists()
-    assert not (tmp_path / ".bcr.lock").exists()
+        again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert again.returncode != 0  # still held after the inner block
+    free = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert free.returncode == 0, free.stderr  # released on exit
 
 
-def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
+@pytest.mark.parametrize("content", ["dead", "empty", "garbage"])
+def test_a_lock_file_left_behind_is_no_obstacle(tmp_path, content):
     import socket
 
-    (tmp_path / ".bcr.lock").write_text(f"{dead.pid} {socket.gethostname()}\n")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    text = {"dead": f"{dead.pid} {socket.gethostname()}\n", "empty": "",
+            "garbage": "\x00\x01 not a lock"}[content]
+    (tmp_path / ".bcr.lock").write_text(text)
     with FolderLock(tmp_path):
         assert (tmp_path / ".bcr.lock").read_text().split()[0] == str(os.getpid())
-    (tmp_path / ".bcr.lock").write_text(f"{os.getpid()} some-other-host\n")
-    with pytest.raises(FolderBusy, match="some-other-host"):  # never assumed stale
+
+
+def test_the_lock_of_a_killed_holder_is_released(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom bcr_torch.output import FolderLock\n"
+        f"FolderLock({str(tmp_path)!r}).__enter__()\nprint('held', flush=True)\n"
+        "time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(FolderBusy, match=f"pid {holder.pid}"):
         FolderLock(tmp_path).__enter__()
+    holder.kill()
+    holder.wait()
+    with FolderLock(tmp_path):  # the kernel dropped the dead holder's lock
+        pass
 
 
 def test_two_runs_into_one_folder_the_second_is_refused(tmp_path):
@@ -81,7 +97,8 @@ def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_pa
     before = sorted(p.name for p in out.iterdir())
     assert main([*TINY, "--out", str(out)]) == 2
     assert "different (or unknown) config" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == before
+    # Nothing but the (released, empty) lock file: no config, checkpoint or trace written.
+    assert sorted(p.name for p in out.iterdir() if p.name != ".bcr.lock") == before
 
 
 def test_atomic_path_leaves_the_old_file_when_the_write_fails(tmp_path):

@@ -250,3 +250,30 @@ def test_bad_sweep_files_exit_2_with_one_line(text, match, tmp_path, capsys):
     assert main(["sweep", str(spec)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_a_huge_seed_range_is_refused_in_one_line():
+    with pytest.raises(SweepError, match="more than 10000 seeds"):
+        parse_seeds("0-99999999999")
+
+
+def test_a_second_driver_on_the_same_sweep_folder_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    from bcr_torch.output import FolderBusy
+
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom bcr_torch.output import FolderLock\n"
+        f"FolderLock({str(folder)!r}).__enter__()\nprint('held', flush=True)\n"
+        "time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderBusy, match=f"pid {holder.pid}"):
+            run_sweep(_plan(), folder, quiet=True)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not (folder / "cells").exists()  # refused before any cell ran
