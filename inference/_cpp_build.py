@@ -62,3 +62,71 @@ def warn_once(warned: set, key: str, message: str, stacklevel: int) -> None:
     if key not in warned:
         warned.add(key)
         warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
+
+
+class CompiledKernel:
+    """One compiled kernel: its source, its environment switch and its per-process state.
+
+    ``available()`` says whether the kernel may run: ``$ENV_VAR`` = ``auto`` (default: yes if
+    it builds), ``torch`` (never; one warning) or ``cpp`` (yes, raising if it cannot be
+    built). A failed build is tried once per process and reported in one warning.
+
+    Args:
+        name: the extension's module name; source: its ``.cpp`` file; prefix: the cache
+            sub-folder; env_var: the switch; label: what the kernel is, for messages
+            (e.g. "Riccati kernel"); fallback: what runs instead (e.g. "solve_dare runs the
+            pure-torch solver"); owner: the warning's prefix; error: the exception class for
+            a bad switch value.
+    """
+
+    BACKENDS = ("auto", "torch", "cpp")
+
+    def __init__(self, name: str, source: Path, prefix: str, env_var: str, label: str,
+                 fallback: str, owner: str, error: type[Exception]):
+        self.name, self.source, self.prefix, self.env_var = name, source, prefix, env_var
+        self.label, self.fallback, self.owner, self.error = label, fallback, owner, error
+        self.state: dict[str, object] = {"loaded": False, "error": None, "warned": set()}
+
+    def cache_dir(self) -> Path:
+        """The build folder for this torch, Python and kernel source."""
+        return cache_dir(self.source, self.prefix)
+
+    def load(self, verbose: bool = False) -> None:
+        """Build (first time) and load the kernel into this process; raise if that fails."""
+        if self.state["loaded"]:
+            return
+        build_and_load(self.name, self.source, self.cache_dir(), verbose)
+        self.state["loaded"] = True
+
+    def backend(self) -> str:
+        """The backend asked for by the environment switch (``auto`` when unset)."""
+        value = os.environ.get(self.env_var, "auto").strip().lower() or "auto"
+        if value not in self.BACKENDS:
+            raise self.error(f"{self.env_var} must be one of {', '.join(self.BACKENDS)}, "
+                             f"got {value!r}")
+        return value
+
+    def available(self) -> bool:
+        """Whether the kernel may run: not switched off, and built and loaded (tried once)."""
+        choice = self.backend()
+        if choice == "torch":
+            self._warn_once("env", f"{self.owner}: {self.env_var}=torch, {self.fallback}")
+            return False
+        if not self.state["loaded"] and self.state["error"] is None:
+            try:
+                self.load()
+            except Exception as exc:  # no compiler, no ninja, a read-only cache: fall back
+                self.state["error"] = exc
+        error = self.state["error"]
+        if error is not None:
+            if choice == "cpp":
+                raise RuntimeError(f"{self.env_var}=cpp but the {self.label} could not be "
+                                   f"built: {error}") from error
+            first = str(error).strip().splitlines() or [type(error).__name__]
+            self._warn_once("build", f"{self.owner}: compiled {self.label} unavailable "
+                                     f"({first[0][:200]}); {self.fallback}")
+            return False
+        return True
+
+    def _warn_once(self, key: str, message: str) -> None:
+        warn_once(self.state["warned"], key, message, stacklevel=4)

@@ -17,7 +17,6 @@ or a failed build, one warning says so, once per process.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
@@ -27,54 +26,12 @@ from inference.errors import InferenceInputError
 
 SOURCE = Path(__file__).parent / "csrc" / "kalman.cpp"
 NAME = "inference_kalman"
-BACKENDS = ("auto", "torch", "cpp")
 
-_state: dict[str, object] = {"loaded": False, "error": None, "warned": set()}
-
-
-def cache_dir() -> Path:
-    """The build folder for this torch, Python and kernel source."""
-    return _cpp_build.cache_dir(SOURCE, "kalman")
-
-
-def load(verbose: bool = False) -> None:
-    """Build (first time) and load the kernel into this process; raise if that fails."""
-    if _state["loaded"]:
-        return
-    _cpp_build.build_and_load(NAME, SOURCE, cache_dir(), verbose)
-    _state["loaded"] = True
-
-
-def backend() -> str:
-    """The backend asked for by ``BCR_KALMAN_BACKEND`` (``auto`` when unset)."""
-    value = os.environ.get("BCR_KALMAN_BACKEND", "auto").strip().lower() or "auto"
-    if value not in BACKENDS:
-        raise InferenceInputError(f"BCR_KALMAN_BACKEND must be one of {', '.join(BACKENDS)}, "
-                                  f"got {value!r}")
-    return value
-
-
-def available() -> bool:
-    """Whether the kernel may run: not switched off, and built and loaded (tried once)."""
-    choice = backend()
-    if choice == "torch":
-        _warn_once("env", "inference: BCR_KALMAN_BACKEND=torch, the Kalman filter runs its "
-                          "pure-torch step")
-        return False
-    if not _state["loaded"] and _state["error"] is None:
-        try:
-            load()
-        except Exception as exc:  # no compiler, no ninja, a read-only cache: fall back
-            _state["error"] = exc
-    if _state["error"] is not None:
-        if choice == "cpp":
-            raise RuntimeError("BCR_KALMAN_BACKEND=cpp but the Kalman kernel could not be "
-                               f"built: {_state['error']}") from _state["error"]
-        first = str(_state["error"]).strip().splitlines() or [type(_state["error"]).__name__]
-        _warn_once("build", "inference: compiled Kalman kernel unavailable "
-                            f"({first[0][:200]}); the Kalman filter runs its pure-torch step")
-        return False
-    return True
+KERNEL = _cpp_build.CompiledKernel(
+    NAME, SOURCE, "kalman", "BCR_KALMAN_BACKEND", "Kalman kernel",
+    "the Kalman filter runs its pure-torch step", "inference", InferenceInputError)
+cache_dir, load, backend, available = (KERNEL.cache_dir, KERNEL.load, KERNEL.backend,
+                                       KERNEL.available)
 
 
 def _batched(t: torch.Tensor, batch: torch.Size, n: int, shape: tuple[int, ...]) -> torch.Tensor:
@@ -115,7 +72,3 @@ def kron_step(
     )
     new_mean, new_cov, shift = torch.ops.inference_kalman.kron_step(*args)
     return new_mean.view(*batch, d), new_cov.view(*batch, d, d), shift.view(*batch, d)
-
-
-def _warn_once(key: str, message: str) -> None:
-    _cpp_build.warn_once(_state["warned"], key, message, stacklevel=6)

@@ -419,8 +419,8 @@ def test_large_systems_run_on_the_torch_path(backend):
 def test_backend_switch_and_fallback_warn_once(backend, monkeypatch):
     A, B, Q, R = random_systems((3,), 2, 1, seed=32)
     X_ref = scipy_dare(A, B, Q, R)
-    monkeypatch.setattr(riccati_kernel, "_state", {"loaded": False, "warned": set(),
-                                                   "error": RuntimeError("no compiler")})
+    monkeypatch.setattr(riccati_kernel.KERNEL, "state", {"loaded": False, "warned": set(),
+                                                         "error": RuntimeError("no compiler")})
     monkeypatch.setenv("BCR_RICCATI_BACKEND", "auto")
     with pytest.warns(RuntimeWarning, match="kernel unavailable .no compiler.; solve_dare runs "
                                             "the pure-torch solver"):

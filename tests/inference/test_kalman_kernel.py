@@ -173,12 +173,12 @@ def test_float32_and_other_models_run_the_torch_step(kernel, monkeypatch):
 def test_backend_switch_and_fallback_warn_once(monkeypatch):
     model, z, y = _problem((3,), 2, 3, 1)
     reference = _filter(model, (3,), None)
-    monkeypatch.setitem(_kalman_kernel._state, "warned", set())  # earlier tests warned already
+    monkeypatch.setitem(_kalman_kernel.KERNEL.state, "warned", set())  # earlier tests warned
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "torch")
     with pytest.warns(RuntimeWarning, match="BCR_KALMAN_BACKEND=torch"):
         reference.update(y[0], z[0])
-    monkeypatch.setattr(_kalman_kernel, "_state", {"loaded": False, "warned": set(),
-                                                   "error": RuntimeError("no compiler")})
+    monkeypatch.setattr(_kalman_kernel.KERNEL, "state", {"loaded": False, "warned": set(),
+                                                         "error": RuntimeError("no compiler")})
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "auto")
     f = _filter(model, (3,), None)
     with pytest.warns(RuntimeWarning, match="Kalman kernel unavailable .no compiler.; the "
