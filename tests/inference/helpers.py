@@ -76,3 +76,13 @@ def textbook_kalman(h, y, noise_cov, prior_mean, prior_cov, drift_cov=None, rm_a
         if rm_alpha is not None:
             omega = (1 - rm_alpha) * omega + rm_alpha * shift[..., :, None] * shift[..., None, :]
     return mean, cov
+
+
+def assert_matches_reference(mean, cov, ref_mean, ref_cov, tol: float) -> None:
+    """Posterior ``mean`` `(*b, d)` within ``tol`` reference sd of ``ref_mean`` in every entry,
+    and ``cov`` `(*b, d, d)` within a relative Frobenius error ``tol`` of ``ref_cov``."""
+    mean, cov = np.asarray(mean), np.asarray(cov)
+    sd = np.sqrt(np.diagonal(ref_cov, axis1=-2, axis2=-1))
+    assert float(np.abs((mean - ref_mean) / sd).max()) < tol
+    rel = np.linalg.norm(cov - ref_cov, axis=(-2, -1)) / np.linalg.norm(ref_cov, axis=(-2, -1))
+    assert float(rel.max()) < tol

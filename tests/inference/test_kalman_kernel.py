@@ -15,7 +15,11 @@ import torch
 
 import inference as inf
 from inference import _kalman_kernel
-from tests.inference.helpers import information_form_posterior, textbook_kalman
+from tests.inference.helpers import (
+    assert_matches_reference,
+    information_form_posterior,
+    textbook_kalman,
+)
 
 F64 = torch.float64
 
@@ -148,11 +152,7 @@ def test_the_compiled_step_is_the_closed_form_posterior(backend, kc, drift):
         mean, cov = textbook_kalman(*args, drift_cov=1e-3 * np.eye(d), rm_alpha=0.05)
     else:
         mean, cov = information_form_posterior(*args)
-    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
-    assert float(np.abs((f.mean.numpy() - mean) / sd).max()) < 1e-8
-    rel = np.linalg.norm(f.covariance.numpy() - cov, axis=(-2, -1)) / np.linalg.norm(
-        cov, axis=(-2, -1))
-    assert float(rel.max()) < 1e-8
+    assert_matches_reference(f.mean.numpy(), f.covariance.numpy(), mean, cov, 1e-8)
 
 
 def test_float32_and_other_models_run_the_torch_step(kernel, monkeypatch):

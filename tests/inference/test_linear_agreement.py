@@ -8,6 +8,7 @@ import torch
 
 import inference as inf
 from tests.inference.helpers import (
+    assert_matches_reference,
     information_form_posterior,
     random_linear_problem,
     textbook_kalman,
@@ -48,11 +49,7 @@ def test_the_kalman_reference_is_the_closed_form_posterior(d, k, drift):
         mean, cov = textbook_kalman(*args, drift_cov=1e-4 * np.eye(d), rm_alpha=0.05)
     else:
         mean, cov = information_form_posterior(*args)
-    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
-    assert float(np.abs((exact.mean.numpy() - mean) / sd).max()) < 1e-8
-    rel = np.linalg.norm(exact.covariance.numpy() - cov, axis=(-2, -1)) / np.linalg.norm(
-        cov, axis=(-2, -1))
-    assert float(rel.max()) < 1e-8
+    assert_matches_reference(exact.mean.numpy(), exact.covariance.numpy(), mean, cov, 1e-8)
 
 
 @pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
