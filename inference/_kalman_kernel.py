@@ -1,18 +1,23 @@
 """The compiled CPU kernel of the Kalman filter's Kronecker step: build, cache, load, choose.
 
-``csrc/kalman.cpp`` registers the torch operator ``inference_kalman::kron_step``
-(``torch.library``): the whole :class:`~inference.kalman.KalmanFilter` step for a
+``csrc/kalman.cpp`` registers the torch operators ``inference_kalman::kron_step`` and
+``inference_kalman::cholesky`` (``torch.library``). ``kron_step`` is the whole
+:class:`~inference.kalman.KalmanFilter` step for a
 :class:`~inference.models.KroneckerObservation` (predict with the drift covariance, H P, S and
 the innovation from P's rows weighted by z, Cholesky of S, the symmetric downdate,
-symmetrise), fused per run. It is compiled on first use and cached by
-:mod:`inference._cpp_build` (``torch.utils.cpp_extension``, a C++ compiler and ninja; cache in
-``$XDG_CACHE_HOME/bcr-torch`` or ``~/.cache/bcr-torch``, ``BCR_TORCH_CACHE`` overrides).
+symmetrise, optionally the Robbins-Monro drift adaptation, and the per-run finiteness test of
+the commit), fused per run. ``cholesky`` factorises a batch of small float64 matrices:
+:func:`inference._linalg.robust_cholesky` (every Gaussian backend's sampling) uses it where
+it applies. Both are compiled on first use and cached by :mod:`inference._cpp_build`
+(``torch.utils.cpp_extension``, a C++ compiler and ninja; cache in ``$XDG_CACHE_HOME/bcr-torch``
+or ``~/.cache/bcr-torch``, ``BCR_TORCH_CACHE`` overrides).
 
-It applies to float64 CPU filters with a KroneckerObservation; everything else (float32
-included) runs the pure-torch step. ``BCR_KALMAN_BACKEND`` chooses: ``auto`` (default: the
-kernel where it applies, else torch), ``torch`` (never the kernel), ``cpp`` (the kernel where
-it applies, raising if it cannot be built). When the torch path runs because of the variable
-or a failed build, one warning says so, once per process.
+``kron_step`` applies to float64 CPU filters with a KroneckerObservation, ``cholesky`` to
+float64 CPU matrices without gradients; everything else (float32 included) runs the
+pure-torch path. ``BCR_KALMAN_BACKEND`` chooses: ``auto`` (default: the kernel where it
+applies, else torch), ``torch`` (never the kernel), ``cpp`` (the kernel where it applies,
+raising if it cannot be built). When the torch path runs because of the variable or a failed
+build, one warning says so, once per process.
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ NAME = "inference_kalman"
 
 KERNEL = _cpp_build.CompiledKernel(
     NAME, SOURCE, "kalman", "BCR_KALMAN_BACKEND", "Kalman kernel",
-    "the Kalman filter runs its pure-torch step", "inference", InferenceInputError)
+    "the Kalman filter and the Cholesky factorisations run on torch", "inference",
+    InferenceInputError)
 cache_dir, load, backend, available = (KERNEL.cache_dir, KERNEL.load, KERNEL.backend,
                                        KERNEL.available)
 
@@ -48,17 +54,22 @@ def kron_step(
     noise_cov: torch.Tensor,
     z: torch.Tensor,
     y: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    alpha: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """One fused Kalman step for ``y = Theta z + xi``, ``theta = vec(Theta)`` row-major.
 
     Args:
         mean: `(*b, d)`; cov: `(*b, d, d)`; drift_cov: `(d, d)`, `(*b, d, d)` or None;
         noise_cov: `(k, k)` or `(*b, k, k)`; z: `(*b, c)`; y: `(*b, k)`, d = k c; float64
         on the CPU.
+        alpha: the Robbins-Monro step of an adapted drift covariance (needs ``drift_cov``),
+            or None to leave the drift alone.
 
     Returns:
-        ``(new mean (*b, d), new cov (*b, d, d), mean shift (*b, d))``; a run whose S is not
-        numerically positive definite is NaN in all three.
+        ``(new mean (*b, d), new cov (*b, d, d), mean shift (*b, d), adapted drift
+        (1 - alpha) Omega + alpha s s^T (*b, d, d) or None, finite (*b,) bool)``: a run whose
+        S is not numerically positive definite is NaN in its mean, cov and shift; ``finite``
+        is False where any of the run's outputs is not finite.
     """
     batch, d, k, c = mean.shape[:-1], mean.shape[-1], y.shape[-1], z.shape[-1]
     n = batch.numel()
@@ -69,6 +80,22 @@ def kron_step(
         _batched(noise_cov, batch, n, (k, k)),
         z.expand(*batch, c).reshape(n, c).contiguous(),
         y.expand(*batch, k).reshape(n, k).contiguous(),
+        None if alpha is None else float(alpha),
     )
-    new_mean, new_cov, shift = torch.ops.inference_kalman.kron_step(*args)
-    return new_mean.view(*batch, d), new_cov.view(*batch, d, d), shift.view(*batch, d)
+    new_mean, new_cov, shift, drift, finite = torch.ops.inference_kalman.kron_step(*args)
+    drift = None if alpha is None else drift.view(*batch, d, d)
+    return (new_mean.view(*batch, d), new_cov.view(*batch, d, d), shift.view(*batch, d), drift,
+            finite.view(batch))
+
+
+def cholesky(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.linalg.cholesky_ex(a)`` for float64 CPU `(*b, d, d)`, compiled.
+
+    Returns:
+        ``(L (*b, d, d) lower, zeros above the diagonal; info (*b,) int32)``: info is 0 where
+        the factor exists, else j + 1 for the first pivot j that is not positive (L is then
+        incomplete), as in cholesky_ex.
+    """
+    batch, d = a.shape[:-2], a.shape[-1]
+    factor, info = torch.ops.inference_kalman.cholesky(a.reshape(-1, d, d).contiguous())
+    return factor.view(*batch, d, d), info.view(batch)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["symmetrize", "robust_cholesky", "is_positive_definite", "batched_mv"]
+from inference import _kalman_kernel
+
+__all__ = ["symmetrize", "cholesky_ex", "robust_cholesky", "is_positive_definite", "batched_mv"]
 
 
 def symmetrize(a: torch.Tensor) -> torch.Tensor:
@@ -22,13 +24,27 @@ def is_positive_definite(a: torch.Tensor) -> bool:
     return bool((info == 0).all())
 
 
+def cholesky_ex(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.linalg.cholesky_ex(a)`` for symmetric `(*batch, d, d)`: ``(L, info (*batch,))``.
+
+    float64 CPU matrices without gradients go through the compiled factorisation
+    (:func:`inference._kalman_kernel.cholesky`, the same numbers to round-off, about 3x
+    faster on 100 24 x 24 matrices); the rest, or ``BCR_KALMAN_BACKEND=torch``, through torch.
+    """
+    if (a.dtype == torch.float64 and a.device.type == "cpu" and a.dim() >= 2
+            and a.numel() > 0 and not (a.requires_grad and torch.is_grad_enabled())
+            and _kalman_kernel.available()):
+        return _kalman_kernel.cholesky(a)
+    return torch.linalg.cholesky_ex(a)
+
+
 def robust_cholesky(a: torch.Tensor, max_tries: int = 6) -> torch.Tensor:
     """Lower Cholesky factor `(*batch, d, d)` of a symmetric PSD `(*batch, d, d)`.
 
     Matrices that round-off made slightly indefinite get a growing diagonal jitter
     (1e-12, 1e-10, ... times their mean diagonal); only those matrices are touched.
     """
-    factor, info = torch.linalg.cholesky_ex(a)
+    factor, info = cholesky_ex(a)
     if bool((info == 0).all()):
         return factor
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
@@ -36,7 +52,7 @@ def robust_cholesky(a: torch.Tensor, max_tries: int = 6) -> torch.Tensor:
     jitter = 1e-12
     for _ in range(max_tries):
         bad = (info != 0)[..., None, None]
-        retry, retry_info = torch.linalg.cholesky_ex(a + jitter * scale * eye)
+        retry, retry_info = cholesky_ex(a + jitter * scale * eye)
         factor = torch.where(bad, retry, factor)
         info = torch.where(info != 0, retry_info, info)
         if bool((info == 0).all()):

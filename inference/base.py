@@ -237,13 +237,17 @@ class Filter(ABC):
         drift_state = {k: self._state[k] for k in self._drift_keys()}
         drift_cov = None if self.drift is None else self.drift.covariance(drift_state)
         with torch.no_grad():
-            new_state, mean_shift = self._step(self._state, observation, context, drift_cov)
-            if self.drift is not None:
+            new_state, mean_shift, *known = self._step(self._state, observation, context,
+                                                       drift_cov)
+            if self.drift is not None and not drift_state.keys() <= new_state.keys():
                 new_state.update(self.drift.adapt(drift_state, mean_shift))
-            # A sum is non-finite iff some entry is (inf - inf is NaN) or it overflows (then
-            # the run is rejected too); cheaper than isfinite on every entry.
-            sums = [v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values()]
-            finite = torch.isfinite(functools.reduce(torch.add, sums))
+            if known:  # the step tested its own outputs (a fused kernel)
+                finite = known[0]
+            else:
+                # A sum is non-finite iff some entry is (inf - inf is NaN) or it overflows
+                # (then the run is rejected too); cheaper than isfinite on every entry.
+                sums = [v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values()]
+                finite = torch.isfinite(functools.reduce(torch.add, sums))
             keep = finite if mask is None else finite & mask
             if bool(keep.all()):
                 self._state = {key: new_state[key] for key in self._state}
@@ -328,7 +332,10 @@ class Filter(ABC):
         """One predict-correct step on canonical inputs for every run.
 
         Returns the new state (same keys as the backend's own state, drift keys excluded)
-        and the posterior mean change `(*batch, d)` used by an adaptive drift.
+        and the posterior mean change `(*batch, d)` used by an adaptive drift. A fused step
+        may also return the adapted drift keys itself (then :meth:`Drift.adapt` is not
+        called) and, as a third element, `(*batch,)` bool: the runs whose every new state
+        entry is finite (then the commit does not test them again).
         """
 
     @abstractmethod
@@ -418,4 +425,6 @@ class GaussianFilter(Filter):
         noise = torch.randn(
             *sample_shape, *mean.shape, generator=generator, dtype=self.dtype, device=self.device
         )
+        if mean.dim() == 2 and noise.dim() == 2:  # one draw per run: one fused op
+            return torch.baddbmm(mean.unsqueeze(-1), tril, noise.unsqueeze(-1)).squeeze(-1)
         return mean + (tril @ noise.unsqueeze(-1)).squeeze(-1)

@@ -64,6 +64,12 @@ class Drift:
         """State after an update whose posterior-mean change was ``mean_shift`` `(*batch, d)`."""
         return state
 
+    @property
+    def innovation_step(self) -> float | None:
+        """alpha where :meth:`adapt` is ``drift_cov <- (1 - alpha) drift_cov + alpha s s^T``
+        (a backend's fused step may then apply it itself), else None."""
+        return None
+
 
 class RandomWalkDrift(Drift):
     """Fixed random-walk covariance Omega `(d, d)` or `(*batch, d, d)`, symmetric PSD."""
@@ -109,6 +115,10 @@ class RobbinsMonroDrift(Drift):
 
     def covariance(self, state):
         return state["drift_cov"]
+
+    @property
+    def innovation_step(self) -> float:
+        return self.alpha
 
     def adapt(self, state, mean_shift):
         cov = state["drift_cov"]

@@ -42,9 +42,17 @@ class KalmanFilter(GaussianFilter):
         if (isinstance(self.model, KroneckerObservation) and self.dtype == torch.float64
                 and self.device.type == "cpu" and _kalman_kernel.available()):
             r = self.model.noise_covariance(self.dtype, self.device)
-            new_mean, new_cov, shift = _kalman_kernel.kron_step(
-                mean, cov, drift_cov, r, context.to(self.dtype), observation)
-            return {"mean": new_mean, "cov": new_cov}, shift
+            # A Robbins-Monro drift is adapted inside the kernel (one pass less over the
+            # (B, d, d) drift covariances), and the kernel tests its outputs' finiteness.
+            alpha = None if self.drift is None else self.drift.innovation_step
+            if alpha is not None and "drift_cov" not in state:
+                alpha = None
+            new_mean, new_cov, shift, drift, finite = _kalman_kernel.kron_step(
+                mean, cov, drift_cov, r, context.to(self.dtype), observation, alpha)
+            new_state = {"mean": new_mean, "cov": new_cov}
+            if drift is not None:
+                new_state["drift_cov"] = drift
+            return new_state, shift, finite
         owned = drift_cov is not None  # cov is then a temporary of ours: downdate it in place
         if owned:
             cov = cov + drift_cov

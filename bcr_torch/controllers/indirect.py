@@ -173,6 +173,10 @@ class BayesianControlRule(IndirectController):
 
     def _update_gain(self):
         gain, ok = self._sampled_gains()
+        if bool(ok.all()):  # the usual step: every run adopts its sample's gain
+            self.gain = gain
+            self.new_models += 1
+            return
         self.gain = torch.where(ok[:, None, None], gain, self.gain)
         self.failed_solves += (~ok).long()
         self.new_models += ok.long()

@@ -1,7 +1,9 @@
 // Compiled CPU kernel of the Kalman filter's KroneckerObservation step (inference/kalman.py):
 // predict P + Omega, H P and S = H P H^T + R from P's rows weighted by z (H = kron(I_k, z^T)
 // is never built), the innovation, Cholesky of S, the whitened gain W = L^-1 H P, the mean
-// shift W^T L^-1 nu and the symmetric downdate P - W^T W, symmetrised -- one run at a time.
+// shift W^T L^-1 nu and the symmetric downdate P - W^T W, symmetrised, then (optionally) the
+// Robbins-Monro drift adaptation and the commit's finiteness test -- one run at a time. Also a
+// batched Cholesky factorisation of small matrices (inference._linalg.cholesky_ex).
 //
 // Hand-written because no maintained library fuses this: torch runs each of these steps as
 // a batched op that makes its own pass over the (B, d, d) covariances (the update is bound by
@@ -10,8 +12,9 @@
 // touch each other: a run whose S is not numerically positive definite gets NaN in all its
 // outputs (the torch path does the same), so Filter.update rejects it alone and flags ok.
 //
-// Registered as the torch operator inference_kalman::kron_step (torch.library); built on
-// first use by inference/_kalman_kernel.py with torch.utils.cpp_extension.
+// Registered as the torch operators inference_kalman::kron_step and ::cholesky
+// (torch.library); built on first use by inference/_kalman_kernel.py with
+// torch.utils.cpp_extension.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -43,8 +46,8 @@ Operand operand(const at::Tensor& t, int64_t N, int64_t rows, int64_t cols, cons
   return Operand{t.data_ptr<double>(), t.size(0) == 1 ? 0 : rows * cols};
 }
 
-// One run. P (d x d) is the predicted covariance, written in place into Pn; HP, W (k x d) and
-// S (k x k), nu (k) are scratch. Returns false when S's Cholesky fails.
+// One run. P (d x d) is the predicted covariance, written in place into cov_out; HP, W
+// (k x d) and S (k x k), nu (k) are scratch. Returns false when S's Cholesky fails.
 bool step_one(const double* mean, const double* cov, const double* drift, const double* R,
               const double* z, const double* y, int64_t k, int64_t c, double* mean_out,
               double* cov_out, double* shift_out, double* HP, double* S, double* nu) {
@@ -128,11 +131,39 @@ bool step_one(const double* mean, const double* cov, const double* drift, const 
   return true;
 }
 
+// Robbins-Monro adaptation of the drift covariance, as inference.drift.RobbinsMonroDrift:
+// Omega_out = (1 - alpha) Omega + alpha s s^T for the run's mean shift s (d). Fused here
+// because on the torch side it is one more full pass over the (B, d, d) drift covariances.
+void adapt_drift(const double* __restrict drift, const double* __restrict shift, double alpha,
+                 int64_t d, double* __restrict out) {
+  const double keep = 1.0 - alpha;
+  for (int64_t a = 0; a < d; ++a) {
+    const double sa = alpha * shift[a];
+    for (int64_t b = 0; b < d; ++b) out[a * d + b] = keep * drift[a * d + b] + sa * shift[b];
+  }
+}
+
+// Sum of the run's outputs: non-finite iff some entry is (inf - inf is NaN) or it overflows,
+// the test Filter.update applies to every backend's new state (one fused pass here). Four
+// independent partial sums: one running sum is a chain of dependent adds (latency-bound,
+// about 1.5 us per run at d = 24); four lanes vectorise.
+double output_sum(const double* a, int64_t size) {
+  double s[4] = {0.0, 0.0, 0.0, 0.0};
+  int64_t i = 0;
+  for (; i + 4 <= size; i += 4)
+    for (int lane = 0; lane < 4; ++lane) s[lane] += a[i + lane];
+  for (; i < size; ++i) s[0] += a[i];
+  return (s[0] + s[1]) + (s[2] + s[3]);
+}
+
 // mean (N, d), cov (N, d, d), drift (1 or N, d, d) or none, R (1 or N, k, k), z (N, c),
-// y (N, k), all contiguous float64 -> (new mean (N, d), new cov (N, d, d), shift (N, d)).
-std::tuple<at::Tensor, at::Tensor, at::Tensor> kron_step_cpu(
+// y (N, k), all contiguous float64, alpha: the Robbins-Monro step (none: the drift is not
+// adapted) -> (new mean (N, d), new cov (N, d, d), shift (N, d), adapted drift (N, d, d)
+// or empty, finite (N,) bool: every output of the run finite).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> kron_step_cpu(
     const at::Tensor& mean, const at::Tensor& cov, const std::optional<at::Tensor>& drift,
-    const at::Tensor& R, const at::Tensor& z, const at::Tensor& y) {
+    const at::Tensor& R, const at::Tensor& z, const at::Tensor& y,
+    std::optional<double> alpha) {
   TORCH_CHECK(mean.dim() == 2 && z.dim() == 2 && y.dim() == 2,
               "inference_kalman::kron_step: mean, z and y must be (batch, size) tensors");
   const int64_t N = mean.size(0), d = mean.size(1), c = z.size(1), k = y.size(1);
@@ -145,13 +176,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> kron_step_cpu(
   TORCH_CHECK(p.step != 0 || N == 1, "inference_kalman::kron_step: cov needs one per run");
   Operand q{nullptr, 0};
   if (drift) q = operand(*drift, N, d, d, "drift");
+  TORCH_CHECK(!alpha || q.data, "inference_kalman::kron_step: alpha needs a drift");
   at::Tensor mean_out = at::empty({N, d}, mean.options());
   at::Tensor cov_out = at::empty({N, d, d}, mean.options());
   at::Tensor shift = at::empty({N, d}, mean.options());
+  at::Tensor drift_out = at::empty({alpha ? N : 0, d, d}, mean.options());
+  at::Tensor finite = at::empty({N}, mean.options().dtype(at::kBool));
   const double *mp = mean.data_ptr<double>(), *zp = z.data_ptr<double>(),
                *yp = y.data_ptr<double>();
   double *mo = mean_out.data_ptr<double>(), *co = cov_out.data_ptr<double>(),
-         *so = shift.data_ptr<double>();
+         *so = shift.data_ptr<double>(), *dout = drift_out.data_ptr<double>();
+  bool* fo = finite.data_ptr<bool>();
+  const double a = alpha ? *alpha : 0.0;
   // Each run is independent; at::parallel_for follows torch.set_num_threads.
   at::parallel_for(0, N, 8, [&](int64_t begin, int64_t end) {
     std::vector<double> scratch(k * d + k * k + k);
@@ -160,19 +196,80 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> kron_step_cpu(
       double *m_i = mo + i * d, *c_i = co + i * d * d, *s_i = so + i * d;
       if (!step_one(mp + i * d, p.at(i), q.data ? q.at(i) : nullptr, r.at(i), zp + i * c,
                     yp + i * k, k, c, m_i, c_i, s_i, HP, S, nu)) {
-        for (int64_t a = 0; a < d; ++a) m_i[a] = s_i[a] = kNan;
-        for (int64_t a = 0; a < d * d; ++a) c_i[a] = kNan;
+        for (int64_t b = 0; b < d; ++b) m_i[b] = s_i[b] = kNan;
+        for (int64_t b = 0; b < d * d; ++b) c_i[b] = kNan;
+      }
+      double total = output_sum(m_i, d) + output_sum(c_i, d * d);
+      if (alpha) {
+        double* o_i = dout + i * d * d;
+        adapt_drift(q.at(i), s_i, a, d, o_i);
+        total += output_sum(o_i, d * d);
+      }
+      fo[i] = std::isfinite(total);
+    }
+  });
+  return {mean_out, cov_out, shift, drift_out, finite};
+}
+
+// Lower Cholesky factor of each symmetric (N, d, d) matrix, reading its lower triangle (as
+// LAPACK's potrf), zeros above the diagonal; info (N,) int32 as torch.linalg.cholesky_ex: 0,
+// or j + 1 for the first pivot j that is not positive or NaN. Hand-written because
+// torch's batched cholesky_ex calls LAPACK once per small matrix and adds layout copies and
+// a tril pass (about 2 us per 24 x 24 matrix). Right-looking (outer-product) order with the
+// pivot column copied to a contiguous vector, so the inner loop runs along a row with
+// independent entries and vectorises without reassociation; each entry receives its
+// subtractions in the order k = 0, 1, ..., as in the left-looking dot-product form.
+std::tuple<at::Tensor, at::Tensor> cholesky_cpu(const at::Tensor& A) {
+  TORCH_CHECK(A.scalar_type() == at::kDouble && A.dim() == 3 && A.is_contiguous() &&
+                  A.size(1) == A.size(2),
+              "inference_kalman::cholesky: A must be a contiguous float64 (batch, d, d) tensor");
+  const int64_t N = A.size(0), d = A.size(1);
+  at::Tensor L = at::empty({N, d, d}, A.options());
+  at::Tensor info = at::zeros({N}, A.options().dtype(at::kInt));
+  const double* ap = A.data_ptr<double>();
+  double* lp = L.data_ptr<double>();
+  int32_t* ip = info.data_ptr<int32_t>();
+  at::parallel_for(0, N, 8, [&](int64_t begin, int64_t end) {
+    std::vector<double> col(d);
+    for (int64_t n = begin; n < end; ++n) {
+      const double* a = ap + n * d * d;
+      double* l = lp + n * d * d;
+      for (int64_t i = 0; i < d; ++i)
+        for (int64_t j = 0; j < d; ++j) l[i * d + j] = j <= i ? a[i * d + j] : 0.0;
+      for (int64_t k = 0; k < d; ++k) {
+        const double pivot = l[k * d + k];
+        if (!(pivot > 0.0)) {  // as LAPACK: not positive or NaN (an inf pivot passes)
+          ip[n] = static_cast<int32_t>(k + 1);
+          break;
+        }
+        const double lkk = std::sqrt(pivot);
+        l[k * d + k] = lkk;
+        for (int64_t i = k + 1; i < d; ++i) {
+          l[i * d + k] /= lkk;
+          col[i] = l[i * d + k];
+        }
+        // Trailing update of the lower triangle: l[i][j] -= l[i][k] l[j][k], k < j <= i.
+        for (int64_t i = k + 1; i < d; ++i) {
+          const double lik = col[i];
+          double* row = l + i * d;
+          for (int64_t j = k + 1; j <= i; ++j) row[j] -= lik * col[j];
+        }
       }
     }
   });
-  return {mean_out, cov_out, shift};
+  return {L, info};
 }
 
 }  // namespace
 
 TORCH_LIBRARY(inference_kalman, m) {
-  m.def("kron_step(Tensor mean, Tensor cov, Tensor? drift, Tensor R, Tensor z, Tensor y) -> "
-        "(Tensor mean, Tensor cov, Tensor shift)");
+  m.def("kron_step(Tensor mean, Tensor cov, Tensor? drift, Tensor R, Tensor z, Tensor y, "
+        "float? alpha) -> (Tensor mean, Tensor cov, Tensor shift, Tensor drift_out, "
+        "Tensor finite)");
+  m.def("cholesky(Tensor A) -> (Tensor L, Tensor info)");
 }
 
-TORCH_LIBRARY_IMPL(inference_kalman, CPU, m) { m.impl("kron_step", &kron_step_cpu); }
+TORCH_LIBRARY_IMPL(inference_kalman, CPU, m) {
+  m.impl("kron_step", &kron_step_cpu);
+  m.impl("cholesky", &cholesky_cpu);
+}

@@ -182,7 +182,8 @@ def test_backend_switch_and_fallback_warn_once(monkeypatch):
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "auto")
     f = _filter(model, (3,), None)
     with pytest.warns(RuntimeWarning, match="Kalman kernel unavailable .no compiler.; the "
-                                            "Kalman filter runs its pure-torch step"):
+                                            "Kalman filter and the Cholesky factorisations "
+                                            "run on torch"):
         f.update(y[0], z[0])
     assert torch.equal(f.mean, reference.mean)
     with warnings.catch_warnings():
@@ -194,3 +195,59 @@ def test_backend_switch_and_fallback_warn_once(monkeypatch):
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "fortran")
     with pytest.raises(inf.InferenceInputError, match="BCR_KALMAN_BACKEND must be one of"):
         _filter(model, (3,), None).update(y[0], z[0])
+
+
+def _spd(batch, d, seed):
+    gen = torch.Generator().manual_seed(seed)
+    a = torch.randn(*batch, d, d + 3, generator=gen, dtype=F64)
+    return a @ a.mT / (d + 3)
+
+
+@pytest.mark.parametrize("d", [1, 2, 5, 24, 40])
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)], ids=str)
+def test_compiled_cholesky_is_lapacks(kernel, d, batch):
+    """Against torch.linalg.cholesky_ex (LAPACK): the same lower factor to round-off, exact
+    zeros above the diagonal, and LAPACK's info (first failing pivot + 1) where a matrix is
+    indefinite or holds a NaN."""
+    a = _spd(batch, d, seed=d)
+    factor, info = _kalman_kernel.cholesky(a)
+    lapack, lapack_info = torch.linalg.cholesky_ex(a)
+    assert factor.shape == a.shape and info.shape == batch and info.dtype == torch.int32
+    assert bool((info == 0).all()) and bool((lapack_info == 0).all())
+    torch.testing.assert_close(factor, lapack, rtol=1e-12, atol=1e-13)
+    assert torch.equal(factor.triu(1), torch.zeros_like(factor))
+    if d < 5:
+        return
+    bad = a.clone().reshape(-1, d, d)
+    bad[0, 3, 3] = -1.0  # indefinite at pivot 3 at the latest
+    bad[-1, 0, 0] = torch.nan
+    bad = bad.reshape(a.shape)
+    _, info = _kalman_kernel.cholesky(bad)
+    _, lapack_info = torch.linalg.cholesky_ex(bad)
+    assert torch.equal(info, lapack_info) and int(info.reshape(-1)[0]) in (1, 2, 3, 4)
+
+
+def test_robust_cholesky_uses_the_kernel_where_it_applies(kernel, monkeypatch):
+    """float64 CPU without gradients: the kernel; float32, or a matrix that needs gradients:
+    torch (which differentiates); the jittered retry of an indefinite matrix still works."""
+    from inference import _linalg
+
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    calls = []
+    real = _kalman_kernel.cholesky
+    monkeypatch.setattr(_kalman_kernel, "cholesky", lambda a: calls.append(1) or real(a))
+    a = _spd((4,), 6, seed=0)
+    torch.testing.assert_close(_linalg.robust_cholesky(a), torch.linalg.cholesky(a),
+                               rtol=1e-12, atol=1e-13)
+    assert calls == [1]
+    _linalg.robust_cholesky(a.float())
+    leaf = a.clone().requires_grad_()
+    _linalg.robust_cholesky(leaf).sum().backward()
+    assert calls == [1] and leaf.grad is not None
+    with torch.no_grad():
+        _linalg.robust_cholesky(leaf)
+    assert calls == [1, 1]
+    singular = torch.ones(2, 3, 3, dtype=F64)  # rank one: positive semi-definite
+    factor = _linalg.robust_cholesky(singular)
+    assert bool(torch.isfinite(factor).all())
+    torch.testing.assert_close(factor @ factor.mT, singular, rtol=0, atol=1e-5)
