@@ -122,6 +122,10 @@ class LinearGaussianPlant:
 
     def step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """``F x + G u + noise``: all `(*batch, .)`; noise comes from :meth:`sample_noise`."""
+        if self.F.dim() == 2 and self.G.dim() == 2 and x.dim() == 2 and u.dim() == 2:
+            # One plant for every run: two fused multiply-adds instead of eight ops (the
+            # simulator calls this every step).
+            return torch.addmm(torch.addmm(noise, x, self.F.mT), u, self.G.mT)
         return self.mean_next(x, u) + noise
 
 

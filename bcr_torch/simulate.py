@@ -215,37 +215,54 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
                 save(0)
                 raise Interrupted("interrupted after priming" + (
                     f"; state saved to {checkpoint_path}" if checkpoint_path else ""))
+        # Whether some run has diverged: until one does (the usual case) the masks below are
+        # all True and their ops are skipped; the numbers are the same either way.
+        lost_any = bool(trace.diverged.any())
         for t in range(start, steps):
             u, gain = controller.act(x)
             noise = task.plant.sample_noise((B,), plant_gen)
             cost_noise = torch.randn(B, generator=plant_gen, dtype=task.dtype)
-            live = ~trace.diverged
-            u = torch.where(live[:, None], u, 0.0)
+            if lost_any:
+                live = ~trace.diverged
+                u = torch.where(live[:, None], u, 0.0)
             x_next = task.plant.step(x, u, noise)
             cost = task.stage_cost(x, u)
-            norm = x_next.norm(dim=-1)
+            norm = torch.linalg.vector_norm(x_next, dim=-1)
             # False for a NaN or infinite norm, i.e. exactly where x_next is not finite (or
             # so large that its norm overflows) or beyond the bound.
             fine = norm < task.divergence_bound
-            alive = live & fine
+            all_fine = bool(fine.all())
+            alive = live & fine if lost_any else fine
             controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
-            trace.diverged |= ~fine
-            _record(trace, t, gain, optimal, cost, x, controller)
-            trace.max_state_norm = torch.where(
-                live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
-                trace.max_state_norm)
+            if not all_fine:
+                trace.diverged |= ~fine
+            _record(trace, t, gain, optimal, cost, x, controller,
+                    all_live=not lost_any and all_fine)
+            if lost_any or not all_fine:
+                if not lost_any:
+                    live = torch.ones(B, dtype=torch.bool)
+                trace.max_state_norm = torch.where(
+                    live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
+                    trace.max_state_norm)
+            else:  # every norm is finite (below the bound)
+                trace.max_state_norm = torch.maximum(trace.max_state_norm, norm)
             if expected is not None:
                 value = expected(gain)
-                trace.expected_cost[t] = torch.where(live & torch.isfinite(value), value,
-                                                     torch.nan)
+                if lost_any:
+                    value = torch.where(live, value, torch.nan)
+                trace.expected_cost[t] = torch.where(torch.isfinite(value), value, torch.nan)
             # Fresh starts are drawn every step, used or not, so that the random stream does
-            # not depend on which runs end a trial early.
-            fresh = task.initial_states(plant_gen)
-            restart = norm > task.reset_bound
+            # not depend on which runs end a trial early; states are built only when needed.
+            fresh = task.draw_starts(plant_gen)
             if (t + 1) % task.trial_length == 0:
-                restart = torch.ones_like(restart)
-            x = torch.where(restart[:, None], fresh, x_next)
-            x = torch.where(trace.diverged[:, None], 0.0, x)
+                x = task.starts_from(fresh)
+            else:
+                restart = norm > task.reset_bound
+                x = (torch.where(restart[:, None], task.starts_from(fresh), x_next)
+                     if bool(restart.any()) else x_next)
+            lost_any = lost_any or not all_fine
+            if lost_any:
+                x = torch.where(trace.diverged[:, None], 0.0, x)
             if progress:
                 progress(1)
             if interrupted[0]:
@@ -352,21 +369,24 @@ class _ExpectedCost:
         return self.value.clone()
 
 
-def _record(trace: Trace, t: int, gain, optimal, cost, x, controller) -> None:
-    """Write step t's records for the runs not diverged (up to and including this step).
+def _record(trace: Trace, t: int, gain, optimal, cost, x, controller, all_live: bool) -> None:
+    """Write step t's records for the runs not diverged (up to and including this step;
+    ``all_live``: none has).
 
     No boolean indexing (a data-dependent copy and a sync per use): when every run is live
     (the usual case) the statistics are plain reductions, else masked sums.
     """
-    live = ~trace.diverged
     err = (gain - optimal).abs().mean((-2, -1))
     trace.gain_first[t] = gain[:, 0, 0]
-    if bool(live.all()):
+    if all_live:
         trace.gain_error[t] = err
         trace.cost[t] = cost
-        trace.gain_mean[t] = gain.mean(0)
-        trace.gain_var[t] = gain.var(0) if gain.shape[0] > 1 else torch.nan
+        if gain.shape[0] > 1:
+            trace.gain_var[t], trace.gain_mean[t] = torch.var_mean(gain, 0)
+        else:
+            trace.gain_mean[t], trace.gain_var[t] = gain[0], torch.nan
     else:
+        live = ~trace.diverged
         trace.gain_error[t] = torch.where(live, err, torch.nan)
         trace.cost[t] = torch.where(live, cost, torch.nan)
         count = live.sum().to(gain.dtype)

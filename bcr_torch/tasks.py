@@ -147,19 +147,30 @@ class LQTask:
     def initial_states(self, generator: torch.Generator) -> torch.Tensor:
         """`(B, n)` fresh trial starts drawn from ``generator`` (``zero`` and ``fixed`` draw
         as many numbers as ``sphere`` and discard them)."""
+        return self.starts_from(self.draw_starts(generator))
+
+    def draw_starts(self, generator: torch.Generator) -> torch.Tensor:
+        """The random numbers of one :meth:`initial_states` call, drawn from ``generator``:
+        `(B,)` angles in [0, 2 pi) for ``periphery``, else `(B, n)` standard normals. The
+        simulator draws them every step (the stream must not depend on which runs restart)
+        and builds states from them only when some run does."""
+        B, n = self.num_runs, self.state_dim
+        if self.start == "periphery":
+            return 2 * math.pi * torch.rand(B, generator=generator, dtype=self.dtype)
+        return torch.randn(B, n, generator=generator, dtype=self.dtype)
+
+    def starts_from(self, draws: torch.Tensor) -> torch.Tensor:
+        """`(B, n)` trial starts from :meth:`draw_starts`' numbers."""
         B, n = self.num_runs, self.state_dim
         if self.start in ("zero", "fixed"):
-            torch.randn(B, n, generator=generator, dtype=self.dtype)  # keep the stream aligned
             x0 = torch.zeros(n, dtype=self.dtype) if self.start == "zero" else self.x0
             return x0.expand(B, n).clone()
         if self.start == "periphery":
-            angle = 2 * math.pi * torch.rand(B, generator=generator, dtype=self.dtype)
             x = torch.zeros(B, n, dtype=self.dtype)
-            x[:, 0] = self.start_radius * torch.cos(angle)
-            x[:, 2] = self.start_radius * torch.sin(angle)
+            x[:, 0] = self.start_radius * torch.cos(draws)
+            x[:, 2] = self.start_radius * torch.sin(draws)
             return x
-        direction = torch.randn(B, n, generator=generator, dtype=self.dtype)
-        return self.start_radius * direction / direction.norm(dim=-1, keepdim=True)
+        return self.start_radius * draws / draws.norm(dim=-1, keepdim=True)
 
     def stage_cost(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``x'Qx + u'Ru``: x `(B, n)`, u `(B, m)` -> `(B,)`."""

@@ -133,28 +133,42 @@ def main(quick: bool = False) -> None:
 def _main(quick: bool, threads: str) -> None:
     runs, steps = 100, (100 if quick else 300)
     base_runs = 2 if quick else 5
+    rounds = 2 if quick else 3
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}"])
     task = build_task(cfg)
-    # The numpy loop does not price the executed gains (J(L_t)): neither does this side.
+
+    def library():
+        # The numpy loop does not price the executed gains (J(L_t)): neither does this side.
+        start = time.perf_counter()
+        trace = simulate(task, build_controller("bcr", cfg), steps, seed=0,
+                         expected_cost=False, progress=False, threads=None)
+        return time.perf_counter() - start, trace
+
     simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False,
              progress=False, threads=None)  # warm up
-    start = time.perf_counter()
-    trace = simulate(task, build_controller("bcr", cfg), steps, seed=0, expected_cost=False,
-                     progress=False, threads=None)
-    ours = time.perf_counter() - start
     numbers = library_random_numbers(runs, steps, 4, 24, seed=0)
-    base, agree = 0.0, 0
+    # Both sides are timed in interleaved rounds and each keeps its best round (per baseline
+    # run): the minimum is the estimate least disturbed by other load on a shared machine,
+    # and interleaving exposes both sides to the same periods of load.
+    ours, base, errors = float("inf"), [float("inf")] * base_runs, [None] * base_runs
+    for _ in range(rounds):
+        seconds, trace = library()
+        ours = min(ours, seconds)
+        for run in range(base_runs):
+            seconds, errors[run] = baseline_run(cfg, numbers, run, steps)
+            base[run] = min(base[run], seconds)
+    base = sum(base)
+    agree = 0
     for run in range(base_runs):
-        seconds, gain_error = baseline_run(cfg, numbers, run, steps)
-        base += seconds
         # Same random numbers, same algorithm: the two agree until the early, chaotic steps
         # of BCR amplify round-off (see tests/bcr_torch/test_loop_reference.py).
-        close = np.isclose(gain_error, trace.gain_error[:, run].numpy(), rtol=1e-6)
+        close = np.isclose(errors[run], trace.gain_error[:, run].numpy(), rtol=1e-6)
         agree += int(np.argmin(close)) if not close.all() else steps
     ours_rate = runs * steps / ours
     base_rate = base_runs * steps / base
     speedup = ours_rate / base_rate
-    print(f"indirect BCR on the point mass (Kalman, Robbins-Monro drift), float64, {threads}")
+    print(f"indirect BCR on the point mass (Kalman, Robbins-Monro drift), float64, {threads}; "
+          f"best of {rounds} interleaved rounds per side")
     print(f"{'implementation':<44} {'run-steps/s':>12} {'ms per step':>12}")
     print(f"{'bcr_torch, ' + str(runs) + ' runs in one batch':<44} {ours_rate:>12.0f} "
           f"{1e3 * ours / steps:>12.2f}")

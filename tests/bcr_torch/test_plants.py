@@ -1,5 +1,6 @@
 """Plants: shapes, the paper's constructors, frozen noise, singular noise, bad input."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -46,6 +47,22 @@ def test_step_is_batched():
     nxt = plants.step(x, u, torch.zeros(3, 2, dtype=torch.float64))
     expected = plants.F.sum(-1) + plants.G.sum(-1)
     assert torch.allclose(nxt, expected)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_step_is_the_linear_model_in_numpy(shared):
+    """``F x + G u + noise`` against numpy, for one plant shared by every run (the fused
+    path) and for one plant per run."""
+    gen = torch.Generator().manual_seed(4)
+    plants = random_plants(() if shared else (5,), 3, 2, gen)
+    x = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    u = torch.randn(5, 2, generator=gen, dtype=torch.float64)
+    noise = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    F, G = (np.broadcast_to(t.numpy(), (5, *t.shape[-2:])) for t in (plants.F, plants.G))
+    expected = (np.einsum("bij,bj->bi", F, x.numpy()) + np.einsum("bij,bj->bi", G, u.numpy())
+                + noise.numpy())
+    np.testing.assert_allclose(plants.step(x, u, noise).numpy(), expected, rtol=1e-14,
+                               atol=1e-15)
 
 
 def test_massless_particle_is_identity():

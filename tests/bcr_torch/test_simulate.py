@@ -105,7 +105,7 @@ def test_records_after_a_divergence_match_boolean_indexing():
     for dead in ([], [1], [0, 2, 3], [0, 1, 2, 3]):
         trace = Trace.empty(1, task)
         trace.diverged[dead] = True
-        _record(trace, 0, gain, task.optimal.K, cost, x, _Stub())
+        _record(trace, 0, gain, task.optimal.K, cost, x, _Stub(), all_live=not dead)
         live = ~trace.diverged
         if int(live.sum()) >= 1:
             torch.testing.assert_close(trace.gain_mean[0], gain[live].mean(0), rtol=1e-14,
