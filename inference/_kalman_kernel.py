@@ -1,18 +1,22 @@
 """The compiled CPU kernel of the Kalman filter's Kronecker step: build, cache, load, choose.
 
-``csrc/kalman.cpp`` registers the torch operators ``inference_kalman::kron_step`` and
-``inference_kalman::cholesky`` (``torch.library``). ``kron_step`` is the whole
-:class:`~inference.kalman.KalmanFilter` step for a
-:class:`~inference.models.KroneckerObservation` (predict with the drift covariance, H P, S and
-the innovation from P's rows weighted by z, Cholesky of S, the symmetric downdate,
-symmetrise, optionally the Robbins-Monro drift adaptation, and the per-run finiteness test of
-the commit), fused per run. ``cholesky`` factorises a batch of small float64 matrices:
-:func:`inference._linalg.robust_cholesky` (every Gaussian backend's sampling) uses it where
-it applies. Both are compiled on first use and cached by :mod:`inference._cpp_build`
+``csrc/kalman.cpp`` registers three torch operators (``torch.library``):
+
+* ``inference_kalman::kron_step``: the whole :class:`~inference.kalman.KalmanFilter` step for
+  a :class:`~inference.models.KroneckerObservation` (predict with the drift covariance, H P,
+  S and the innovation from P's rows weighted by z, Cholesky of S, the symmetric downdate,
+  symmetrise, optionally the Robbins-Monro drift adaptation, and the per-run finiteness test
+  of the commit), fused per run;
+* ``inference_kalman::cholesky``: a batch of small Cholesky factorisations
+  (:func:`inference._linalg.robust_cholesky` uses it where it applies);
+* ``inference_kalman::gaussian_draw``: ``mean + cholesky(cov) z``, one draw per run
+  (:meth:`inference.base.GaussianFilter.sample`).
+
+They are compiled on first use and cached by :mod:`inference._cpp_build`
 (``torch.utils.cpp_extension``, a C++ compiler and ninja; cache in ``$XDG_CACHE_HOME/bcr-torch``
 or ``~/.cache/bcr-torch``, ``BCR_TORCH_CACHE`` overrides).
 
-``kron_step`` applies to float64 CPU filters with a KroneckerObservation, ``cholesky`` to
+``kron_step`` applies to float64 CPU filters with a KroneckerObservation, the other two to
 float64 CPU matrices without gradients; everything else (float32 included) runs the
 pure-torch path. ``BCR_KALMAN_BACKEND`` chooses: ``auto`` (default: the kernel where it
 applies, else torch), ``torch`` (never the kernel), ``cpp`` (the kernel where it applies,
@@ -99,3 +103,22 @@ def cholesky(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     batch, d = a.shape[:-2], a.shape[-1]
     factor, info = torch.ops.inference_kalman.cholesky(a.reshape(-1, d, d).contiguous())
     return factor.view(*batch, d, d), info.view(batch)
+
+
+def gaussian_draw(mean: torch.Tensor, cov: torch.Tensor,
+                  z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mean + L z`` with ``L = cholesky(cov)``, one draw per run, compiled (the factor stays
+    in the run's scratch memory).
+
+    Args:
+        mean: `(*b, d)`; cov: `(*b, d, d)` symmetric; z: `(*b, d)` standard normals; float64
+            on the CPU.
+
+    Returns:
+        ``(w (*b, d), info (*b,) int32)``: info as :func:`cholesky`; w is NaN where info != 0.
+    """
+    batch, d = mean.shape[:-1], mean.shape[-1]
+    w, info = torch.ops.inference_kalman.gaussian_draw(
+        mean.reshape(-1, d).contiguous(), cov.reshape(-1, d, d).contiguous(),
+        z.reshape(-1, d).contiguous())
+    return w.view(*batch, d), info.view(batch)

@@ -14,6 +14,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from inference import _kalman_kernel
 from inference._linalg import is_positive_definite, robust_cholesky
 from inference.drift import Drift
 from inference.errors import InferenceInputError
@@ -420,11 +421,16 @@ class GaussianFilter(Filter):
         return self._state["cov"]
 
     def _sample(self, generator, sample_shape):
-        mean = self._state["mean"]
-        tril = robust_cholesky(self._state["cov"])
+        mean, cov = self._state["mean"], self._state["cov"]
         noise = torch.randn(
             *sample_shape, *mean.shape, generator=generator, dtype=self.dtype, device=self.device
         )
-        if mean.dim() == 2 and noise.dim() == 2:  # one draw per run: one fused op
-            return torch.baddbmm(mean.unsqueeze(-1), tril, noise.unsqueeze(-1)).squeeze(-1)
+        if (not sample_shape and mean.dtype == torch.float64 and mean.device.type == "cpu"
+                and mean.numel() > 0 and not (mean.requires_grad or cov.requires_grad)
+                and _kalman_kernel.available()):
+            # One draw per run (a controller's step): factor and draw in one compiled pass.
+            draw, info = _kalman_kernel.gaussian_draw(mean, cov, noise)
+            if bool((info == 0).all()):
+                return draw
+        tril = robust_cholesky(cov)  # jitter where round-off made a covariance indefinite
         return mean + (tril @ noise.unsqueeze(-1)).squeeze(-1)

@@ -3,7 +3,8 @@
 // is never built), the innovation, Cholesky of S, the whitened gain W = L^-1 H P, the mean
 // shift W^T L^-1 nu and the symmetric downdate P - W^T W, symmetrised, then (optionally) the
 // Robbins-Monro drift adaptation and the commit's finiteness test -- one run at a time. Also a
-// batched Cholesky factorisation of small matrices (inference._linalg.cholesky_ex).
+// batched Cholesky factorisation of small matrices (inference._linalg.cholesky_ex) and one
+// Gaussian draw per run (GaussianFilter.sample).
 //
 // Hand-written because no maintained library fuses this: torch runs each of these steps as
 // a batched op that makes its own pass over the (B, d, d) covariances (the update is bound by
@@ -12,8 +13,8 @@
 // touch each other: a run whose S is not numerically positive definite gets NaN in all its
 // outputs (the torch path does the same), so Filter.update rejects it alone and flags ok.
 //
-// Registered as the torch operators inference_kalman::kron_step and ::cholesky
-// (torch.library); built on first use by inference/_kalman_kernel.py with
+// Registered as the torch operators inference_kalman::kron_step, ::cholesky and
+// ::gaussian_draw (torch.library); built on first use by inference/_kalman_kernel.py with
 // torch.utils.cpp_extension.
 
 #include <ATen/ATen.h>
@@ -211,53 +212,103 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> kron_step
   return {mean_out, cov_out, shift, drift_out, finite};
 }
 
-// Lower Cholesky factor of each symmetric (N, d, d) matrix, reading its lower triangle (as
-// LAPACK's potrf), zeros above the diagonal; info (N,) int32 as torch.linalg.cholesky_ex: 0,
-// or j + 1 for the first pivot j that is not positive or NaN. Hand-written because
-// torch's batched cholesky_ex calls LAPACK once per small matrix and adds layout copies and
-// a tril pass (about 2 us per 24 x 24 matrix). Right-looking (outer-product) order with the
-// pivot column copied to a contiguous vector, so the inner loop runs along a row with
-// independent entries and vectorises without reassociation; each entry receives its
-// subtractions in the order k = 0, 1, ..., as in the left-looking dot-product form.
-std::tuple<at::Tensor, at::Tensor> cholesky_cpu(const at::Tensor& A) {
+// Lower Cholesky factor l (d x d, zeros above the diagonal) of the symmetric a, reading its
+// lower triangle (as LAPACK's potrf); returns 0, or j + 1 for the first pivot j that is not
+// positive or NaN (as LAPACK; l is then incomplete). col (d) is scratch. Right-looking
+// (outer-product) order with the pivot column copied to a contiguous vector, so the inner
+// loop runs along a row with independent entries and vectorises without reassociation; each
+// entry receives its subtractions in the order k = 0, 1, ..., as in the left-looking form.
+int32_t cholesky_one(const double* __restrict a, double* __restrict l, int64_t d,
+                     double* __restrict col) {
+  for (int64_t i = 0; i < d; ++i)
+    for (int64_t j = 0; j < d; ++j) l[i * d + j] = j <= i ? a[i * d + j] : 0.0;
+  for (int64_t k = 0; k < d; ++k) {
+    const double pivot = l[k * d + k];
+    if (!(pivot > 0.0)) return static_cast<int32_t>(k + 1);  // an inf pivot passes, as LAPACK
+    const double lkk = std::sqrt(pivot);
+    l[k * d + k] = lkk;
+    for (int64_t i = k + 1; i < d; ++i) {
+      l[i * d + k] /= lkk;
+      col[i] = l[i * d + k];
+    }
+    // Trailing update of the lower triangle: l[i][j] -= l[i][k] l[j][k], k < j <= i.
+    for (int64_t i = k + 1; i < d; ++i) {
+      const double lik = col[i];
+      double* __restrict row = l + i * d;
+      for (int64_t j = k + 1; j <= i; ++j) row[j] -= lik * col[j];
+    }
+  }
+  return 0;
+}
+
+at::Tensor checked_batch(const at::Tensor& A, const char* op) {
   TORCH_CHECK(A.scalar_type() == at::kDouble && A.dim() == 3 && A.is_contiguous() &&
                   A.size(1) == A.size(2),
-              "inference_kalman::cholesky: A must be a contiguous float64 (batch, d, d) tensor");
+              "inference_kalman::", op, ": A must be a contiguous float64 (batch, d, d) tensor");
+  return A;
+}
+
+// Lower Cholesky factors of a batch of symmetric (N, d, d) matrices, info (N,) int32 as
+// torch.linalg.cholesky_ex. Hand-written because torch's batched cholesky_ex calls LAPACK
+// once per small matrix and adds layout copies and a tril pass (about 2 us per 24 x 24
+// matrix, against about 1.1 us here).
+std::tuple<at::Tensor, at::Tensor> cholesky_cpu(const at::Tensor& A) {
+  checked_batch(A, "cholesky");
   const int64_t N = A.size(0), d = A.size(1);
   at::Tensor L = at::empty({N, d, d}, A.options());
-  at::Tensor info = at::zeros({N}, A.options().dtype(at::kInt));
+  at::Tensor info = at::empty({N}, A.options().dtype(at::kInt));
   const double* ap = A.data_ptr<double>();
   double* lp = L.data_ptr<double>();
   int32_t* ip = info.data_ptr<int32_t>();
   at::parallel_for(0, N, 8, [&](int64_t begin, int64_t end) {
     std::vector<double> col(d);
-    for (int64_t n = begin; n < end; ++n) {
-      const double* a = ap + n * d * d;
-      double* l = lp + n * d * d;
-      for (int64_t i = 0; i < d; ++i)
-        for (int64_t j = 0; j < d; ++j) l[i * d + j] = j <= i ? a[i * d + j] : 0.0;
-      for (int64_t k = 0; k < d; ++k) {
-        const double pivot = l[k * d + k];
-        if (!(pivot > 0.0)) {  // as LAPACK: not positive or NaN (an inf pivot passes)
-          ip[n] = static_cast<int32_t>(k + 1);
-          break;
-        }
-        const double lkk = std::sqrt(pivot);
-        l[k * d + k] = lkk;
-        for (int64_t i = k + 1; i < d; ++i) {
-          l[i * d + k] /= lkk;
-          col[i] = l[i * d + k];
-        }
-        // Trailing update of the lower triangle: l[i][j] -= l[i][k] l[j][k], k < j <= i.
-        for (int64_t i = k + 1; i < d; ++i) {
-          const double lik = col[i];
-          double* row = l + i * d;
-          for (int64_t j = k + 1; j <= i; ++j) row[j] -= lik * col[j];
-        }
-      }
-    }
+    for (int64_t n = begin; n < end; ++n)
+      ip[n] = cholesky_one(ap + n * d * d, lp + n * d * d, d, col.data());
   });
   return {L, info};
+}
+
+// One draw per run from N(mean, cov): w = mean + L z with L the Cholesky factor of cov (N,
+// d, d), z (N, d) standard normals -> (w (N, d), info (N,) int32 of the factorisation; w is
+// NaN where info != 0). The factor never leaves the run's scratch (L1): one pass over cov.
+std::tuple<at::Tensor, at::Tensor> gaussian_draw_cpu(const at::Tensor& mean,
+                                                     const at::Tensor& cov, const at::Tensor& z) {
+  checked_batch(cov, "gaussian_draw");
+  const int64_t N = cov.size(0), d = cov.size(1);
+  for (const at::Tensor* t : {&mean, &z})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->is_contiguous() && t->dim() == 2 &&
+                    t->size(0) == N && t->size(1) == d,
+                "inference_kalman::gaussian_draw: mean and z must be contiguous float64 (",
+                N, ", ", d, ") tensors");
+  at::Tensor w = at::empty({N, d}, mean.options());
+  at::Tensor info = at::empty({N}, mean.options().dtype(at::kInt));
+  const double *mp = mean.data_ptr<double>(), *cp = cov.data_ptr<double>(),
+               *zp = z.data_ptr<double>();
+  double* wp = w.data_ptr<double>();
+  int32_t* ip = info.data_ptr<int32_t>();
+  at::parallel_for(0, N, 8, [&](int64_t begin, int64_t end) {
+    std::vector<double> scratch(d * d + d);
+    double *l = scratch.data(), *col = l + d * d;
+    for (int64_t n = begin; n < end; ++n) {
+      const double *m_n = mp + n * d, *z_n = zp + n * d;
+      double* w_n = wp + n * d;
+      ip[n] = cholesky_one(cp + n * d * d, l, d, col);
+      if (ip[n] != 0) {
+        for (int64_t i = 0; i < d; ++i) w_n[i] = kNan;
+        continue;
+      }
+      // (L z)_i summed over j = 0, 1, ..., i; j outermost so that the d running sums are
+      // independent (one sum per row would be a chain of dependent adds).
+      double* acc = col;
+      for (int64_t i = 0; i < d; ++i) acc[i] = 0.0;
+      for (int64_t j = 0; j < d; ++j) {
+        const double zj = z_n[j];
+        for (int64_t i = j; i < d; ++i) acc[i] += l[i * d + j] * zj;
+      }
+      for (int64_t i = 0; i < d; ++i) w_n[i] = m_n[i] + acc[i];
+    }
+  });
+  return {w, info};
 }
 
 }  // namespace
@@ -267,9 +318,11 @@ TORCH_LIBRARY(inference_kalman, m) {
         "float? alpha) -> (Tensor mean, Tensor cov, Tensor shift, Tensor drift_out, "
         "Tensor finite)");
   m.def("cholesky(Tensor A) -> (Tensor L, Tensor info)");
+  m.def("gaussian_draw(Tensor mean, Tensor cov, Tensor z) -> (Tensor w, Tensor info)");
 }
 
 TORCH_LIBRARY_IMPL(inference_kalman, CPU, m) {
   m.impl("kron_step", &kron_step_cpu);
   m.impl("cholesky", &cholesky_cpu);
+  m.impl("gaussian_draw", &gaussian_draw_cpu);
 }

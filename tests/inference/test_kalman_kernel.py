@@ -251,3 +251,42 @@ def test_robust_cholesky_uses_the_kernel_where_it_applies(kernel, monkeypatch):
     factor = _linalg.robust_cholesky(singular)
     assert bool(torch.isfinite(factor).all())
     torch.testing.assert_close(factor @ factor.mT, singular, rtol=0, atol=1e-5)
+
+
+def test_compiled_draw_is_mean_plus_factor_times_z(kernel):
+    """Against numpy: mean + cholesky(cov) z per run; NaN and LAPACK's info for a run whose
+    covariance has no factor."""
+    batch, d = (2, 3), 24
+    cov = _spd(batch, d, seed=1)
+    gen = torch.Generator().manual_seed(2)
+    mean = torch.randn(*batch, d, generator=gen, dtype=F64)
+    z = torch.randn(*batch, d, generator=gen, dtype=F64)
+    w, info = _kalman_kernel.gaussian_draw(mean, cov, z)
+    expected = mean.numpy() + np.einsum("...ij,...j->...i", np.linalg.cholesky(cov.numpy()),
+                                        z.numpy())
+    assert w.shape == mean.shape and bool((info == 0).all())
+    np.testing.assert_allclose(w.numpy(), expected, rtol=1e-12, atol=1e-13)
+    cov[1, 2, 0, 0] = -1.0
+    w, info = _kalman_kernel.gaussian_draw(mean, cov, z)
+    assert int(info[1, 2]) == 1 and int(info.sum()) == 1
+    assert bool(w[1, 2].isnan().all()) and bool(torch.isfinite(w[0]).all())
+
+
+def test_a_draw_from_an_indefinite_covariance_takes_the_jittered_factor(kernel, monkeypatch):
+    """Where round-off made one run's covariance slightly indefinite, sample() falls back to
+    robust_cholesky (jitter) for the batch: finite draws, the other runs as numpy's."""
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    model, _, _ = _problem((3,), 2, 2, 1)
+    f = _filter(model, (3,), None)
+    cov = _spd((3,), 4, seed=3)
+    evals, evecs = torch.linalg.eigh(cov[1])
+    evals[0] = -1e-13 * evals[-1]  # indefinite by round-off
+    cov[1] = evecs @ torch.diag(evals) @ evecs.T
+    f._state["cov"] = cov
+    assert int(_kalman_kernel.cholesky(cov)[1][1]) != 0  # the compiled draw cannot take it
+    draw = f.sample(torch.Generator().manual_seed(0))
+    z = torch.randn(3, 4, generator=torch.Generator().manual_seed(0), dtype=F64)
+    assert bool(torch.isfinite(draw).all())
+    for run in (0, 2):
+        expected = np.linalg.cholesky(cov[run].numpy()) @ z[run].numpy()
+        np.testing.assert_allclose(draw[run].numpy(), expected, rtol=1e-12, atol=1e-14)
