@@ -137,11 +137,15 @@ def _main(quick: bool, threads: str) -> None:
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}"])
     task = build_task(cfg)
 
+    controller = None
+
     def library():
+        nonlocal controller
         # The numpy loop does not price the executed gains (J(L_t)): neither does this side.
+        controller = build_controller("bcr", cfg)
         start = time.perf_counter()
-        trace = simulate(task, build_controller("bcr", cfg), steps, seed=0,
-                         expected_cost=False, progress=False, threads=None)
+        trace = simulate(task, controller, steps, seed=0, expected_cost=False,
+                         progress=False, threads=None)
         return time.perf_counter() - start, trace
 
     simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False,
@@ -178,3 +182,41 @@ def _main(quick: bool, threads: str) -> None:
           f"gain error for {agree / base_runs:.0f} of {steps} steps on average (rtol 1e-6)")
     print(f"speed-up: {speedup:.1f}x   target: >= {TARGET:.0f}x   "
           f"met: {'yes' if speedup >= TARGET else 'NO'}")
+    floor = compute_floor(controller, task)
+    total = sum(floor.values())
+    parts = ", ".join(f"{name} {1e3 * seconds:.3f}" for name, seconds in floor.items())
+    print(f"compiled work alone, ms per step: {1e3 * total:.3f} ({parts}); with nothing else "
+          f"the speed-up would be at most {runs * base / (base_runs * steps) / total:.0f}x")
+
+
+def compute_floor(controller, task) -> dict[str, float]:
+    """Seconds per step of the loop's irreducible numerical work for its B runs, each timed
+    alone (best of rounds) on the controller's final posterior, through the same backends as
+    the loop (compiled where available): the posterior draw (its normals, factor and sample),
+    the Riccati solves of the sampled models, the Kalman step with the drift update, and the
+    step's other random numbers (plant noise, cost noise, fresh starts). What the loop spends
+    beyond their sum is dispatch and bookkeeping."""
+    from bcr_torch.benchmarks.timing import best_time
+    from bcr_torch.observation_models import unpack_dynamics
+    from bcr_torch.riccati import solve_dare_trusted
+
+    f, B, n, m = controller.filter, task.num_runs, task.state_dim, task.control_dim
+    gen, f64 = torch.Generator().manual_seed(1), torch.float64
+    dynamics = [t.contiguous() for t in unpack_dynamics(f.sample(gen), n, m)]
+    context = torch.randn(B, n + m, generator=gen, dtype=f64)
+    observation = torch.randn(B, n, generator=gen, dtype=f64)
+    drift_cov = f.drift.covariance(f._state)
+
+    def randoms():
+        torch.randn(B, n, generator=gen, dtype=f64)
+        torch.randn(B, generator=gen, dtype=f64)
+        torch.rand(B, generator=gen, dtype=f64)
+
+    with torch.no_grad():
+        return {
+            "posterior draw": best_time(lambda: f.sample(gen)),
+            "Riccati": best_time(lambda: solve_dare_trusted(*dynamics, task.Q, task.R,
+                                                            max_iter=50)),
+            "Kalman": best_time(lambda: f._step(f._state, observation, context, drift_cov)),
+            "random numbers": best_time(randoms),
+        }
