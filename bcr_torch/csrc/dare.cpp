@@ -24,6 +24,15 @@ namespace {
 
 // Force inlining so that a compile-time n (below) unrolls the small loops.
 #define BCR_INLINE inline __attribute__((always_inline))
+// The rare paths (Newton polish, regularised retry) stay out of line and at a run-time m: one
+// copy per n instead of one per (n, m) and caller, which keeps the build time down.
+#define BCR_COLD __attribute__((noinline))
+// Full unrolling of the outer loop of a triangular nest (LU, Cholesky) whose trip count is a
+// compile-time n: GCC leaves such a loop rolled by itself, so the inner loops keep variable
+// trip counts and run as scalar code with loop overhead; unrolled, each inner loop has a
+// constant length and vectorises. The same operations in the same order, only scheduled
+// better: in LU alone this took a fifth off a 4x2 solve. (Clang reads the pragma too.)
+#define BCR_UNROLL _Pragma("GCC unroll 16")
 
 constexpr int64_t kMax = 16;  // largest n and m; the Python side routes larger sizes to torch
 constexpr int64_t kMax2 = kMax * kMax;
@@ -63,14 +72,17 @@ BCR_INLINE void mtm(double* C, const double* A, const double* B, int64_t r, int6
     }
 }
 
-// C (r x c) = A B^T with A (r x k), B (c x k)
+// C (r x c) = A B^T with A (r x k), B (c x k). Accumulated across a row of C, each entry from
+// 0.0 in the order l = 0..k-1: the same sums as dot products, but the loop over j vectorises
+// (about 3% of a 4x2 solve, where doubling takes one per step).
 BCR_INLINE void mmt(double* C, const double* A, const double* B, int64_t r, int64_t k, int64_t c) {
-  for (int64_t i = 0; i < r; ++i)
-    for (int64_t j = 0; j < c; ++j) {
-      double s = 0.0;
-      for (int64_t l = 0; l < k; ++l) s += A[i * k + l] * B[j * k + l];
-      C[i * c + j] = s;
+  for (int64_t i = 0; i < r; ++i) {
+    for (int64_t j = 0; j < c; ++j) C[i * c + j] = 0.0;
+    for (int64_t l = 0; l < k; ++l) {
+      const double a = A[i * k + l];
+      for (int64_t j = 0; j < c; ++j) C[i * c + j] += a * B[j * k + l];
     }
+  }
 }
 
 BCR_INLINE double sq_norm(const double* A, int64_t size) {
@@ -94,39 +106,60 @@ BCR_INLINE bool all_finite(const double* A, int64_t size) {
   return s == 0.0;
 }
 
-// Solve W Y = Rhs in place (W n x n is destroyed, Rhs n x p becomes Y) by LU with partial
-// pivoting. A zero pivot (singular W) fills Y with nan, which the callers read as divergence,
-// as torch.linalg.solve_ex's inf/nan on the torch path.
-BCR_INLINE void lu_solve(double* W, double* Rhs, int64_t n, int64_t p) {
-  for (int64_t k = 0; k < n; ++k) {
+// Solve W [Y1, Y2] = [R1, R2] in place (W n x n is destroyed, R1 n x p1 becomes Y1, R2
+// n x p2 becomes Y2; p2 may be 0) by LU with partial pivoting. A zero pivot (singular W) fills
+// Y with nan, which the callers read as divergence, as torch.linalg.solve_ex's inf/nan on the
+// torch path. Two blocks so that doubling solves W [WA, WG] = [A_k, G] without packing them
+// into one n x 2n array and copying them back out. Every entry sees the same operations in
+// the same order as in the textbook loops (the results are bitwise those of a one-block
+// solve); the loops are only arranged for the compiler: the pivot search picks with selects
+// rather than a data-dependent branch, the back substitution runs across the columns of a row
+// (vectorisable) rather than down one column, and the outer loops are unrolled (BCR_UNROLL).
+BCR_INLINE void lu_solve2(double* W, double* R1, double* R2, int64_t n, int64_t p1,
+                          int64_t p2) {
+  BCR_UNROLL for (int64_t k = 0; k < n; ++k) {
     int64_t piv = k;
     double best = std::fabs(W[k * n + k]);
-    for (int64_t i = k + 1; i < n; ++i)
-      if (std::fabs(W[i * n + k]) > best) { best = std::fabs(W[i * n + k]); piv = i; }
+    for (int64_t i = k + 1; i < n; ++i) {
+      const double a = std::fabs(W[i * n + k]);
+      const bool larger = a > best;  // the first largest, as with a strict comparison
+      best = larger ? a : best;
+      piv = larger ? i : piv;
+    }
     if (!(best > 0.0)) {
-      for (int64_t i = 0; i < n * p; ++i) Rhs[i] = kNan;
+      for (int64_t i = 0; i < n * p1; ++i) R1[i] = kNan;
+      for (int64_t i = 0; i < n * p2; ++i) R2[i] = kNan;
       return;
     }
     if (piv != k) {
       for (int64_t j = 0; j < n; ++j) std::swap(W[k * n + j], W[piv * n + j]);
-      for (int64_t j = 0; j < p; ++j) std::swap(Rhs[k * p + j], Rhs[piv * p + j]);
+      for (int64_t j = 0; j < p1; ++j) std::swap(R1[k * p1 + j], R1[piv * p1 + j]);
+      for (int64_t j = 0; j < p2; ++j) std::swap(R2[k * p2 + j], R2[piv * p2 + j]);
     }
     const double inv = 1.0 / W[k * n + k];
     for (int64_t i = k + 1; i < n; ++i) {
       const double f = W[i * n + k] * inv;
       if (f == 0.0) continue;
       for (int64_t j = k + 1; j < n; ++j) W[i * n + j] -= f * W[k * n + j];
-      for (int64_t j = 0; j < p; ++j) Rhs[i * p + j] -= f * Rhs[k * p + j];
+      for (int64_t j = 0; j < p1; ++j) R1[i * p1 + j] -= f * R1[k * p1 + j];
+      for (int64_t j = 0; j < p2; ++j) R2[i * p2 + j] -= f * R2[k * p2 + j];
     }
   }
-  for (int64_t k = n - 1; k >= 0; --k) {
+  BCR_UNROLL for (int64_t k = n - 1; k >= 0; --k) {
     const double inv = 1.0 / W[k * n + k];
-    for (int64_t j = 0; j < p; ++j) {
-      double s = Rhs[k * p + j];
-      for (int64_t l = k + 1; l < n; ++l) s -= W[k * n + l] * Rhs[l * p + j];
-      Rhs[k * p + j] = s * inv;
+    for (int64_t l = k + 1; l < n; ++l) {
+      const double w = W[k * n + l];
+      for (int64_t j = 0; j < p1; ++j) R1[k * p1 + j] -= w * R1[l * p1 + j];
+      for (int64_t j = 0; j < p2; ++j) R2[k * p2 + j] -= w * R2[l * p2 + j];
     }
+    for (int64_t j = 0; j < p1; ++j) R1[k * p1 + j] *= inv;
+    for (int64_t j = 0; j < p2; ++j) R2[k * p2 + j] *= inv;
   }
+}
+
+// Solve W Y = Rhs in place (W n x n, Rhs n x p), as lu_solve2 with one block.
+BCR_INLINE void lu_solve(double* W, double* Rhs, int64_t n, int64_t p) {
+  lu_solve2(W, Rhs, nullptr, n, p, 0);
 }
 
 // Does M + shift I (symmetric part, n x n) have a Cholesky factor? (positive definite test)
@@ -146,6 +179,36 @@ BCR_INLINE bool cholesky_ok(const double* M, int64_t n, double shift) {
   return true;
 }
 
+// cholesky_ok(M1, n, shift) && cholesky_ok(M2, n, shift), the two factorisations interleaved
+// entry by entry (each with the same operations as cholesky_ok): a small Cholesky is a chain
+// of dependent square roots and divisions, and two independent chains side by side take
+// little longer than one (verify's two tests, ~2% of a 4x2 solve).
+BCR_INLINE bool cholesky2_ok(const double* M1, const double* M2, int64_t n, double shift) {
+  double L1[kMax2], L2[kMax2];
+  bool ok1 = true, ok2 = true;
+  BCR_UNROLL for (int64_t i = 0; i < n; ++i) {
+    BCR_UNROLL for (int64_t j = 0; j <= i; ++j) {
+      double s1 = 0.5 * M1[i * n + j] + 0.5 * M1[j * n + i] + (i == j ? shift : 0.0);
+      double s2 = 0.5 * M2[i * n + j] + 0.5 * M2[j * n + i] + (i == j ? shift : 0.0);
+      for (int64_t l = 0; l < j; ++l) {
+        s1 -= L1[i * n + l] * L1[j * n + l];
+        s2 -= L2[i * n + l] * L2[j * n + l];
+      }
+      if (i == j) {
+        ok1 = ok1 && s1 > 0.0;  // also false for nan
+        ok2 = ok2 && s2 > 0.0;
+        if (!(ok1 && ok2)) return false;
+        L1[i * n + i] = std::sqrt(s1);
+        L2[i * n + i] = std::sqrt(s2);
+      } else {
+        L1[i * n + j] = s1 / L1[j * n + j];
+        L2[i * n + j] = s2 / L2[j * n + j];
+      }
+    }
+  }
+  return true;
+}
+
 // ---------------------------------------------------------------- one DARE element
 struct Problem {
   const double *A, *B, *Q, *R;
@@ -153,15 +216,16 @@ struct Problem {
 };
 
 // Element-level functions are templates on NT, the state dimension when known at compile
-// time (1..8, the common sizes; 0 = read it at run time): with a constant n the compiler
-// unrolls and vectorises the small loops, about 2-3x faster per solve.
+// time (1..6 and 8, the common sizes; 0 = read it at run time), and MT, the input dimension
+// likewise (1..n for n <= 4; see solve_m): with constant sizes the compiler unrolls and
+// vectorises the small loops, about 2-3x faster per solve for n and another ~10% for m.
 template <int NT>
 constexpr int64_t dim(int64_t n) { return NT > 0 ? NT : n; }
 
 // K = (R + B^T X B)^{-1} B^T X A (m x n); BtXA (m x n) for reuse.
-template <int NT>
+template <int NT, int MT>
 inline void gain(const Problem& p, const double* X, double* K, double* BtXA) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   double BtX[kMax2], S[kMax2];
   mtm(BtX, p.B, X, m, n, n);
   mm(BtXA, BtX, p.A, m, n, n);
@@ -172,12 +236,19 @@ inline void gain(const Problem& p, const double* X, double* K, double* BtXA) {
 }
 
 // Relative residual ||A^T X A - (B^T X A)^T K + Q - X||_F / (||Q|| + ||A^T X A|| + ||X||),
-// inf if non-finite; also K (m x n), X A (n x n) and the residual matrix Res (n x n).
-template <int NT>
-inline double residual(const Problem& p, const double* X, double* K, double* XA, double* Res) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
-  double BtXA[kMax2], AtXA[kMax2], T[kMax2];
-  gain<NT>(p, X, K, BtXA);
+// inf if non-finite; also K (m x n), X A (n x n) and the residual matrix Res (n x n). Where the
+// caller already has the gain of this X (Newton-Hewer ends with it), it passes its B^T X A as
+// known_BtXA and K as in-out, and the gain is not computed again.
+template <int NT, int MT>
+inline double residual(const Problem& p, const double* X, double* K, double* XA, double* Res,
+                       const double* known_BtXA = nullptr) {
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
+  double BtXA_own[kMax2], AtXA[kMax2], T[kMax2];
+  const double* BtXA = known_BtXA;
+  if (!BtXA) {
+    gain<NT, MT>(p, X, K, BtXA_own);
+    BtXA = BtXA_own;
+  }
   mm(XA, X, p.A, n, n, n);
   mtm(AtXA, p.A, XA, n, n, n);
   mtm(T, BtXA, K, n, m, n);
@@ -214,13 +285,14 @@ struct Verdict {
 
 // Residual and closed-loop stability of X; K (m x n) out. Stability: the Lyapunov certificate
 // X > 0 and X - Acl^T X Acl > 0 (with a round-off margin, two Choleskys); where inconclusive
-// (singular X, e.g. undetectable systems) repeated squaring decides.
-template <int NT>
-inline Verdict verify(const Problem& p, const double* X, double* K) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+// (singular X, e.g. undetectable systems) repeated squaring decides. known_BtXA: as residual.
+template <int NT, int MT>
+inline Verdict verify(const Problem& p, const double* X, double* K,
+                      const double* known_BtXA = nullptr) {
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   double XA[kMax2], Res[kMax2], Acl[kMax2], T[kMax2], D[kMax2];
   Verdict v;
-  v.residual = residual<NT>(p, X, K, XA, Res);
+  v.residual = residual<NT, MT>(p, X, K, XA, Res, known_BtXA);
   v.stable = false;
   if (!std::isfinite(v.residual)) return v;
   mm(T, p.B, K, n, m, n);
@@ -234,7 +306,7 @@ inline Verdict verify(const Problem& p, const double* X, double* K) {
     amax = std::max(amax, std::fabs(X[i]));
   }
   const double margin = (100.0 * n * kEps) * amax;
-  v.stable = cholesky_ok(X, n, -margin) && cholesky_ok(D, n, -margin);
+  v.stable = cholesky2_ok(X, D, n, -margin);
   if (!v.stable) v.stable = stable_by_squaring<NT>(Acl, n);
   return v;
 }
@@ -274,7 +346,9 @@ struct Outcome {
 };
 
 // G = B R^{-1} B^T `(n, n)`, symmetrised: the input weight of doubling and of the retry.
-inline void input_weight(const Problem& p, int64_t n, int64_t m, double* G) {
+template <int NT, int MT>
+inline void input_weight(const Problem& p, double* G) {
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   double Rc[kMax2], RiBt[kMax2];
   std::memcpy(Rc, p.R, sizeof(double) * m * m);
   for (int64_t i = 0; i < m; ++i)
@@ -285,14 +359,14 @@ inline void input_weight(const Problem& p, int64_t n, int64_t m, double* G) {
 }
 
 // Structure-preserving doubling; see _sda in riccati.py for the convergence judgement.
-template <int NT>
+template <int NT, int MT>
 inline Outcome sda(const Problem& p, const Options& o, double* X) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
-  double Ak[kMax2], G[kMax2], W[kMax2], Rhs[kMax * 2 * kMax], T[kMax2], WA[kMax2], WG[kMax2];
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
+  double Ak[kMax2], G[kMax2], W[kMax2], T[kMax2], WA[kMax2], WG[kMax2];
   double dH[kMax2], K[kMax2], XA[kMax2], Res[kMax2];
   std::memcpy(Ak, p.A, sizeof(double) * n * n);
   std::memcpy(X, p.Q, sizeof(double) * n * n);  // H_k, in place
-  input_weight(p, n, m, G);
+  input_weight<NT, MT>(p, G);
   const double tol2 = o.tol * o.tol;
   Outcome out{0, false, true};
   bool live = true;
@@ -300,18 +374,9 @@ inline Outcome sda(const Problem& p, const Options& o, double* X) {
     // W = I + G H; solve W [WA, WG] = [A_k, G]
     mm(W, G, X, n, n, n);
     for (int64_t i = 0; i < n; ++i) W[i * n + i] += 1.0;
-    const int64_t p2 = 2 * n;
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t j = 0; j < n; ++j) {
-        Rhs[i * p2 + j] = Ak[i * n + j];
-        Rhs[i * p2 + n + j] = G[i * n + j];
-      }
-    lu_solve(W, Rhs, n, p2);
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t j = 0; j < n; ++j) {
-        WA[i * n + j] = Rhs[i * p2 + j];
-        WG[i * n + j] = Rhs[i * p2 + n + j];
-      }
+    std::memcpy(WA, Ak, sizeof(double) * n * n);
+    std::memcpy(WG, G, sizeof(double) * n * n);
+    lu_solve2(W, WA, WG, n, n, n);
     mm(T, X, WA, n, n, n);  // H W^{-1} A
     mtm(dH, Ak, T, n, n, n);
     for (int64_t i = 0; i < n * n; ++i) X[i] += dH[i];
@@ -327,8 +392,9 @@ inline Outcome sda(const Problem& p, const Options& o, double* X) {
     const double a2 = sq_norm(Ak, n * n), h2 = sq_norm(X, n * n);
     if (!std::isfinite(h2)) break;  // diverged
     if (a2 <= tol2) { live = false; break; }
-    if (sq_norm(dH, n * n) <= tol2 * h2 && a2 * tol2 >= 1.0 &&
-        residual<NT>(p, X, K, XA, Res) <= o.residual_tol) {
+    // (the cheap test first: ||dH|| is needed only when A_k has grown past 1 / tol)
+    if (a2 * tol2 >= 1.0 && sq_norm(dH, n * n) <= tol2 * h2 &&
+        residual<NT, MT>(p, X, K, XA, Res) <= o.residual_tol) {
       live = false;  // stalled on a fixed point that is not stabilizing
       break;
     }
@@ -339,12 +405,13 @@ inline Outcome sda(const Problem& p, const Options& o, double* X) {
   return out;
 }
 
-// Newton-Hewer policy iteration from a gain K0, as _newton_hewer in riccati.py.
-template <int NT>
-inline Outcome newton_hewer(const Problem& p, const Options& o, const double* K0, double* X) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
-  double K[kMax2], Acl[kMax2], AclT[kMax2], C[kMax2], T[kMax2], RK[kMax2], Xn[kMax2];
-  double BtXA[kMax2];
+// Newton-Hewer policy iteration from a gain K0, as _newton_hewer in riccati.py. Where it
+// converges, K (m x n) and BtXA (m x n) are out the gain of X and its B^T X A, for verify.
+template <int NT, int MT>
+inline Outcome newton_hewer(const Problem& p, const Options& o, const double* K0, double* X,
+                            double* K, double* BtXA) {
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
+  double Acl[kMax2], AclT[kMax2], C[kMax2], T[kMax2], RK[kMax2], Xn[kMax2];
   std::memcpy(K, K0, sizeof(double) * m * n);
   for (int64_t i = 0; i < n * n; ++i) X[i] = 0.0;
   Outcome out{0, false, true};
@@ -361,7 +428,7 @@ inline Outcome newton_hewer(const Problem& p, const Options& o, const double* K0
     for (int64_t i = 0; i < n * n; ++i) d2 += (Xn[i] - X[i]) * (Xn[i] - X[i]);
     const bool small = d2 <= o.tol * o.tol * sq_norm(Xn, n * n);
     std::memcpy(X, Xn, sizeof(double) * n * n);
-    gain<NT>(p, X, K, BtXA);
+    gain<NT, MT>(p, X, K, BtXA);
     ++out.iterations;
     if (small) { out.converged = true; break; }
   }
@@ -370,13 +437,13 @@ inline Outcome newton_hewer(const Problem& p, const Options& o, const double* K0
 }
 
 // Newton steps in defect-correction form, as _refine in riccati.py; returns the steps taken.
-template <int NT>
+template <int NT, int MT>
 inline int64_t refine(const Problem& p, const Options& o, double* X) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   double K[kMax2], XA[kMax2], Res[kMax2], Acl[kMax2], AclT[kMax2], T[kMax2], E[kMax2];
   int64_t steps = 0;
   for (int64_t it = 0; it < o.newton_iter; ++it) {
-    residual<NT>(p, X, K, XA, Res);
+    residual<NT, MT>(p, X, K, XA, Res);
     symmetrize(Res, n);
     mm(T, p.B, K, n, m, n);
     for (int64_t i = 0; i < n * n; ++i) Acl[i] = p.A[i] - T[i];
@@ -403,35 +470,46 @@ inline bool symmetric_ok(const double* M, int64_t n, double check_eps, double* t
   return std::sqrt(asym) <= tol;
 }
 
-int64_t check_inputs(const Problem& p, const double* X0, const double* K0, double check_eps) {
+// Operand masks of check_inputs: which operands to check.
+enum Operands : unsigned { OP_A = 1, OP_B = 2, OP_Q = 4, OP_R = 8, OP_X0 = 16, OP_K0 = 32,
+                           OP_ALL = 63 };
+
+// The input-check bits of the operands in `which` (each operand's bits depend on it alone, so
+// an operand shared by the whole batch is checked once: see dare_cpu).
+int64_t check_inputs(const Problem& p, const double* X0, const double* K0, double check_eps,
+                     unsigned which = OP_ALL) {
   const int64_t n = p.n, m = p.m;
   int64_t bad = 0;
-  if (!all_finite(p.A, n * n)) bad |= A_NONFINITE;
-  if (!all_finite(p.B, n * m)) bad |= B_NONFINITE;
-  if (!all_finite(p.Q, n * n)) bad |= Q_NONFINITE;
-  if (!all_finite(p.R, m * m)) bad |= R_NONFINITE;
-  if (X0 && !all_finite(X0, n * n)) bad |= X0_NONFINITE;
-  if (K0 && !all_finite(K0, m * n)) bad |= K0_NONFINITE;
+  if ((which & OP_A) && !all_finite(p.A, n * n)) bad |= A_NONFINITE;
+  if ((which & OP_B) && !all_finite(p.B, n * m)) bad |= B_NONFINITE;
+  if ((which & OP_Q) && !all_finite(p.Q, n * n)) bad |= Q_NONFINITE;
+  if ((which & OP_R) && !all_finite(p.R, m * m)) bad |= R_NONFINITE;
+  if ((which & OP_X0) && X0 && !all_finite(X0, n * n)) bad |= X0_NONFINITE;
+  if ((which & OP_K0) && K0 && !all_finite(K0, m * n)) bad |= K0_NONFINITE;
   double tol;
-  if (!symmetric_ok(p.Q, n, check_eps, &tol)) bad |= Q_ASYMMETRIC;
-  else if (!cholesky_ok(p.Q, n, tol)) bad |= Q_NOT_PSD;  // lambda_min(Q) > -tol
-  if (!symmetric_ok(p.R, m, check_eps, &tol)) bad |= R_ASYMMETRIC;
-  else if (!cholesky_ok(p.R, m, -tol)) bad |= R_NOT_PD;  // lambda_min(R) > tol
+  if (which & OP_Q) {
+    if (!symmetric_ok(p.Q, n, check_eps, &tol)) bad |= Q_ASYMMETRIC;
+    else if (!cholesky_ok(p.Q, n, tol)) bad |= Q_NOT_PSD;  // lambda_min(Q) > -tol
+  }
+  if (which & OP_R) {
+    if (!symmetric_ok(p.R, m, check_eps, &tol)) bad |= R_ASYMMETRIC;
+    else if (!cholesky_ok(p.R, m, -tol)) bad |= R_NOT_PD;  // lambda_min(R) > tol
+  }
   return bad;
 }
 
 // Newton polish of a converged, finite candidate X (K and verdict v in and out), as _polish
 // in riccati.py: where X fails verification or its residual is above threshold, Newton steps
 // from it replace it only where they verify with a smaller residual; returns the steps kept.
-template <int NT>
-inline int64_t polish(const Problem& p, const Options& o, double* X, double* K, Verdict& v,
+template <int NT, int MT>
+BCR_COLD int64_t polish(const Problem& p, const Options& o, double* X, double* K, Verdict& v,
                       double threshold) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   if (v.stable && v.residual <= threshold) return 0;
   double Xf[kMax2], Kf[kMax2];
   std::memcpy(Xf, X, sizeof(double) * n * n);
-  const int64_t steps = refine<NT>(p, o, Xf);
-  const Verdict vf = verify<NT>(p, Xf, Kf);
+  const int64_t steps = refine<NT, MT>(p, o, Xf);
+  const Verdict vf = verify<NT, MT>(p, Xf, Kf);
   if (!(vf.stable && vf.residual <= o.residual_tol && !(v.stable && vf.residual >= v.residual)))
     return 0;
   std::memcpy(X, Xf, sizeof(double) * n * n);
@@ -446,25 +524,26 @@ inline int64_t polish(const Problem& p, const Options& o, double* X, double* K, 
 // converge to the stabilizing solution where one exists. X, K, v and iterations are replaced
 // only where the result verifies (Hewer converged, stable, residual <= residual_tol, and
 // ||Acl^(2^k)||_F < 1/2 for some k <= 30).
-template <int NT>
-inline bool retry_regularised(const Problem& p, const Options& o, double* X, double* K,
+template <int NT, int MT>
+BCR_COLD bool retry_regularised(const Problem& p, const Options& o, double* X, double* K,
                               Verdict& v, int64_t& iterations) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   double G[kMax2], Qr[kMax2], Xr[kMax2], Kr[kMax2], BtXA[kMax2], Xh[kMax2], Kh[kMax2];
-  input_weight(p, n, m, G);
+  double BtXAh[kMax2];
+  input_weight<NT, MT>(p, G);
   const double eps_reg = o.reg_delta * (std::sqrt(sq_norm(p.Q, n * n)) +
                                         1.0 / std::sqrt(sq_norm(G, n * n)));
   if (!std::isfinite(eps_reg)) return false;  // B R^-1 B^T = 0: nothing to stabilize with
   std::memcpy(Qr, p.Q, sizeof(double) * n * n);
   for (int64_t i = 0; i < n; ++i) Qr[i * n + i] += eps_reg;
   const Problem pr{p.A, p.B, Qr, p.R, p.n, p.m};
-  const Outcome reg = sda<NT>(pr, o, Xr);
+  const Outcome reg = sda<NT, MT>(pr, o, Xr);
   if (!(reg.converged && reg.finite)) return false;
-  gain<NT>(p, Xr, Kr, BtXA);
-  const Outcome nh = newton_hewer<NT>(p, o, Kr, Xh);
+  gain<NT, MT>(p, Xr, Kr, BtXA);
+  const Outcome nh = newton_hewer<NT, MT>(p, o, Kr, Xh, Kh, BtXAh);
   if (!nh.converged) return false;
-  Verdict vh = verify<NT>(p, Xh, Kh);
-  const int64_t steps = polish<NT>(p, o, Xh, Kh, vh, 0.0);  // always, as on the torch path
+  Verdict vh = verify<NT, MT>(p, Xh, Kh, BtXAh);
+  const int64_t steps = polish<NT, MT>(p, o, Xh, Kh, vh, 0.0);  // always, as on the torch path
   if (!(vh.stable && vh.residual <= o.residual_tol)) return false;
   {  // and a stability margin that round-off cannot fake: 1 - rho > ln 2 / 2^30 ~ 6e-10
     double T[kMax2], Acl[kMax2];
@@ -480,20 +559,23 @@ inline bool retry_regularised(const Problem& p, const Options& o, double* X, dou
 }
 
 // One element: X (n x n), K (m x n) out; returns the status; iterations and residual out.
-template <int NT>
+template <int NT, int MT>
 int64_t solve_one(const Problem& p, const Options& o, const double* X0, const double* K0,
                   double* X, double* K, double* res_out, int64_t* iters_out) {
-  const int64_t n = dim<NT>(p.n), m = p.m;
+  const int64_t n = dim<NT>(p.n), m = dim<MT>(p.m);
   Outcome out{0, false, false};
+  double BtXA[kMax2];
+  bool warm = false;  // X from Newton-Hewer, K and BtXA its gain
   if (X0 || K0) {
-    double Kw[kMax2], BtXA[kMax2];
+    double Kw[kMax2];
     if (K0) std::memcpy(Kw, K0, sizeof(double) * m * n);
-    else gain<NT>(p, X0, Kw, BtXA);
-    out = newton_hewer<NT>(p, o, Kw, X);
+    else gain<NT, MT>(p, X0, Kw, BtXA);
+    out = newton_hewer<NT, MT>(p, o, Kw, X, K, BtXA);
+    warm = out.converged;
   }
-  if (!out.converged) out = sda<NT>(p, o, X);  // cold start, or the warm start failed
-  Verdict v = verify<NT>(p, X, K);
-  if (out.converged && out.finite) out.iterations += polish<NT>(p, o, X, K, v, o.polish_tol);
+  if (!out.converged) out = sda<NT, MT>(p, o, X);  // cold start, or the warm start failed
+  Verdict v = verify<NT, MT>(p, X, K, warm ? BtXA : nullptr);
+  if (out.converged && out.finite) out.iterations += polish<NT, 0>(p, o, X, K, v, o.polish_tol);
   // Later codes win, as on the torch path.
   int64_t status = OK;
   if (!out.finite) status = NON_FINITE;
@@ -501,10 +583,36 @@ int64_t solve_one(const Problem& p, const Options& o, const double* X0, const do
   else if (!v.stable) status = NOT_STABILIZING;
   else if (v.residual > o.residual_tol) status = LARGE_RESIDUAL;
   // Doubling needs detectability; a failed element gets one retry that does not.
-  if (status != OK && retry_regularised<NT>(p, o, X, K, v, out.iterations)) status = OK;
+  if (status != OK && retry_regularised<NT, 0>(p, o, X, K, v, out.iterations)) status = OK;
   *res_out = v.residual;
   *iters_out = out.iterations;
   return status;
+}
+
+// One element at compile-time sizes: n in 1..6 and 8 (NT), and for n <= 4 also m <= n (MT,
+// counted down from NT to 0 = run time): a constant m took ~10% off a 4x2 solve. Larger n
+// keep a run-time m (their n^3 work dominates), which, with m > n at run time too, keeps the
+// build (about a second per instantiation) near half a minute.
+template <int NT, int MT>
+int64_t solve_m(const Problem& p, const Options& o, const double* X0, const double* K0,
+                double* X, double* K, double* res_out, int64_t* iters_out) {
+  if constexpr (MT == 0) {
+    return solve_one<NT, 0>(p, o, X0, K0, X, K, res_out, iters_out);
+  } else {
+    if (p.m == MT) return solve_one<NT, MT>(p, o, X0, K0, X, K, res_out, iters_out);
+    return solve_m<NT, MT - 1>(p, o, X0, K0, X, K, res_out, iters_out);
+  }
+}
+
+int64_t solve_element(const Problem& p, const Options& o, const double* X0, const double* K0,
+                      double* X, double* K, double* res_out, int64_t* iters_out) {
+  switch (p.n) {
+#define BCR_CASE(k) \
+  case k: return solve_m<k, (k <= 4 ? k : 0)>(p, o, X0, K0, X, K, res_out, iters_out);
+    BCR_CASE(1) BCR_CASE(2) BCR_CASE(3) BCR_CASE(4) BCR_CASE(5) BCR_CASE(6) BCR_CASE(8)
+#undef BCR_CASE
+    default: return solve_one<0, 0>(p, o, X0, K0, X, K, res_out, iters_out);
+  }
 }
 
 // A batch operand: (1 or N, r, c) contiguous float64; batch 1 is shared by every element.
@@ -546,22 +654,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
   const double eps = kEps;
   const Options o{max_iter, newton_iter, tol, residual_tol, std::min(std::pow(eps, 0.75),
                   residual_tol), std::pow(eps, 0.75), std::sqrt(eps)};
+  // Operands shared by the whole batch (step 0, e.g. one Q and R for all models) are checked
+  // once here, not once per element (their symmetry and Cholesky tests took ~7% of a 4x2
+  // solve). Each operand's check bits depend on that operand alone, so this is exact.
+  const unsigned shared = (a.step ? 0 : OP_A) | (b.step ? 0 : OP_B) | (q.step ? 0 : OP_Q) |
+                          (r.step ? 0 : OP_R) | (x0.step ? 0 : OP_X0) | (k0.step ? 0 : OP_K0);
+  const int64_t shared_bad = validate && N > 0 ?
+      check_inputs(Problem{a.at(0), b.at(0), q.at(0), r.at(0), n, m}, x0.data, k0.data,
+                   check_eps, shared) : 0;
   // Each element is independent; at::parallel_for follows torch.set_num_threads.
   at::parallel_for(0, N, 16, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       const Problem p{a.at(i), b.at(i), q.at(i), r.at(i), n, m};
       const double* x0i = x0.data ? x0.at(i) : nullptr;
       const double* k0i = k0.data ? k0.at(i) : nullptr;
-      if (validate) vp[i] = check_inputs(p, x0i, k0i, check_eps);
+      if (validate) vp[i] = shared_bad | check_inputs(p, x0i, k0i, check_eps, OP_ALL & ~shared);
       double* Xi = Xp + i * n * n;
       double* Ki = Kp + i * m * n;
-      switch (n) {
-#define BCR_CASE(k) \
-  case k: sp[i] = solve_one<k>(p, o, x0i, k0i, Xi, Ki, rp + i, ip + i); break;
-        BCR_CASE(1) BCR_CASE(2) BCR_CASE(3) BCR_CASE(4) BCR_CASE(5) BCR_CASE(6) BCR_CASE(8)
-#undef BCR_CASE
-        default: sp[i] = solve_one<0>(p, o, x0i, k0i, Xi, Ki, rp + i, ip + i);
-      }
+      sp[i] = solve_element(p, o, x0i, k0i, Xi, Ki, rp + i, ip + i);
     }
   });
   return {X, K, status, res, iters, invalid};
