@@ -1,8 +1,9 @@
 // Compiled CPU kernel of the Kalman filter's KroneckerObservation step (inference/kalman.py):
 // predict P + Omega, H P and S = H P H^T + R from P's rows weighted by z (H = kron(I_k, z^T)
 // is never built), the innovation, Cholesky of S, the whitened gain W = L^-1 H P, the mean
-// shift W^T L^-1 nu and the symmetric downdate P - W^T W, symmetrised, then (optionally) the
-// Robbins-Monro drift adaptation and the commit's finiteness test -- one run at a time. Also a
+// shift W^T L^-1 nu and the symmetric downdate P - W^T W (of P's symmetric part), then
+// (optionally) the Robbins-Monro drift adaptation and the commit's finiteness test -- one run
+// at a time. Also a
 // batched Cholesky factorisation of small matrices (inference._linalg.cholesky_ex) and one
 // Gaussian draw per run (GaussianFilter.sample).
 //
@@ -60,6 +61,14 @@ bool step_one(const double* mean, const double* cov, const double* drift, const 
   } else {
     for (int64_t a = 0; a < d * d; ++a) P[a] = cov[a];
   }
+  // Its symmetric part (the inputs are symmetric up to round-off, e.g. a user's prior): the
+  // downdate below then needs only the lower triangle.
+  for (int64_t a = 0; a < d; ++a)
+    for (int64_t b = 0; b < a; ++b) {
+      const double v = 0.5 * (P[a * d + b] + P[b * d + a]);
+      P[a * d + b] = v;
+      P[b * d + a] = v;
+    }
   // H P: row i is sum_j z_j P[i c + j, :].
   for (int64_t i = 0; i < k; ++i) {
     double* row = HP + i * d;
@@ -113,22 +122,18 @@ bool step_one(const double* mean, const double* cov, const double* drift, const 
   for (int64_t i = 0; i < k; ++i)
     for (int64_t b = 0; b < d; ++b) shift_out[b] += nu[i] * HP[i * d + b];
   for (int64_t b = 0; b < d; ++b) mean_out[b] = mean[b] + shift_out[b];
-  // Covariance: P - W^T W row by row (the inner loop runs along a row, so it vectorises; the
-  // products of entry (a, b) and (b, a) are the same in the same order), then symmetrised.
+  // Covariance: P - W^T W on the lower triangle (the inner loop runs along a row, so it
+  // vectorises), mirrored to the upper: exactly symmetric, half the work of the full product.
   for (int64_t a = 0; a < d; ++a) {
     double* row = P + a * d;
     for (int64_t i = 0; i < k; ++i) {
       const double w = HP[i * d + a];
       const double* wrow = HP + i * d;
-      for (int64_t b = 0; b < d; ++b) row[b] -= w * wrow[b];
+      for (int64_t b = 0; b <= a; ++b) row[b] -= w * wrow[b];
     }
   }
   for (int64_t a = 0; a < d; ++a)
-    for (int64_t b = a + 1; b < d; ++b) {
-      const double v = 0.5 * (P[a * d + b] + P[b * d + a]);
-      P[a * d + b] = v;
-      P[b * d + a] = v;
-    }
+    for (int64_t b = a + 1; b < d; ++b) P[a * d + b] = P[b * d + a];
   return true;
 }
 
@@ -138,10 +143,12 @@ bool step_one(const double* mean, const double* cov, const double* drift, const 
 void adapt_drift(const double* __restrict drift, const double* __restrict shift, double alpha,
                  int64_t d, double* __restrict out) {
   const double keep = 1.0 - alpha;
-  for (int64_t a = 0; a < d; ++a) {
+  for (int64_t a = 0; a < d; ++a) {  // lower triangle, mirrored: exactly symmetric
     const double sa = alpha * shift[a];
-    for (int64_t b = 0; b < d; ++b) out[a * d + b] = keep * drift[a * d + b] + sa * shift[b];
+    for (int64_t b = 0; b <= a; ++b) out[a * d + b] = keep * drift[a * d + b] + sa * shift[b];
   }
+  for (int64_t a = 0; a < d; ++a)
+    for (int64_t b = a + 1; b < d; ++b) out[a * d + b] = out[b * d + a];
 }
 
 // Sum of the run's outputs: non-finite iff some entry is (inf - inf is NaN) or it overflows,
@@ -153,7 +160,7 @@ double output_sum(const double* a, int64_t size) {
   int64_t i = 0;
   for (; i + 4 <= size; i += 4)
     for (int lane = 0; lane < 4; ++lane) s[lane] += a[i + lane];
-  for (; i < size; ++i) s[0] += a[i];
+  for (int64_t j = i; j < size; ++j) s[0] += a[j];
   return (s[0] + s[1]) + (s[2] + s[3]);
 }
 
