@@ -122,9 +122,11 @@ class LinearGaussianPlant:
 
     def step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """``F x + G u + noise``: all `(*batch, .)`; noise comes from :meth:`sample_noise`."""
-        if self.F.dim() == 2 and self.G.dim() == 2 and x.dim() == 2 and u.dim() == 2:
-            # One plant for every run: two fused multiply-adds instead of eight ops (the
-            # simulator calls this every step).
+        if (self.F.dim() == 2 and self.G.dim() == 2 and x.dim() == 2 and x.shape == noise.shape
+                and u.dim() == 2 and u.shape[0] == x.shape[0]
+                and x.dtype == u.dtype == noise.dtype == self.F.dtype == self.G.dtype):
+            # One plant for every run, one batch (the simulator's call, every step): two fused
+            # multiply-adds instead of eight ops. Other shapes and dtypes broadcast below.
             return torch.addmm(torch.addmm(noise, x, self.F.mT), u, self.G.mT)
         return self.mean_next(x, u) + noise
 

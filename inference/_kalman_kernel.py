@@ -97,11 +97,12 @@ def cholesky(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
     Returns:
         ``(L (*b, d, d) lower, zeros above the diagonal; info (*b,) int32)``: info is 0 where
-        the factor exists, else j + 1 for the first pivot j that is not positive (L is then
-        incomplete), as in cholesky_ex.
+        the factor exists, else j + 1 for the first pivot j that is not positive, as in
+        cholesky_ex (L is then incomplete, and not LAPACK's partial factor).
     """
     batch, d = a.shape[:-2], a.shape[-1]
-    factor, info = torch.ops.inference_kalman.cholesky(a.reshape(-1, d, d).contiguous())
+    factor, info = torch.ops.inference_kalman.cholesky(a.reshape(batch.numel(), d, d)
+                                                       .contiguous())
     return factor.view(*batch, d, d), info.view(batch)
 
 
@@ -118,7 +119,8 @@ def gaussian_draw(mean: torch.Tensor, cov: torch.Tensor,
         ``(w (*b, d), info (*b,) int32)``: info as :func:`cholesky`; w is NaN where info != 0.
     """
     batch, d = mean.shape[:-1], mean.shape[-1]
+    n = batch.numel()
     w, info = torch.ops.inference_kalman.gaussian_draw(
-        mean.reshape(-1, d).contiguous(), cov.reshape(-1, d, d).contiguous(),
-        z.reshape(-1, d).contiguous())
+        mean.reshape(n, d).contiguous(), cov.reshape(n, d, d).contiguous(),
+        z.reshape(n, d).contiguous())
     return w.view(*batch, d), info.view(batch)

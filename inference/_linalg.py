@@ -28,13 +28,21 @@ def cholesky_ex(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``torch.linalg.cholesky_ex(a)`` for symmetric `(*batch, d, d)`: ``(L, info (*batch,))``.
 
     float64 CPU matrices without gradients go through the compiled factorisation
-    (:func:`inference._kalman_kernel.cholesky`, the same numbers to round-off, about 3x
-    faster on 100 24 x 24 matrices); the rest, or ``BCR_KALMAN_BACKEND=torch``, through torch.
+    (:func:`inference._kalman_kernel.cholesky`, the same numbers to round-off, about 1.5x
+    faster on 100 24 x 24 matrices), except that a matrix without a factor gets LAPACK's
+    partial factor and info; the rest, or ``BCR_KALMAN_BACKEND=torch``, through torch.
     """
     if (a.dtype == torch.float64 and a.device.type == "cpu" and a.dim() >= 2
             and a.numel() > 0 and not (a.requires_grad and torch.is_grad_enabled())
             and _kalman_kernel.available()):
-        return _kalman_kernel.cholesky(a)
+        factor, info = _kalman_kernel.cholesky(a)
+        bad = info != 0
+        if bool(bad.any()):
+            # A matrix without a factor gets LAPACK's partial factor (what robust_cholesky
+            # returns when no jitter helps; it depends on the elimination order); only those
+            # matrices, so that the others do not depend on their neighbours.
+            factor[bad], info[bad] = torch.linalg.cholesky_ex(a[bad])
+        return factor, info
     return torch.linalg.cholesky_ex(a)
 
 

@@ -240,15 +240,22 @@ class Filter(ABC):
         with torch.no_grad():
             new_state, mean_shift, *known = self._step(self._state, observation, context,
                                                        drift_cov)
-            if self.drift is not None and not drift_state.keys() <= new_state.keys():
-                new_state.update(self.drift.adapt(drift_state, mean_shift))
-            if known:  # the step tested its own outputs (a fused kernel)
-                finite = known[0]
-            else:
-                # A sum is non-finite iff some entry is (inf - inf is NaN) or it overflows
-                # (then the run is rejected too); cheaper than isfinite on every entry.
-                sums = [v.reshape(*self._batch_shape, -1).sum(-1) for v in new_state.values()]
-                finite = torch.isfinite(functools.reduce(torch.add, sums))
+            # A fused step may have adapted the drift itself (it returned the drift's keys).
+            adapted = {}
+            if self.drift is not None and not (drift_state
+                                               and drift_state.keys() <= new_state.keys()):
+                adapted = self.drift.adapt(drift_state, mean_shift)
+                new_state.update(adapted)
+            # Tested here: everything new, or what the step did not test itself (a fused
+            # kernel returns its outputs' flags). A sum is non-finite iff some entry is
+            # (inf - inf is NaN) or it overflows (then the run is rejected too); cheaper than
+            # isfinite on every entry.
+            tested = new_state if not known else {k: new_state[k] for k in adapted}
+            finite = known[0] if known else None
+            if tested:
+                sums = [v.reshape(*self._batch_shape, -1).sum(-1) for v in tested.values()]
+                ours = torch.isfinite(functools.reduce(torch.add, sums))
+                finite = ours if finite is None else finite & ours
             keep = finite if mask is None else finite & mask
             if bool(keep.all()):
                 self._state = {key: new_state[key] for key in self._state}
@@ -335,8 +342,9 @@ class Filter(ABC):
         Returns the new state (same keys as the backend's own state, drift keys excluded)
         and the posterior mean change `(*batch, d)` used by an adaptive drift. A fused step
         may also return the adapted drift keys itself (then :meth:`Drift.adapt` is not
-        called) and, as a third element, `(*batch,)` bool: the runs whose every new state
-        entry is finite (then the commit does not test them again).
+        called) and, as a third element, `(*batch,)` bool: the runs whose returned entries
+        pass the commit's test (the sum of a run's entries is finite), which the commit then
+        does not repeat.
         """
 
     @abstractmethod

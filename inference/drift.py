@@ -117,8 +117,9 @@ class RobbinsMonroDrift(Drift):
         return state["drift_cov"]
 
     @property
-    def innovation_step(self) -> float:
-        return self.alpha
+    def innovation_step(self) -> float | None:
+        # A subclass that changes adapt() is not plain Robbins-Monro: no fused shortcut.
+        return self.alpha if type(self).adapt is RobbinsMonroDrift.adapt else None
 
     def adapt(self, state, mean_shift):
         cov = state["drift_cov"]

@@ -212,11 +212,16 @@ def compute_floor(controller, task) -> dict[str, float]:
         torch.randn(B, generator=gen, dtype=f64)
         torch.rand(B, generator=gen, dtype=f64)
 
+    def kalman():  # the filter's step and its drift update, fused or not
+        new_state, shift, *_ = f._step(f._state, observation, context, drift_cov)
+        if "drift_cov" not in new_state:
+            f.drift.adapt(f._state, shift)
+
     with torch.no_grad():
         return {
             "posterior draw": best_time(lambda: f.sample(gen)),
             "Riccati": best_time(lambda: solve_dare_trusted(*dynamics, task.Q, task.R,
                                                             max_iter=50)),
-            "Kalman": best_time(lambda: f._step(f._state, observation, context, drift_cov)),
+            "Kalman": best_time(kalman),
             "random numbers": best_time(randoms),
         }

@@ -65,6 +65,16 @@ def test_step_is_the_linear_model_in_numpy(shared):
                                atol=1e-15)
 
 
+def test_step_broadcasts_and_promotes_like_the_formula():
+    """Shapes and dtypes the fused path does not take go through F x + G u + noise."""
+    plant = point_mass()
+    x, u = torch.ones(5, 4, dtype=torch.float64), torch.ones(1, 2, dtype=torch.float64)
+    noise = torch.zeros(5, 4, dtype=torch.float32)
+    expected = plant.mean_next(x, u.expand(5, 2))
+    assert torch.equal(plant.step(x, u, noise), expected)
+    assert plant.step(x[:1], u, noise.double()).shape == (5, 4)
+
+
 def test_massless_particle_is_identity():
     p = massless_particle()
     assert torch.equal(p.F, torch.eye(2, dtype=torch.float64))

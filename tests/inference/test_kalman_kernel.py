@@ -290,3 +290,86 @@ def test_a_draw_from_an_indefinite_covariance_takes_the_jittered_factor(kernel, 
     for run in (0, 2):
         expected = np.linalg.cholesky(cov[run].numpy()) @ z[run].numpy()
         np.testing.assert_allclose(draw[run].numpy(), expected, rtol=1e-12, atol=1e-14)
+
+
+class _CountingDrift(inf.RandomWalkDrift):
+    """A stateless drift whose adapt() has a side effect (a count)."""
+
+    calls = 0
+
+    def adapt(self, state, mean_shift):
+        type(self).calls += 1
+        return state
+
+
+class _ClampedDrift(inf.RobbinsMonroDrift):
+    """Robbins-Monro with a changed adapt(): the fused step must not replace it."""
+
+    def adapt(self, state, mean_shift):
+        return {"drift_cov": torch.full_like(state["drift_cov"], 0.0)
+                + 0.5 * torch.eye(mean_shift.shape[-1], dtype=mean_shift.dtype)}
+
+
+class _InfiniteWhereStillDrift(inf.Drift):
+    """A stateful drift whose adapted covariance is inf where a run's mean did not move."""
+
+    def initial_state(self, batch_shape, param_dim, dtype, device):
+        return {"drift_cov": 1e-3 * torch.eye(param_dim, dtype=dtype).expand(
+            *batch_shape, param_dim, param_dim).clone()}
+
+    def covariance(self, state):
+        return state["drift_cov"]
+
+    def adapt(self, state, mean_shift):
+        still = (mean_shift == 0).all(-1)[..., None, None]
+        return {"drift_cov": torch.where(still, torch.inf, state["drift_cov"])}
+
+
+def _filter_with(model, batch, drift):
+    d = model.param_dim
+    return inf.KalmanFilter(model, torch.zeros(d, dtype=F64), torch.eye(d, dtype=F64),
+                            drift=drift, batch_shape=batch)
+
+
+def test_a_custom_drift_is_adapted_and_tested_on_every_backend(backend):
+    """The fused step adapts plain Robbins-Monro only: a subclass's adapt() runs, a stateless
+    drift's adapt() is called, and a custom drift's non-finite adaptation rejects its run
+    (ok False, state kept), as on the torch step."""
+    model, z, y = _problem((3,), 2, 3, 2, seed=4)
+    d = model.param_dim
+    f = _filter_with(model, (3,), _ClampedDrift(1e-3 * torch.eye(d, dtype=F64)))
+    f.update(y[0], z[0])
+    torch.testing.assert_close(f._state["drift_cov"],
+                               0.5 * torch.eye(d, dtype=F64).expand(3, d, d))
+    _CountingDrift.calls = 0
+    f = _filter_with(model, (3,), _CountingDrift(1e-3 * torch.eye(d, dtype=F64)))
+    f.update(y[0], z[0])
+    f.update(y[1], z[1])
+    assert _CountingDrift.calls == 2
+    f = _filter_with(model, (3,), _InfiniteWhereStillDrift())
+    before = f.mean.clone()
+    zero_z, zero_y = z[0].clone(), y[0].clone()
+    zero_z[1], zero_y[1] = 0.0, 0.0  # run 1 learns nothing: its mean shift is 0
+    f.update(zero_y, zero_z)
+    assert f.ok.tolist() == [True, False, True]
+    assert torch.equal(f.mean[1], before[1])
+    assert bool(torch.isfinite(f._state["drift_cov"]).all())
+
+
+def test_a_matrix_without_a_factor_gets_lapacks_partial_factor(kernel, monkeypatch):
+    """cholesky_ex (robust_cholesky's first try) gives a matrix without a factor LAPACK's
+    partial factor and info, so a covariance that no jitter fixes gives the same numbers as
+    before the compiled factorisation; the other matrices keep the compiled factor they get
+    alone (a run never depends on its neighbours)."""
+    from inference import _linalg
+
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    a = _spd((3,), 5, seed=6)
+    a[1, 1, 1] = -4.0
+    factor, info = _linalg.cholesky_ex(a)
+    lapack, lapack_info = torch.linalg.cholesky_ex(a)
+    assert torch.equal(info, lapack_info) and int(info[1]) != 0
+    assert torch.equal(factor[1], lapack[1])
+    for run in (0, 2):
+        assert torch.equal(factor[run], _kalman_kernel.cholesky(a[run])[0])
+        torch.testing.assert_close(factor[run], lapack[run], rtol=1e-12, atol=1e-13)
