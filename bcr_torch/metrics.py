@@ -3,8 +3,9 @@
 * ``J(K) = trace(P_K Omega_xi)``, P_K solving ``P = Q + K'RK + (F - GK)' P (F - GK)``: the
   average stage cost of the true plant under the fixed gain K; infinite when rho(F - GK) >= 1.
   Computed in the equivalent form ``trace((Q + K'RK) Sigma)`` with the stationary state
-  covariance ``Sigma = Acl Sigma Acl' + Omega_xi`` (a Kronecker linear solve for small n,
-  Smith's doubling beyond).
+  covariance ``Sigma = Acl Sigma Acl' + Omega_xi``: in the compiled operator
+  ``bcr_torch::stationary_cost`` (``csrc/dare.cpp``, n <= 8) where it applies, else in torch
+  (a Kronecker linear solve for small n, Smith's doubling beyond).
 * regret ``sum_t (c_t - J*)`` with ``J* = J(K*) = trace(X* Omega_xi)``; the regret against the
   oracle ``sum_t (c_t - c_t^oracle)`` (paired: the same noise); the expected regret
   ``sum_t (J(K_t) - J*)``; the log-log slope of the mean regret.
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 from scipy import stats
 
+from bcr_torch import riccati_kernel
 from bcr_torch.stein import solve_stein
 
 BOOTSTRAP_RESAMPLES = 2000
@@ -39,17 +41,72 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
         The average stage cost, ``inf`` where the closed loop ``F - G K`` is not Schur stable
         (spectral radius >= 1, from its eigenvalues: a zero or singular noise would let the
         Stein series "converge" on an unstable loop).
+
+    The stability decision is always torch's (the same eigenvalues on either path); the
+    Stein solve runs in the compiled kernel for float64 CPU inputs with n <= 8 and no
+    gradients (``BCR_RICCATI_BACKEND``, see :mod:`bcr_torch.riccati_kernel`), else in torch;
+    the two agree to round-off, and the kernel leaves ill-conditioned elements (a loop within
+    round-off of instability) to the torch path.
     """
     closed = F - G @ K
     finite = torch.isfinite(closed).all(-1).all(-1)
     # eigvals of a matrix with NaN/inf makes LAPACK fail (and hang here): zero those first.
     safe = torch.where(finite[..., None, None], closed, 0.0)
     stable = finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
+    if _kernel_applies(safe, Q, R, K, noise_cov):
+        return _stationary_cost_kernel(safe, Q, R, K, noise_cov, stable)
+    return _stationary_cost_torch(safe, Q, R, K, noise_cov, stable)
+
+
+def _stationary_cost_torch(safe, Q, R, K, noise_cov, stable) -> torch.Tensor:
+    """J on the torch path, for the finite closed loops ``safe`` and their verdict."""
     closed = torch.where(stable[..., None, None], safe, 0.0)  # unstable: any solvable system
     sigma, converged = _stationary_covariance(closed, noise_cov)
     stage = Q + K.mT @ R @ K
     value = (stage * sigma).sum((-2, -1))  # trace(stage Sigma), both symmetric
     return torch.where(stable & converged & torch.isfinite(value), value, math.inf)
+
+
+KERNEL_MAX_STATES = 8  # the compiled operator's fixed-size arrays (csrc/dare.cpp)
+
+
+def _kernel_applies(closed, Q, R, K, noise_cov) -> bool:
+    """Float64 CPU inputs, n <= 8 and m <= 16, no gradients, the kernel not switched off."""
+    tensors = (closed, Q, R, K, noise_cov)
+    return (closed.shape[-1] <= KERNEL_MAX_STATES and K.shape[-2] <= riccati_kernel.MAX_SIZE
+            and all(t.dtype == torch.float64 and t.device.type == "cpu"
+                    and not t.requires_grad for t in tensors)
+            and riccati_kernel.available())
+
+
+def _stationary_cost_kernel(closed, Q, R, K, noise_cov, stable) -> torch.Tensor:
+    """J by ``bcr_torch::stationary_cost``: operands `(1 or N, r, c)` (a shared matrix is
+    not copied per element), the result `(*batch,)` with ``batch`` their broadcast shape.
+
+    The elements the kernel flags as ill-conditioned (a loop within round-off of instability,
+    where J is decided by round-off) are computed on the torch path instead, so they keep
+    its numbers exactly (a handful in a point-mass run of 500 000 run-steps)."""
+    lead = closed.shape[:-2]
+    shapes = {t.shape[:-2] for t in (Q, R, K, noise_cov)} - {lead, ()}
+    batch = torch.broadcast_shapes(lead, *shapes) if shapes else lead
+    N = math.prod(batch)
+
+    def flat(t):
+        core = t.shape[-2:]
+        if t.shape[:-2] != batch and math.prod(t.shape[:-2]) != 1:
+            t = t.expand(*batch, *core)
+        if math.prod(t.shape[:-2]) != 1 and t.stride(0) == 0 and t.dim() == 3:
+            t = t[:1]  # an expanded (stride-0) batch is one shared matrix
+        return t.reshape(-1, *core).contiguous()
+
+    operands = [flat(t) for t in (closed, Q, R, K, noise_cov)]
+    verdict = stable.expand(batch).reshape(N).contiguous()
+    value, ill = torch.ops.bcr_torch.stationary_cost(*operands, verdict, N)
+    if bool(ill.any()):
+        i = ill.nonzero()[:, 0]
+        picked = [t.expand(N, *t.shape[-2:])[i] for t in operands]
+        value[i] = _stationary_cost_torch(*picked, verdict[i])
+    return value.reshape(batch)
 
 
 KRONECKER_MAX_STATES = 6  # up to here one (n^2 x n^2) solve beats the doubling iterations

@@ -578,3 +578,173 @@ TORCH_LIBRARY(bcr_torch, m) {
 }
 
 TORCH_LIBRARY_IMPL(bcr_torch, CPU, m) { m.impl("dare", &dare_cpu); }
+
+// ================================================================ stationary cost J(K)
+// The operator bcr_torch::stationary_cost, for bcr_torch.metrics.stationary_cost (the
+// per-step J(L_t) of a closed-loop run): per element
+//     J = trace((Q + K^T R K) Sigma),   Sigma = Acl Sigma Acl^T + Omega,
+// with the closed loop Acl given. The caller decides stability (the eigenvalues of Acl, in
+// torch, so that the decision is the torch path's own); an element marked unstable, a
+// singular system (a zero pivot) or a non-finite result gives inf, as on the torch path.
+// Sigma is symmetric, so the Stein equation is solved for its n(n+1)/2 upper-triangle
+// entries: one LU solve of size 10 for n = 4 instead of the torch path's n^2 = 16 Kronecker
+// system, with no Python dispatch per operation. Self-contained (its own LU), so that it
+// shares no helper with the DARE code above.
+//
+// An element whose system is ill-conditioned (smallest LU pivot below kIllPivot times the
+// largest: a closed loop within round-off of instability, where J ~ 1 / (1 - rho^2) is
+// decided by round-off and two correct solvers can disagree in every digit, even in sign)
+// is flagged; the caller computes those few on the torch path, so that they keep exactly
+// the torch path's numbers.
+
+namespace {
+namespace stationary {
+
+constexpr int64_t kMaxN = 8;                        // n above this: the torch path
+constexpr int64_t kMaxM = 16;
+constexpr int64_t kMaxP = kMaxN * (kMaxN + 1) / 2;  // unknowns of the symmetric system
+constexpr double kIllPivot = 1e-6;  // smallest / largest LU pivot below this: ill-conditioned
+
+// Solve M y = s in place (M p x p destroyed, s becomes y) by LU with partial pivoting;
+// false on a zero (or nan) pivot, as torch.linalg.solve_ex's info != 0. ratio: the smallest
+// over the largest pivot magnitude.
+BCR_INLINE bool lu_solve_vector(double* M, double* s, int64_t p, double* ratio) {
+  double low = kInf, high = 0.0;
+  for (int64_t k = 0; k < p; ++k) {
+    int64_t piv = k;
+    double best = std::fabs(M[k * p + k]);
+    for (int64_t i = k + 1; i < p; ++i)
+      if (std::fabs(M[i * p + k]) > best) { best = std::fabs(M[i * p + k]); piv = i; }
+    if (!(best > 0.0)) return false;
+    low = std::min(low, best);
+    high = std::max(high, best);
+    if (piv != k) {
+      for (int64_t j = k; j < p; ++j) std::swap(M[k * p + j], M[piv * p + j]);
+      std::swap(s[k], s[piv]);
+    }
+    const double inv = 1.0 / M[k * p + k];
+    for (int64_t i = k + 1; i < p; ++i) {
+      const double f = M[i * p + k] * inv;
+      if (f == 0.0) continue;
+      for (int64_t j = k + 1; j < p; ++j) M[i * p + j] -= f * M[k * p + j];
+      s[i] -= f * s[k];
+    }
+  }
+  for (int64_t k = p - 1; k >= 0; --k) {
+    double v = s[k];
+    for (int64_t j = k + 1; j < p; ++j) v -= M[k * p + j] * s[j];
+    s[k] = v / M[k * p + k];
+  }
+  *ratio = low / high;
+  return true;
+}
+
+// J of one element: Acl, Q, W (n x n), R (m x m), K (m x n), all row-major; *ill set when
+// the system is ill-conditioned (see above).
+template <int NT>
+double cost_one(const double* Acl, const double* Q, const double* R, const double* K,
+                const double* W, int64_t n_, int64_t m, bool* ill) {
+  const int64_t n = NT > 0 ? NT : n_;
+  const int64_t p = n * (n + 1) / 2;
+  int64_t row[kMaxP], col[kMaxP];  // unknown r is Sigma[row[r], col[r]], row <= col
+  for (int64_t a = 0, r = 0; a < n; ++a)
+    for (int64_t b = a; b < n; ++b, ++r) { row[r] = a; col[r] = b; }
+  // Equation (i, j), i <= j: Sigma_ij - sum_ab Acl_ia Acl_jb Sigma_ab = Omega_ij, the
+  // unknowns Sigma_ab and Sigma_ba merged (the symmetric part of Omega on the right).
+  double M[kMaxP * kMaxP], s[kMaxP];
+  for (int64_t r = 0; r < p; ++r) {
+    const double* Ai = Acl + row[r] * n;
+    const double* Aj = Acl + col[r] * n;
+    s[r] = 0.5 * W[row[r] * n + col[r]] + 0.5 * W[col[r] * n + row[r]];
+    for (int64_t c = 0; c < p; ++c) {
+      const int64_t a = row[c], b = col[c];
+      double coef = Ai[a] * Aj[b];
+      if (a != b) coef += Ai[b] * Aj[a];
+      M[r * p + c] = (r == c ? 1.0 : 0.0) - coef;
+    }
+  }
+  double ratio = 0.0;
+  if (!lu_solve_vector(M, s, p, &ratio)) {
+    *ill = true;  // singular in this LU: the torch path's own LU decides
+    return kInf;
+  }
+  *ill = !(ratio >= kIllPivot);
+  // trace(S Sigma) = sum_ij S_ij Sigma_ij with S = Q + K^T R K (symmetric Sigma).
+  double RK[kMaxM * kMaxN];
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = 0; j < n; ++j) {
+      double v = 0.0;
+      for (int64_t l = 0; l < m; ++l) v += R[i * m + l] * K[l * n + j];
+      RK[i * n + j] = v;
+    }
+  double value = 0.0;
+  for (int64_t r = 0; r < p; ++r) {
+    const int64_t i = row[r], j = col[r];
+    double sij = Q[i * n + j], sji = Q[j * n + i];
+    for (int64_t l = 0; l < m; ++l) {
+      sij += K[l * n + i] * RK[l * n + j];
+      sji += K[l * n + j] * RK[l * n + i];
+    }
+    value += (i == j ? sij : sij + sji) * s[r];
+  }
+  return std::isfinite(value) ? value : kInf;
+}
+
+struct Batch {  // a (1 or N, r, c) contiguous float64 operand; batch 1 is shared
+  const double* data;
+  int64_t step;
+  const double* at(int64_t i) const { return data + i * step; }
+};
+
+Batch batch_operand(const at::Tensor& t, int64_t N, int64_t r, int64_t c, const char* name) {
+  TORCH_CHECK(t.scalar_type() == at::kDouble && t.dim() == 3 && t.is_contiguous() &&
+                  t.size(1) == r && t.size(2) == c && (t.size(0) == N || t.size(0) == 1),
+              "bcr_torch::stationary_cost: ", name, " must be a contiguous float64 (1 or ", N,
+              ", ", r, ", ", c, ") tensor, got ", t.sizes());
+  return Batch{t.data_ptr<double>(), t.size(0) == 1 ? 0 : r * c};
+}
+
+std::tuple<at::Tensor, at::Tensor> stationary_cost_cpu(
+    const at::Tensor& closed, const at::Tensor& Q, const at::Tensor& R, const at::Tensor& K,
+    const at::Tensor& noise, const at::Tensor& stable, int64_t batch) {
+  const int64_t N = batch, n = closed.size(-1), m = K.size(-2);
+  TORCH_CHECK(n >= 1 && n <= kMaxN && m >= 1 && m <= kMaxM, "bcr_torch::stationary_cost: n "
+              "must be in [1, ", kMaxN, "] and m in [1, ", kMaxM, "], got n=", n, ", m=", m);
+  const Batch a = batch_operand(closed, N, n, n, "closed"), q = batch_operand(Q, N, n, n, "Q"),
+              r = batch_operand(R, N, m, m, "R"), k = batch_operand(K, N, m, n, "K"),
+              w = batch_operand(noise, N, n, n, "noise");
+  TORCH_CHECK(stable.scalar_type() == at::kBool && stable.dim() == 1 && stable.size(0) == N &&
+                  stable.is_contiguous(),
+              "bcr_torch::stationary_cost: stable must be a contiguous bool (", N, ",) tensor");
+  at::Tensor out = at::empty({N}, closed.options());
+  at::Tensor ill = at::zeros({N}, stable.options());
+  double* op = out.data_ptr<double>();
+  bool* ip = ill.data_ptr<bool>();
+  const bool* sp = stable.data_ptr<bool>();
+  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      if (!sp[i]) { op[i] = kInf; continue; }
+      const double *Ai = a.at(i), *Qi = q.at(i), *Ri = r.at(i), *Ki = k.at(i), *Wi = w.at(i);
+      switch (n) {
+#define BCR_COST_CASE(d) \
+  case d: op[i] = cost_one<d>(Ai, Qi, Ri, Ki, Wi, n, m, ip + i); break;
+        BCR_COST_CASE(1) BCR_COST_CASE(2) BCR_COST_CASE(3) BCR_COST_CASE(4)
+#undef BCR_COST_CASE
+        default: op[i] = cost_one<0>(Ai, Qi, Ri, Ki, Wi, n, m, ip + i);
+      }
+    }
+  });
+  return {out, ill};
+}
+
+}  // namespace stationary
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(bcr_torch, m) {
+  m.def("stationary_cost(Tensor closed, Tensor Q, Tensor R, Tensor K, Tensor noise, "
+        "Tensor stable, int batch) -> (Tensor cost, Tensor ill_conditioned)");
+}
+
+TORCH_LIBRARY_IMPL(bcr_torch, CPU, m) {
+  m.impl("stationary_cost", &stationary::stationary_cost_cpu);
+}
