@@ -125,8 +125,8 @@ class DirectCostObservation(FunctionObservation):
         q = self.transform.to_matrix(theta)
         z, x_next = context[..., :k], context[..., k:]
         batch = q.shape[:-2]
-        if batch != context.shape[:-1]:  # torch.broadcast_shapes costs ~50 us in Python
-            batch = torch.broadcast_shapes(batch, context.shape[:-1])
+        if batch != context.shape[:-1]:  # (*b, P) against (*b, 1) in a sigma-point filter
+            batch = _broadcast(batch, context.shape[:-1])
         q = q.expand(*batch, k, k)
         z, x_next = z.expand(*batch, k), x_next.expand(*batch, n)
         gain = gain_from_q_matrix(q, n)
@@ -136,6 +136,16 @@ class DirectCostObservation(FunctionObservation):
         now = z.unsqueeze(-2) @ q @ z.unsqueeze(-1)
         later = z_next.unsqueeze(-2) @ q @ z_next.unsqueeze(-1)
         return (now - later)[..., 0]
+
+
+def _broadcast(a: tuple[int, ...], b: tuple[int, ...]) -> tuple[int, ...]:
+    """``torch.broadcast_shapes(a, b)`` in plain Python: torch's costs about 45 us a call,
+    and the UKF's cost model broadcasts at every step."""
+    width = max(len(a), len(b))
+    a, b = (1,) * (width - len(a)) + tuple(a), (1,) * (width - len(b)) + tuple(b)
+    if any(x != y and 1 not in (x, y) for x, y in zip(a, b, strict=True)):
+        raise RuntimeError(f"shapes {a} and {b} cannot be broadcast to a single shape")
+    return tuple(y if x == 1 else x for x, y in zip(a, b, strict=True))
 
 
 def direct_cost_observation_model(

@@ -17,10 +17,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import io
 import json
 import os
 import socket
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -155,10 +157,44 @@ def clean_temporaries(folder: str | Path) -> None:
 
 
 def save_trace(trace, path: str | Path) -> None:
-    """A :class:`~bcr_torch.simulate.Trace` as a compressed ``.npz``, written atomically."""
+    """A :class:`~bcr_torch.simulate.Trace` as an ``.npz``, written atomically (members
+    deflated where that pays, see :func:`write_npz`)."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **{k: v.numpy() for k, v in trace.as_dict().items()})
+            write_npz(handle, {k: v.numpy() for k, v in trace.as_dict().items()})
+
+
+DEFLATE_PROBE = 8, 1 << 13  # 8 samples of 8 KiB, spread over a member, judge whether
+DEFLATE_RATIO = 0.5  # deflating it pays: it does if they shrink to this fraction or less
+
+
+def write_npz(handle, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to the open binary file ``handle`` as an ``.npz`` that ``np.load``
+    reads like ``np.savez_compressed``'s (one ``NAME.npy`` zip member per array, CRC-checked).
+
+    A member is deflated (zlib level 1) only where that pays: a small one always, a large one
+    when samples spread over it (``DEFLATE_PROBE``: a record can be NaN early and noisy later)
+    deflate to ``DEFLATE_RATIO`` or less (NaN-filled or piecewise-constant records shrink
+    50-1000x); the others are stored. A trace's noisy float64 records deflate by only 2-13%,
+    at about 30 MB/s: deflating them took 6 of the 88 seconds of ``bcr reproduce``, now about
+    1 s, and its trace files are about 15% larger (131 MB against 114 MB).
+    """
+    with zipfile.ZipFile(handle, "w", allowZip64=True) as archive:
+        for name, array in arrays.items():
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asanyarray(array), allow_pickle=False)
+            data = buffer.getvalue()
+            deflate = len(data) <= DEFLATE_PROBE[0] * DEFLATE_PROBE[1] or _deflates(data)
+            archive.writestr(f"{name}.npy", data, compresslevel=1,  # zlib's fastest level
+                             compress_type=zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED)
+
+
+def _deflates(data: bytes) -> bool:
+    """Whether ``DEFLATE_PROBE`` samples spread over ``data`` deflate to ``DEFLATE_RATIO``."""
+    count, size = DEFLATE_PROBE
+    stride = (len(data) - size) // (count - 1)
+    probe = b"".join(data[i * stride: i * stride + size] for i in range(count))
+    return len(zlib.compress(probe, 1)) <= DEFLATE_RATIO * len(probe)
 
 
 def load_trace(path: str | Path, steps: int | None = None, runs: int | None = None):

@@ -162,12 +162,12 @@ import os, signal, sys
 import numpy as np
 import bcr_torch.output as output
 
-def killed_mid_write(handle, **arrays):
+def killed_mid_write(handle, arrays):
     handle.write(b"PK\\x03\\x04 partial")
     handle.flush()
     os.kill(os.getpid(), signal.SIGKILL)
 
-output.np.savez_compressed = killed_mid_write
+output.write_npz = killed_mid_write
 from bcr_torch.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -188,3 +188,60 @@ def test_kill_9_during_the_final_trace_write_resumes_to_identical_results(tmp_pa
     assert _results(run) == _results(ref)
     assert not any(p.name.startswith(".tmp-") for p in run.iterdir())
     assert not (run / "checkpoint_bcr").exists()
+
+
+def test_write_npz_reads_back_exactly_and_deflates_only_what_shrinks(tmp_path):
+    import zipfile
+
+    import numpy as np
+
+    from bcr_torch.output import write_npz
+
+    g = np.random.default_rng(0)
+    noisy = g.normal(size=(5000, 100))
+    late = noisy.copy()
+    late[:400] = np.nan  # NaN at the start, noise after: judged by samples over the member
+    arrays = {"noisy": noisy, "late": late, "nan": np.full((5000, 100), np.nan),
+              "steps": np.repeat(g.normal(size=50), 10_000), "small": g.normal(size=(7, 3)),
+              "flags": g.random(100) < 0.5, "counts": np.arange(5000)}
+    path = tmp_path / "t.npz"
+    with open(path, "wb") as handle:
+        write_npz(handle, arrays)
+    with np.load(path) as data:
+        assert sorted(data.files) == sorted(arrays)
+        for name, array in arrays.items():
+            assert data[name].dtype == array.dtype
+            np.testing.assert_array_equal(data[name], array)
+    with zipfile.ZipFile(path) as archive:
+        kinds = {info.filename: info.compress_type for info in archive.infolist()}
+    stored, deflated = zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED
+    assert kinds == {"noisy.npy": stored, "late.npy": stored, "nan.npy": deflated,
+                     "steps.npy": deflated, "small.npy": deflated, "flags.npy": deflated,
+                     "counts.npy": deflated}
+
+
+def test_a_flipped_byte_in_a_stored_trace_member_is_reported(tmp_path, capsys):
+    """A stored (not deflated) member has no deflate stream to break: its CRC catches it."""
+    import zipfile
+
+    from bcr_torch.output import TraceBroken, load_trace
+
+    out = tmp_path / "r"
+    argv = ["run", "random-plants", "--runs", "3", "--steps", "3000", "--controllers", "bcr",
+            "--quiet", "--out", str(out)]  # 72 kB per (steps, runs) record: large enough
+    assert main(argv) == 0
+    expected = _results(out)
+    trace = out / "trace_bcr.npz"
+    with zipfile.ZipFile(trace) as archive:
+        info = next(i for i in archive.infolist() if i.compress_type == zipfile.ZIP_STORED
+                    and i.file_size > 1000)
+    data = bytearray(trace.read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    data[start + info.file_size // 2] ^= 0x40  # inside the member's array data
+    trace.write_bytes(bytes(data))
+    with pytest.raises(TraceBroken):
+        load_trace(trace)
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "trace_bcr.npz is broken" in capsys.readouterr().err
+    assert _results(out) == expected
