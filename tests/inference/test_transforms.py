@@ -72,3 +72,15 @@ def test_bad_inputs_raise_named_errors():
         t.from_factor(-torch.eye(2))
     with pytest.raises(InferenceInputError, match="dim"):
         CholeskyTransform.size_for_dim(4)
+
+
+@pytest.mark.parametrize("positive", ["exp", "softplus"])
+def test_factor_and_matrix_have_the_gradients_of_their_formulas(positive):
+    """to_factor writes theta into a flattened matrix in place: autograd still gives d m /
+    d theta (gradcheck against finite differences), unbatched and batched."""
+    t = CholeskyTransform(3, positive)
+    for shape in [(6,), (2, 4, 6)]:
+        theta = torch.randn(*shape, generator=torch.Generator().manual_seed(1),
+                            dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(t.to_factor, (theta,))
+        assert torch.autograd.gradcheck(t.to_matrix, (theta,))
