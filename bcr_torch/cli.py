@@ -3,7 +3,7 @@
     bcr list
     bcr run NAME|PATH.toml [--runs N] [--steps T] [--seed S] [--backend B]
             [--controllers ce,bcr] [--out DIR] [--set key=value ...] [--quiet]
-    bcr reproduce [--quick] [--out DIR] [--quiet]
+    bcr reproduce [--quick] [--out DIR] [--jobs N] [--quiet]
     bcr plot DIR
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
@@ -70,6 +70,9 @@ def _build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="all paper experiments beside the paper's numbers")
     rep.add_argument("--quick", action="store_true", help="fewer runs and steps (minutes)")
     rep.add_argument("--out", default="results/reproduce", help="output folder")
+    rep.add_argument("--jobs", type=int, default=1, metavar="N",
+                     help="run the experiments in N worker processes (default 1: one after "
+                          "another in this process); the same numbers either way")
     rep.add_argument("--quiet", action="store_true")
 
     from bcr_torch.sweep.command import add_sweep_parser
@@ -226,16 +229,16 @@ REPRODUCE = ["pointmass", "random-plants", "direct-massless", "direct-random"]
 
 def _reproduce(args) -> int:
     from bcr_torch.config import load_config
-    from bcr_torch.experiment import run_experiment
-    from bcr_torch.plots import plot_folder
+    from bcr_torch.reproduce import run_experiments
 
-    all_results = []
+    if args.jobs < 1:
+        raise _UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    units = []
     for name in REPRODUCE:
         over = [f"runs={QUICK_RUNS}", f"steps={QUICK_STEPS[name]}"] if args.quick else []
-        cfg = load_config(name, over)
         folder = Path(args.out) / ("quick" if args.quick else "full") / name
-        all_results.append(run_experiment(cfg, folder, quiet=args.quiet, threads=None))
-        plot_folder(folder)
+        units.append((load_config(name, over), folder))
+    all_results = run_experiments(units, jobs=args.jobs, quiet=args.quiet)
     print()
     _print_table(all_results)
     for res in all_results:
@@ -299,6 +302,7 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 def _dispatch(args) -> int:
     from bcr_torch.errors import InputError, OutputError
+    from bcr_torch.reproduce import WorkerDied
     from bcr_torch.simulate import Interrupted
     from inference import InferenceInputError
 
@@ -345,6 +349,9 @@ def _dispatch(args) -> int:
     except Interrupted as stop:
         print(f"bcr: {stop}; run the same command again to resume", file=sys.stderr)
         return 130
+    except WorkerDied as error:
+        print(f"bcr: error: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:  # Ctrl-C outside the step loop (set-up, saving, figures)
         print("bcr: interrupted; every file written is whole, run the same command again to "
               "resume", file=sys.stderr)

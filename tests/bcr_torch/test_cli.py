@@ -28,6 +28,8 @@ def test_list(capsys):
     (["run", "pointmass", "--set", "task.divergence_bound=nan"], "task.divergence_bound"),
     (["run", "pointmass", "--runs", "1000000", "--controllers", "ce"], "GiB of memory"),
     (["run", "pointmass", "--runs", "2", "--steps", "5", "--out", ""], "--out must name"),
+    (["reproduce", "--jobs", "0"], "--jobs must be >= 1, got 0"),
+    (["reproduce", "--jobs", "two"], "invalid int value: 'two'"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, match, capsys):
     with pytest.raises(SystemExit) as stop:
