@@ -46,13 +46,16 @@ def run_experiments(units: list[tuple[ExperimentConfig, Path]], jobs: int = 1,
     Args:
         units: the experiments, each with its output folder.
         jobs: worker processes (>= 1); 1 runs the units one after another in this process.
+            Workers are spawned, so they import the caller's main module: a script that
+            calls this with ``jobs > 1`` needs the ``if __name__ == "__main__":`` guard.
         quiet: no progress bars (serial) or progress lines (workers).
 
     Raises:
         InputError: ``jobs`` is not an integer >= 1; any error of a unit, as the serial run
             raises it (the other workers are stopped first, their checkpoints saved).
         Interrupted, KeyboardInterrupt: Ctrl-C, as in the serial run.
-        WorkerDied: a worker process died.
+        WorkerDied: a worker process died; the pool then ends the others too (they resume
+            from their last periodic checkpoint).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         from bcr_torch.errors import InputError
