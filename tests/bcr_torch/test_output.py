@@ -71,7 +71,9 @@ def test_the_lock_of_a_killed_holder_is_released(tmp_path):
 
 def test_two_runs_into_one_folder_the_second_is_refused(tmp_path):
     ref, shared = tmp_path / "ref", tmp_path / "shared"
-    long_run = ["run", "random-plants", "--runs", "3", "--steps", "3000", "--controllers",
+    # Long enough (~10 s) that the first run still holds the lock when the second, started
+    # after it, has imported and checks (~2 s).
+    long_run = ["run", "random-plants", "--runs", "3", "--steps", "12000", "--controllers",
                 "bcr", "--quiet"]
     assert _bcr(*long_run, "--out", str(ref)).returncode == 0
     first = subprocess.Popen([sys.executable, "-m", "bcr_torch.cli", *long_run, "--out",
