@@ -2,7 +2,6 @@
 pure-torch path) against scipy's Lyapunov solver and closed forms."""
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from bcr_torch import metrics, riccati_kernel
 from bcr_torch.config import load_config
 from bcr_torch.experiment import build_task
 from bcr_torch.metrics import stationary_cost
+from tests.kernels import switched_backend
 
 F64 = torch.float64
 
@@ -20,12 +20,6 @@ F64 = torch.float64
 @pytest.fixture(autouse=True, params=["cpp", "torch"])
 def backend(request, monkeypatch):
     """``BCR_RICCATI_BACKEND`` set to each backend; counts the kernel's calls."""
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", request.param)
-    if request.param == "cpp":
-        try:
-            riccati_kernel.load()
-        except Exception as exc:  # no compiler
-            pytest.skip(f"compiled Riccati kernel unavailable: {exc}")
     calls = []
     kernel = metrics._stationary_cost_kernel
 
@@ -34,8 +28,7 @@ def backend(request, monkeypatch):
         return kernel(*args)
 
     monkeypatch.setattr(metrics, "_stationary_cost_kernel", counted)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "bcr_torch: BCR_RICCATI_BACKEND=torch")
+    with switched_backend(monkeypatch, riccati_kernel.KERNEL, request.param):
         yield request.param, calls
 
 

@@ -11,22 +11,15 @@ import scipy.linalg
 import torch
 
 from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, riccati_kernel, solve_dare
+from tests.kernels import switched_backend
 
 F64 = torch.float64
 
 
 @pytest.fixture(autouse=True, params=["cpp", "torch"])
 def backend(request, monkeypatch):
-    """Run the test with ``BCR_RICCATI_BACKEND`` set to each backend (cpp skips where the
-    kernel cannot be built here; `make test` builds it first, so there it runs)."""
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", request.param)
-    if request.param == "cpp":
-        try:
-            riccati_kernel.load()
-        except Exception as exc:  # no compiler
-            pytest.skip(f"compiled Riccati kernel unavailable: {exc}")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "bcr_torch: BCR_RICCATI_BACKEND=torch")
+    """Run the test with ``BCR_RICCATI_BACKEND`` set to each backend."""
+    with switched_backend(monkeypatch, riccati_kernel.KERNEL, request.param):
         yield request.param
 
 

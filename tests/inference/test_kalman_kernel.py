@@ -20,20 +20,14 @@ from tests.inference.helpers import (
     information_form_posterior,
     textbook_kalman,
 )
+from tests.kernels import switched_backend
 
 F64 = torch.float64
 
 
 @pytest.fixture(params=["cpp", "torch"])
 def backend(request, monkeypatch):
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", request.param)
-    if request.param == "cpp":
-        try:
-            _kalman_kernel.load()
-        except Exception as exc:  # no compiler
-            pytest.skip(f"compiled Kalman kernel unavailable: {exc}")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "inference: BCR_KALMAN_BACKEND=torch")
+    with switched_backend(monkeypatch, _kalman_kernel.KERNEL, request.param):
         yield request.param
 
 
