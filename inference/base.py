@@ -438,7 +438,10 @@ class GaussianFilter(Filter):
                 and _kalman_kernel.available()):
             # One draw per run (a controller's step): factor and draw in one compiled pass.
             draw, info = _kalman_kernel.gaussian_draw(mean, cov, noise)
-            if bool((info == 0).all()):
-                return draw
+            bad = info != 0
+            if bool(bad.any()):  # jitter for those runs alone: the others keep their draws
+                tril = robust_cholesky(cov[bad])
+                draw[bad] = mean[bad] + (tril @ noise[bad].unsqueeze(-1)).squeeze(-1)
+            return draw
         tril = robust_cholesky(cov)  # jitter where round-off made a covariance indefinite
         return mean + (tril @ noise.unsqueeze(-1)).squeeze(-1)

@@ -367,3 +367,22 @@ def test_a_matrix_without_a_factor_gets_lapacks_partial_factor(kernel, monkeypat
     for run in (0, 2):
         assert torch.equal(factor[run], _kalman_kernel.cholesky(a[run])[0])
         torch.testing.assert_close(factor[run], lapack[run], rtol=1e-12, atol=1e-13)
+
+
+def test_a_neighbours_fallback_leaves_a_runs_draw_bit_equal(kernel, monkeypatch):
+    """Only the run without a factor takes the jittered fallback (d = 24, where another
+    summation order shows): the others' draws are bit-equal to their draws alone."""
+    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
+    model, _, _ = _problem((3,), 4, 6, 1)
+    f = _filter(model, (3,), None)
+    cov = _spd((3,), 24, seed=8)
+    evals, evecs = torch.linalg.eigh(cov[1])
+    evals[0] = -1e-13 * evals[-1]
+    cov[1] = evecs @ torch.diag(evals) @ evecs.T
+    f._state["cov"] = cov
+    draw = f.sample(torch.Generator().manual_seed(0))
+    z = torch.randn(3, 24, generator=torch.Generator().manual_seed(0), dtype=F64)
+    assert bool(torch.isfinite(draw).all())
+    for run in (0, 2):
+        alone = _kalman_kernel.gaussian_draw(f.mean[run], cov[run], z[run])[0]
+        assert torch.equal(draw[run], alone)
