@@ -22,7 +22,7 @@ lint: $(STAMP)
 # runs both backends of each and a broken kernel build fails here instead of falling back
 # quietly.
 kernel: $(STAMP)
-	$(BIN)/python -c 'import bcr_torch.riccati_kernel as k; k.load()'
+	$(BIN)/python -c 'import bcr_torch.control.riccati_kernel as k; k.load()'
 	$(BIN)/python -c 'import bcr_torch.inference._kalman_kernel as k; k.load()'
 
 test: lint kernel

@@ -13,15 +13,20 @@ from pathlib import Path as _Path
 if not (_Path(__file__).parent / "inference").is_dir():
     __path__.append(str(_Path(__file__).resolve().parent.parent))  # noqa: F821
 
+from bcr_torch.analysis.run_table import load_runs
+from bcr_torch.control.riccati import DareSolution, DareStatus, lqr_gain, solve_dare
+from bcr_torch.control.stein import solve_stein
 from bcr_torch.errors import InputError, SolverError  # noqa: E402
-from bcr_torch.nonlinear import NonlinearPlant
-from bcr_torch.plants import LinearGaussianPlant, massless_particle, point_mass, random_plants
-from bcr_torch.riccati import DareSolution, DareStatus, lqr_gain, solve_dare
-from bcr_torch.run_table import load_runs
-from bcr_torch.simulate import simulate
-from bcr_torch.stein import solve_stein
-from bcr_torch.tasks import LQTask
-from bcr_torch.trace import Trace
+from bcr_torch.running.simulate import simulate
+from bcr_torch.storage.trace import Trace
+from bcr_torch.systems.nonlinear import NonlinearPlant
+from bcr_torch.systems.plants import (
+    LinearGaussianPlant,
+    massless_particle,
+    point_mass,
+    random_plants,
+)
+from bcr_torch.systems.tasks import LQTask
 
 __all__ = [
     "DareSolution",

@@ -252,8 +252,8 @@ REPRODUCE = ["pointmass", "random-plants", "direct-massless", "direct-random"]
 
 
 def _reproduce(args) -> int:
-    from bcr_torch.config import load_config
-    from bcr_torch.reproduce import run_experiments
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.reproduce import run_experiments
 
     if args.jobs < 1:
         raise _UsageError(f"--jobs must be >= 1, got {args.jobs}")
@@ -278,13 +278,13 @@ def _reproduce(args) -> int:
 
 
 def _run(args) -> int:
-    from bcr_torch.config import load_config
-    from bcr_torch.experiment import run_experiment
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import run_experiment
 
     cfg = load_config(args.experiment, _overrides(args))
     res = run_experiment(cfg, args.out, quiet=args.quiet, threads=None)
     if args.out:
-        from bcr_torch.plots import plot_folder
+        from bcr_torch.running.plots import plot_folder
 
         plot_folder(args.out)
     _print_table([res])
@@ -295,7 +295,7 @@ def _run(args) -> int:
 
 
 MAX_THREADS = 1024  # torch crashes far above any real core count
-# The environment switches of the compiled kernels (bcr_torch.riccati_kernel and
+# The environment switches of the compiled kernels (bcr_torch.control.riccati_kernel and
 # inference._kalman_kernel read them) and their values.
 KERNEL_SWITCHES = ("BCR_RICCATI_BACKEND", "BCR_KALMAN_BACKEND")
 KERNEL_CHOICES = ("auto", "cpp", "torch")
@@ -340,14 +340,14 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 def _dispatch(args) -> int:
     from bcr_torch.errors import InputError, OutputError
     from bcr_torch.inference import InferenceInputError
-    from bcr_torch.reproduce import WorkerDied
-    from bcr_torch.simulate import Interrupted
+    from bcr_torch.running.reproduce import WorkerDied
+    from bcr_torch.running.simulate import Interrupted
 
     try:
         if args.command == "list":
-            from bcr_torch.config import list_experiments, load_config
             from bcr_torch.controllers import CONTROLLERS
-            from bcr_torch.plant_types import PLANT_TYPES
+            from bcr_torch.running.config import list_experiments, load_config
+            from bcr_torch.systems.plant_types import PLANT_TYPES
 
             print("experiments (bcr run NAME):")
             for name in list_experiments():
@@ -356,7 +356,7 @@ def _dispatch(args) -> int:
             for name, plant_type in PLANT_TYPES.items():
                 print(f"  {name:<16} {plant_type.kind:<10} {plant_type.description}")
             from bcr_torch.suite.regimes import REGIMES
-            from bcr_torch.systems import SYSTEMS
+            from bcr_torch.systems.catalogue import SYSTEMS
 
             print("\nsystems (bcr suite --systems; the matrix ones are plant types too):")
             for name, system in SYSTEMS.items():
@@ -382,7 +382,7 @@ def _dispatch(args) -> int:
 
             return suite_main(args)
         if args.command == "plot":
-            from bcr_torch.plots import plot_folder
+            from bcr_torch.running.plots import plot_folder
             from bcr_torch.sweep.plots import is_sweep_folder, plot_sweep
 
             plot = plot_sweep if is_sweep_folder(args.folder) else plot_folder

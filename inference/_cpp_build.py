@@ -7,7 +7,7 @@ by the torch and Python versions and a hash of the source; later processes load 
 library in milliseconds. Concurrent first builds in several processes are serialised by an
 ``flock`` on the cache folder (released by the kernel when a holder dies, so a killed build
 cannot leave a stale lock). Used by :mod:`inference._kalman_kernel` and
-:mod:`bcr_torch.riccati_kernel` (``inference`` never imports ``bcr_torch``).
+:mod:`bcr_torch.control.riccati_kernel` (``inference`` never imports ``bcr_torch``).
 """
 
 from __future__ import annotations

@@ -23,11 +23,14 @@ def test_wheel_install_lists_and_runs_experiments(tmp_path):
                      if n.startswith("bcr_torch/experiments/") and n.endswith(".toml"))
     assert shipped == sorted(p.relative_to(ROOT / "experiments").as_posix()
                              for p in (ROOT / "experiments").rglob("*.toml"))
-    assert "bcr_torch/csrc/dare.cpp" in names and "bcr_torch/inference/csrc/kalman.cpp" in names
+    assert "bcr_torch/control/csrc/dare.cpp" in names
+    assert "bcr_torch/inference/csrc/kalman.cpp" in names
     # The backends install inside the package: no top-level `inference` to clobber another's.
     assert not any(n.startswith("inference/") for n in names)
     assert "bcr_torch/inference/kalman.py" in names
-    assert "bcr_torch/sweep/engines.py" in names and "bcr_torch/suite/plan.py" in names
+    # Every module of every subpackage ships (a subpackage missing from `packages` would not).
+    modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "bcr_torch").rglob("*.py")}
+    assert modules <= set(names), sorted(modules - set(names))
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     site = Path(subprocess.run([str(venv / "bin" / "python"), "-c",

@@ -22,7 +22,7 @@ import torch
 
 import bcr_torch.inference as inf
 from bcr_torch.inference import _kalman_kernel
-from bcr_torch.observation_models import (
+from bcr_torch.systems.observation_models import (
     direct_cost_observation_model,
     indirect_observation_model,
     q_matrix,
@@ -231,9 +231,9 @@ def _robbins_monro():
 def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float, float]:
     """BCR on the point mass (the paper's Robbins-Monro drift) driven by ``backend``: the gain
     error over the config's summary window (mean over runs) and the seconds it took."""
-    from bcr_torch.config import load_config
-    from bcr_torch.experiment import build_controller, build_task, summarise
-    from bcr_torch.simulate import simulate
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import build_controller, build_task, summarise
+    from bcr_torch.running.simulate import simulate
 
     cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}",
                                     f'posterior.backend="{backend}"'])
@@ -247,7 +247,7 @@ def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float,
 
 def main(quick: bool = False) -> None:
     from bcr_torch.benchmarks.timing import pinned_threads
-    from bcr_torch.runtime import flush_denormal
+    from bcr_torch.running.runtime import flush_denormal
 
     # The point-mass posterior's tiny position variances produce subnormal floats, which are
     # 10-100x slower on x86 CPUs; flushing them to zero is harmless at these magnitudes.

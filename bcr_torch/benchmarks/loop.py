@@ -21,9 +21,9 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from bcr_torch.config import load_config
-from bcr_torch.experiment import build_controller, build_task
-from bcr_torch.simulate import CONTROLLER_STREAM, PLANT_STREAM, simulate
+from bcr_torch.running.config import load_config
+from bcr_torch.running.experiment import build_controller, build_task
+from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, simulate
 
 TARGET = 100.0  # issue 12: the batched loop >= 100x the numpy/scipy loop, 100 runs
 
@@ -165,7 +165,7 @@ def _main(quick: bool, threads: str) -> None:
     agree = 0
     for run in range(base_runs):
         # Same random numbers, same algorithm: the two agree until the early, chaotic steps
-        # of BCR amplify round-off (see tests/bcr_torch/test_loop_reference.py).
+        # of BCR amplify round-off (see tests/bcr_torch/running/test_loop_reference.py).
         close = np.isclose(errors[run], trace.gain_error[:, run].numpy(), rtol=1e-6)
         agree += int(np.argmin(close)) if not close.all() else steps
     ours_rate = runs * steps / ours
@@ -197,8 +197,8 @@ def compute_floor(controller, task) -> dict[str, float]:
     step's other random numbers (plant noise, cost noise, fresh starts). What the loop spends
     beyond their sum is dispatch and bookkeeping."""
     from bcr_torch.benchmarks.timing import best_time
-    from bcr_torch.observation_models import unpack_dynamics
-    from bcr_torch.riccati import solve_dare_trusted
+    from bcr_torch.control.riccati import solve_dare_trusted
+    from bcr_torch.systems.observation_models import unpack_dynamics
 
     f, B, n, m = controller.filter, task.num_runs, task.state_dim, task.control_dim
     gen, f64 = torch.Generator().manual_seed(1), torch.float64

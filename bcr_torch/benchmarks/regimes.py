@@ -23,12 +23,12 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from bcr_torch.config import load_config
+from bcr_torch.analysis.scoring import as_scores, best_baseline, paired_ratio
 from bcr_torch.controllers import build_controller
 from bcr_torch.controllers.indirect import ExploringCertaintyEquivalent
-from bcr_torch.experiment import build_task
-from bcr_torch.scoring import as_scores, best_baseline, paired_ratio
-from bcr_torch.simulate import simulate
+from bcr_torch.running.config import load_config
+from bcr_torch.running.experiment import build_task
+from bcr_torch.running.simulate import simulate
 
 PRIMED = ("laplacian", "laplacian-q10")
 UNPRIMED = ("laplacian-unprimed", "laplacian-one-noise", "stable-unprimed")

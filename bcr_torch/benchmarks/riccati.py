@@ -14,9 +14,9 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from bcr_torch import riccati_kernel
 from bcr_torch.benchmarks.timing import best_time, pinned_threads
-from bcr_torch.riccati import solve_dare
+from bcr_torch.control import riccati_kernel
+from bcr_torch.control.riccati import solve_dare
 
 SIZES = [(4, 2), (2, 2), (12, 4)]
 BATCHES = [1, 64, 1024, 16384]

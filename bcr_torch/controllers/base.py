@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
-from bcr_torch.tasks import LQTask
+from bcr_torch.systems.tasks import LQTask
 
 
 class Controller(ABC):

@@ -2,7 +2,7 @@
 
 Certainty equivalence prices a gain on the posterior mean, the Bayesian control rule on one
 posterior draw; this controller prices it on N draws at once and takes the gain with the
-lowest mean cost (:func:`~bcr_torch.posterior_gain.bayes_optimal_gain`: Gauss-Newton steps
+lowest mean cost (:func:`~bcr_torch.control.posterior_gain.bayes_optimal_gain`: Gauss-Newton steps
 through the differentiable Lyapunov solve, capped per draw). On average over truths drawn
 from the posterior it is never worse than CE's gain, which is one of its start points.
 """
@@ -13,12 +13,12 @@ import math
 
 import torch
 
+from bcr_torch.control.posterior_gain import GainResult, bayes_optimal_gain
 from bcr_torch.controllers.indirect import IndirectController, LazySchedule
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.errors import InputError
 from bcr_torch.inference import GaussianFilter
-from bcr_torch.observation_models import unpack_dynamics
-from bcr_torch.posterior_gain import GainResult, bayes_optimal_gain
+from bcr_torch.systems.observation_models import unpack_dynamics
 
 
 class BayesLQR(IndirectController):

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import torch
 
+from bcr_torch.control.riccati import solve_dare
 from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
-from bcr_torch.observation_models import direct_cost_observation_model, gain_from_q_matrix
-from bcr_torch.riccati import solve_dare
+from bcr_torch.systems.observation_models import direct_cost_observation_model, gain_from_q_matrix
 
 
 class DirectBayesianControlRule(PosteriorController):

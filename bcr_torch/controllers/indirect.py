@@ -25,11 +25,11 @@ import math
 import torch
 from scipy.stats import chi2
 
+from bcr_torch.control.riccati import solve_dare, solve_dare_trusted
 from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.errors import InputError
-from bcr_torch.observation_models import indirect_observation_model, unpack_dynamics
-from bcr_torch.riccati import solve_dare, solve_dare_trusted
+from bcr_torch.systems.observation_models import indirect_observation_model, unpack_dynamics
 
 INFORMATION = "information"  # the annealed temperature (see IndirectController)
 

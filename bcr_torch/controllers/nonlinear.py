@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import torch
 
+from bcr_torch.control.riccati import solve_dare
 from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.inference import FunctionObservation
-from bcr_torch.riccati import solve_dare
 
 MODES = ("oracle", "ce", "bcr")
 

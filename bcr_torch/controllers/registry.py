@@ -25,7 +25,7 @@ from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.errors import ConfigError
 from bcr_torch.inference._registry import Registry
 
-# A loaded experiment config (``bcr_torch.config.ExperimentConfig``): controllers read its
+# A loaded experiment config (``bcr_torch.running.config.ExperimentConfig``): controllers read its
 # tables by name and sit below the config, which checks keys against this registry.
 ExperimentConfig = Any
 

@@ -28,12 +28,12 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from bcr_torch.config import PlantConfig, config_from_data, experiments_folder, from_dict
 from bcr_torch.errors import ConfigError
-from bcr_torch.plant_types import get_plant_type
+from bcr_torch.running.config import PlantConfig, config_from_data, experiments_folder, from_dict
 from bcr_torch.suite.regimes import REGIMES, SystemInfo
 from bcr_torch.sweep.grid import Cell, GridAxis, SweepError, SweepPlan, cell_id, parse_seeds
-from bcr_torch.systems import SYSTEMS
+from bcr_torch.systems.catalogue import SYSTEMS
+from bcr_torch.systems.plant_types import get_plant_type
 
 __all__ = ["SuiteSpec", "load_suite", "plan_suite", "suite_path"]
 

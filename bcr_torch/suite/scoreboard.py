@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bcr_torch.output import write_text
-from bcr_torch.scoring import as_scores, best_baseline, mean_ci, paired_ratio
+from bcr_torch.analysis.scoring import as_scores, best_baseline, mean_ci, paired_ratio
+from bcr_torch.storage.output import write_text
 
 __all__ = ["COLUMNS", "build_scoreboard", "write_scoreboard"]
 
@@ -186,8 +186,8 @@ def scoreboard_figure(rows: list[dict], controllers: list[str], path: Path) -> N
     controller; diverged-everywhere (inf) cells at the top of the scale and marked x."""
     import matplotlib
 
-    from bcr_torch.output import atomic_path
-    from bcr_torch.plots import figure_grid
+    from bcr_torch.running.plots import figure_grid
+    from bcr_torch.storage.output import atomic_path
 
     shown = [c for c in controllers if c != "oracle"]
     systems = list(dict.fromkeys(r["system"] for r in rows))

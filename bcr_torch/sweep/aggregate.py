@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from bcr_torch.output import write_text
+from bcr_torch.storage.output import write_text
 
 __all__ = ["METRICS", "aggregate", "cell_rows", "seed_stats"]
 

@@ -62,8 +62,8 @@ def run_cell(config: dict, folder: Path) -> None:
     """The default cell runner: the experiment ``config`` into ``folder``, exactly as
     ``bcr run --out folder`` runs it (config.json, results.json, traces, resumable
     checkpoints); figures are left to ``bcr plot`` on the cell folder."""
-    from bcr_torch.config import ExperimentConfig, from_dict
-    from bcr_torch.experiment import run_experiment
+    from bcr_torch.running.config import ExperimentConfig, from_dict
+    from bcr_torch.running.experiment import run_experiment
 
     run_experiment(from_dict(ExperimentConfig, config).validate(), folder, quiet=True)
 
@@ -71,7 +71,7 @@ def run_cell(config: dict, folder: Path) -> None:
 def execute(runner: Callable[[dict, Path], None], task: CellTask, folder: Path) -> CellOutcome:
     """Run ``runner(task.config, folder)`` with one torch and BLAS thread and turn however it
     ends into a :class:`CellOutcome`; thread settings are restored afterwards."""
-    from bcr_torch.simulate import Interrupted
+    from bcr_torch.running.simulate import Interrupted
 
     started = time.perf_counter()
     with _one_thread(), warnings.catch_warnings(record=True) as caught:
@@ -112,7 +112,7 @@ def _one_thread():
 
 
 # Files that belong to whoever holds the folder at the moment, not to the cell's results.
-# Lock files and the temporary files of atomic writes (bcr_torch.output) never travel.
+# Lock files and the temporary files of atomic writes (bcr_torch.storage.output) never travel.
 _TRANSIENT = (".tmp", ".lock")
 _TRANSIENT_PREFIX = ".tmp-"
 
@@ -129,12 +129,13 @@ def read_tree(folder: Path) -> dict[str, bytes]:
 
 
 def write_tree(folder: Path, files: dict[str, bytes], mirror: bool = False) -> None:
-    """Write ``files`` under ``folder``, each atomically (:func:`bcr_torch.output.write_bytes`:
+    """Write ``files`` under ``folder``, each atomically
+    (:func:`bcr_torch.storage.output.write_bytes`:
     synced, then renamed; a killed writer's temporary is removed by the next run of the cell);
     ``results.json`` goes last, so its presence means the cell is complete.
     With ``mirror``, files under ``folder`` that ``files`` lacks (a checkpoint the worker
     deleted once its trace was saved) are removed."""
-    from bcr_torch.output import write_bytes
+    from bcr_torch.storage.output import write_bytes
 
     folder = Path(folder)
     order = sorted(files, key=lambda name: (name == "results.json", name))

@@ -16,8 +16,8 @@ import math
 import re
 from dataclasses import dataclass, field
 
-from bcr_torch.config import load_config, parse_override
 from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.running.config import load_config, parse_override
 
 __all__ = ["Cell", "GridAxis", "SweepError", "SweepPlan", "parse_grid", "parse_seeds",
            "plan_sweep"]
@@ -37,7 +37,7 @@ class GridAxis:
     Attributes:
         key: the dotted config key exactly as given (``posterior.alpha``).
         labels: each value as the user wrote it (``0.05``, ``none``): CSV cells, ids, legends.
-        texts: each value as override text for :func:`~bcr_torch.config.load_config`
+        texts: each value as override text for :func:`~bcr_torch.running.config.load_config`
             (TOML; a bare word falls back to a string, as ``--set`` does).
     """
 
@@ -59,7 +59,7 @@ class Cell:
         id: readable, filesystem-safe folder name, e.g. ``posterior.alpha=0.05__seed=3``.
         seed: the experiment seed of this cell.
         settings: ``(key, label)`` per grid axis, in grid order.
-        config: the validated :class:`~bcr_torch.config.ExperimentConfig` as a plain dict.
+        config: the validated :class:`~bcr_torch.running.config.ExperimentConfig` as a plain dict.
     """
 
     id: str
@@ -124,7 +124,8 @@ def _axis(key: str, labels, texts, where: str) -> GridAxis:
 
 
 def _toml_text(value) -> str:
-    """A TOML value written back as TOML text, for :func:`~bcr_torch.config.parse_override`."""
+    """A TOML value written back as TOML text, for
+    :func:`~bcr_torch.running.config.parse_override`."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float) and not math.isfinite(value):

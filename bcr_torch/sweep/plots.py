@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 from bcr_torch.errors import InputError
-from bcr_torch.plots import COLORS, LABELS, figure_grid, save_figure
+from bcr_torch.running.plots import COLORS, LABELS, figure_grid, save_figure
 
 __all__ = ["is_sweep_folder", "plot_sweep"]
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from bcr_torch import LinearGaussianPlant
-from bcr_torch.tasks import LQTask
+from bcr_torch.systems.tasks import LQTask
 
 F64 = torch.float64
 

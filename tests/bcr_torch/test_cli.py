@@ -147,7 +147,8 @@ def test_threads_flag_reaches_the_simulation(monkeypatch):
 
     import torch
 
-    simulate_module = sys.modules["bcr_torch.simulate"]  # the package re-exports the function
+    # The package re-exports the function under the module's name.
+    simulate_module = sys.modules["bcr_torch.running.simulate"]
     seen = []
     real = simulate_module._simulate
 
@@ -166,7 +167,7 @@ def test_threads_flag_reaches_the_simulation(monkeypatch):
 
 
 def test_ctrl_c_outside_the_step_loop_is_one_line(monkeypatch, capsys):
-    import bcr_torch.experiment as experiment
+    import bcr_torch.running.experiment as experiment
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

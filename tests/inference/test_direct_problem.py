@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 import torch
 
-from bcr_torch.observation_models import direct_cost_observation_model, q_matrix
+from bcr_torch.systems.observation_models import direct_cost_observation_model, q_matrix
 
 STEPS, SIGMA = 60, 0.1**0.5
 

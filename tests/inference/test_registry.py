@@ -8,7 +8,7 @@ from bcr_torch.inference._registry import Registry
 
 from bcr_torch.controllers import CONTROLLERS
 from bcr_torch.errors import ConfigError
-from bcr_torch.plant_types import PLANT_TYPES
+from bcr_torch.systems.plant_types import PLANT_TYPES
 
 
 def test_register_lookup_and_list():

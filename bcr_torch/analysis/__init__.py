@@ -1,0 +1,1 @@
+"""Reading finished runs back (runs.csv, load_runs) and scoring them against baselines."""

@@ -1,0 +1,118 @@
+"""``runs.csv``: one row per controller and run of a run folder, and :func:`load_runs` to read
+it (or every cell's of a sweep or suite folder) as a table.
+
+The per-run numbers are the ones ``results.json`` summarises, before any run is left out, so
+a pandas user can group, pair and plot them freely.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from bcr_torch.errors import InputError
+
+if TYPE_CHECKING:
+    from bcr_torch.storage.trace import Trace
+
+__all__ = ["RUN_COLUMNS", "load_runs", "runs_table"]
+
+RUN_COLUMNS = ("controller", "run", "regret", "regret_vs_oracle", "expected_regret",
+               "gain_error", "cost", "max_state_norm", "diverged")
+
+
+def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
+               reference_ok: torch.Tensor) -> str:
+    """``runs.csv``: one row per controller and run (the numbers ``results.json`` summarises,
+    before any run is left out); empty where a metric is undefined (no J*, no oracle, a
+    diverged run's regret)."""
+    oracle = traces.get("oracle")
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(RUN_COLUMNS)
+    for key, trace in traces.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            columns = {"gain_error": trace.gain_error[-window:].nanmean(0),
+                       "cost": trace.cost[-window:].nanmean(0),
+                       "max_state_norm": trace.max_state_norm}
+        lost = trace.diverged | ~reference_ok
+        if optimal_cost is not None:
+            columns["regret"] = (trace.cost - optimal_cost).sum(0)
+            stable = torch.isfinite(trace.expected_cost)
+            expected = torch.where(stable, trace.expected_cost - optimal_cost, 0.0).sum(0)
+            columns["expected_regret"] = torch.where(stable.any(0), expected, torch.nan)
+        if oracle is not None:
+            columns["regret_vs_oracle"] = torch.where(
+                oracle.diverged, torch.nan, (trace.cost - oracle.cost).sum(0))
+        for run in range(trace.cost.shape[1]):
+            row = [key, run]
+            for name in RUN_COLUMNS[2:-1]:
+                value = columns.get(name)
+                value = None if value is None else float(value[run])
+                row.append("" if value is None or not math.isfinite(value) or bool(lost[run])
+                           else repr(value))
+            row.append(int(trace.diverged[run]))
+            writer.writerow(row)
+    return buffer.getvalue()
+
+
+def _cell_settings(folder: Path) -> dict[str, dict[str, str]]:
+    """Cell id -> its settings and seed, from a sweep or suite folder's ``sweep.json``."""
+    import json
+
+    plan = json.loads((folder / "sweep.json").read_text())
+    return {c["id"]: {**{k: v for k, v in c["settings"]}, "seed": c["seed"]}
+            for c in plan["cells"]}
+
+
+def load_runs(folder: str | Path):
+    """The per-run table of a run folder (its ``runs.csv``), or of every finished cell of a
+    sweep or suite folder (with the cell's settings, seed and id as extra columns).
+
+    Returns:
+        a ``pandas.DataFrame`` when pandas is installed (``pip install 'bcr-torch[pandas]'``),
+        else a dict of column name -> numpy array. Undefined numbers are NaN; ``diverged`` is
+        0 or 1.
+
+    Raises:
+        InputError: the folder holds no ``runs.csv`` (not a run, or not finished).
+    """
+    folder = Path(folder)
+    if (folder / "sweep.json").is_file():
+        settings = _cell_settings(folder)
+        sources = [(folder / "cells" / cid / "runs.csv", extra | {"cell": cid})
+                   for cid, extra in settings.items()]
+        sources = [(path, extra) for path, extra in sources if path.is_file()]
+    else:
+        sources = [(folder / "runs.csv", {})] if (folder / "runs.csv").is_file() else []
+    if not sources:
+        raise InputError(f"{folder} holds no runs.csv (a finished bcr run, sweep or suite "
+                         "folder has one per run folder)")
+    columns: dict[str, list] = {}
+    for path, extra in sources:
+        with open(path, newline="") as handle:
+            for row in csv.DictReader(handle):
+                for key, value in {**row, **extra}.items():
+                    columns.setdefault(key, []).append(value)
+    table = {key: _typed(key, values) for key, values in columns.items()}
+    try:
+        import pandas
+    except ImportError:
+        return table
+    return pandas.DataFrame(table)
+
+
+def _typed(key: str, values: list) -> np.ndarray:
+    if key in ("run", "diverged", "seed"):
+        return np.asarray([int(v) for v in values])
+    if key in RUN_COLUMNS[2:-1]:
+        return np.asarray([float(v) if v != "" else math.nan for v in values])
+    return np.asarray([str(v) for v in values])

@@ -1,0 +1,1 @@
+"""Running experiments: configs, the closed-loop simulator, the experiment runner, figures."""

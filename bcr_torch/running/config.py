@@ -1,0 +1,467 @@
+"""Experiment configs: TOML files in ``experiments/`` mapped onto typed dataclasses.
+
+Every field the paper leaves open is a field here, with its default and the reason in
+``docs/reproduction.md``. Unknown keys and values of the wrong type are errors that name the
+key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib.resources
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
+from bcr_torch.controllers.registry import KINDS, controller_keys
+from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.systems.plant_types import NONLINEAR, PLANT_TYPES, get_plant_type
+from bcr_torch.systems.tasks import START_KINDS
+
+__all__ = ["ConfigError", "ExperimentConfig", "experiments_folder", "list_experiments",
+           "load_config"]
+
+def experiments_folder():
+    """The shipped experiment TOMLs: the top-level ``experiments/`` folder, installed as the
+    package data ``bcr_torch.experiments`` (so a wheel install finds them too)."""
+    return importlib.resources.files("bcr_torch.experiments")
+
+
+@dataclass
+class PlantConfig:
+    """The ``[plant]`` table; ``type`` names an entry of
+    :data:`bcr_torch.systems.plant_types.PLANT_TYPES` and each type reads the fields it needs."""
+
+    type: str = "point_mass"
+    dt: float = 0.01
+    mass: float = 1.0
+    noise_scale: float = 0.25  # the s in the point mass's N[0, sqrt(dt) diag(0, s, 0, s)]
+    noise_reading: str = "std"  # or "covariance": see bcr_torch.systems.plants.point_mass
+    state_dim: int = 4  # random plants
+    control_dim: int = 2
+    low: float = 0.0
+    high: float = 1.0
+    noise_std: float = 0.0  # isotropic process noise of random / mass-less plants
+    point_mass_noise: bool = True  # random plants reuse the point mass's noise if 4 x 2
+    u_max: float = 5.0  # nonlinear plants: input limit
+    prior_log_std: float = 0.3  # nonlinear plants: spread of log theta around nominal
+    F: list = field(default_factory=list)  # type "linear": (n, n) state matrix
+    G: list = field(default_factory=list)  # type "linear": (n, m) input matrix
+    noise_cov: list = field(default_factory=list)  # type "linear": (n, n); empty: noise_std^2 I
+    continuous: bool = False  # type "linear": F, G are x' = F x + G u, sampled every dt (ZOH)
+
+
+@dataclass
+class CostConfig:
+    """``Q`` (n x n) and ``R`` (m x m) as matrices, or a number q meaning q * I."""
+
+    Q: list | float = field(default_factory=lambda: [[1.0, 0, 0, 0], [0, 0.01, 0, 0],
+                                                     [0, 0, 1.0, 0], [0, 0, 0, 0.01]])
+    R: list | float = field(default_factory=lambda: [[0.001, 0], [0, 0.001]])
+    random: bool = False  # Q, R ~ inverse Wishart(I, dof) per run instead (Table 3)
+    dof: int = 2
+
+
+@dataclass
+class TaskConfig:
+    """Trials (or one long episode) and the optional priming phase; see :class:`LQTask`."""
+
+    trial_length: int = 0  # 0 (or >= steps): one long episode without resets
+    start: str = "zero"  # or "sphere", "periphery" (planar point mass), "fixed" (at x0)
+    start_radius: float = 1.0
+    x0: list = field(default_factory=list)  # start = "fixed": the n numbers of the start
+    cost_noise_std: float = 0.0
+    divergence_bound: float = 1e6
+    reset_bound: float = math.inf  # end a trial early once |x| exceeds this
+    prime_steps: int = 0  # steps under a known stabilizing gain before the controller acts
+    prime_cost_scale: float = 1.0  # priming gain: LQR of the true plant for (s I, I)
+    prime_excitation: float = 1.0  # std of the input noise added while priming
+    prime_reset: bool = False  # x = 0 after priming (Dean et al. 2018)
+    switch_step: int = 0  # G changes from this step after priming on (0: never)
+    switch_G: list = field(default_factory=list)  # G after it (n x m); empty: -1st column
+
+
+@dataclass
+class BCRConfig:
+    """``bcr``; ``max_resamples`` and ``noise_floor`` also serve the other indirect learners.
+    ``temperature``: draws with the posterior covariance times T (1: the paper; 0: the mean)."""
+
+    max_resamples: int = 3
+    noise_floor: float = 1e-6
+    temperature: float | str = 1.0  # or "information"
+
+
+@dataclass
+class CEConfig:
+    """``ce`` and ``ce-explore``: ``lazy`` renews the gain on the lazy schedule (``ts.max_period``)
+    instead of every step."""
+
+    lazy: bool = False
+
+
+@dataclass
+class ExploreConfig:
+    """``ce-explore``: exploration std ``sigma0 * (1 + t / tau)^(-1/4)``; sigma0 = 0.1 is the
+    level of the literature's code (docs/regret.md)."""
+
+    sigma0: float = 0.1
+    tau: float = 1.0
+
+
+@dataclass
+class TSConfig:
+    """``ts`` (and ``ofu``, ``bayes-lqr``): the lazy schedule's longest period between new
+    models; ``temperature`` as for ``bcr``."""
+
+    max_period: int = 100
+    temperature: float | str = 1.0  # or "information"
+
+
+@dataclass
+class OFUConfig:
+    """``ofu``: models drawn per renewal, the credible ellipsoid's miss probability, and the
+    temperature of the draws."""
+
+    num_samples: int = 64
+    delta: float = 0.05
+    temperature: float | str = 1.0  # or "information"
+
+
+@dataclass
+class BayesLQRConfig:
+    """``bayes-lqr``: posterior draws per renewal, the cost cap (a multiple of each draw's own
+    optimal cost), Gauss-Newton steps at most, and whether it renews lazily."""
+
+    num_samples: int = 64
+    cap: float = 10.0
+    max_iter: int = 20
+    lazy: bool = True
+
+
+@dataclass
+class PIConfig:
+    improve_every: int = 100
+    exploration_std: float = 0.2
+    rls_init: float = 100.0
+    initial_cost_ratio: float = 10.0  # stabilizing start: LQR gain for cost (I, r I); 0: L = 0
+
+
+@dataclass
+class ExperimentConfig:
+    name: str = "experiment"
+    description: str = ""
+    kind: str = "indirect"
+    runs: int = 100
+    steps: int = 5000
+    window: int = 0  # steps at the end that gain error and cost average over; 0: the last half
+    seed: int = 0
+    controllers: list = field(default_factory=list)  # empty: every controller of the kind
+    checkpoint_every: int = 500
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    posterior: PosteriorSpec = field(default_factory=PosteriorSpec)
+    bcr: BCRConfig = field(default_factory=BCRConfig)
+    ce: CEConfig = field(default_factory=CEConfig)
+    explore: ExploreConfig = field(default_factory=ExploreConfig)
+    ts: TSConfig = field(default_factory=TSConfig)
+    ofu: OFUConfig = field(default_factory=OFUConfig)
+    bayes_lqr: BayesLQRConfig = field(default_factory=BayesLQRConfig)
+    pi: PIConfig = field(default_factory=PIConfig)
+    paper: dict = field(default_factory=dict)  # {"ce": [mean, sem], ...}: the paper's numbers
+    paper_table: str = ""
+
+    def validate(self) -> ExperimentConfig:
+        _one_of("kind", self.kind, KINDS)
+        if not self.controllers:
+            self.controllers = list(controller_keys(self.kind))
+        if self.window == 0 and isinstance(self.steps, int):
+            self.window = max(1, self.steps // 2)
+        if self.task.trial_length == 0 and isinstance(self.steps, int):
+            self.task.trial_length = max(1, self.steps)  # one episode: no reset inside it
+        plant_type = get_plant_type(self.plant.type)
+        if (plant_type.kind == NONLINEAR) != (self.kind == "nonlinear"):
+            fits = [name for name, t in PLANT_TYPES.items()
+                    if (t.kind == NONLINEAR) == (self.kind == "nonlinear")]
+            raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r} "
+                              f"(plant types for it: {', '.join(fits)})")
+        _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
+        _one_of("task.start", self.task.start, START_KINDS)
+        if self.task.x0 and self.task.start != "fixed":
+            raise ConfigError(f"task.x0 is used only with task.start = \"fixed\", got "
+                              f"task.start = {self.task.start!r}")
+        if self.task.start == "fixed" and not self.task.x0:
+            raise ConfigError("task.start = \"fixed\" needs task.x0, the start state")
+        if self.plant.continuous and self.plant.type != "linear":
+            raise ConfigError(f"plant.continuous = true is for type \"linear\" (its F and G are "
+                              f"then continuous-time); plant.type is {self.plant.type!r}")
+        if plant_type.check is not None:
+            plant_type.check(self.plant)
+        _one_of("posterior.drift", self.posterior.drift, DRIFTS)
+        try:
+            self.posterior.backend_options()
+        except InputError as error:
+            raise ConfigError(str(error)) from None
+        _check_numbers(self)
+        for name, (low, inclusive) in _RANGES.items():
+            value = _get(self, name)
+            if value != value:  # NaN passes every comparison
+                raise ConfigError(f"{name} must be a number, got nan")
+            if not -_LARGEST <= value <= _LARGEST:
+                raise ConfigError(f"{name} must be finite and at most {_LARGEST:g}, got {value}")
+            if value < low or (value == low and not inclusive):
+                bound = ">=" if inclusive else ">"
+                raise ConfigError(f"{name} must be {bound} {low}, got {value}")
+        std = self.posterior.prior_std
+        if isinstance(std, float) and not 0 < std <= _LARGEST:
+            raise ConfigError(f"posterior.prior_std must be > 0 and finite, got {std}")
+        if isinstance(std, list) and not _all_numbers_in(std, 0, _LARGEST):
+            raise ConfigError(f"posterior.prior_std must be a number > 0 or a list (or matrix) "
+                              f"of numbers > 0, got {std!r}")
+        for name in ("bcr.temperature", "ts.temperature", "ofu.temperature"):
+            value = _get(self, name)
+            if value != "information" and not (isinstance(value, float) and 0 <= value <= _LARGEST):
+                raise ConfigError(f"{name} must be a finite number >= 0 or \"information\", "
+                                  f"got {value!r}")
+        if not 0 < self.ofu.delta < 1:
+            raise ConfigError(f"ofu.delta must be in (0, 1), got {self.ofu.delta}")
+        if not self.task.reset_bound > 0:
+            raise ConfigError(f"task.reset_bound must be > 0, got {self.task.reset_bound}")
+        for name, value in (("cost.Q", self.cost.Q), ("cost.R", self.cost.R)):
+            if isinstance(value, float) and not 0 <= value <= _LARGEST:
+                raise ConfigError(f"{name} must be a finite number >= 0 (meaning {name} * I) or "
+                                  f"a matrix, got {value}")
+        if not 0 <= self.seed <= _LARGEST_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {_LARGEST_SEED}] (the random "
+                              f"streams add offsets to it), got {self.seed}")
+        if self.posterior.alpha > 1:
+            raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
+        if self.kind == "direct" and self.task.cost_noise_std <= 0:
+            raise ConfigError("task.cost_noise_std must be > 0 for the direct case (it is the "
+                              f"likelihood's sigma), got {self.task.cost_noise_std}")
+        if not self.task.divergence_bound > self.task.start_radius:  # also rejects NaN
+            raise ConfigError(f"task.divergence_bound ({self.task.divergence_bound}) must "
+                              f"exceed task.start_radius ({self.task.start_radius})")
+        if self.cost.random and self.cost.dof < max(self.plant.state_dim,
+                                                     self.plant.control_dim):
+            raise ConfigError(f"cost.dof must be >= the state and control sizes for inverse "
+                              f"Wishart costs, got {self.cost.dof}")
+        if self.task.switch_step and self.task.switch_step >= self.steps:
+            raise ConfigError(f"task.switch_step ({self.task.switch_step}) must be below steps "
+                              f"({self.steps}), or 0 for no switch")
+        if self.task.switch_step and plant_type.kind == NONLINEAR:
+            raise ConfigError("task.switch_step: a plant switch needs a linear plant")
+        if self.window > self.steps:
+            raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
+        for key in self.controllers:
+            _one_of("controllers", key, controller_keys(self.kind))
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ConfigError(f"controllers must not repeat a key, got {self.controllers}")
+        for key, value in self.paper.items():
+            ok = (isinstance(value, list) and len(value) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                          for v in value))
+            if not ok:
+                raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# Numeric fields must be below this (their squares and products must stay finite in float64);
+# the bounds that may be infinite (task.reset_bound, task.divergence_bound) are not in _RANGES.
+_LARGEST = 1e100
+# torch seeds are 64-bit; the streams of one experiment seed add offsets below 2^24.
+_LARGEST_SEED = 2**63 - 2**24
+
+# Lower bounds of numeric fields: name -> (bound, whether the bound itself is allowed).
+_RANGES = {
+    "runs": (1, True), "steps": (1, True), "window": (1, True), "checkpoint_every": (1, True),
+    "plant.dt": (0, False), "plant.mass": (0, False), "plant.noise_scale": (0, True),
+    "plant.noise_std": (0, True), "plant.u_max": (0, False), "plant.prior_log_std": (0, True),
+    "plant.state_dim": (1, True), "plant.control_dim": (1, True),
+    "task.trial_length": (1, True), "task.start_radius": (0, False),
+    "task.cost_noise_std": (0, True),
+    "posterior.drift_std": (0, True),
+    "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
+    "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),
+    "pi.exploration_std": (0, True), "pi.rls_init": (0, False),
+    "pi.initial_cost_ratio": (0, True), "task.prime_steps": (0, True),
+    "task.prime_cost_scale": (0, False), "task.prime_excitation": (0, True),
+    "task.switch_step": (0, True),
+    "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
+    "ofu.num_samples": (1, True), "bayes_lqr.num_samples": (2, True),
+    "bayes_lqr.cap": (1, False), "bayes_lqr.max_iter": (0, True),
+}
+
+
+# Fields that may be infinite (a bound that never triggers); every other number must be finite.
+_MAY_BE_INFINITE = ("task.reset_bound", "task.divergence_bound")
+
+
+def config_to_json(data: dict) -> dict:
+    """A config dict (:meth:`ExperimentConfig.to_dict`) for strict JSON: the bounds that may
+    be infinite are written as the strings ``"inf"`` / ``"-inf"`` (JSON has no infinity)."""
+    data = copy.deepcopy(data)
+    for name in _MAY_BE_INFINITE:
+        table, key = name.split(".")
+        value = data.get(table, {}).get(key)
+        if isinstance(value, float) and math.isinf(value):
+            data[table][key] = "inf" if value > 0 else "-inf"
+    return data
+
+
+def config_from_json(data: dict) -> dict:
+    """The inverse of :func:`config_to_json` (a dict read from ``config.json``)."""
+    data = copy.deepcopy(data)
+    for name in _MAY_BE_INFINITE:
+        table, key = name.split(".")
+        value = data.get(table, {}).get(key) if isinstance(data.get(table), dict) else None
+        if value in ("inf", "-inf"):
+            data[table][key] = float(value)
+    return data
+
+
+def _check_numbers(obj, prefix: str = "") -> None:
+    """NaN nowhere, inf only where :data:`_MAY_BE_INFINITE` allows it: every float of the
+    config tree, nested lists (matrices) and the backends' option tables included."""
+
+    def walk(name, value):
+        if isinstance(value, float):
+            if value != value:
+                raise ConfigError(f"{name} must be a number, got nan")
+            if math.isinf(value) and name not in _MAY_BE_INFINITE:
+                raise ConfigError(f"{name} must be finite, got {value}")
+        elif isinstance(value, list):
+            for item in value:
+                walk(name, item)
+        elif isinstance(value, dict):
+            for key, item in value.items():
+                walk(f"{name}.{key}", item)
+        elif dataclasses.is_dataclass(value):
+            for f in dataclasses.fields(value):
+                walk(f"{name}.{f.name}" if name else f.name, getattr(value, f.name))
+
+    walk(prefix, obj)
+
+
+def _all_numbers_in(value, low: float, high: float) -> bool:
+    """Whether ``value`` is a non-empty (nested) list of numbers in (low, high]."""
+    if isinstance(value, list):
+        return bool(value) and all(_all_numbers_in(v, low, high) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and \
+        low < value <= high
+
+
+def _one_of(name, value, options):
+    if value not in options:
+        raise ConfigError(f"{name} must be one of {', '.join(options)}; got {value!r}")
+
+
+def _get(obj, dotted):
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _check_type(name: str, value, hint):
+    """Raise naming ``name`` unless ``value`` fits the annotation ``hint`` (TOML types)."""
+    origin = typing.get_origin(hint)
+    options = typing.get_args(hint) if origin in (typing.Union, types.UnionType) else (hint,)
+    for option in options:
+        base = typing.get_origin(option) or option
+        if base is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if base is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if base in (str, bool, list, dict) and isinstance(value, base):
+            return value
+    names = " or ".join(getattr(o, "__name__", str(o)) for o in options)
+    raise ConfigError(f"{name} must be {names}, got {type(value).__name__} {value!r}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from nested dicts; unknown keys and wrong types raise."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"unknown config key {prefix}{unknown[0]}; valid keys: "
+                          f"{', '.join(sorted(fields))}")
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_dict(hint, value, f"{prefix}{key}.")
+        else:
+            kwargs[key] = _check_type(f"{prefix}{key}", value, hint)
+    return cls(**kwargs)
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """``"posterior.backend=ukf"`` -> (["posterior", "backend"], "ukf"); values parse as TOML
+    (numbers, booleans, lists, quoted strings) and fall back to a bare string."""
+    if "=" not in text:
+        raise ConfigError(f"--set expects key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfig:
+    """Load an experiment by name (``experiments/NAME.toml``) or path, apply ``key=value``
+    overrides, validate."""
+    path = Path(name_or_path)
+    if not path.suffix == ".toml":
+        path = experiments_folder() / f"{name_or_path}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown experiment {name_or_path!r}; valid: "
+                              f"{', '.join(list_experiments())}")
+    elif not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist or is not a file")
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ConfigError(f"malformed TOML in {path}: {error}") from None
+    return config_from_data(data, overrides)
+
+
+def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
+    """An experiment config from its TOML tables as a dict (left unchanged), with ``key=value``
+    overrides applied as ``--set`` applies them, validated."""
+    base = copy.deepcopy(data)
+    data = copy.deepcopy(data)
+    overridden = set()
+    for override in overrides:
+        keys, value = parse_override(override)
+        overridden.add(".".join(keys))
+        target = data
+        for key in keys[:-1]:
+            target = target.setdefault(key, {})
+            if not isinstance(target, dict):
+                raise ConfigError(f"--set {override}: {key} is not a table")
+        target[keys[-1]] = value
+    cfg = from_dict(ExperimentConfig, data)
+    if "steps" in overridden and "window" not in overridden:
+        # A shorter run keeps the same share of final steps in its summary window.
+        full = from_dict(ExperimentConfig, base)
+        if full.window > 0:
+            cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
+    return cfg.validate()
+
+
+def list_experiments() -> list[str]:
+    return sorted(p.name.removesuffix(".toml") for p in experiments_folder().iterdir()
+                  if p.name.endswith(".toml"))

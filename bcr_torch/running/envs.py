@@ -1,0 +1,131 @@
+"""A Gymnasium environment on the library's tasks, so an RL agent is scored on the same plants,
+costs and noise as the library's controllers.
+
+:class:`LQEnv` is one run of a task (an :class:`~bcr_torch.systems.tasks.LQTask` of any linear or
+nonlinear plant type): ``reset(seed=s)`` draws the start and ``step(u)`` the noise exactly as
+:func:`~bcr_torch.running.simulate.simulate` with seed ``s`` draws them for that run, so the
+cost of a policy here is paired with the library's traces on the same seed (common random numbers).
+Gymnasium is an optional dependency (``pip install 'bcr-torch[gym]'``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from bcr_torch.errors import InputError
+from bcr_torch.running.simulate import PLANT_STREAM
+from bcr_torch.systems.tasks import LQTask
+
+try:
+    import gymnasium
+    from gymnasium import spaces
+except ImportError as error:  # pragma: no cover - exercised only without the extra
+    raise ImportError("bcr_torch.running.envs needs Gymnasium: "
+                      "pip install 'bcr-torch[gym]'") from error
+
+__all__ = ["LQEnv"]
+
+
+class LQEnv(gymnasium.Env):
+    """Run ``run`` of ``task`` as a Gymnasium environment.
+
+    Observation: the state x `(n,)` float64. Action: the input u `(m,)` float64 (unbounded,
+    as for the library's controllers). Reward: minus the stage cost ``x'Qx + u'Ru``.
+    ``terminated`` when the state leaves ``task.divergence_bound`` (the library flags such a run
+    as diverged); ``truncated`` after ``max_steps`` steps. Trials of ``task.trial_length`` steps
+    and restarts beyond ``task.reset_bound`` happen inside the episode, as in the simulator.
+    ``info`` has ``cost`` (the stage cost), ``t`` and, for linear plants, ``J_star``.
+
+    Args:
+        task: the task; its priming phase is not offered (``task.prime_steps`` must be 0: the
+            primed protocol's data belong to the library's learners).
+        max_steps: episode length (the experiment's ``steps``).
+        run: which run of the task's batch (its plant, for random plants, and its noise).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: LQTask, max_steps: int, run: int = 0):
+        if not isinstance(task, LQTask):
+            raise InputError(f"task must be an LQTask, got {type(task).__name__}")
+        if task.prime_steps:
+            raise InputError("LQEnv starts at the first step: the task must have prime_steps = "
+                             f"0 (got {task.prime_steps}; e.g. --set task.prime_steps=0)")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise InputError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < task.num_runs:
+            raise InputError(f"run must be an integer in [0, {task.num_runs}), got {run!r}")
+        self.task, self.max_steps, self.run = task, max_steps, run
+        n, m = task.state_dim, task.control_dim
+        self.observation_space = spaces.Box(-np.inf, np.inf, (n,), np.float64)
+        self.action_space = spaces.Box(-np.inf, np.inf, (m,), np.float64)
+        self.J_star = float(task.optimal_cost[run]) if task.is_linear else None
+        self._generator: torch.Generator | None = None
+        self._x_all: torch.Tensor | None = None
+        self._t = 0
+
+    @property
+    def optimal_gain(self) -> np.ndarray:
+        """K* `(m, n)` of this run's true plant (linear plants): the oracle's ``u = -K* x``."""
+        if not self.task.is_linear:
+            raise InputError("optimal_gain needs a linear plant")
+        K = self.task.optimal.K
+        return (K if K.dim() == 2 else K[self.run]).numpy().copy()
+
+    @classmethod
+    def from_config(cls, name_or_path: str, overrides=(), run: int = 0) -> LQEnv:
+        """The environment of an experiment config (a name of ``bcr list`` or a .toml path)
+        with ``key=value`` overrides as ``--set`` takes them; episodes of the config's steps."""
+        from bcr_torch.running.config import load_config
+        from bcr_torch.running.experiment import build_task
+
+        cfg = load_config(name_or_path, list(overrides))
+        return cls(build_task(cfg), cfg.steps, run)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            # The simulator's stream for this seed: the same starts and noise as its run.
+            self._generator = torch.Generator().manual_seed(int(seed) + PLANT_STREAM)
+        elif self._generator is None:
+            self._generator = torch.Generator().manual_seed(
+                int(self.np_random.integers(2**31)) + PLANT_STREAM)
+        self._x_all = self.task.initial_states(self._generator)
+        self._t = 0
+        return self._observation(), {"t": 0, "J_star": self.J_star}
+
+    def step(self, action):
+        if self._x_all is None:
+            raise InputError("call reset() before step()")
+        task, gen, r = self.task, self._generator, self.run
+        u = torch.as_tensor(np.asarray(action, dtype=np.float64)).reshape(-1)
+        if u.shape != (task.control_dim,) or not bool(torch.isfinite(u).all()):
+            text = repr(action)
+            raise InputError(f"action must be {task.control_dim} finite numbers, got "
+                             f"{text[:80] + ('...' if len(text) > 80 else '')}")
+        B = task.num_runs
+        U = torch.zeros(B, task.control_dim, dtype=task.dtype)
+        U[r] = u
+        # The simulator's draws, in its order, for every run: run r gets its own numbers.
+        noise = task.plant.sample_noise((B,), gen)
+        torch.randn(B, generator=gen, dtype=task.dtype)  # the cost noise the library draws
+        x = self._x_all
+        cost = float(task.stage_cost(x, U)[r])
+        x_next = task.plant.step(x, U, noise)
+        norm = float(torch.linalg.vector_norm(x_next[r]))
+        terminated = not norm < task.divergence_bound
+        fresh = task.draw_starts(gen)
+        self._t += 1
+        if self._t % task.trial_length == 0 or norm > task.reset_bound:
+            x_next = torch.where(torch.arange(B)[:, None] == r, task.starts_from(fresh), x_next)
+        self._x_all = x_next
+        truncated = self._t >= self.max_steps and not terminated
+        info = {"cost": cost, "t": self._t, "J_star": self.J_star}
+        reward = -cost if math.isfinite(cost) else -math.inf
+        return self._observation(), reward, terminated, truncated, info
+
+    def _observation(self) -> np.ndarray:
+        return self._x_all[self.run].numpy().astype(np.float64, copy=True)

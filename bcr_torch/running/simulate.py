@@ -1,0 +1,337 @@
+"""Closed-loop simulation of one controller on a batch of runs, with checkpoints.
+
+Common random numbers: the plant's noise, the cost noise and the trial starts come from one
+generator seeded by the experiment seed and are drawn in the same order whatever the
+controller does, so every controller in a comparison meets identical ("frozen") noise. The
+controller's own sampling has its own generator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+
+import torch
+
+from bcr_torch.control.metrics import stationary_cost
+from bcr_torch.controllers.base import Controller, feedback
+from bcr_torch.errors import InputError
+from bcr_torch.running.progress import progress_bar
+from bcr_torch.running.runtime import flush_denormal, intra_op_threads
+from bcr_torch.storage.checkpoint import CheckpointStore
+from bcr_torch.storage.trace import Trace
+from bcr_torch.systems.tasks import LQTask
+
+# Offsets that separate the random streams of one experiment seed.
+PLANT_STREAM, CONTROLLER_STREAM, PRIMING_STREAM = 0, 7919, 15485863
+
+
+class Interrupted(Exception):
+    """Raised after Ctrl-C once the checkpoint is safely written."""
+
+
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """Turn Ctrl-C into a flag checked between steps, so a checkpoint never holds half a step.
+
+    Yields a one-element list that becomes ``[True]`` once Ctrl-C was pressed. Outside the main
+    thread (where signals cannot be caught) it yields a flag that never flips.
+    """
+    flag = [False]
+    with flush_denormal():  # subnormal arithmetic is slow; the caller's setting comes back
+        yield from _signals(flag)
+
+
+def _signals(flag):
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        flag[0] = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
+             checkpoint_path: str | None = None, checkpoint_every: int = 500,
+             progress=None, expected_cost: bool = True, threads: int | None = 1) -> Trace:
+    """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
+    priming, see :func:`prime`).
+
+    Args:
+        task: the plant, cost and trial structure for B runs.
+        controller: any :class:`Controller`.
+        steps: number of time steps T after priming.
+        seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM``, the
+            controller ``seed + CONTROLLER_STREAM``.
+        checkpoint_path: a folder (:class:`~bcr_torch.storage.checkpoint.CheckpointStore`); if
+            given, the state is saved there every ``checkpoint_every`` steps and on Ctrl-C (only
+            the records since the last save are added, so a save does not grow with the run);
+            if it holds a checkpoint the run resumes from the newest good one and ends with
+            the same numbers as an uninterrupted run.
+        progress: a callable ``progress(steps_done)`` (e.g. a tqdm ``update``), True for a
+            tqdm bar, False for none; None (default) shows a bar when running interactively
+            (a terminal or a notebook).
+        expected_cost: record J(L_t) per step (linear plants; a Lyapunov solve for every run
+            whose gain changed); False leaves ``trace.expected_cost`` NaN.
+        threads: torch intra-op threads while simulating (the caller's count is restored);
+            one is fastest for these small matrices. None leaves the count as it is.
+
+    Returns:
+        The :class:`Trace`. A run whose state diverges (non-finite or beyond
+        ``task.divergence_bound``) is flagged in ``trace.diverged``, stops learning and is
+        held at the origin; the other runs are untouched.
+    """
+    steps = _check_steps(steps, checkpoint_every)
+    with intra_op_threads(threads), _progress_bar(progress, steps) as report:
+        return _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every,
+                         report, expected_cost)
+
+
+def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, progress,
+              expected_cost) -> Trace:
+    plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
+    ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
+    controller.start(task, ctrl_gen)
+    trace = Trace.empty(steps, task)
+    optimal = task.optimal.K
+    x = task.initial_states(plant_gen)
+    start = 0
+    store = CheckpointStore(checkpoint_path, Trace.STEP_FIELDS) if checkpoint_path else None
+    expected = _ExpectedCost(task) if task.is_linear and expected_cost else None
+    state = store.load(trace.as_dict()) if store is not None else None
+    resume = state is not None
+    if resume:
+        try:
+            start, x = state["t"], state["x"]
+            plant_gen.set_state(state["plant_generator"])
+            controller.load_state_dict(state["controller"])
+            for key in Trace.RUN_FIELDS:
+                setattr(trace, key, state["runs"][key].clone())
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise InputError(f"checkpoint in {checkpoint_path} does not fit this run "
+                             f"({type(error).__name__}: {error}); delete it to start over"
+                             ) from None
+        if progress:
+            progress(start)
+
+    def save(t):
+        if store is not None:
+            runs = {key: getattr(trace, key) for key in Trace.RUN_FIELDS}
+            store.save(t, {"x": x, "plant_generator": plant_gen.get_state(),
+                           "controller": controller.state_dict(), "runs": runs},
+                       trace.as_dict())
+
+    B = task.num_runs
+    with _deferred_interrupt() as interrupted:
+        if not resume and task.prime_steps:
+            x, lost = prime(task, controller, x, seed)
+            trace.diverged |= lost
+            x = torch.where(lost[:, None], 0.0, x)
+            if interrupted[0]:  # Ctrl-C while priming: keep what priming taught
+                save(0)
+                raise Interrupted("interrupted after priming" + (
+                    f"; state saved to {checkpoint_path}" if checkpoint_path else ""))
+        # Whether some run has diverged: until one does (the usual case) the masks below are
+        # all True and their ops are skipped; the numbers are the same either way.
+        lost_any = bool(trace.diverged.any())
+        plant = task.plant
+        switch = task.switch_step if task.switch_plant is not None else None
+        for t in range(start, steps):
+            if switch is not None and t == max(switch, start):  # the plant changes (or had)
+                now = task.after_switch()
+                plant, optimal = now.plant, now.optimal.K
+                expected = _ExpectedCost(now) if expected is not None else None
+                controller.plant_switched(now)
+            u, gain = controller.act(x)
+            noise = plant.sample_noise((B,), plant_gen)
+            cost_noise = torch.randn(B, generator=plant_gen, dtype=task.dtype)
+            if lost_any:
+                live = ~trace.diverged
+                u = torch.where(live[:, None], u, 0.0)
+            x_next = plant.step(x, u, noise)
+            cost = task.stage_cost(x, u)
+            norm = torch.linalg.vector_norm(x_next, dim=-1)
+            # False for a NaN or infinite norm, i.e. exactly where x_next is not finite (or
+            # so large that its norm overflows) or beyond the bound.
+            fine = norm < task.divergence_bound
+            all_fine = bool(fine.all())
+            alive = live & fine if lost_any else fine
+            controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
+            if not all_fine:
+                trace.diverged |= ~fine
+            _record(trace, t, gain, optimal, cost, x, controller,
+                    all_live=not lost_any and all_fine)
+            if lost_any or not all_fine:
+                if not lost_any:
+                    live = torch.ones(B, dtype=torch.bool)
+                trace.max_state_norm = torch.where(
+                    live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
+                    trace.max_state_norm)
+            else:  # every norm is finite (below the bound)
+                trace.max_state_norm = torch.maximum(trace.max_state_norm, norm)
+            if expected is not None:
+                value = expected(gain)
+                if lost_any:
+                    value = torch.where(live, value, torch.nan)
+                trace.expected_cost[t] = torch.where(torch.isfinite(value), value, torch.nan)
+            # Fresh starts are drawn every step, used or not, so that the random stream does
+            # not depend on which runs end a trial early; states are built only when needed.
+            fresh = task.draw_starts(plant_gen)
+            if (t + 1) % task.trial_length == 0:
+                x = task.starts_from(fresh)
+            else:
+                restart = norm > task.reset_bound
+                x = (torch.where(restart[:, None], task.starts_from(fresh), x_next)
+                     if bool(restart.any()) else x_next)
+            lost_any = lost_any or not all_fine
+            if lost_any:
+                x = torch.where(trace.diverged[:, None], 0.0, x)
+            if progress:
+                progress(1)
+            if interrupted[0]:
+                save(t + 1)
+                raise Interrupted(f"interrupted after step {t + 1} of {steps}"
+                                  + (f"; state saved to {checkpoint_path}"
+                                     if checkpoint_path else ""))
+            if checkpoint_path and (t + 1) % checkpoint_every == 0 and t + 1 < steps:
+                save(t + 1)
+    trace.new_models = controller.new_models.clone()
+    diagnostics = controller.filter_diagnostics()
+    if diagnostics is not None:
+        trace.resamples = diagnostics["resamples"].clone()
+    return trace
+
+
+@contextlib.contextmanager
+def _progress_bar(progress, steps: int):
+    """The ``progress`` argument of :func:`simulate` as a callable (or None)."""
+    if progress is None:
+        progress = sys.stderr.isatty() or "ipykernel" in sys.modules
+    if callable(progress) or not progress:
+        yield progress or None
+        return
+    bar = progress_bar(steps, notebook=True)
+    try:
+        yield bar.update
+    finally:
+        bar.close()
+
+
+def _check_steps(steps, checkpoint_every) -> int:
+    for name, value, low in (("steps", steps, 0), ("checkpoint_every", checkpoint_every, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
+    return steps
+
+
+def prime(task: LQTask, controller: Controller, x: torch.Tensor,
+          seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drive the plant for ``task.prime_steps`` steps with a known stabilizing controller and
+    let ``controller`` learn from every transition (:meth:`Controller.prime`).
+
+    The priming input is ``u = -K x + prime_excitation * e``, K the LQR gain of the true plant
+    for the cost ``(prime_cost_scale * I, I)`` (:meth:`LQTask.priming_gain`); its noise comes
+    from its own stream (``seed + PRIMING_STREAM``), so the data are identical for every
+    controller and priming changes no random number that follows it. Runs whose priming
+    gain cannot be computed are not learned from.
+
+    Args:
+        x: `(B, n)` the start states.
+
+    Returns:
+        ``(x, lost)``: the state after priming `(B, n)` (zero with ``task.prime_reset``) and
+        `(B,)` bool, runs whose state diverged while priming (flagged as diverged by
+        :func:`simulate`).
+    """
+    gen = torch.Generator().manual_seed(seed + PRIMING_STREAM)
+    gain, gain_ok = task.priming_gain()
+    B, m = task.num_runs, task.control_dim
+    lost = torch.zeros(B, dtype=torch.bool)
+    for _ in range(task.prime_steps):
+        excitation = torch.randn(B, m, generator=gen, dtype=task.dtype)
+        noise = task.plant.sample_noise((B,), gen)
+        cost_noise = torch.randn(B, generator=gen, dtype=task.dtype)
+        u = feedback(gain, x) + task.prime_excitation * excitation
+        x_next = task.plant.step(x, u, noise)
+        fine = torch.isfinite(x_next).all(-1) & (x_next.norm(dim=-1) < task.divergence_bound)
+        cost = task.stage_cost(x, u) + task.cost_noise_std * cost_noise
+        controller.prime(x, u, x_next, cost, ~lost & fine & gain_ok)
+        lost |= ~fine
+        x = torch.where(lost[:, None], 0.0, x_next)
+    if task.prime_reset:
+        x = torch.zeros_like(x)
+    return x, lost
+
+
+class _ExpectedCost:
+    """J(L_t) of the true plant per run, recomputed only for the runs whose gain changed since
+    the last call (a lazy controller or the oracle keeps its gain for many steps)."""
+
+    def __init__(self, task: LQTask):
+        B, n, m = task.num_runs, task.state_dim, task.control_dim
+        plant = task.plant
+
+        def per_run(t, *core):
+            return t.expand(B, *core)
+
+        self.F, self.G = per_run(plant.F, n, n), per_run(plant.G, n, m)
+        self.Q, self.R = per_run(task.Q, n, n), per_run(task.R, m, m)
+        self.noise = per_run(plant.noise_cov, n, n)
+        self.gain = torch.full((B, m, n), torch.nan, dtype=task.dtype)
+        self.value = torch.full((B,), torch.nan, dtype=task.dtype)
+
+    def __call__(self, gain: torch.Tensor) -> torch.Tensor:
+        changed = (gain != self.gain).any(-1).any(-1)
+        if bool(changed.all()):  # BCR: a new gain every step; no gathers and scatters
+            self.value = stationary_cost(self.F, self.G, self.Q, self.R, gain, self.noise)
+            self.gain = gain.clone()
+        elif bool(changed.any()):
+            i = changed.nonzero()[:, 0]
+            self.value[i] = stationary_cost(self.F[i], self.G[i], self.Q[i], self.R[i],
+                                            gain[i], self.noise[i])
+            self.gain[i] = gain[i]
+        return self.value.clone()
+
+
+def _record(trace: Trace, t: int, gain, optimal, cost, x, controller, all_live: bool) -> None:
+    """Write step t's records for the runs not diverged (up to and including this step;
+    ``all_live``: none has).
+
+    No boolean indexing (a data-dependent copy and a sync per use): when every run is live
+    (the usual case) the statistics are plain reductions, else masked sums.
+    """
+    err = (gain - optimal).abs().mean((-2, -1))
+    trace.gain_first[t] = gain[:, 0, 0]
+    if all_live:
+        trace.gain_error[t] = err
+        trace.cost[t] = cost
+        if gain.shape[0] > 1:
+            trace.gain_var[t], trace.gain_mean[t] = torch.var_mean(gain, 0)
+        else:
+            trace.gain_mean[t], trace.gain_var[t] = gain[0], torch.nan
+    else:
+        live = ~trace.diverged
+        trace.gain_error[t] = torch.where(live, err, torch.nan)
+        trace.cost[t] = torch.where(live, cost, torch.nan)
+        count = live.sum().to(gain.dtype)
+        keep = live[:, None, None]
+        mean = torch.where(keep, gain, 0.0).sum(0) / count  # NaN when no run is live
+        spread = torch.where(keep, (gain - mean).square(), 0.0).sum(0)
+        trace.gain_mean[t] = mean
+        trace.gain_var[t] = torch.where(count > 1, spread / (count - 1), torch.nan)
+    trace.states[t] = x[: trace.states.shape[1]]
+    params = controller.parameter_trace()
+    if params is not None:
+        trace.param_mean[t], trace.param_std[t] = params
+    diagnostics = controller.filter_diagnostics()
+    if diagnostics is not None:
+        trace.ess[t] = diagnostics["ess"]
+    trace.failed_solves[t] = controller.failed_solves.sum()

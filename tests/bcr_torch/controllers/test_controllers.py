@@ -1,0 +1,98 @@
+"""Controllers on small problems: each learns what it should, fallbacks are counted."""
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from bcr_torch.controllers import (
+    BayesianControlRule,
+    CertaintyEquivalent,
+    DirectBayesianControlRule,
+    Oracle,
+    PolicyIteration,
+    PosteriorSpec,
+)
+from bcr_torch.controllers.direct import quadratic_features, symmetric_from_upper
+from bcr_torch.running.simulate import simulate
+from bcr_torch.systems.plants import massless_particle
+from bcr_torch.systems.tasks import LQTask
+
+F64 = torch.float64
+
+
+def test_bcr_indirect_converges_to_the_optimal_gain(scalar_task):
+    trace = simulate(scalar_task, BayesianControlRule(PosteriorSpec(drift="none")), 300,
+                     seed=0)
+    early = trace.gain_error[:20].nanmean()
+    late = trace.gain_error[-50:].nanmean()
+    # Seeded run, 8 runs x 300 steps; the posterior tightens, so late errors are small.
+    assert late < 0.05 and late < 0.2 * early
+
+
+def test_ce_keeps_the_last_gain_when_the_mean_model_is_unstabilizable(scalar_task):
+    # Prior mean b = 0 with a near 1: the mean model has no stabilizing solution at t = 0.
+    ce = CertaintyEquivalent(PosteriorSpec(prior_mean=[1.2, 0.0], prior_std=1.0, drift="none"))
+    trace = simulate(scalar_task, ce, 5, seed=0)
+    assert int(trace.failed_solves[0]) == 8
+    assert float(trace.gain_first[0].abs().max()) == 0.0
+
+
+def test_oracle_gain_is_the_dare_gain(scalar_task):
+    """Reference: scipy's DARE of each true plant, K = (R + B'XB)^-1 B'XA, computed here."""
+    oracle = Oracle()
+    oracle.start(scalar_task, torch.Generator().manual_seed(0))
+    x = torch.linspace(-2.0, 3.0, 8, dtype=F64)[:, None]
+    u, gain = oracle.act(x)
+    plant = scalar_task.plant
+    for run in range(8):
+        A = plant.F.expand(8, 1, 1)[run].numpy()
+        B = plant.G.expand(8, 1, 1)[run].numpy()
+        Q, R = scalar_task.Q.numpy(), scalar_task.R.numpy()
+        X = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+        np.testing.assert_allclose(gain[run].numpy(), K, rtol=1e-10)
+        np.testing.assert_allclose(u[run].numpy(), -K @ x[run].numpy(), rtol=1e-10)
+
+
+def test_quadratic_features_reproduce_the_quadratic_form():
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(5, 4, generator=g, dtype=F64)
+    theta = torch.randn(5, 10, generator=g, dtype=F64)
+    # Reference H built by hand: row-major upper triangle, mirrored below the diagonal.
+    H = torch.zeros(5, 4, 4, dtype=F64)
+    index = 0
+    for i in range(4):
+        for j in range(i, 4):
+            H[:, i, j] = H[:, j, i] = theta[:, index]
+            index += 1
+    assert torch.equal(symmetric_from_upper(theta, 4), H)
+    direct = torch.einsum("bi,bij,bj->b", z, H, z)
+    assert torch.allclose((quadratic_features(z) * theta).sum(-1), direct, rtol=1e-12)
+
+
+def massless_task(runs=6):
+    eye = torch.eye(2, dtype=F64)
+    return LQTask(massless_particle(), eye, eye, num_runs=runs, trial_length=50,
+                  cost_noise_std=0.316, reset_bound=10.0)
+
+
+def test_policy_iteration_improves_on_its_initial_policy():
+    task = massless_task()
+    trace = simulate(task, PolicyIteration(improve_every=100, exploration_std=0.2), 600,
+                     seed=0)
+    first = trace.gain_error[:100].nanmean()
+    last = trace.gain_error[-100:].nanmean()
+    # Exploration and cost noise keep policy iteration off the optimum (the paper's point),
+    # but five improvements must beat the cautious initial policy.
+    assert last < 0.85 * first
+
+
+def test_direct_bcr_learns_the_q_function_gain():
+    task = massless_task()
+    spec = PosteriorSpec(backend="ukf", drift="robbins_monro", drift_std=1e-3,
+                         options={"preset": "unweighted"})
+    trace = simulate(task, DirectBayesianControlRule(spec, 0.316), 400, seed=0)
+    first = trace.gain_error[:50].nanmean()
+    last = trace.gain_error[-100:].nanmean()
+    # Seeded, 6 runs x 400 steps (8 trials): measured 0.51 -> 0.34.
+    assert last < 0.75 * first

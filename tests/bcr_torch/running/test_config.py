@@ -1,0 +1,141 @@
+"""Experiment configs: every shipped config loads; bad keys, types and values are named."""
+
+import pytest
+
+from bcr_torch.running.config import ConfigError, list_experiments, load_config, parse_override
+
+
+def test_all_paper_experiments_ship_and_load():
+    names = list_experiments()
+    assert {"pointmass", "random-plants", "direct-massless", "direct-random"} <= set(names)
+    for name in names:
+        cfg = load_config(name)
+        assert cfg.name == name and cfg.window <= cfg.steps
+
+
+def test_overrides_apply_and_parse_as_toml():
+    cfg = load_config("pointmass", ["runs=7", 'posterior.backend="ukf"', "posterior.alpha=0.1",
+                                    "controllers=[\"bcr\"]"])
+    assert cfg.runs == 7 and cfg.posterior.backend == "ukf" and cfg.posterior.alpha == 0.1
+    assert cfg.controllers == ["bcr"]
+    assert parse_override("posterior.backend=pf") == (["posterior", "backend"], "pf")
+
+
+def test_shorter_run_keeps_the_share_of_the_summary_window():
+    cfg = load_config("pointmass", ["steps=500"])
+    assert cfg.window == 300  # 3000 of 5000 steps in the full config
+
+
+@pytest.mark.parametrize("override, match", [
+    (["bogus=1"], "unknown config key bogus"),
+    (["posterior.bogus=1"], "unknown config key posterior.bogus"),
+    (["runs=\"many\""], "runs must be int"),
+    (["runs=0"], "runs must be >= 1"),
+    (["posterior.backend=\"kalmann\""], "posterior.backend must be one of"),
+    (["controllers=[\"pi\"]"], "controllers must be one of oracle, ce, ce-explore, ts, bcr, ofu"),
+    (["window=99999"], "window"),
+    (["runs"], "--set expects key=value"),
+    (["task.start_radius=-1"], "task.start_radius must be > 0"),
+    (["posterior.prior_std=0"], "posterior.prior_std must be > 0"),
+    (["posterior.alpha=2"], "posterior.alpha must be <= 1"),
+    (["task.divergence_bound=0.5"], "task.divergence_bound"),
+    (["paper.ce=5"], "paper.ce must be \\[mean, sem\\]"),
+    (['controllers=["ce","ce"]'], "must not repeat"),
+    (["posterior.options.ukf=3"], "posterior.options.ukf must be a table"),
+])
+def test_bad_overrides_are_named(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config("pointmass", override)
+
+
+def test_unknown_experiment_lists_the_valid_ones():
+    with pytest.raises(ConfigError, match="unknown experiment 'nope'; valid: .*pointmass"):
+        load_config("nope")
+
+
+def test_malformed_toml(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("runs = = 3\n")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_config(str(bad))
+
+
+def test_backend_options_are_per_backend_and_checked():
+    cfg = load_config("direct-massless", ['posterior.backend="pf"'])
+    assert cfg.posterior.backend_options() == {"num_particles": 1000}
+    assert load_config("direct-massless").posterior.backend_options() == {"preset": "unweighted"}
+    with pytest.raises(ConfigError, match="backend 'ukf' has no option 'bogus'; valid: preset"):
+        load_config("direct-massless", ["posterior.options.ukf.bogus=1"])
+
+
+def test_cost_matrices_and_dof_are_checked_by_name():
+    from bcr_torch.running.experiment import build_task
+
+    with pytest.raises(ConfigError, match="cost.Q must be a 4x4 list of lists of numbers"):
+        build_task(load_config("pointmass", ['cost.Q=[[1,0],[0]]']))
+    with pytest.raises(ConfigError, match="cost.dof must be >="):
+        load_config("direct-random", ["cost.dof=1"])
+    with pytest.raises(ConfigError, match="pi.improve_every must be >= 1"):
+        load_config("direct-massless", ["pi.improve_every=0"])
+
+
+def test_controllers_default_to_every_controller_of_the_kind(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('kind = "direct"\n[plant]\ntype = "massless"\n'
+                    '[cost]\nQ = [[1.0, 0], [0, 1.0]]\nR = [[1.0, 0], [0, 1.0]]\n'
+                    '[task]\nstart = "sphere"\ncost_noise_std = 0.3\n')
+    assert load_config(str(path)).controllers == ["pi", "bcr", "oracle"]
+
+
+def test_the_unit_of_work_is_plain_picklable_data():
+    import pickle
+
+    cfg = load_config("pointmass", ["runs=3", 'posterior.backend="ukf"'])
+    again = pickle.loads(pickle.dumps(cfg))
+    assert again == cfg and again.to_dict() == cfg.to_dict()
+
+
+def _numeric_fields(cls=None, prefix=""):
+    """Every int and float field of the config tree, by walking the dataclasses."""
+    import dataclasses
+    import typing
+
+    from bcr_torch.running.config import ExperimentConfig
+
+    cls = cls or ExperimentConfig
+    for f in dataclasses.fields(cls):
+        hint = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(hint):
+            yield from _numeric_fields(hint, f"{prefix}{f.name}.")
+        elif hint in (int, float) or "float" in str(hint):
+            yield f"{prefix}{f.name}"
+
+
+@pytest.mark.parametrize("key", sorted(_numeric_fields()))
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_nan_and_inf_are_rejected_in_every_numeric_field(key, value):
+    from bcr_torch.running.config import load_config
+
+    if value == "inf" and key in ("task.reset_bound", "task.divergence_bound"):
+        cfg = load_config("pointmass", [f"{key}={value}"])  # a bound that never triggers
+        assert cfg.task.reset_bound > 0
+        return
+    experiment = "random-plants" if key.startswith("plant.") else "pointmass"
+    with pytest.raises(ConfigError, match=key.split(".")[-1]):
+        load_config(experiment, [f"{key}={value}"])
+
+
+@pytest.mark.parametrize("matrix", ["cost.Q", "cost.R", "posterior.prior_mean"])
+def test_nan_inside_a_matrix_is_rejected(matrix):
+    from bcr_torch.running.config import load_config
+
+    with pytest.raises(ConfigError, match=matrix.split(".")[-1]):
+        load_config("pointmass", [f"{matrix}=[[nan, 0], [0, 1]]"])
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63, 2**64 - 1])
+def test_seeds_outside_the_generator_range_are_rejected(seed):
+    from bcr_torch.running.config import load_config
+
+    with pytest.raises(ConfigError, match="seed"):
+        load_config("pointmass", [f"seed={seed}"])

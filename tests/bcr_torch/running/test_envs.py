@@ -1,0 +1,87 @@
+"""``LQEnv``: Gymnasium's checker, and the library's oracle replayed through the environment
+gives the simulator's costs on the same seed (common random numbers)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+gymnasium = pytest.importorskip("gymnasium")
+
+from bcr_torch.controllers import build_controller  # noqa: E402
+from bcr_torch.errors import InputError  # noqa: E402
+from bcr_torch.running.config import load_config  # noqa: E402
+from bcr_torch.running.envs import LQEnv  # noqa: E402
+from bcr_torch.running.experiment import build_task  # noqa: E402
+from bcr_torch.running.simulate import simulate  # noqa: E402
+
+OVER = ["runs=4", "steps=150", "task.prime_steps=0"]
+
+
+def test_gymnasium_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = LQEnv.from_config("laplacian", OVER, run=1)
+    check_env(env, skip_render_check=True)
+
+
+@pytest.mark.parametrize("name, over", [
+    ("laplacian", OVER),
+    # Trials of 30 steps from the unit sphere and restarts beyond |x| = 10 (the paper's).
+    ("random-plants", ["runs=4", "steps=150"]),
+])
+def test_the_oracle_through_the_env_has_the_simulators_costs(name, over):
+    cfg = load_config(name, over)
+    task = build_task(cfg)
+    trace = simulate(task, build_controller("oracle", cfg), cfg.steps, seed=3, progress=False,
+                     expected_cost=False)
+    K = task.optimal.K
+    for run in (0, 2):
+        env = LQEnv(task, cfg.steps, run)
+        gain = (K if K.dim() == 2 else K[run]).numpy()
+        np.testing.assert_array_equal(env.optimal_gain, gain)
+        obs, info = env.reset(seed=3)
+        costs, done = [], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(-gain @ obs)
+            costs.append(-reward)
+            done = terminated or truncated
+        np.testing.assert_allclose(costs, trace.cost[:, run].numpy(), rtol=1e-10, atol=1e-12)
+        assert len(costs) == cfg.steps and info["t"] == cfg.steps
+
+
+def test_regret_of_a_linear_policy_is_scored_against_j_star():
+    env = LQEnv.from_config("laplacian", OVER)
+    obs, info = env.reset(seed=0)
+    total = 0.0
+    for _ in range(env.max_steps):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(3))  # u = 0
+        total -= reward
+    assert info["J_star"] > 0 and truncated
+    assert total - env.max_steps * info["J_star"] > 0  # doing nothing costs more than J*
+
+
+def test_bad_arguments_name_themselves():
+    task = build_task(load_config("laplacian", ["runs=2"]))
+    with pytest.raises(InputError, match="prime_steps = 0"):
+        LQEnv(task, 10)
+    task = build_task(load_config("laplacian", OVER))
+    with pytest.raises(InputError, match=r"run must be an integer in \[0, 4\)"):
+        LQEnv(task, 10, run=4)
+    env = LQEnv(task, 10)
+    with pytest.raises(InputError, match="call reset"):
+        env.step(np.zeros(3))
+    env.reset(seed=0)
+    with pytest.raises(InputError, match="action must be 3 finite numbers"):
+        env.step(np.zeros(2))
+
+
+def test_the_docs_example_runs(capsys):
+    import re
+    from pathlib import Path
+
+    text = Path(__file__).resolve().parents[3].joinpath("docs", "benchmarks.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1).replace("steps=1000",
+                                                                           "steps=50")
+    exec(compile(code, "docs/benchmarks.md", "exec"), {})
+    assert "over 50 steps" in capsys.readouterr().out

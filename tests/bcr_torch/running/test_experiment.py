@@ -1,0 +1,99 @@
+"""Summaries: runs that diverged anywhere are excluded, whatever step they diverged at."""
+
+import pytest
+import torch
+
+from bcr_torch.running.experiment import inverse_wishart, summarise
+from bcr_torch.storage.trace import Trace
+
+
+def test_a_run_that_diverges_inside_the_window_is_excluded():
+    steps, runs = 10, 3
+    zeros = torch.zeros(steps, runs, dtype=torch.float64)
+    trace = Trace(gain_error=torch.ones(steps, runs, dtype=torch.float64), cost=zeros.clone(),
+                  gain_first=zeros.clone(), gain_mean=torch.zeros(steps, 1, 1),
+                  gain_var=torch.zeros(steps, 1, 1), states=torch.zeros(steps, 1, 1),
+                  param_mean=zeros.clone(), param_std=zeros.clone(),
+                  failed_solves=torch.zeros(steps, dtype=torch.int64),
+                  diverged=torch.tensor([False, False, True]), expected_cost=zeros.clone(),
+                  max_state_norm=torch.zeros(runs, dtype=torch.float64),
+                  new_models=torch.zeros(runs, dtype=torch.int64), ess=zeros.clone(),
+                  resamples=torch.zeros(runs, dtype=torch.int64))
+    trace.gain_error[:, 2] = 100.0
+    trace.gain_error[8:, 2] = float("nan")  # run 2 diverged at step 8, inside the window
+    summary = summarise(trace, window=5)
+    assert summary["gain_error"]["mean"] == 1.0 and summary["diverged_runs"] == 1
+
+
+@pytest.mark.parametrize("dof", [2, 10])
+def test_inverse_wishart_draws_have_the_inverse_wishart_moments(dof):
+    """Seeded, 20000 draws, p = 2, scale I: the inverse of a draw is Wishart(dof, I) with mean
+    dof I; for dof = 10 the draw itself has mean I / (dof - p - 1). Each entry's sample mean
+    within 4 Monte Carlo standard errors (sample sd / sqrt(20000))."""
+    n = 20000
+    draws = inverse_wishart((n,), 2, dof, torch.Generator().manual_seed(0))
+    checks = [(torch.linalg.inv(draws), dof * torch.eye(2, dtype=torch.float64))]
+    if dof > 2 + 3:  # the inverse Wishart's variance is finite
+        checks.append((draws, torch.eye(2, dtype=torch.float64) / (dof - 2 - 1)))
+    for sample, mean in checks:
+        se = sample.std(0) / n**0.5
+        assert bool(((sample.mean(0) - mean).abs() < 4 * se).all()), (sample.mean(0), se)
+
+
+def _trace(gain_error: torch.Tensor) -> Trace:
+    steps, runs = gain_error.shape
+    zeros = torch.zeros(steps, runs, dtype=torch.float64)
+    return Trace(gain_error=gain_error, cost=zeros.clone() + 1.0, gain_first=zeros.clone(),
+                 gain_mean=torch.zeros(steps, 1, 1), gain_var=torch.zeros(steps, 1, 1),
+                 states=torch.zeros(steps, 1, 1), param_mean=zeros.clone(),
+                 param_std=zeros.clone(), failed_solves=torch.zeros(steps, dtype=torch.int64),
+                 diverged=torch.zeros(runs, dtype=torch.bool), expected_cost=zeros.clone(),
+                 max_state_norm=torch.zeros(runs, dtype=torch.float64),
+                 new_models=torch.zeros(runs, dtype=torch.int64), ess=zeros.clone(),
+                 resamples=torch.zeros(runs, dtype=torch.int64))
+
+
+def test_runs_whose_reference_gain_failed_are_left_out_and_counted():
+    gain_error = torch.tensor([[1.0, 5e72, 3.0]] * 4, dtype=torch.float64)  # run 1: bad L*
+    ok = torch.tensor([True, False, True])
+    summary = summarise(_trace(gain_error), window=2, reference_ok=ok)
+    assert summary["reference_failed"] == 1
+    assert summary["gain_error"]["mean"] == 2.0 and summary["gain_error"]["runs"] == 2
+    assert summary["gain_error"]["median_all"] == 2.0  # not counted as a diverged (inf) run
+    assert summarise(_trace(gain_error), window=2)["gain_error"]["mean"] > 1e72
+
+
+def test_an_unstabilizable_true_plant_is_flagged_not_scored(tmp_path, capsys):
+    import json
+
+    from bcr_torch.cli import main
+    from tests.bcr_torch.helpers import linear_plant_config
+
+    config = linear_plant_config(tmp_path, "unstab", "[[1.2, 0.0], [0.0, 0.5]]",
+                                 "[[0.0], [1.0]]", runs=3, steps=20, controllers='["ce", "bcr"]')
+    assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "reference gain L*" in err and "failed in 3 of 3" in err
+    res = json.loads((tmp_path / "r" / "results.json").read_text())["controllers"]
+    assert res["bcr"]["reference_failed"] == 3 and res["bcr"]["gain_error"]["mean"] is None
+
+
+def test_config_json_is_strict_json_and_resumes(tmp_path):
+    """Infinite bounds are written as "inf" (JSON has no infinity), read back as floats; the
+    same command then recognises its own folder."""
+    import json as _json
+
+    from bcr_torch.running.config import config_from_json, load_config
+    from bcr_torch.running.experiment import run_experiment
+
+    cfg = load_config("laplacian", ["runs=2", "steps=5", 'controllers=["oracle", "ce"]'])
+    assert cfg.task.reset_bound == float("inf")
+    run_experiment(cfg, tmp_path, quiet=True)
+
+    def refuse(constant):
+        raise ValueError(f"non-strict JSON constant {constant}")
+
+    saved = _json.loads((tmp_path / "config.json").read_text(), parse_constant=refuse)
+    assert saved["config"]["task"]["reset_bound"] == "inf"
+    assert config_from_json(saved["config"]) == cfg.to_dict()
+    run_experiment(cfg, tmp_path, quiet=True)  # the same config: resumes, no refusal

@@ -1,0 +1,249 @@
+"""Output folders: one writer, whole files, broken files recomputed to identical numbers."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from bcr_torch.cli import main
+from bcr_torch.errors import OutputError
+from bcr_torch.storage.output import FolderBusy, FolderLock, atomic_path, write_json
+
+TINY = ["run", "random-plants", "--runs", "3", "--steps", "40", "--controllers", "ce,bcr",
+        "--quiet", "--set", "checkpoint_every=10"]
+
+
+def _results(folder):
+    return json.loads((folder / "results.json").read_text())["controllers"]
+
+
+def _bcr(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "bcr_torch.cli", *args], capture_output=True,
+                          text=True, **kwargs)
+
+
+def test_lock_refuses_a_second_process_and_names_the_holder(tmp_path):
+    code = ("from bcr_torch.storage.output import FolderLock\n"
+            f"FolderLock({str(tmp_path)!r}).__enter__()")
+    with FolderLock(tmp_path):
+        other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert other.returncode != 0
+        assert "FolderBusy" in other.stderr and f"pid {os.getpid()}" in other.stderr
+        with FolderLock(tmp_path):  # re-entrant in the holding process
+            pass
+        again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert again.returncode != 0  # still held after the inner block
+    free = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert free.returncode == 0, free.stderr  # released on exit
+
+
+@pytest.mark.parametrize("content", ["dead", "empty", "garbage"])
+def test_a_lock_file_left_behind_is_no_obstacle(tmp_path, content):
+    import socket
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    text = {"dead": f"{dead.pid} {socket.gethostname()}\n", "empty": "",
+            "garbage": "\x00\x01 not a lock"}[content]
+    (tmp_path / ".bcr.lock").write_text(text)
+    with FolderLock(tmp_path):
+        assert (tmp_path / ".bcr.lock").read_text().split()[0] == str(os.getpid())
+
+
+def test_the_lock_of_a_killed_holder_is_released(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom bcr_torch.storage.output import FolderLock\n"
+        f"FolderLock({str(tmp_path)!r}).__enter__()\nprint('held', flush=True)\n"
+        "time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(FolderBusy, match=f"pid {holder.pid}"):
+        FolderLock(tmp_path).__enter__()
+    holder.kill()
+    holder.wait()
+    with FolderLock(tmp_path):  # the kernel dropped the dead holder's lock
+        pass
+
+
+def test_two_runs_into_one_folder_the_second_is_refused(tmp_path):
+    ref, shared = tmp_path / "ref", tmp_path / "shared"
+    # Long enough (~10 s) that the first run still holds the lock when the second, started
+    # after it, has imported and checks (~2 s).
+    long_run = ["run", "random-plants", "--runs", "3", "--steps", "12000", "--controllers",
+                "bcr", "--quiet"]
+    assert _bcr(*long_run, "--out", str(ref)).returncode == 0
+    first = subprocess.Popen([sys.executable, "-m", "bcr_torch.cli", *long_run, "--out",
+                              str(shared)], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (shared / ".bcr.lock").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    second = _bcr(*long_run, "--seed", "1", "--out", str(shared))
+    _, first_err = first.communicate(timeout=300)
+    assert first.returncode == 0, first_err
+    assert second.returncode == 2
+    err = second.stderr.strip()
+    assert len(err.splitlines()) == 1 and f"pid {first.pid}" in err
+    # The first run's numbers are those of an undisturbed run; the seed is the first's.
+    assert _results(shared) == _results(ref)
+    assert json.loads((shared / "config.json").read_text())["config"]["seed"] == 0
+
+
+def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_path, capsys):
+    out = tmp_path / "r"
+    out.mkdir()
+    write_json(out / "config.json", {"config": {"seed": 99}})
+    before = sorted(p.name for p in out.iterdir())
+    assert main([*TINY, "--out", str(out)]) == 2
+    assert "different (or unknown) config" in capsys.readouterr().err
+    # Nothing but the (released, empty) lock file: no config, checkpoint or trace written.
+    assert sorted(p.name for p in out.iterdir() if p.name != ".bcr.lock") == before
+
+
+def test_atomic_path_leaves_the_old_file_when_the_write_fails(tmp_path):
+    target = tmp_path / "results.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "results.json"]
+
+
+def test_a_write_failure_exits_2_with_one_line(tmp_path, monkeypatch, capsys):
+    import errno
+
+    def full_disk(src, dst):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    assert main([*TINY, "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "No space left on device" in err
+    with pytest.raises(OutputError):
+        write_json(tmp_path / "x.json", {})
+
+
+@pytest.mark.parametrize("where", ["file", "under_file"])
+def test_bad_out_paths_exit_2_with_one_line(tmp_path, capsys, where):
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    out = blocker if where == "file" else blocker / "sub"
+    assert main([*TINY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "afile" in err
+
+
+def test_a_truncated_trace_is_reported_and_recomputed_to_the_same_numbers(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main([*TINY, "--out", str(out)]) == 0
+    expected = _results(out)
+    trace = out / "trace_bcr.npz"
+    trace.write_bytes(trace.read_bytes()[: trace.stat().st_size // 2])
+    capsys.readouterr()
+    assert main([*TINY, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "trace_bcr.npz is broken" in err and "recomputing bcr" in err
+    assert _results(out) == expected
+
+
+def test_an_empty_trace_is_recomputed(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main([*TINY, "--out", str(out)]) == 0
+    expected = _results(out)
+    (out / "trace_ce.npz").write_bytes(b"")
+    assert main([*TINY, "--out", str(out)]) == 0
+    assert _results(out) == expected
+
+
+_KILL_IN_FINAL_WRITE = """
+import os, signal, sys
+import numpy as np
+import bcr_torch.storage.trace as trace
+
+def killed_mid_write(handle, arrays):
+    handle.write(b"PK\\x03\\x04 partial")
+    handle.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+trace.write_npz = killed_mid_write
+from bcr_torch.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_kill_9_during_the_final_trace_write_resumes_to_identical_results(tmp_path):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    args = ["run", "random-plants", "--runs", "3", "--steps", "45", "--controllers", "bcr",
+            "--quiet", "--set", "checkpoint_every=10"]
+    assert _bcr(*args, "--out", str(ref)).returncode == 0
+    killed = subprocess.run([sys.executable, "-c", _KILL_IN_FINAL_WRITE, *args, "--out",
+                             str(run)], capture_output=True, text=True)
+    assert killed.returncode == -9
+    assert not (run / "trace_bcr.npz").exists()  # only a temporary file was being written
+    assert (run / "checkpoint_bcr").is_dir()
+    again = _bcr(*args, "--out", str(run))  # the dead process's lock is stale: taken over
+    assert again.returncode == 0, again.stderr
+    assert _results(run) == _results(ref)
+    assert not any(p.name.startswith(".tmp-") for p in run.iterdir())
+    assert not (run / "checkpoint_bcr").exists()
+
+
+def test_write_npz_reads_back_exactly_and_deflates_only_what_shrinks(tmp_path):
+    import zipfile
+
+    import numpy as np
+
+    from bcr_torch.storage.trace import write_npz
+
+    g = np.random.default_rng(0)
+    noisy = g.normal(size=(5000, 100))
+    late = noisy.copy()
+    late[:400] = np.nan  # NaN at the start, noise after: judged by samples over the member
+    arrays = {"noisy": noisy, "late": late, "nan": np.full((5000, 100), np.nan),
+              "steps": np.repeat(g.normal(size=50), 10_000), "small": g.normal(size=(7, 3)),
+              "flags": g.random(100) < 0.5, "counts": np.arange(5000)}
+    path = tmp_path / "t.npz"
+    with open(path, "wb") as handle:
+        write_npz(handle, arrays)
+    with np.load(path) as data:
+        assert sorted(data.files) == sorted(arrays)
+        for name, array in arrays.items():
+            assert data[name].dtype == array.dtype
+            np.testing.assert_array_equal(data[name], array)
+    with zipfile.ZipFile(path) as archive:
+        kinds = {info.filename: info.compress_type for info in archive.infolist()}
+    stored, deflated = zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED
+    assert kinds == {"noisy.npy": stored, "late.npy": stored, "nan.npy": deflated,
+                     "steps.npy": deflated, "small.npy": deflated, "flags.npy": deflated,
+                     "counts.npy": deflated}
+
+
+def test_a_flipped_byte_in_a_stored_trace_member_is_reported(tmp_path, capsys):
+    """A stored (not deflated) member has no deflate stream to break: its CRC catches it."""
+    import zipfile
+
+    from bcr_torch.storage.trace import TraceBroken, load_trace
+
+    out = tmp_path / "r"
+    argv = ["run", "random-plants", "--runs", "3", "--steps", "3000", "--controllers", "bcr",
+            "--quiet", "--out", str(out)]  # 72 kB per (steps, runs) record: large enough
+    assert main(argv) == 0
+    expected = _results(out)
+    trace = out / "trace_bcr.npz"
+    with zipfile.ZipFile(trace) as archive:
+        info = next(i for i in archive.infolist() if i.compress_type == zipfile.ZIP_STORED
+                    and i.file_size > 1000)
+    data = bytearray(trace.read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    data[start + info.file_size // 2] ^= 0x40  # inside the member's array data
+    trace.write_bytes(bytes(data))
+    with pytest.raises(TraceBroken):
+        load_trace(trace)
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "trace_bcr.npz is broken" in capsys.readouterr().err
+    assert _results(out) == expected

@@ -1,0 +1,183 @@
+"""``bcr suite`` as a user runs it: a small suite file, the scoreboard recomputed from the
+cells' traces with numpy, resume, regimes that do not apply, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bcr_torch.cli import main
+from bcr_torch.running.config import load_config
+from bcr_torch.running.experiment import build_task
+from bcr_torch.storage.trace import load_trace
+from bcr_torch.suite.plan import load_suite, plan_suite, system_info
+from bcr_torch.suite.regimes import PIN_STD, REGIMES
+
+SUITE = """
+description = "two systems, two regimes"
+base = "laplacian"
+systems = ["laplacian", "random"]
+regimes = ["primed", "known-F"]
+controllers = ["oracle", "ce", "ce-explore", "bcr"]
+seeds = "0-1"
+runs = 3
+steps = 40
+[quick]
+seeds = "0"
+runs = 2
+steps = 20
+"""
+
+
+@pytest.fixture(scope="module")
+def suite_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("suite")
+    (root / "small.toml").write_text(SUITE)
+    out = root / "out"
+    code = main(["suite", str(root / "small.toml"), "--out", str(out), "--workers", "2",
+                 "--quiet"])
+    return root, out, code
+
+
+def _rows(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_the_scoreboard_is_the_pooled_paired_regret_of_the_traces(suite_run, capsys):
+    root, out, code = suite_run
+    assert code == 0
+    rows = {(r["system"], r["regime"], r["controller"]): r
+            for r in _rows(out / "scoreboard.csv")}
+    # random x known-F does not apply (one plant per run): left out, the rest are there.
+    assert {(s, g) for s, g, _ in rows} == {("laplacian", "primed"), ("laplacian", "known-F"),
+                                            ("random", "primed")}
+    checked = 0
+    for system, regime in [("laplacian", "primed"), ("laplacian", "known-F")]:
+        regrets = {}
+        for key in ("oracle", "ce", "ce-explore", "bcr"):
+            per_seed = []
+            for seed in (0, 1):
+                folder = out / "cells" / f"system={system}__regime={regime}__seed={seed}"
+                trace = load_trace(folder / f"trace_{key}.npz").cost.numpy()
+                oracle = load_trace(folder / "trace_oracle.npz").cost.numpy()
+                per_seed.append((trace - oracle).sum(0))  # independent of runs.csv
+            regrets[key] = np.concatenate(per_seed)
+        for key, values in regrets.items():
+            row = rows[(system, regime, key)]
+            assert int(row["runs"]) == 6
+            np.testing.assert_allclose(float(row["regret_vs_oracle_mean"]), values.mean(),
+                                       rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(float(row["regret_vs_oracle_median"]),
+                                       np.median(values), rtol=1e-12, atol=1e-12)
+        best = min(("ce", "ce-explore"), key=lambda k: regrets[k].mean())
+        bcr = rows[(system, regime, "bcr")]
+        assert bcr["best_ce_baseline"] == best
+        if regrets[best].mean() <= 0:  # a baseline that beat the oracle: no ratio to speak of
+            assert bcr["ratio_to_best_ce"] == bcr["ratio_ci95_low"] == ""
+            continue
+        np.testing.assert_allclose(float(bcr["ratio_to_best_ce"]),
+                                   regrets["bcr"].mean() / regrets[best].mean(), rtol=1e-12)
+        low, high = float(bcr["ratio_ci95_low"]), float(bcr["ratio_ci95_high"])
+        assert low <= float(bcr["ratio_to_best_ce"]) <= high
+        checked += 1
+    assert checked >= 1
+    J = float(rows[("laplacian", "primed", "ce")]["J_star"])
+    np.testing.assert_allclose(J, float(build_task(load_config("laplacian")).optimal_cost[0]),
+                               rtol=1e-12)
+    md = (out / "scoreboard.md").read_text()
+    assert "## primed" in md and "## known-F" in md and "random x known-F" in md
+    assert (out / "scoreboard.png").stat().st_size > 1000
+
+
+def test_known_f_pins_f_and_learns_g(suite_run):
+    _, out, _ = suite_run
+    cfg = json.loads((out / "cells" / "system=laplacian__regime=known-F__seed=0" /
+                      "config.json").read_text())["config"]
+    std = np.array(cfg["posterior"]["prior_std"])
+    mean = np.array(cfg["posterior"]["prior_mean"])
+    F = system_info("laplacian").F.numpy()
+    np.testing.assert_array_equal(mean[:, :3], F)
+    assert (std[:, :3] == PIN_STD).all() and (std[:, 3:] == 1.0).all()
+    assert cfg["task"]["prime_steps"] == 0
+
+
+def test_the_same_command_resumes_without_rerunning(suite_run, capsys):
+    root, out, _ = suite_run
+    before = (out / "scoreboard.csv").read_text()
+    assert main(["suite", str(root / "small.toml"), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr()
+    assert "(0 now, 6 before)" in printed.out
+    assert "random x known-F left out" in printed.err
+    assert (out / "scoreboard.csv").read_text() == before
+
+
+def test_quick_takes_the_smoke_size_and_says_so(tmp_path, capsys):
+    (tmp_path / "small.toml").write_text(SUITE)
+    spec = load_suite(str(tmp_path / "small.toml"), quick=True)
+    assert (spec.runs, spec.steps, spec.seeds) == (2, 20, [0])
+    code = main(["suite", str(tmp_path / "small.toml"), "--quick", "--systems", "laplacian",
+                 "--regimes", "primed", "--controllers", "oracle,ce", "--out",
+                 str(tmp_path / "q"), "--quiet", "--workers", "1"])
+    assert code == 0
+    assert "smoke size" in capsys.readouterr().err
+    assert "smoke size" in (tmp_path / "q" / "scoreboard.md").read_text()
+
+
+def test_the_default_suite_plans_every_system_and_regime():
+    plan, skipped = plan_suite(load_suite("default", quick=True))
+    systems = {dict(c.settings)["system"] for c in plan.cells}
+    assert len(systems) >= 8
+    assert {dict(c.settings)["regime"] for c in plan.cells} == set(REGIMES)
+    assert all(s["reason"] for s in skipped)
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--systems", "nope"], "--systems: unknown name 'nope'"),
+    (["--regimes", "primed,primed"], "--regimes: a name repeats"),
+    (["--controllers", ","], "--controllers: no names given"),
+    (["--seeds", "3-1"], "--seeds '3-1': the range 3-1 is empty"),
+    (["--engine", "spark"], "--engine must be one of local, ray"),
+    (["--address", "auto"], "needs --engine ray"),
+])
+def test_bad_input_exits_2_with_one_line(argv, match, tmp_path, capsys):
+    code = main(["suite", "--out", str(tmp_path / "x"), *argv])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert not (tmp_path / "x").exists()
+
+
+def test_an_unknown_suite_names_the_shipped_ones(tmp_path, capsys):
+    assert main(["suite", "nope", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown suite 'nope'; shipped: default" in capsys.readouterr().err
+
+
+def test_regime_overrides_are_valid_for_every_system():
+    """Each regime either applies (its overrides load) or says why not."""
+    for system in ("laplacian", "point-mass", "random", "uav"):
+        info = system_info(system)
+        for regime in REGIMES.values():
+            over = regime.overrides(info, 1000)
+            assert isinstance(over, (list, str)) and over
+    assert math.isfinite(PIN_STD) and PIN_STD > 0
+
+
+def test_load_runs_reads_every_cell_of_a_suite_with_its_settings(suite_run):
+    import bcr_torch
+
+    _, out, _ = suite_run
+    table = bcr_torch.load_runs(out)
+    assert len(table) == 6 * 4 * 3  # cells x controllers x runs
+    assert set(table["system"]) == {"laplacian", "random"}
+    assert set(table["regime"]) == {"primed", "known-F"} and set(table["seed"]) == {0, 1}
+    rows = _rows(out / "scoreboard.csv")
+    ce = table[(table["system"] == "laplacian") & (table["regime"] == "primed")
+               & (table["controller"] == "ce")]
+    expected = next(float(r["regret_vs_oracle_mean"]) for r in rows
+                    if (r["system"], r["regime"], r["controller"]) == ("laplacian", "primed", "ce"))
+    np.testing.assert_allclose(ce["regret_vs_oracle"].mean(), expected, rtol=1e-12)

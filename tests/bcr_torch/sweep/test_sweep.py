@@ -1,0 +1,280 @@
+"""``bcr sweep``: the same numbers from every engine and worker count (and from ``bcr run``),
+aggregates recomputed with numpy from the cells' own results, failures recorded, resume.
+
+Cells are tiny (random plants, 2 runs, 20 steps) so that the suite's sweep tests stay within
+seconds; most of their time is worker start-up.
+"""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from bcr_torch.cli import main
+from bcr_torch.running.config import load_config
+from bcr_torch.running.experiment import run_experiment
+from bcr_torch.sweep import (
+    LocalEngine,
+    RayEngine,
+    SweepError,
+    parse_grid,
+    parse_seeds,
+    plan_sweep,
+    run_sweep,
+)
+from bcr_torch.sweep.grid import cell_id
+from tests.bcr_torch import sweep_hooks
+
+FIXED = ["runs=2", "steps=20", 'controllers=["ce", "bcr", "oracle"]']
+GRID = "posterior.alpha=0.05,0.2"
+SEEDS = "0-1"
+
+
+def _plan():
+    return plan_sweep("random-plants", [parse_grid(GRID)], parse_seeds(SEEDS), FIXED)
+
+
+def _fault_plan(prior_means: str):
+    """Cells long enough to checkpoint (every 5 steps), so a worker can die mid-cell."""
+    fixed = [f for f in FIXED if not f.startswith("steps")] + ["steps=60", "checkpoint_every=5"]
+    plan = plan_sweep("random-plants", [parse_grid(f"posterior.prior_mean={prior_means}")],
+                      parse_seeds(SEEDS), fixed)
+    return plan, fixed
+
+
+def _results(folder):
+    """A cell's results.json without its wall times (the only numbers that may differ)."""
+    res = json.loads((folder / "results.json").read_text())
+    res.pop("wall_seconds")
+    res.pop("wall_seconds_by_controller")
+    return res
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    report = run_sweep(_plan(), out, LocalEngine(workers=2), quiet=True)
+    return out, report
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Each cell as `bcr run` runs it: load_config with the same overrides, run_experiment."""
+    base = tmp_path_factory.mktemp("reference")
+    out = {}
+    for cell in _plan().cells:
+        alpha = dict(cell.settings)["posterior.alpha"]
+        cfg = load_config("random-plants",
+                          [*FIXED, f"posterior.alpha={alpha}", f"seed={cell.seed}"])
+        run_experiment(cfg, base / cell.id, quiet=True)
+        out[cell.id] = _results(base / cell.id)
+    return out
+
+
+def test_grid_and_seed_specs_parse():
+    axis = parse_grid("posterior.prior_mean=0.0,[1.0, 2.0],'a,b'")
+    assert axis.labels == ("0.0", "[1.0, 2.0]", "'a,b'")
+    assert axis.values == (0.0, [1.0, 2.0], "a,b")
+    assert parse_seeds("0-3,7") == [0, 1, 2, 3, 7]
+    assert parse_seeds("5") == [5]
+    assert cell_id([("posterior.alpha", "0.05")], 3) == "posterior.alpha=0.05__seed=3"
+    odd = cell_id([("posterior.prior_mean", "[1.0, 2.0]")], 0)
+    assert odd.startswith("posterior.prior_mean=_1.0__2.0_") and "/" not in odd
+    plan = plan_sweep("random-plants", [parse_grid(GRID)], None, FIXED)
+    assert [c.seed for c in plan.cells] == [0, 0]  # no --seeds: the experiment's own seed
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--grid", "posterior.alpah=0.1"], "--grid posterior.alpah=0.1: unknown config key"),
+    (["--grid", "posterior.alpha=abc"], "--grid posterior.alpha=abc: posterior.alpha must be"),
+    (["--grid", "posterior.alpha=2"], "posterior.alpha must be <= 1"),
+    (["--grid", "posterior.alpha="], "empty value; expected KEY=V1,V2"),
+    (["--grid", "posterior.alpha=0.1,,0.2"], "empty value"),
+    (["--grid", "posterior.alpha"], "expected KEY=V1,V2"),
+    (["--grid", "posterior.alpha=0.1,0.1"], "a value repeats"),
+    (["--grid", "seed=0,1"], "sweep seeds with --seeds"),
+    (["--seeds", "5-2"], "--seeds '5-2': the range 5-2 is empty"),
+    (["--seeds", "0-x"], "--seeds '0-x': expected a range A-B or a list of integers"),
+    (["--seeds", "1,1"], "a seed repeats"),
+    (["--grid", "runs=2,3", "--runs", "4"], "also fixed"),
+    (["--engine", "spark"], "--engine must be one of local, ray"),
+    (["--address", "auto"], "needs --engine ray"),
+    (["--workers", "0"], "--workers must be >= 1"),
+])
+def test_bad_sweep_specs_exit_2_with_one_line(argv, match, tmp_path, capsys):
+    code = main(["sweep", "random-plants", "--out", str(tmp_path / "s"), *argv])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert not (tmp_path / "s").exists()  # nothing ran, nothing was written
+
+
+def test_local_cells_equal_bcr_run(local_sweep, reference):
+    out, report = local_sweep
+    assert sorted(report.ran) == sorted(reference) and not report.failed
+    for cid, expected in reference.items():
+        folder = out / "cells" / cid
+        assert _results(folder) == expected
+        assert (folder / "config.json").exists() and (folder / "trace_bcr.npz").exists()
+
+
+def test_ray_cells_equal_local(local_sweep, tmp_path):
+    ray = pytest.importorskip("ray")
+    out, _ = local_sweep
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        report = run_sweep(_plan(), tmp_path, RayEngine(), quiet=True)
+        # A worker that dies is a recorded failure on Ray too, and the others finish.
+        fault_plan, _ = _fault_plan("0.0")
+        faults = run_sweep(fault_plan, tmp_path / "faults", RayEngine(), retries=0, quiet=True,
+                           runner=sweep_hooks.exit_after_checkpoint)
+    finally:
+        ray.shutdown()
+    assert not report.failed and len(report.ran) == 4
+    for cell in _plan().cells:
+        assert _results(tmp_path / "cells" / cell.id) == _results(out / "cells" / cell.id)
+    doomed = {c.id for c in fault_plan.cells if c.seed == sweep_hooks.DOOMED_SEED}
+    assert {f["cell"] for f in faults.failed} == doomed
+    assert all("WorkerCrashedError" in f["error"] for f in faults.failed)
+    assert set(faults.ran) == {c.id for c in fault_plan.cells} - doomed
+
+
+def test_summary_and_csv_recomputed_from_cells(local_sweep):
+    out, _ = local_sweep
+    cells = {c.id: c for c in _plan().cells}
+    per = {}  # (alpha, controller) -> {seed: results entry}
+    for cid, cell in cells.items():
+        res = json.loads((out / "cells" / cid / "results.json").read_text())
+        for key, entry in res["controllers"].items():
+            per.setdefault((dict(cell.settings)["posterior.alpha"], key), {})[cell.seed] = entry
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cells"] == {"planned": 4, "finished": 4, "failed": 0}
+    for group in summary["groups"]:
+        alpha = group["settings"]["posterior.alpha"]
+        assert group["values"]["posterior.alpha"] == float(alpha)
+        for key, stats_ in group["controllers"].items():
+            x = np.array([e["gain_error"]["mean"] for e in per[(alpha, key)].values()])
+            s = stats_["gain_error_mean"]
+            assert s["n"] == 2 and s["mean"] == pytest.approx(x.mean(), rel=1e-12)
+            assert s["median"] == pytest.approx(np.median(x), rel=1e-12)
+            half = stats.t.ppf(0.975, 1) * x.std(ddof=1) / math.sqrt(2)
+            assert s["ci95"] == pytest.approx([x.mean() - half, x.mean() + half], rel=1e-12)
+        d = np.array([per[(alpha, "ce")][s]["regret"]["mean"]
+                      - per[(alpha, "bcr")][s]["regret"]["mean"] for s in (0, 1)])
+        paired = group["paired"]["ce - bcr"]["regret_mean"]
+        assert paired["mean"] == pytest.approx(d.mean(), rel=1e-12)
+        assert paired["share_first_lower"] == np.mean(d < 0)
+    with open(out / "sweep.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["controller", "seed", "posterior.alpha", "gain_error_mean",
+                             "gain_error_median", "regret_mean", "regret_vs_oracle_mean",
+                             "cost_mean", "diverged_runs", "failed_solves", "wall_seconds",
+                             "cell"]
+    assert len(rows) == 4 * 3
+    for row in rows:
+        entry = per[(row["posterior.alpha"], row["controller"])][int(row["seed"])]
+        assert float(row["gain_error_median"]) == entry["gain_error"]["median"]
+        assert float(row["regret_vs_oracle_mean"]) == entry["regret_vs_oracle"]["mean"]
+        assert int(row["diverged_runs"]) == entry["diverged_runs"]
+
+
+def test_failed_cells_are_recorded_and_a_rerun_completes_only_the_missing_one(tmp_path):
+    # posterior.prior_mean = [1.0, 2.0] passes the config check but not the controller's
+    # (random plants have 24 parameters): those cells raise. Seed 1's worker dies mid-cell,
+    # after its first checkpoint.
+    plan, fixed = _fault_plan("[1.0, 2.0],0.0")  # the doomed cell last: no worker to restart
+    *bad, ok, doomed = [c.id for c in plan.cells]
+    first = run_sweep(plan, tmp_path, LocalEngine(workers=1), retries=0, quiet=True,
+                      runner=sweep_hooks.exit_after_checkpoint)
+    assert first.ran == [ok]
+    failed = {f["cell"]: f for f in first.failed}
+    assert set(failed) == {doomed, *bad}
+    assert failed[doomed]["error"].startswith("the worker process died (exit code 3)")
+    assert all(failed[b]["error"].startswith("InputError: posterior.prior_mean must be") and
+               "Traceback" in failed[b]["traceback"] and failed[b]["attempts"] == 1 for b in bad)
+    assert any((tmp_path / "cells" / doomed).glob("checkpoint*"))  # partial work kept
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["cells"] == {"planned": 4, "finished": 1, "failed": 3}
+    assert {f["cell"] for f in summary["failed_cells"]} == {doomed, *bad}
+    kept = (tmp_path / "cells" / ok / "results.json").stat().st_mtime_ns
+
+    again = run_sweep(plan, tmp_path, LocalEngine(workers=1), retries=1, quiet=True)
+    assert again.skipped == [ok] and again.ran == [doomed]
+    assert {f["cell"] for f in again.failed} == set(bad)
+    assert all(f["attempts"] == 2 for f in again.failed)  # --retries 1: two attempts each
+    assert (tmp_path / "cells" / ok / "results.json").stat().st_mtime_ns == kept
+    cfg = load_config("random-plants", [*fixed, "posterior.prior_mean=0.0", "seed=1"])
+    run_experiment(cfg, tmp_path / "reference", quiet=True)
+    assert _results(tmp_path / "cells" / doomed) == _results(tmp_path / "reference")
+    assert not any((tmp_path / "cells" / doomed).glob("checkpoint*"))
+
+
+def test_sweep_toml_one_worker_same_numbers_and_plot(local_sweep, tmp_path, capsys):
+    out, _ = local_sweep
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(f'experiment = "random-plants"\nout = "{tmp_path / "s"}"\nseeds = [0, 1]\n'
+                    'runs = 2\nsteps = 20\ncontrollers = ["ce", "bcr", "oracle"]\nworkers = 1\n'
+                    '[grid]\n"posterior.alpha" = [0.05, 0.2]\n')
+    assert main(["sweep", str(spec), "--quiet"]) == 0
+    assert "4 of 4 cells finished (4 now, 0 before)" in capsys.readouterr().out
+    for cell in _plan().cells:
+        assert _results(tmp_path / "s" / "cells" / cell.id) == _results(out / "cells" / cell.id)
+    figure = tmp_path / "s" / "sweep_gain_error_mean.png"
+    figure.unlink()  # drawn by bcr sweep; bcr plot on the sweep folder draws it again
+    assert main(["plot", str(tmp_path / "s")]) == 0
+    assert figure.stat().st_size > 0
+    plan = plan_sweep("random-plants", [parse_grid(GRID)], parse_seeds(SEEDS), FIXED)
+    again = run_sweep(plan, tmp_path / "s", LocalEngine(workers=1), quiet=True)
+    assert len(again.skipped) == 4 and not again.ran  # everything is there: nothing runs
+
+
+def test_a_cell_folder_of_another_config_is_an_error(local_sweep, tmp_path):
+    out, _ = local_sweep
+    plan = plan_sweep("random-plants", [parse_grid(GRID)], parse_seeds(SEEDS),
+                      [*FIXED, "window=5"])
+    with pytest.raises(SweepError, match="holds a run of a different config"):
+        run_sweep(plan, out, LocalEngine(workers=1), quiet=True)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('experiment = "random-plants"\nbogus = 1\n', "unknown sweep key 'bogus'"),
+    ('experiment = "random-plants"\n[grid]\n"posterior.alpha" = []\n', "non-empty list"),
+    ('experiment = "random-plants"\nseeds = []\n', "non-empty list of integers"),
+    ('experiment = "random-plants"\nruns = "many"\n', "runs in"),
+])
+def test_bad_sweep_files_exit_2_with_one_line(text, match, tmp_path, capsys):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(f'out = "{tmp_path / "s"}"\n{text}')  # top-level keys before [grid]
+    assert main(["sweep", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_a_huge_seed_range_is_refused_in_one_line():
+    with pytest.raises(SweepError, match="more than 10000 seeds"):
+        parse_seeds("0-99999999999")
+
+
+def test_a_second_driver_on_the_same_sweep_folder_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    from bcr_torch.storage.output import FolderBusy
+
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom bcr_torch.storage.output import FolderLock\n"
+        f"FolderLock({str(folder)!r}).__enter__()\nprint('held', flush=True)\n"
+        "time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderBusy, match=f"pid {holder.pid}"):
+            run_sweep(_plan(), folder, quiet=True)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not (folder / "cells").exists()  # refused before any cell ran
