@@ -295,10 +295,6 @@ def _run(args) -> int:
 
 
 MAX_THREADS = 1024  # torch crashes far above any real core count
-# The environment switches of the compiled kernels (bcr_torch.control.riccati_kernel and
-# inference._kalman_kernel read them) and their values.
-KERNEL_SWITCHES = ("BCR_RICCATI_BACKEND", "BCR_KALMAN_BACKEND")
-KERNEL_CHOICES = ("auto", "cpp", "torch")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -314,12 +310,16 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= threads <= MAX_THREADS:
         parser.error(f"--threads / BCR_NUM_THREADS must be between 1 and {MAX_THREADS}, got "
                      f"{threads}")
-    for variable in KERNEL_SWITCHES:  # checked here, not mid-run where the kernels read them
-        value = os.environ.get(variable, "auto").strip().lower() or "auto"
-        if value not in KERNEL_CHOICES:
-            parser.error(f"{variable} must be one of {', '.join(KERNEL_CHOICES)}, got "
-                         f"{os.environ[variable]!r}")
     import torch
+
+    from bcr_torch.control import riccati_kernel
+    from bcr_torch.inference import _kalman_kernel
+
+    for kernel in (riccati_kernel.KERNEL, _kalman_kernel.KERNEL):
+        try:  # the process defaults, read once here rather than mid-run
+            kernel.load_default()
+        except ValueError as error:  # InputError, InferenceInputError
+            parser.error(str(error))
 
     torch.set_num_threads(threads)
     with warnings.catch_warnings():

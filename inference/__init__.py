@@ -15,17 +15,19 @@ from .models import (
     LinearObservation,
     ObservationModel,
 )
-from .ngvi import NaturalGradientFilter
-from .particle import ParticleFilter, systematic_resample
+from .ngvi import NaturalGradientFilter, NGVIOptions
+from .options import BackendOptions
+from .particle import ParticleFilter, ParticleOptions, systematic_resample
 from .particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
 from .registry import BACKENDS, make_filter
-from .svi import SVIFilter
+from .svi import SVIFilter, SVIOptions
 from .transforms import CholeskyTransform
-from .ukf import SIGMA_POINT_PRESETS, UnscentedKalmanFilter
+from .ukf import SIGMA_POINT_PRESETS, UKFOptions, UnscentedKalmanFilter
 
 __all__ = [
     "BACKENDS",
     "MOVES",
+    "BackendOptions",
     "SIGMA_POINT_PRESETS",
     "CholeskyTransform",
     "Drift",
@@ -40,12 +42,16 @@ __all__ = [
     "LinearObservation",
     "LiuWest",
     "Move",
+    "NGVIOptions",
     "NaturalGradientFilter",
     "ObservationModel",
     "ParticleFilter",
+    "ParticleOptions",
     "RandomWalkDrift",
     "RobbinsMonroDrift",
     "SVIFilter",
+    "SVIOptions",
+    "UKFOptions",
     "UnscentedKalmanFilter",
     "make_filter",
     "systematic_resample",

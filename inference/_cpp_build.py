@@ -12,6 +12,7 @@ cannot leave a stale lock). Used by :mod:`inference._kalman_kernel` and
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import os
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "build_and_load", "warn_once"]
+__all__ = ["CHOICES", "CompiledKernel", "build_and_load", "cache_dir", "warn_once"]
 
 
 def cache_dir(source: Path, prefix: str) -> Path:
@@ -64,28 +65,33 @@ def warn_once(warned: set, key: str, message: str, stacklevel: int) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
 
 
-class CompiledKernel:
-    """One compiled kernel: its source, its environment switch and its per-process state.
+CHOICES = ("auto", "cpp", "torch")
 
-    ``available()`` says whether the kernel may run: ``$ENV_VAR`` = ``auto`` (default: yes if
-    it builds), ``torch`` (never; one warning) or ``cpp`` (yes, raising if it cannot be
-    built). A failed build is tried once per process and reported in one warning.
+
+class CompiledKernel:
+    """One compiled kernel: its source, its default choice and its per-process state.
+
+    Every call that may use the kernel takes a choice, ``kernel``: ``"auto"`` (the kernel where
+    it applies and builds, else torch), ``"cpp"`` (the kernel where it applies, raising if it
+    cannot be built) or ``"torch"`` (never); None takes the process default, ``$ENV_VAR``
+    read once on first use (``auto`` when unset). :meth:`applies` is the one rule that decides.
+    A failed build is tried once per process and reported in one warning; a default of
+    ``torch`` from the environment is reported once too.
 
     Args:
         name: the extension's module name; source: its ``.cpp`` file; prefix: the cache
-            sub-folder; env_var: the switch; label: what the kernel is, for messages
-            (e.g. "Riccati kernel"); fallback: what runs instead (e.g. "solve_dare runs the
-            pure-torch solver"); owner: the warning's prefix; error: the exception class for
-            a bad switch value.
+            sub-folder; env_var: the variable of the default; label: what the kernel is, for
+            messages (e.g. "Riccati kernel"); fallback: what runs instead (e.g. "solve_dare
+            runs the pure-torch solver"); owner: the warning's prefix; error: the exception
+            class for a bad choice.
     """
-
-    BACKENDS = ("auto", "torch", "cpp")
 
     def __init__(self, name: str, source: Path, prefix: str, env_var: str, label: str,
                  fallback: str, owner: str, error: type[Exception]):
         self.name, self.source, self.prefix, self.env_var = name, source, prefix, env_var
         self.label, self.fallback, self.owner, self.error = label, fallback, owner, error
-        self.state: dict[str, object] = {"loaded": False, "error": None, "warned": set()}
+        self.state: dict[str, object] = {"loaded": False, "error": None, "warned": set(),
+                                         "default": None}
 
     def cache_dir(self) -> Path:
         """The build folder for this torch, Python and kernel source."""
@@ -98,19 +104,62 @@ class CompiledKernel:
         build_and_load(self.name, self.source, self.cache_dir(), verbose)
         self.state["loaded"] = True
 
-    def backend(self) -> str:
-        """The backend asked for by the environment switch (``auto`` when unset)."""
-        value = os.environ.get(self.env_var, "auto").strip().lower() or "auto"
-        if value not in self.BACKENDS:
-            raise self.error(f"{self.env_var} must be one of {', '.join(self.BACKENDS)}, "
-                             f"got {value!r}")
+    def read_default(self) -> str:
+        """``$ENV_VAR`` checked (``auto`` when unset or empty); a bad value raises naming it."""
+        raw = os.environ.get(self.env_var, "auto")
+        value = raw.strip().lower() or "auto"
+        if value not in CHOICES:
+            raise self.error(f"{self.env_var} must be one of {', '.join(CHOICES)}, got {raw!r}")
         return value
 
-    def available(self) -> bool:
-        """Whether the kernel may run: not switched off, and built and loaded (tried once)."""
-        choice = self.backend()
+    def default(self) -> str:
+        """The process default: :meth:`read_default` on first use, then kept."""
+        if self.state["default"] is None:
+            self.state["default"] = self.read_default()
+        return self.state["default"]
+
+    def load_default(self) -> str:
+        """Read ``$ENV_VAR`` now and make it the process default (a program's start-up)."""
+        self.state["default"] = self.read_default()
+        return self.state["default"]
+
+    @contextlib.contextmanager
+    def default_set_to(self, choice: str):
+        """The process default is ``choice`` inside the block and what it was after."""
+        before = self.state["default"], self.state.get("default_set")
+        self.state["default"], self.state["default_set"] = self.choice(choice), True
+        try:
+            yield
+        finally:
+            self.state["default"], self.state["default_set"] = before
+
+    def choice(self, kernel: str | None) -> str:
+        """``kernel`` checked, or the process default where it is None."""
+        if kernel is None:
+            return self.default()
+        if kernel not in CHOICES:
+            raise self.error(f"kernel: expected one of {', '.join(CHOICES)}, got {kernel!r}")
+        return kernel
+
+    def applies(self, kernel: str | None, *operands: torch.Tensor, fits: bool = True,
+                float64: bool = True, gradients: bool = False) -> bool:
+        """Whether the compiled kernel runs for ``operands``: the one rule of every caller.
+
+        It runs where ``fits`` (the caller's own limits: sizes, structure), every operand is a
+        non-empty CPU tensor, of float64 unless the kernel casts (``float64=False``), none
+        needing a gradient unless the caller differentiates around the kernel
+        (``gradients=True``), the choice (``kernel``, or the default) is not ``torch``, and
+        the kernel is built (tried once; with ``cpp`` a failed build raises).
+        """
+        choice = self.choice(kernel)
+        if not fits or any(t.device.type != "cpu" or t.numel() == 0
+                           or (float64 and t.dtype != torch.float64)
+                           or (not gradients and t.requires_grad and torch.is_grad_enabled())
+                           for t in operands):
+            return False
         if choice == "torch":
-            self._warn_once("env", f"{self.owner}: {self.env_var}=torch, {self.fallback}")
+            if kernel is None and not self.state.get("default_set"):  # the environment chose
+                self._warn_once("env", f"{self.owner}: {self.env_var}=torch, {self.fallback}")
             return False
         if not self.state["loaded"] and self.state["error"] is None:
             try:
@@ -120,8 +169,9 @@ class CompiledKernel:
         error = self.state["error"]
         if error is not None:
             if choice == "cpp":
-                raise RuntimeError(f"{self.env_var}=cpp but the {self.label} could not be "
-                                   f"built: {error}") from error
+                asked = f"{self.env_var}=cpp" if kernel is None else "kernel='cpp'"
+                raise RuntimeError(f"{asked} but the {self.label} could not be built: "
+                                   f"{error}") from error
             first = str(error).strip().splitlines() or [type(error).__name__]
             self._warn_once("build", f"{self.owner}: compiled {self.label} unavailable "
                                      f"({first[0][:200]}); {self.fallback}")

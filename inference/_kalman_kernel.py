@@ -18,10 +18,11 @@ or ``~/.cache/bcr-torch``, ``BCR_TORCH_CACHE`` overrides).
 
 ``kron_step`` applies to float64 CPU filters with a KroneckerObservation, the other two to
 float64 CPU matrices without gradients; everything else (float32 included) runs the
-pure-torch path. ``BCR_KALMAN_BACKEND`` chooses: ``auto`` (default: the kernel where it
-applies, else torch), ``torch`` (never the kernel), ``cpp`` (the kernel where it applies,
-raising if it cannot be built). When the torch path runs because of the variable or a failed
-build, one warning says so, once per process.
+pure-torch path. Each filter takes ``kernel="auto" | "cpp" | "torch"`` (see
+:class:`~inference._cpp_build.CompiledKernel`); None (the default) takes the process default,
+``BCR_KALMAN_BACKEND`` read once on first use (``auto`` when unset; the CLI checks it at start).
+When the torch path runs because of the variable or a failed build, one warning says so, once
+per process.
 """
 
 from __future__ import annotations
@@ -40,8 +41,7 @@ KERNEL = _cpp_build.CompiledKernel(
     NAME, SOURCE, "kalman", "BCR_KALMAN_BACKEND", "Kalman kernel",
     "the Kalman filter and the Cholesky factorisations run on torch", "inference",
     InferenceInputError)
-cache_dir, load, backend, available = (KERNEL.cache_dir, KERNEL.load, KERNEL.backend,
-                                       KERNEL.available)
+cache_dir, load, applies = KERNEL.cache_dir, KERNEL.load, KERNEL.applies
 
 
 def _batched(t: torch.Tensor, batch: torch.Size, n: int, shape: tuple[int, ...]) -> torch.Tensor:

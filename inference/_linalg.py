@@ -24,17 +24,16 @@ def is_positive_definite(a: torch.Tensor) -> bool:
     return bool((info == 0).all())
 
 
-def cholesky_ex(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def cholesky_ex(a: torch.Tensor, kernel: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``torch.linalg.cholesky_ex(a)`` for symmetric `(*batch, d, d)`: ``(L, info (*batch,))``.
 
     float64 CPU matrices without gradients go through the compiled factorisation
     (:func:`inference._kalman_kernel.cholesky`, the same numbers to round-off, faster on
     batches of small matrices), except that a matrix without a factor gets LAPACK's
-    partial factor and info; the rest, or ``BCR_KALMAN_BACKEND=torch``, through torch.
+    partial factor and info; the rest, or ``kernel="torch"``, through torch (``kernel``: as
+    every filter takes it, None for the process default).
     """
-    if (a.dtype == torch.float64 and a.device.type == "cpu" and a.dim() >= 2
-            and a.numel() > 0 and not (a.requires_grad and torch.is_grad_enabled())
-            and _kalman_kernel.available()):
+    if _kalman_kernel.applies(kernel, a, fits=a.dim() >= 2):
         factor, info = _kalman_kernel.cholesky(a)
         bad = info != 0
         if bool(bad.any()):
@@ -46,13 +45,15 @@ def cholesky_ex(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.linalg.cholesky_ex(a)
 
 
-def robust_cholesky(a: torch.Tensor, max_tries: int = 6) -> torch.Tensor:
+def robust_cholesky(a: torch.Tensor, max_tries: int = 6,
+                    kernel: str | None = None) -> torch.Tensor:
     """Lower Cholesky factor `(*batch, d, d)` of a symmetric PSD `(*batch, d, d)`.
 
     Matrices that round-off made slightly indefinite get a growing diagonal jitter
     (1e-12, 1e-10, ... times their mean diagonal); only those matrices are touched.
+    ``kernel``: as :func:`cholesky_ex`.
     """
-    factor, info = cholesky_ex(a)
+    factor, info = cholesky_ex(a, kernel)
     if bool((info == 0).all()):
         return factor
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
@@ -60,7 +61,7 @@ def robust_cholesky(a: torch.Tensor, max_tries: int = 6) -> torch.Tensor:
     jitter = 1e-12
     for _ in range(max_tries):
         bad = (info != 0)[..., None, None]
-        retry, retry_info = cholesky_ex(a + jitter * scale * eye)
+        retry, retry_info = cholesky_ex(a + jitter * scale * eye, kernel)
         factor = torch.where(bad, retry, factor)
         info = torch.where(info != 0, retry_info, info)
         if bool((info == 0).all()):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import math
 from abc import ABC, abstractmethod
+from typing import ClassVar
 
 import torch
 
@@ -20,6 +21,7 @@ from ._linalg import is_positive_definite, robust_cholesky
 from .drift import Drift
 from .errors import InferenceInputError
 from .models import ObservationModel
+from .options import BackendOptions, resolve_options
 
 __all__ = ["Filter", "GaussianFilter"]
 
@@ -92,10 +94,29 @@ class Filter(ABC):
         drift: a :class:`~inference.drift.Drift`, or None for a static parameter.
         batch_shape: the runs; defaults to the broadcast of the priors' leading dims.
 
+    Every backend's constructor has the same shape, ``Backend(model, prior_mean, prior_cov,
+    drift=None, batch_shape=None, options=None, *, kernel=None, **values)``: its options
+    (:attr:`Options`, a frozen dataclass) as an object or as keywords, and ``kernel`` =
+    ``"auto" | "cpp" | "torch"`` or None (the process default, ``BCR_KALMAN_BACKEND``) for the
+    compiled float64 CPU kernels (:mod:`inference._kalman_kernel`), the same numbers to
+    round-off either way.
+
     The dtype is the prior mean's (float64 unless a float32 prior is given).
     """
 
     name: str = "filter"
+    #: The backend's options (a frozen dataclass; its fields are the option names).
+    Options: ClassVar[type[BackendOptions]] = BackendOptions
+    #: The compiled-kernel choice (None: the process default); set by :meth:`_take_options`.
+    kernel: str | None = None
+
+    def _take_options(self, options, values: dict, kernel: str | None) -> BackendOptions:
+        """This backend's options from an object or keywords, and the kernel choice, checked
+        before anything is built (a bad value fails here, not mid-run)."""
+        self.options = resolve_options(self.name, self.Options, options, values)
+        _kalman_kernel.KERNEL.choice(kernel)
+        self.kernel = kernel
+        return self.options
 
     def __init__(
         self,
@@ -479,15 +500,14 @@ class GaussianFilter(Filter):
         noise = torch.randn(
             *sample_shape, *mean.shape, generator=generator, dtype=self.dtype, device=self.device
         )
-        if (not sample_shape and mean.dtype == torch.float64 and mean.device.type == "cpu"
-                and mean.numel() > 0 and not (mean.requires_grad or cov.requires_grad)
-                and _kalman_kernel.available()):
+        if _kalman_kernel.applies(self.kernel, mean, cov, fits=not sample_shape):
             # One draw per run (a controller's step): factor and draw in one compiled pass.
             draw, info = _kalman_kernel.gaussian_draw(mean, cov, noise)
             bad = info != 0
             if bool(bad.any()):  # jitter for those runs alone: the others keep their draws
-                tril = robust_cholesky(cov[bad])
+                tril = robust_cholesky(cov[bad], kernel=self.kernel)
                 draw[bad] = mean[bad] + (tril @ noise[bad].unsqueeze(-1)).squeeze(-1)
             return draw
-        tril = robust_cholesky(cov)  # jitter where round-off made a covariance indefinite
+        # Jitter where round-off made a covariance indefinite.
+        tril = robust_cholesky(cov, kernel=self.kernel)
         return mean + (tril @ noise.unsqueeze(-1)).squeeze(-1)

@@ -23,13 +23,15 @@ class KalmanFilter(GaussianFilter):
     must be a :class:`~inference.models.LinearObservation`. A
     :class:`~inference.models.KroneckerObservation` takes a structured path that never
     builds H (same numbers to round-off); in float64 on the CPU that path runs as one
-    compiled kernel (:mod:`inference._kalman_kernel`, ``BCR_KALMAN_BACKEND``), with this
-    pure-torch step as the fallback.
+    compiled kernel (:mod:`inference._kalman_kernel`, ``kernel``), with this pure-torch step
+    as the fallback.
     """
 
     name = "kalman"
 
-    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None):
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
+                 *, kernel=None, **values):
+        self._take_options(options, values, kernel)  # no options of its own
         if not isinstance(model, LinearObservation):
             raise InferenceInputError(
                 f"model: KalmanFilter needs a LinearObservation, got {type(model).__name__} "
@@ -39,8 +41,8 @@ class KalmanFilter(GaussianFilter):
 
     def _step(self, state, observation, context, drift_cov):
         mean, cov = state["mean"], state["cov"]
-        if (isinstance(self.model, KroneckerObservation) and self.dtype == torch.float64
-                and self.device.type == "cpu" and _kalman_kernel.available()):
+        if _kalman_kernel.applies(self.kernel, mean, cov,
+                                  fits=isinstance(self.model, KroneckerObservation)):
             r = self.model.noise_covariance(self.dtype, self.device)
             # A Robbins-Monro drift is adapted inside the kernel (one pass less over the
             # (B, d, d) drift covariances), and the kernel tests its outputs' finiteness.

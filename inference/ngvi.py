@@ -21,6 +21,8 @@ Hand-written: Pyro's optimisers are first-order (Adam etc.); the Pyro-SVI backen
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import pyro
 import pyro.distributions as dist
 import torch
@@ -30,53 +32,61 @@ from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
+from .options import BackendOptions
 
-__all__ = ["NaturalGradientFilter"]
+__all__ = ["NGVIOptions", "NaturalGradientFilter"]
 
 
-class NaturalGradientFilter(GaussianFilter):
-    """Gaussian variational filter by natural-gradient steps on the ELBO; the model must
-    provide ``predict`` (and a Jacobian). Exact in one step on a linear-Gaussian model.
+@dataclass(frozen=True)
+class NGVIOptions(BackendOptions):
+    """The natural-gradient filter's options (``posterior.options.ngvi``).
 
-    Backend options:
+    Attributes:
         num_steps: natural-gradient steps per observation (default 3).
         num_samples: Monte Carlo draws of the guide per step, even (default 8, antithetic).
         step_size: rho in (0, 1] (default 1).
         expectation: ``"mean"`` (default: gradient and Gauss-Newton curvature at the guide's
             mean, the iterated extended Kalman update, which does not let far-out draws of a
-            broad prior drive the first steps of a strongly nonlinear model; on BCR on
-            ``direct-massless``, 10 runs x 500 steps, 2 runs diverged against 5 with
-            ``"samples"``) or ``"samples"`` (the expectations over guide draws: the Bayesian
-            learning rule). The two agree on linear models.
+            broad prior drive the first steps of a strongly nonlinear model; docs/inference.md
+            compares the two) or ``"samples"`` (the expectations over guide draws: the
+            Bayesian learning rule). The two agree on linear models.
         seed / generator: the filter's own random stream; saved in ``state_dict``.
     """
 
-    name = "ngvi"
+    num_steps: int = 3
+    num_samples: int = 8
+    step_size: float = 1.0
+    expectation: str = "mean"
+    seed: int = 0
+    generator: torch.Generator | None = None
 
-    def __init__(
-        self,
-        model,
-        prior_mean,
-        prior_cov,
-        drift=None,
-        batch_shape=None,
-        num_steps: int = 3,
-        num_samples: int = 8,
-        step_size: float = 1.0,
-        expectation: str = "mean",
-        seed: int = 0,
-        generator: torch.Generator | None = None,
-    ):
-        self.expectation = one_of(expectation, "expectation", ("samples", "mean"))
-        self.num_steps = int_at_least(num_steps, "num_steps", 1)
-        if int_at_least(num_samples, "num_samples", 2) % 2:
+    def check(self) -> None:
+        one_of(self.expectation, "expectation", ("samples", "mean"))
+        int_at_least(self.num_steps, "num_steps", 1)
+        if int_at_least(self.num_samples, "num_samples", 2) % 2:
             raise InferenceInputError(
-                f"num_samples: expected an even int >= 2 (antithetic pairs), got {num_samples!r}"
-            )
-        self.num_samples = num_samples
-        self.step_size = number_in(step_size, "step_size", 0.0, 1.0)
-        generator_or_none(generator)
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+                f"num_samples: expected an even int >= 2 (antithetic pairs), got "
+                f"{self.num_samples!r}")
+        self._set("step_size", number_in(self.step_size, "step_size", 0.0, 1.0))
+        generator_or_none(self.generator)
+
+
+class NaturalGradientFilter(GaussianFilter):
+    """Gaussian variational filter by natural-gradient steps on the ELBO; the model must
+    provide ``predict`` (and a Jacobian). Exact in one step on a linear-Gaussian model.
+    Options: :class:`NGVIOptions`.
+    """
+
+    name = "ngvi"
+    Options = NGVIOptions
+
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
+                 *, kernel=None, **values):
+        opts = self._take_options(options, values, kernel)
+        self.expectation, self.num_steps = opts.expectation, opts.num_steps
+        self.num_samples, self.step_size = opts.num_samples, opts.step_size
+        self.generator = (opts.generator if opts.generator is not None
+                          else torch.Generator().manual_seed(opts.seed))
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
 
     # ------------------------------------------------------------------ Pyro model and guide
@@ -132,7 +142,7 @@ class NaturalGradientFilter(GaussianFilter):
             cov = cov + drift_cov
         prior_loc = mean.reshape(-1, d)
         runs = prior_loc.shape[0]
-        prior_tril = robust_cholesky(cov.reshape(-1, d, d))
+        prior_tril = robust_cholesky(cov.reshape(-1, d, d), kernel=self.kernel)
         return prior_loc, prior_tril, observation.reshape(runs, -1), context.reshape(runs, -1)
 
     def _natural_gradient(self, prior_loc, prior_tril, y, z, steps):
@@ -160,8 +170,8 @@ class NaturalGradientFilter(GaussianFilter):
             jac = self.model.jacobian(theta, z)  # (B, S, k, d)
             ggn = (jac.transpose(-1, -2) @ r_inv @ jac).mean(-3)  # (B, d, d)
             precision = symmetrize((1.0 - rho) * precision + rho * (prior_precision + ggn))
-            precision_tril = robust_cholesky(precision)
+            precision_tril = robust_cholesky(precision, kernel=self.kernel)
             loc = loc + rho * torch.cholesky_solve(grad.unsqueeze(-1), precision_tril).squeeze(-1)
             covariance = symmetrize(torch.cholesky_inverse(precision_tril))
-            scale_tril = robust_cholesky(covariance)
+            scale_tril = robust_cholesky(covariance, kernel=self.kernel)
         return loc, covariance

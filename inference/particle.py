@@ -8,6 +8,7 @@ independent runs) and its systematic resampler can return index N in float32.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -15,6 +16,7 @@ from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky
 from .base import Filter, temper
 from .errors import InferenceInputError
+from .options import BackendOptions
 from .particle_moves import (
     MOVES,
     ConditionalRandomWalkMH,
@@ -24,7 +26,7 @@ from .particle_moves import (
     Move,
 )
 
-__all__ = ["ParticleFilter", "systematic_resample"]
+__all__ = ["ParticleFilter", "ParticleOptions", "systematic_resample"]
 
 
 def _has_quadratic_likelihood(model) -> bool:
@@ -74,6 +76,52 @@ def _weighted_moments(
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
+@dataclass(frozen=True)
+class ParticleOptions(BackendOptions):
+    """The particle filter's options (``posterior.options.pf``).
+
+    Attributes:
+        num_particles: P (default 1000).
+        ess_threshold: the resampling trigger and the ESS target of a tempering stage, as a
+            fraction of P, in (0, 1) (default 0.5).
+        proposal: ``"auto"`` (locally optimal where available, else bootstrap),
+            ``"locally-optimal"``, ``"linearized"`` or ``"bootstrap"``.
+        ess_floor: below ``ess_floor * ess_threshold * P`` after the adapted step's weights
+            a run takes the tempered step instead, in (0, 1] (default 0.1).
+        move: ``"auto"`` (``"exact-mh"`` where the model's likelihood is quadratic, else
+            ``"liu-west"``), a name of :data:`~inference.particle_moves.MOVES`, or a
+            :class:`~inference.particle_moves.Move` object.
+        mh_steps: sweeps of the exact MH move (default 2); discount: Liu-West delta in
+            (1/3, 1] (default 0.8). Used when ``move`` is given by name.
+        tempering: split an informative likelihood into stages (default True).
+        max_stages: cap on the tempering stages per update (default 100); a run that needs
+            all of them (a gross outlier) has its update rejected and ``ok`` set False.
+        seed / generator: the filter's own random stream; saved in ``state_dict``.
+    """
+
+    num_particles: int = 1000
+    ess_threshold: float = 0.5
+    proposal: str = "auto"
+    move: str | Move = "auto"
+    mh_steps: int = 2
+    discount: float = 0.8
+    tempering: bool = True
+    max_stages: int = 100
+    ess_floor: float = 0.1
+    seed: int = 0
+    generator: torch.Generator | None = None
+
+    def check(self) -> None:
+        int_at_least(self.num_particles, "num_particles", 2)
+        self._set("ess_threshold", number_in(self.ess_threshold, "ess_threshold", 0.0, 1.0,
+                                             high_open=True))
+        int_at_least(self.max_stages, "max_stages", 1)
+        self._set("ess_floor", number_in(self.ess_floor, "ess_floor", 0.0, 1.0))
+        generator_or_none(self.generator)
+        one_of(self.proposal, "proposal", _PROPOSALS)
+        self._set("tempering", bool(self.tempering))
+
+
 class ParticleFilter(Filter):
     """Sequential Monte Carlo over theta, vectorised over runs.
 
@@ -113,23 +161,7 @@ class ParticleFilter(Filter):
     models (no Pyro trace in the loop); a model that overrides ``observe`` (a non-Gaussian
     likelihood) goes through its Pyro trace.
 
-    Backend options:
-        num_particles: P (default 1000).
-        ess_threshold: the resampling trigger and the ESS target of a tempering stage, as a
-            fraction of P (default 0.5).
-        proposal: ``"auto"`` (locally optimal where available, else bootstrap),
-            ``"locally-optimal"``, ``"linearized"`` or ``"bootstrap"``.
-        ess_floor: below ``ess_floor * ess_threshold * P`` after the adapted step's weights
-            a run takes the tempered step instead (default 0.1).
-        move: ``"auto"`` (``"exact-mh"`` where the model's likelihood is quadratic, else
-            ``"liu-west"``), a name of :data:`~inference.particle_moves.MOVES`, or a
-            :class:`~inference.particle_moves.Move` object.
-        mh_steps: sweeps of the exact MH move (default 2); discount: Liu-West delta in
-            (1/3, 1] (default 0.8). Used when ``move`` is given by name.
-        tempering: split an informative likelihood into stages (default True).
-        max_stages: cap on the tempering stages per update (default 100); a run that needs
-            all of them (a gross outlier) has its update rejected and ``ok`` set False.
-        seed / generator: the filter's own random stream; saved in ``state_dict``.
+    Options: :class:`ParticleOptions`.
 
     Diagnostics (per run): :attr:`effective_sample_size`, :attr:`resample_count` (cumulative
     resampling events) and :attr:`last_stages` (tempering stages of the last update, 0 for a
@@ -141,42 +173,23 @@ class ParticleFilter(Filter):
     """
 
     name = "pf"
+    Options = ParticleOptions
 
-    def __init__(
-        self,
-        model,
-        prior_mean,
-        prior_cov,
-        drift=None,
-        batch_shape=None,
-        num_particles: int = 1000,
-        ess_threshold: float = 0.5,
-        proposal: str = "auto",
-        move="auto",
-        mh_steps: int = 2,
-        discount: float = 0.8,
-        tempering: bool = True,
-        max_stages: int = 100,
-        ess_floor: float = 0.1,
-        seed: int = 0,
-        generator: torch.Generator | None = None,
-    ):
-        from .models import LinearObservation
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
+                 *, kernel=None, **values):
+        from .models import LinearObservation, ObservationModel
 
-        int_at_least(num_particles, "num_particles", 2)
-        ess_threshold = number_in(ess_threshold, "ess_threshold", 0.0, 1.0, high_open=True)
-        int_at_least(max_stages, "max_stages", 1)
-        self.ess_floor = number_in(ess_floor, "ess_floor", 0.0, 1.0)
-        generator_or_none(generator)
-        from .models import ObservationModel
-
+        opts = self._take_options(options, values, kernel)
+        num_particles, ess_threshold, proposal = (opts.num_particles, opts.ess_threshold,
+                                                  opts.proposal)
+        move, mh_steps, discount = opts.move, opts.mh_steps, opts.discount
+        self.ess_floor = opts.ess_floor
         exact = _has_quadratic_likelihood(model)
         self.move = _make_move(move, exact, mh_steps, discount)
         self.conditional_move = ConditionalRandomWalkMH(mh_steps)
         optimal = isinstance(model, LinearObservation) and drift is not None
         gaussian = type(model).observe is ObservationModel.observe
         linearizable = gaussian and drift is not None
-        one_of(proposal, "proposal", _PROPOSALS)
         if proposal == "locally-optimal" and not optimal:
             raise InferenceInputError(
                 "proposal: 'locally-optimal' needs a LinearObservation model and a drift "
@@ -198,9 +211,10 @@ class ParticleFilter(Filter):
         self.exact = exact
         self.num_particles = num_particles
         self.ess_threshold = float(ess_threshold)
-        self.tempering = bool(tempering)
-        self.max_stages = max_stages
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+        self.tempering = opts.tempering
+        self.max_stages = opts.max_stages
+        self.generator = (opts.generator if opts.generator is not None
+                          else torch.Generator().manual_seed(opts.seed))
         #: tempering stages used by each run in the last update, `(*batch,)` int64.
         self.last_stages = None
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
@@ -293,10 +307,11 @@ class ParticleFilter(Filter):
         stat_a, stat_b = state["stat_a"], state["stat_b"]
         if drift_cov is None:
             return stat_a, stat_b
-        tril = robust_cholesky(stat_a)
+        tril = robust_cholesky(stat_a, kernel=self.kernel)
         cov = torch.cholesky_inverse(tril)
         mean = torch.cholesky_solve(stat_b.unsqueeze(-1), tril)
-        widened = robust_cholesky(0.5 * (cov + cov.transpose(-1, -2)) + drift_cov)
+        widened = robust_cholesky(0.5 * (cov + cov.transpose(-1, -2)) + drift_cov,
+                                  kernel=self.kernel)
         precision = torch.cholesky_inverse(widened)
         return 0.5 * (precision + precision.transpose(-1, -2)), (precision @ mean).squeeze(-1)
 
@@ -324,7 +339,7 @@ class ParticleFilter(Filter):
             resampled = torch.zeros(batch, dtype=torch.int64, device=self.device)
         tempered = remaining > 0
         if drift_cov is not None and bool(tempered.any()):
-            tril = robust_cholesky(drift_cov.expand(*batch, d, d))
+            tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
             drifted = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
             particles = torch.where(tempered[..., None, None], drifted, particles)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
@@ -387,7 +402,8 @@ class ParticleFilter(Filter):
         k = h.shape[-2]
         r = self.model.noise_covariance(self.dtype, self.device)
         h_omega = h @ drift_cov  # (*b, k, d)
-        s_tril = robust_cholesky(h_omega @ h.transpose(-1, -2) + r)  # S = L L^T, (*b, k, k)
+        # S = L L^T, (*b, k, k)
+        s_tril = robust_cholesky(h_omega @ h.transpose(-1, -2) + r, kernel=self.kernel)
         gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T = S^-1 H Omega, (*b, k, d)
         residual = observation.unsqueeze(-2) - particles @ h.transpose(-1, -2)  # (*b, P, k)
         white = torch.linalg.solve_triangular(s_tril, residual.transpose(-1, -2), upper=False)
@@ -399,7 +415,7 @@ class ParticleFilter(Filter):
             # cloud's moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
             cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
             c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)  # (*b, d, k)
-            c_tril = robust_cholesky(h @ c_h + r)
+            c_tril = robust_cholesky(h @ c_h + r, kernel=self.kernel)
             cloud_innovation = observation - (h @ cloud_mean.unsqueeze(-1)).squeeze(-1)
             shift = (c_h @ torch.cholesky_solve(cloud_innovation.unsqueeze(-1),
                                                 c_tril)).squeeze(-1)
@@ -411,7 +427,7 @@ class ParticleFilter(Filter):
             particles = particles.reshape(-1, d).index_select(0, flat_index).reshape(
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
-        omega_tril = robust_cholesky(drift_cov)
+        omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
         perturbed = particles + self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
         v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
@@ -424,7 +440,8 @@ class ParticleFilter(Filter):
             mean, cov = _weighted_moments(sub, torch.full(sub.shape[:-1], 1.0 / num,
                                                           dtype=torch.float64))
             power = torch.ones(rows.shape, dtype=torch.float64, device=self.device)
-            sub = self.move(sub, mean, robust_cholesky(cov), target.rows(rows, len(batch)),
+            sub = self.move(sub, mean, robust_cholesky(cov, kernel=self.kernel),
+                            target.rows(rows, len(batch)),
                             power, self.generator)
             moved = flat.index_copy(0, rows, sub).reshape(moved.shape)
         if bool(adapted.all()):  # the usual late update: no copies
@@ -450,17 +467,17 @@ class ParticleFilter(Filter):
         r = self.model.noise_covariance(self.dtype, self.device)
         h_omega = h @ drift_cov
         s_cov = h_omega @ h.transpose(-1, -2) + r
-        s_tril = robust_cholesky(s_cov)
+        s_tril = robust_cholesky(s_cov, kernel=self.kernel)
         gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T, (*b, k, d)
         predicted = self.model.predict(particles, context)  # (*b, P, k)
-        omega_tril = robust_cholesky(drift_cov)
+        omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
         omega = self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
         v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
         centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means
         moved = centre + omega - (omega @ h.transpose(-1, -2) + v) @ gain_t
         sigma = drift_cov - gain_t.transpose(-1, -2) @ s_cov @ gain_t
-        sigma_tril = robust_cholesky(0.5 * (sigma + sigma.transpose(-1, -2)))
+        sigma_tril = robust_cholesky(0.5 * (sigma + sigma.transpose(-1, -2)), kernel=self.kernel)
 
         def white_sq(x, tril):  # |L^-1 x|^2 per particle, x (*b, P, d)
             solved = torch.linalg.solve_triangular(tril, x.transpose(-1, -2), upper=False)
@@ -497,14 +514,14 @@ class ParticleFilter(Filter):
 
             shifted = self.conditional_move(
                 sub(chosen), sub(previous), sub(omega_tril), log_likelihood,
-                robust_cholesky(sub(new_cov)), self.generator)
+                robust_cholesky(sub(new_cov), kernel=self.kernel), self.generator)
             moved = chosen.reshape(-1, num, d).index_copy(0, rows, shifted).reshape(
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
         shift = None
         if self._adaptive_drift:  # the Robbins-Monro innovation from the cloud, linearised
             c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
-            c_tril = robust_cholesky(h @ c_h + r)
+            c_tril = robust_cholesky(h @ c_h + r, kernel=self.kernel)
             innovation = observation - (weights.to(self.dtype).unsqueeze(-2)
                                         @ predicted).squeeze(-2)
             shift = (c_h @ torch.cholesky_solve(innovation.unsqueeze(-1), c_tril)).squeeze(-1)
@@ -552,7 +569,8 @@ class ParticleFilter(Filter):
         flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
         chosen = particles.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
         mean, cov = _weighted_moments(particles, weights)
-        chosen = self.move(chosen, mean, robust_cholesky(cov), target, power, self.generator)
+        chosen = self.move(chosen, mean, robust_cholesky(cov, kernel=self.kernel), target, power,
+                           self.generator)
         return chosen, torch.full_like(log_weights, -math.log(num))
 
     def _sample(self, generator, sample_shape, temperature=1.0):

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import pyro
 import pyro.distributions as dist
@@ -35,19 +36,19 @@ from torch.distributions import constraints
 
 from ._checks import int_at_least, number_in, one_of
 from ._linalg import robust_cholesky
-from .ngvi import NaturalGradientFilter
+from .ngvi import NaturalGradientFilter, NGVIOptions
 
-__all__ = ["SVIFilter"]
+__all__ = ["SVIFilter", "SVIOptions"]
 
 ELBOS = {"meanfield": TraceMeanField_ELBO, "trace": Trace_ELBO}
 INITS = ("gauss-newton", "prior")
 
 
-class SVIFilter(NaturalGradientFilter):
-    """Gaussian variational filter by Pyro SVI; the model must be a Gaussian-noise
-    ``ObservationModel`` with ``predict`` (its ``observe`` statement is the likelihood).
+@dataclass(frozen=True)
+class SVIOptions(NGVIOptions):
+    """The Pyro-SVI filter's options (``posterior.options.svi``).
 
-    Backend options:
+    Attributes:
         num_steps: SVI (optimiser) steps per observation (default 5).
         elbo_draws: ELBO Monte Carlo draws per step, vectorised (default 8; Pyro's
             ``num_particles``, named apart from the particle filter's particles).
@@ -55,33 +56,45 @@ class SVIFilter(NaturalGradientFilter):
         elbo: ``"meanfield"`` (``TraceMeanField_ELBO``, analytic KL; default) or ``"trace"``.
         init: ``"gauss-newton"`` (default) or ``"prior"``, see the module docstring.
         init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3).
-        num_samples: Monte Carlo draws of those steps, even (default 8, antithetic).
-        step_size: the damping rho in (0, 1] of those steps (default 1).
-        expectation: ``"mean"`` (default) or ``"samples"`` for those steps (see
-            ``NaturalGradientFilter``).
+        num_samples, step_size, expectation: those steps' options, as
+            :class:`~inference.ngvi.NGVIOptions` (num_samples even, default 8, antithetic).
         seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
             draws inside SVI use torch's global generator, which is saved and restored
             around each update and seeded from the filter's stream, so runs are repeatable
             and the caller's global random state is not consumed.
     """
 
-    name = "svi"
+    num_steps: int = 5
+    elbo_draws: int = 8
+    lr: float = 0.01
+    elbo: str = "meanfield"
+    init: str = "gauss-newton"
+    init_steps: int = 3
 
-    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None,
-                 num_steps: int = 5, elbo_draws: int = 8, lr: float = 0.01,
-                 elbo: str = "meanfield", init: str = "gauss-newton", init_steps: int = 3,
-                 num_samples: int = 8, step_size: float = 1.0, expectation: str = "mean",
-                 seed: int = 0, generator: torch.Generator | None = None):
-        int_at_least(elbo_draws, "elbo_draws", 1)
-        lr = number_in(lr, "lr", 0.0, math.inf)
-        one_of(elbo, "elbo", ELBOS)
-        one_of(init, "init", INITS)
-        int_at_least(init_steps, "init_steps", 1)
-        self.elbo_draws, self.lr = elbo_draws, lr
-        self.elbo_name, self.init, self.init_steps = elbo, init, init_steps
-        super().__init__(model, prior_mean, prior_cov, drift, batch_shape,
-                         num_steps=num_steps, num_samples=num_samples, step_size=step_size,
-                         expectation=expectation, seed=seed, generator=generator)
+    def check(self) -> None:
+        super().check()
+        int_at_least(self.elbo_draws, "elbo_draws", 1)
+        self._set("lr", number_in(self.lr, "lr", 0.0, math.inf))
+        one_of(self.elbo, "elbo", ELBOS)
+        one_of(self.init, "init", INITS)
+        int_at_least(self.init_steps, "init_steps", 1)
+
+
+class SVIFilter(NaturalGradientFilter):
+    """Gaussian variational filter by Pyro SVI; the model must be a Gaussian-noise
+    ``ObservationModel`` with ``predict`` (its ``observe`` statement is the likelihood).
+    Options: :class:`SVIOptions`.
+    """
+
+    name = "svi"
+    Options = SVIOptions
+
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
+                 *, kernel=None, **values):
+        opts = self._take_options(options, values, kernel)
+        self.elbo_draws, self.lr = opts.elbo_draws, opts.lr
+        self.elbo_name, self.init, self.init_steps = opts.elbo, opts.init, opts.init_steps
+        super().__init__(model, prior_mean, prior_cov, drift, batch_shape, opts, kernel=kernel)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,
@@ -126,7 +139,7 @@ class SVIFilter(NaturalGradientFilter):
         if self.init == "gauss-newton":
             init_loc, init_cov = self._natural_gradient(prior_loc, prior_tril, y, z,
                                                         self.init_steps)
-            init_tril = robust_cholesky(init_cov)
+            init_tril = robust_cholesky(init_cov, kernel=self.kernel)
         else:
             init_loc, init_tril = prior_loc, prior_tril
         # A run whose start is not finite (its data sent the Gauss-Newton step astray) is

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
+from ._checks import number_in
 from ._linalg import batched_mv, robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
+from .options import BackendOptions
 
-__all__ = ["UnscentedKalmanFilter", "SIGMA_POINT_PRESETS"]
+__all__ = ["SIGMA_POINT_PRESETS", "UKFOptions", "UnscentedKalmanFilter"]
 
 #: name -> (alpha, beta, kappa), with lambda = alpha^2 (d + kappa) - d.
 SIGMA_POINT_PRESETS: dict[str, tuple[float, float, float]] = {
@@ -40,41 +43,49 @@ def sigma_point_weights(
     return math.sqrt(d + lam), wm, wc
 
 
-class UnscentedKalmanFilter(GaussianFilter):
-    """UKF over theta with an additive-noise observation model.
+@dataclass(frozen=True)
+class UKFOptions(BackendOptions):
+    """The UKF's options (``posterior.options.ukf``).
 
-    Backend options:
+    Attributes:
         preset: "unweighted" (default; equal weights, the paper's choice), "cubature" or
             "standard"; see :data:`SIGMA_POINT_PRESETS`.
-        alpha, beta, kappa: override the preset's values.
+        alpha, beta, kappa: finite numbers overriding the preset's values (None: the
+            preset's).
+    """
+
+    preset: str = "unweighted"
+    alpha: float | None = None
+    beta: float | None = None
+    kappa: float | None = None
+
+    def check(self) -> None:
+        if self.preset not in SIGMA_POINT_PRESETS:
+            raise InferenceInputError(
+                f"preset: expected one of {sorted(SIGMA_POINT_PRESETS)}, got {self.preset!r}"
+            )
+        for name, value in zip(("alpha", "beta", "kappa"), SIGMA_POINT_PRESETS[self.preset],
+                               strict=True):
+            given = getattr(self, name)
+            self._set(name, value if given is None else
+                      number_in(given, name, -math.inf, math.inf, high_open=True))
+
+
+class UnscentedKalmanFilter(GaussianFilter):
+    """UKF over theta with an additive-noise observation model; options: :class:`UKFOptions`.
 
     On a :class:`~inference.models.LinearObservation` the update equals the Kalman update to
     round-off for any valid weights (tested to 1e-8).
     """
 
     name = "ukf"
+    Options = UKFOptions
 
-    def __init__(
-        self,
-        model,
-        prior_mean,
-        prior_cov,
-        drift=None,
-        batch_shape=None,
-        preset: str = "unweighted",
-        alpha: float | None = None,
-        beta: float | None = None,
-        kappa: float | None = None,
-    ):
-        if preset not in SIGMA_POINT_PRESETS:
-            raise InferenceInputError(
-                f"preset: expected one of {sorted(SIGMA_POINT_PRESETS)}, got {preset!r}"
-            )
-        a, b, k = SIGMA_POINT_PRESETS[preset]
-        self.preset = preset
-        self.alpha = a if alpha is None else float(alpha)
-        self.beta = b if beta is None else float(beta)
-        self.kappa = k if kappa is None else float(kappa)
+    def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
+                 *, kernel=None, **values):
+        opts = self._take_options(options, values, kernel)
+        self.preset, self.alpha, self.beta, self.kappa = (opts.preset, opts.alpha, opts.beta,
+                                                          opts.kappa)
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         spread, wm, wc = sigma_point_weights(self.param_dim, self.alpha, self.beta, self.kappa)
         self._spread = spread
@@ -83,7 +94,8 @@ class UnscentedKalmanFilter(GaussianFilter):
 
     def sigma_points(self, mean: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
         """Sigma points `(*batch, 2d + 1, d)` of N(mean `(*batch, d)`, cov `(*batch, d, d)`)."""
-        offsets = self._spread * robust_cholesky(cov).transpose(-1, -2)  # row i = column i of L
+        # Row i = column i of L.
+        offsets = self._spread * robust_cholesky(cov, kernel=self.kernel).transpose(-1, -2)
         centre = mean.unsqueeze(-2)
         return torch.cat([centre, centre + offsets, centre - offsets], dim=-2)
 

@@ -318,7 +318,8 @@ def _main(quick: bool, threads: str) -> None:
         f"median {ess[1]:.0%})"
     )
     print("kalman*: Filter.trusted_update, the controllers' path (no per-step input checks)")
-    print(f"kalman step: {_kalman_backend()} (BCR_KALMAN_BACKEND={_kalman_kernel.backend()})")
+    print(f"kalman step: {_kalman_backend()} "
+          f"(BCR_KALMAN_BACKEND={_kalman_kernel.KERNEL.default()})")
     if pf_runs < RUNS:
         print(
             f"pf ({particles} particles): measured on {pf_runs} runs, ms/update scaled "
@@ -343,7 +344,7 @@ def _kalman_backend() -> str:
     """Which step the float64 KroneckerObservation Kalman rows above ran."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the torch-path warning was printed at first use
-        if _kalman_kernel.available():
+        if _kalman_kernel.applies(None, torch.zeros(1, dtype=torch.float64)):
             return "compiled kernel (inference/csrc/kalman.cpp)"
     return "pure-torch step"
 

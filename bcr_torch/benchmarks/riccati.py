@@ -8,8 +8,6 @@ forward. numpy/scipy BLAS threads are pinned to torch's thread count; both are p
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import scipy.linalg
 import torch
@@ -36,20 +34,8 @@ def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
 
 
 def torch_path_time(A, B, Q, R, min_seconds: float) -> float:
-    """Seconds per call of the pure-torch path (``BCR_RICCATI_BACKEND=torch``)."""
-    before = os.environ.get("BCR_RICCATI_BACKEND")
-    os.environ["BCR_RICCATI_BACKEND"] = "torch"
-    try:
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return best_time(lambda: solve_dare(A, B, Q, R), min_seconds)
-    finally:
-        if before is None:
-            del os.environ["BCR_RICCATI_BACKEND"]
-        else:
-            os.environ["BCR_RICCATI_BACKEND"] = before
+    """Seconds per call of the pure-torch path (``kernel="torch"``)."""
+    return best_time(lambda: solve_dare(A, B, Q, R, kernel="torch"), min_seconds)
 
 
 def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
@@ -106,11 +92,12 @@ def main(quick: bool = False) -> None:
     sizes = SIZES[:1] if quick else SIZES
     batches = [1, 64, 1024] if quick else BATCHES
     min_seconds = 0.05 if quick else 0.2
-    kernel = riccati_kernel.available()
+    probe = torch.zeros(1, 1, 1, dtype=torch.float64)
+    kernel = riccati_kernel.applies(None, probe)
     with pinned_threads() as threads:
         print(f"solve_dare vs scipy.linalg.solve_discrete_are loop, float64, {threads}")
         print(f"backend: {'compiled kernel (bcr_torch::dare)' if kernel else 'pure torch'}; "
-              "torch us: the pure-torch path (BCR_RICCATI_BACKEND=torch)")
+              "torch us: the pure-torch path (kernel='torch')")
         print("systems: random A with spectral radius in [0.5, 1.2], random B, Q = I, R = I; "
               f"scipy timed on up to {SCIPY_SAMPLE} of them")
         header = (f"{'n':>3} {'m':>3} {'batch':>6} {'bcr us':>8} {'torch us':>9} "

@@ -30,12 +30,15 @@ BOOTSTRAP_SEED = 0  # fixed: the same data give the same interval
 
 
 def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.Tensor,
-                    K: torch.Tensor, noise_cov: torch.Tensor) -> torch.Tensor:
+                    K: torch.Tensor, noise_cov: torch.Tensor, *,
+                    kernel: str | None = None) -> torch.Tensor:
     """J(K) `(*batch,)` of ``x' = F x + G u + xi``, ``u = -K x``, ``xi ~ N(0, noise_cov)``.
 
     Args:
         F: `(*batch, n, n)`; G: `(*batch, n, m)`; Q: `(*batch, n, n)`; R: `(*batch, m, m)`;
         K: `(*batch, m, n)`; noise_cov: `(*batch, n, n)` (leading dims broadcast).
+        kernel: ``"auto" | "cpp" | "torch"`` or None for the process default, as in
+            :func:`~bcr_torch.control.riccati.solve_dare`.
 
     Returns:
         The average stage cost, ``inf`` where the closed loop ``F - G K`` is not Schur stable
@@ -44,7 +47,7 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
 
     The stability decision is always torch's (the same eigenvalues on either path); the
     Stein solve runs in the compiled kernel for float64 CPU inputs with n <= 8 and no
-    gradients (``BCR_RICCATI_BACKEND``, see :mod:`bcr_torch.control.riccati_kernel`), else in torch;
+    gradients (``kernel``, see :mod:`bcr_torch.control.riccati_kernel`), else in torch;
     the two agree to round-off, and the kernel leaves ill-conditioned elements (a loop within
     round-off of instability) to the torch path.
     """
@@ -53,7 +56,7 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
     # eigvals of a matrix with NaN/inf makes LAPACK fail (and hang here): zero those first.
     safe = torch.where(finite[..., None, None], closed, 0.0)
     stable = finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
-    if _kernel_applies(safe, Q, R, K, noise_cov):
+    if _kernel_applies(kernel, safe, Q, R, K, noise_cov):
         return _stationary_cost_kernel(safe, Q, R, K, noise_cov, stable)
     return _stationary_cost_torch(safe, Q, R, K, noise_cov, stable)
 
@@ -70,13 +73,10 @@ def _stationary_cost_torch(safe, Q, R, K, noise_cov, stable) -> torch.Tensor:
 KERNEL_MAX_STATES = 8  # the compiled operator's fixed-size arrays (csrc/dare.cpp)
 
 
-def _kernel_applies(closed, Q, R, K, noise_cov) -> bool:
-    """Float64 CPU inputs, n <= 8 and m <= 16, no gradients, the kernel not switched off."""
-    tensors = (closed, Q, R, K, noise_cov)
-    return (closed.shape[-1] <= KERNEL_MAX_STATES and K.shape[-2] <= riccati_kernel.MAX_SIZE
-            and all(t.dtype == torch.float64 and t.device.type == "cpu"
-                    and not t.requires_grad for t in tensors)
-            and riccati_kernel.available())
+def _kernel_applies(kernel, closed, Q, R, K, noise_cov) -> bool:
+    """Float64 CPU inputs with n <= 8 and m <= 16, no gradients."""
+    fits = closed.shape[-1] <= KERNEL_MAX_STATES and K.shape[-2] <= riccati_kernel.MAX_SIZE
+    return riccati_kernel.applies(kernel, closed, Q, R, K, noise_cov, fits=fits)
 
 
 def _stationary_cost_kernel(closed, Q, R, K, noise_cov, stable) -> torch.Tensor:

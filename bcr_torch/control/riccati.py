@@ -27,7 +27,8 @@ Two backends run the same algorithm with the same statuses, tolerances and itera
 a compiled CPU kernel (``bcr_torch::dare``, ``csrc/dare.cpp``, built on first use by
 :mod:`bcr_torch.control.riccati_kernel`; its speed is in docs/riccati.md) for n, m <= 16, and the
 vectorised torch path below (any size, any device, and the fallback when no compiler is
-available or ``BCR_RICCATI_BACKEND=torch``).
+available). ``kernel="auto" | "cpp" | "torch"`` chooses per call; None takes the process
+default (``BCR_RICCATI_BACKEND``, read once; see :mod:`bcr_torch.control.riccati_kernel`).
 
 Hand-written because no maintained library does this: scipy's ``solve_discrete_are`` loops in
 Python over a batch and is not differentiable.
@@ -103,6 +104,7 @@ def solve_dare(
     residual_tol: float | None = None,
     validate: bool = True,
     throw: bool = False,
+    kernel: str | None = None,
 ) -> DareSolution:
     """Solve a batch of DAREs; failures are flagged per element, never silent.
 
@@ -136,6 +138,10 @@ def solve_dare(
         validate: check shapes, finiteness and (semi-)definiteness of Q and R. Shapes and
             dtypes are always checked; turn the rest off in hot loops with trusted inputs.
         throw: raise :class:`SolverError` if any element is not ``ok``.
+        kernel: ``"auto"`` (the compiled kernel for CPU inputs with n, m <= 16, else torch),
+            ``"cpp"`` (the same, raising if the kernel cannot be built), ``"torch"`` (never
+            the kernel), or None for the process default (``BCR_RICCATI_BACKEND``, read once;
+            ``auto`` when unset). Both paths give the same statuses and numbers to round-off.
 
     Returns:
         :class:`DareSolution` with X `(*batch, n, n)`, K `(*batch, m, n)`, ok `(*batch)`.
@@ -153,7 +159,7 @@ def solve_dare(
     n, m = B.shape[-2:]
     args = dict(max_iter=max_iter, newton_iter=newton_iter, tol=tol, residual_tol=residual_tol,
                 validate=validate)
-    if _kernel_applies(A, n, m):
+    if _kernel_applies(kernel, A, n, m):
         X, K, status, residual, iters = _solve_kernel(A, B, Q, R, X0, K0, batch, **args)
     else:
         X, K, status, residual, iters = _solve_torch(A, B, Q, R, X0, K0, batch, **args)
@@ -313,10 +319,11 @@ def _retry_regularised(A, B, Q, R, max_iter, newton_iter, tol, residual_tol):
 
 
 # --------------------------------------------------------------------------- compiled kernel
-def _kernel_applies(A, n, m) -> bool:
-    """The kernel runs on CPU for n, m <= 16 unless switched off or unbuildable."""
-    return (A.device.type == "cpu" and n <= riccati_kernel.MAX_SIZE
-            and m <= riccati_kernel.MAX_SIZE and riccati_kernel.available())
+def _kernel_applies(kernel, A, n, m) -> bool:
+    """The kernel takes CPU inputs of any float dtype (it solves in float64) with n, m <= 16,
+    and runs around the implicit adjoint where gradients are needed."""
+    return riccati_kernel.applies(kernel, A, fits=max(n, m) <= riccati_kernel.MAX_SIZE,
+                                  float64=False, gradients=True)
 
 
 def _solve_kernel(A, B, Q, R, X0, K0, batch, *, max_iter, newton_iter, tol, residual_tol,
@@ -381,7 +388,7 @@ def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, *,
-                       max_iter: int = 100) -> DareSolution:
+                       max_iter: int = 100, kernel: str | None = None) -> DareSolution:
     """:func:`solve_dare` with ``validate=False`` for a controller's hot loop, without the
     Python-side shape checks and reshapes (on small batches they cost as much as the
     kernel's own work).
@@ -389,7 +396,7 @@ def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: tor
     Args:
         A: `(N, n, n)`, B: `(N, n, m)`; Q: `(n, n)` or `(N, n, n)`, R: `(m, m)` or
             `(N, m, m)`; float64, CPU, the caller's checked inputs (not re-checked here).
-        max_iter: as in :func:`solve_dare`.
+        max_iter, kernel: as in :func:`solve_dare`.
 
     Returns:
         The :class:`DareSolution` of ``solve_dare(A, B, Q, R, validate=False,
@@ -397,10 +404,9 @@ def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: tor
         (other dtypes or devices, n or m > 16, gradients) go through :func:`solve_dare`.
     """
     n, m = B.shape[-2:]
-    simple = (A.dim() == 3 and all(t.dtype == torch.float64 and not t.requires_grad
-                                   for t in (A, B, Q, R)))
-    if not (simple and _kernel_applies(A, n, m)):
-        return solve_dare(A, B, Q, R, validate=False, max_iter=max_iter)
+    if not riccati_kernel.applies(kernel, A, B, Q, R, fits=A.dim() == 3
+                                  and max(n, m) <= riccati_kernel.MAX_SIZE):
+        return solve_dare(A, B, Q, R, validate=False, max_iter=max_iter, kernel=kernel)
     N = A.shape[0]
     eps = torch.finfo(torch.float64).eps
 

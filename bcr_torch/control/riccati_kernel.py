@@ -7,10 +7,12 @@ Kalman step): ``torch.utils.cpp_extension`` (needs a C++ compiler and ninja) bui
 by the torch and Python versions and a hash of the source; later processes load the cached
 library in milliseconds; concurrent first builds are serialised by an ``flock``.
 
-``BCR_RICCATI_BACKEND`` chooses: ``auto`` (default: the kernel where it applies, else
-torch), ``torch`` (never the kernel), ``cpp`` (the kernel, raising if it cannot be built).
-When the torch path runs because of the variable or a failed build, one warning says so,
-once per process.
+The solvers take ``kernel="auto" | "cpp" | "torch"`` (see
+:class:`~bcr_torch.inference._cpp_build.CompiledKernel`): ``auto`` runs the kernel where it
+applies and builds, ``cpp`` raises if it cannot be built, ``torch`` never runs it. None (the
+default) takes the process default, ``BCR_RICCATI_BACKEND`` read once on first use (``auto``
+when unset; the CLI checks it at start). When the torch path runs because of the variable or a
+failed build, one warning says so, once per process.
 """
 
 from __future__ import annotations
@@ -27,5 +29,4 @@ MAX_SIZE = 16  # the kernel's fixed-size arrays; larger n or m run on the torch 
 KERNEL = _cpp_build.CompiledKernel(
     NAME, SOURCE, "riccati", "BCR_RICCATI_BACKEND", "Riccati kernel",
     "solve_dare runs the pure-torch solver", "bcr_torch", InputError)
-cache_dir, load, backend, available = (KERNEL.cache_dir, KERNEL.load, KERNEL.backend,
-                                       KERNEL.available)
+cache_dir, load, applies = KERNEL.cache_dir, KERNEL.load, KERNEL.applies

@@ -6,7 +6,6 @@ sweep can ship it to another process.
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass, field
 
 import torch
@@ -15,8 +14,6 @@ from bcr_torch.errors import InputError
 from bcr_torch.inference import BACKENDS, Filter, RandomWalkDrift, RobbinsMonroDrift, make_filter
 
 DRIFTS = ("robbins_monro", "random_walk", "none")
-# Constructor arguments every backend shares; the rest are its options.
-_FILTER_ARGS = ("self", "model", "prior_mean", "prior_cov", "drift", "batch_shape")
 
 
 @dataclass
@@ -62,12 +59,11 @@ class PosteriorSpec:
             if not isinstance(options, dict):
                 raise InputError(f"posterior.options.{backend} must be a table of options, "
                                  f"got {options!r}")
-            params = inspect.signature(BACKENDS[backend].__init__).parameters
-            valid = [p for p in params if p not in _FILTER_ARGS]
+            valid = BACKENDS[backend].Options.names()  # the backend's declared options
             for name in options:
                 if name not in valid:
                     raise InputError(f"posterior.options: backend {backend!r} has no option "
-                                     f"{name!r}; valid: {', '.join(valid)}")
+                                     f"{name!r}; valid: {', '.join(valid) or 'none'}")
         return dict(tables.get(self.backend, {}))
 
     def prior_mean_vector(self, d: int, dtype: torch.dtype,

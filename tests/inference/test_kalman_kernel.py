@@ -26,8 +26,8 @@ F64 = torch.float64
 
 
 @pytest.fixture(params=["cpp", "torch"])
-def backend(request, monkeypatch):
-    with switched_backend(monkeypatch, _kalman_kernel.KERNEL, request.param):
+def backend(request):
+    with switched_backend(_kalman_kernel.KERNEL, request.param):
         yield request.param
 
 
@@ -63,20 +63,17 @@ def _drift(kind, d, dtype=F64):
     return None
 
 
-def _filter(model, batch, drift, dtype=F64):
+def _filter(model, batch, drift, dtype=F64, kernel=None):
     d = model.param_dim
     return inf.KalmanFilter(model, torch.zeros(d, dtype=dtype), torch.eye(d, dtype=dtype),
-                            drift=_drift(drift, d, dtype), batch_shape=batch)
+                            drift=_drift(drift, d, dtype), batch_shape=batch, kernel=kernel)
 
 
-def _run(monkeypatch, choice, model, z, y, batch, drift, masks=None, trusted=False):
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", choice)
-    f = _filter(model, batch, drift)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "inference: BCR_KALMAN_BACKEND=torch")
-        for t in range(z.shape[0]):
-            mask = None if masks is None else masks[t]
-            (f.trusted_update if trusted else f.update)(y[t], z[t], mask)
+def _run(choice, model, z, y, batch, drift, masks=None, trusted=False):
+    f = _filter(model, batch, drift, kernel=choice)
+    for t in range(z.shape[0]):
+        mask = None if masks is None else masks[t]
+        (f.trusted_update if trusted else f.update)(y[t], z[t], mask)
     return f
 
 
@@ -84,7 +81,7 @@ def _run(monkeypatch, choice, model, z, y, batch, drift, masks=None, trusted=Fal
 @pytest.mark.parametrize("drift", [None, "rm", "rw"])
 @pytest.mark.parametrize("kc", [(4, 6), (1, 3), (3, 1)], ids=str)
 @pytest.mark.parametrize("masked", [False, True])
-def test_compiled_step_equals_the_torch_step(kernel, monkeypatch, batch, drift, kc, masked):
+def test_compiled_step_equals_the_torch_step(kernel, batch, drift, kc, masked):
     k, c = kc
     steps = 60
     model, z, y = _problem(batch, k, c, steps, seed=len(batch) + k)
@@ -95,8 +92,8 @@ def test_compiled_step_equals_the_torch_step(kernel, monkeypatch, batch, drift, 
         z = torch.where(masks[..., None], z, torch.nan)  # masked-out runs may carry NaN
         y = torch.where(masks[..., None], y, torch.inf)
     for trusted in (False, True):
-        fast = _run(monkeypatch, "cpp", model, z, y, batch, drift, masks, trusted)
-        slow = _run(monkeypatch, "torch", model, z, y, batch, drift, masks, trusted)
+        fast = _run("cpp", model, z, y, batch, drift, masks, trusted)
+        slow = _run("torch", model, z, y, batch, drift, masks, trusted)
         assert bool(fast.ok.all()) and bool(slow.ok.all())
         for a, b in ((fast.mean, slow.mean), (fast.covariance, slow.covariance)):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -153,13 +150,12 @@ def test_float32_and_other_models_run_the_torch_step(kernel, monkeypatch):
     calls = []
     real = _kalman_kernel.kron_step
     monkeypatch.setattr(_kalman_kernel, "kron_step", lambda *a: calls.append(1) or real(*a))
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
     model32, z, y = _problem((3,), 2, 3, 2, dtype=torch.float32)
-    f = _filter(model32, (3,), "rm", dtype=torch.float32)
+    f = _filter(model32, (3,), "rm", dtype=torch.float32, kernel="cpp")
     f.update(y[0], z[0])
     assert calls == [] and f.mean.dtype == torch.float32 and bool(f.ok.all())
     model, z, y = _problem((3,), 2, 3, 2)
-    f = _filter(model, (3,), "rm")
+    f = _filter(model, (3,), "rm", kernel="cpp")
     f.update(y[0], z[0])
     assert calls == [1]
 
@@ -167,12 +163,15 @@ def test_float32_and_other_models_run_the_torch_step(kernel, monkeypatch):
 def test_backend_switch_and_fallback_warn_once(monkeypatch):
     model, z, y = _problem((3,), 2, 3, 1)
     reference = _filter(model, (3,), None)
-    monkeypatch.setitem(_kalman_kernel.KERNEL.state, "warned", set())  # earlier tests warned
+    state = _kalman_kernel.KERNEL.state
+    monkeypatch.setitem(state, "warned", set())  # earlier tests warned
+    monkeypatch.setitem(state, "default", None)  # read the variable afresh
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "torch")
     with pytest.warns(RuntimeWarning, match="BCR_KALMAN_BACKEND=torch"):
         reference.update(y[0], z[0])
     monkeypatch.setattr(_kalman_kernel.KERNEL, "state", {"loaded": False, "warned": set(),
-                                                         "error": RuntimeError("no compiler")})
+                                                         "error": RuntimeError("no compiler"),
+                                                         "default": None})
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "auto")
     f = _filter(model, (3,), None)
     with pytest.warns(RuntimeWarning, match="Kalman kernel unavailable .no compiler.; the "
@@ -183,12 +182,16 @@ def test_backend_switch_and_fallback_warn_once(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once: the second update is silent
         _filter(model, (3,), None).update(y[0], z[0])
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
-    with pytest.raises(RuntimeError, match="BCR_KALMAN_BACKEND=cpp but the Kalman kernel"):
-        _filter(model, (3,), None).update(y[0], z[0])
+        _filter(model, (3,), None, kernel="torch").update(y[0], z[0])  # asked: no warning
+    with pytest.raises(RuntimeError, match="kernel='cpp' but the Kalman kernel"):
+        _filter(model, (3,), None, kernel="cpp").update(y[0], z[0])
+    with pytest.raises(inf.InferenceInputError, match="kernel: expected one of auto, cpp, "
+                                                      "torch, got 'fortran'"):
+        _filter(model, (3,), None, kernel="fortran")  # at construction, not mid-run
+    monkeypatch.setitem(_kalman_kernel.KERNEL.state, "default", None)
     monkeypatch.setenv("BCR_KALMAN_BACKEND", "fortran")
     with pytest.raises(inf.InferenceInputError, match="BCR_KALMAN_BACKEND must be one of"):
-        _filter(model, (3,), None).update(y[0], z[0])
+        _filter(model, (3,), None)
 
 
 def _spd(batch, d, seed):
@@ -226,23 +229,22 @@ def test_robust_cholesky_uses_the_kernel_where_it_applies(kernel, monkeypatch):
     torch (which differentiates); the jittered retry of an indefinite matrix still works."""
     from bcr_torch.inference import _linalg
 
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
     calls = []
     real = _kalman_kernel.cholesky
     monkeypatch.setattr(_kalman_kernel, "cholesky", lambda a: calls.append(1) or real(a))
     a = _spd((4,), 6, seed=0)
-    torch.testing.assert_close(_linalg.robust_cholesky(a), torch.linalg.cholesky(a),
-                               rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(_linalg.robust_cholesky(a, kernel="cpp"),
+                               torch.linalg.cholesky(a), rtol=1e-12, atol=1e-13)
     assert calls == [1]
-    _linalg.robust_cholesky(a.float())
+    _linalg.robust_cholesky(a.float(), kernel="cpp")
     leaf = a.clone().requires_grad_()
-    _linalg.robust_cholesky(leaf).sum().backward()
+    _linalg.robust_cholesky(leaf, kernel="cpp").sum().backward()
     assert calls == [1] and leaf.grad is not None
     with torch.no_grad():
-        _linalg.robust_cholesky(leaf)
+        _linalg.robust_cholesky(leaf, kernel="cpp")
     assert calls == [1, 1]
     singular = torch.ones(2, 3, 3, dtype=F64)  # rank one: positive semi-definite
-    factor = _linalg.robust_cholesky(singular)
+    factor = _linalg.robust_cholesky(singular, kernel="cpp")
     assert bool(torch.isfinite(factor).all())
     torch.testing.assert_close(factor @ factor.mT, singular, rtol=0, atol=1e-5)
 
@@ -266,12 +268,11 @@ def test_compiled_draw_is_mean_plus_factor_times_z(kernel):
     assert bool(w[1, 2].isnan().all()) and bool(torch.isfinite(w[0]).all())
 
 
-def test_a_draw_from_an_indefinite_covariance_takes_the_jittered_factor(kernel, monkeypatch):
+def test_a_draw_from_an_indefinite_covariance_takes_the_jittered_factor(kernel):
     """Where round-off made one run's covariance slightly indefinite, sample() falls back to
     robust_cholesky (jitter) for the batch: finite draws, the other runs as numpy's."""
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
     model, _, _ = _problem((3,), 2, 2, 1)
-    f = _filter(model, (3,), None)
+    f = _filter(model, (3,), None, kernel="cpp")
     cov = _spd((3,), 4, seed=3)
     evals, evecs = torch.linalg.eigh(cov[1])
     evals[0] = -1e-13 * evals[-1]  # indefinite by round-off
@@ -350,17 +351,16 @@ def test_a_custom_drift_is_adapted_and_tested_on_every_backend(backend):
     assert bool(torch.isfinite(f._state["drift_cov"]).all())
 
 
-def test_a_matrix_without_a_factor_gets_lapacks_partial_factor(kernel, monkeypatch):
+def test_a_matrix_without_a_factor_gets_lapacks_partial_factor(kernel):
     """cholesky_ex (robust_cholesky's first try) gives a matrix without a factor LAPACK's
     partial factor and info, so a covariance that no jitter fixes gives the same numbers as
     before the compiled factorisation; the other matrices keep the compiled factor they get
     alone (a run never depends on its neighbours)."""
     from bcr_torch.inference import _linalg
 
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
     a = _spd((3,), 5, seed=6)
     a[1, 1, 1] = -4.0
-    factor, info = _linalg.cholesky_ex(a)
+    factor, info = _linalg.cholesky_ex(a, "cpp")
     lapack, lapack_info = torch.linalg.cholesky_ex(a)
     assert torch.equal(info, lapack_info) and int(info[1]) != 0
     assert torch.equal(factor[1], lapack[1])
@@ -369,12 +369,11 @@ def test_a_matrix_without_a_factor_gets_lapacks_partial_factor(kernel, monkeypat
         torch.testing.assert_close(factor[run], lapack[run], rtol=1e-12, atol=1e-13)
 
 
-def test_a_neighbours_fallback_leaves_a_runs_draw_bit_equal(kernel, monkeypatch):
+def test_a_neighbours_fallback_leaves_a_runs_draw_bit_equal(kernel):
     """Only the run without a factor takes the jittered fallback (d = 24, where another
     summation order shows): the others' draws are bit-equal to their draws alone."""
-    monkeypatch.setenv("BCR_KALMAN_BACKEND", "cpp")
     model, _, _ = _problem((3,), 4, 6, 1)
-    f = _filter(model, (3,), None)
+    f = _filter(model, (3,), None, kernel="cpp")
     cov = _spd((3,), 24, seed=8)
     evals, evecs = torch.linalg.eigh(cov[1])
     evals[0] = -1e-13 * evals[-1]

@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
-from bcr_torch.inference import InferenceInputError, LiuWest, RobbinsMonroDrift, make_filter
+from bcr_torch.inference import (
+    BACKENDS,
+    BackendOptions,
+    InferenceInputError,
+    LiuWest,
+    ParticleOptions,
+    RobbinsMonroDrift,
+    UKFOptions,
+    make_filter,
+)
 
 from tests.inference.helpers import random_linear_problem
 
@@ -42,3 +52,52 @@ def test_liu_west_discount_range(value):
 def test_robbins_monro_alpha_range(alpha):
     with pytest.raises(InferenceInputError, match="alpha"):
         RobbinsMonroDrift(torch.eye(2), alpha)
+
+
+@pytest.mark.parametrize("backend", ["kalman", "ukf", "pf", "svi", "ngvi"])
+def test_an_option_the_backend_does_not_declare_is_an_error_naming_both(backend):
+    """A particle count written for the particle filter is not silently another backend's
+    setting: only the fields of the backend's own Options dataclass are accepted."""
+    model, _, _ = random_linear_problem(3, 2, 1)
+    options = BACKENDS[backend].Options
+    assert dataclasses.is_dataclass(options) and issubclass(options, BackendOptions)
+    foreign = "num_particles" if backend != "pf" else "elbo_draws"
+    assert foreign not in options.names()
+    with pytest.raises(InferenceInputError, match=f"^{foreign}: backend '{backend}' has no "
+                                                  "such option"):
+        make_filter(backend, model, torch.zeros(3, dtype=torch.float64),
+                    torch.eye(3, dtype=torch.float64), **{foreign: 10})
+
+
+@pytest.mark.parametrize("backend", ["kalman", "ukf", "pf", "svi", "ngvi"])
+def test_a_bad_kernel_choice_fails_at_construction(backend):
+    model, _, _ = random_linear_problem(3, 2, 1)
+    with pytest.raises(InferenceInputError, match="^kernel: expected one of auto, cpp, torch"):
+        make_filter(backend, model, torch.zeros(3, dtype=torch.float64),
+                    torch.eye(3, dtype=torch.float64), kernel="fortran")
+
+
+def test_an_options_object_is_the_keywords():
+    """``options=ParticleOptions(...)`` and the same keywords build the same filter: the same
+    particles on the same seed."""
+    model, _, _ = random_linear_problem(3, 2, 1)
+    prior = (torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64))
+    drift = RobbinsMonroDrift(1e-3 * torch.eye(3, dtype=torch.float64))
+    by_object = make_filter("pf", model, *prior, drift,
+                            options=ParticleOptions(num_particles=50, seed=3))
+    by_keywords = make_filter("pf", model, *prior, drift, num_particles=50, seed=3)
+    assert by_object.particles.shape[-2] == 50
+    assert torch.equal(by_object.particles, by_keywords.particles)
+    with pytest.raises(InferenceInputError, match="^options: give a ParticleOptions or keyword"):
+        make_filter("pf", model, *prior, drift, options=ParticleOptions(), seed=3)
+    with pytest.raises(InferenceInputError, match="^options: expected a UKFOptions"):
+        make_filter("ukf", model, *prior, options=ParticleOptions())
+
+
+@pytest.mark.parametrize("name", ["alpha", "beta", "kappa"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, "1"])
+def test_ukf_weights_must_be_finite_numbers(name, value):
+    """A NaN or infinite sigma-point parameter would make every update fail (ok False
+    forever); it is refused where it is given."""
+    with pytest.raises(InferenceInputError, match=f"^{name}: expected a number"):
+        UKFOptions(**{name: value})

@@ -23,11 +23,10 @@ def test_solve_dare_trusted_equals_solve_dare(dtype):
     assert not bool(fast.ok[3]) and int((~fast.ok).sum()) >= 1
 
 
-def test_solve_dare_trusted_on_the_torch_backend(monkeypatch):
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
+def test_solve_dare_trusted_on_the_torch_backend():
     A = torch.tensor([[[1.0, 0.1], [0.0, 1.0]]], dtype=F64)
     B = torch.tensor([[[0.0], [0.1]]], dtype=F64)
     Q, R = torch.eye(2, dtype=F64), torch.eye(1, dtype=F64)
-    sol = solve_dare_trusted(A, B, Q, R)  # falls back to the torch path
+    sol = solve_dare_trusted(A, B, Q, R, kernel="torch")  # falls back to the torch path
     torch.testing.assert_close(sol.X, solve_dare(A, B, Q, R).X)
 

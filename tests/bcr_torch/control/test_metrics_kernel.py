@@ -19,7 +19,7 @@ F64 = torch.float64
 
 @pytest.fixture(autouse=True, params=["cpp", "torch"])
 def backend(request, monkeypatch):
-    """``BCR_RICCATI_BACKEND`` set to each backend; counts the kernel's calls."""
+    """Each kernel choice as the process default; counts the kernel's calls."""
     calls = []
     kernel = metrics._stationary_cost_kernel
 
@@ -28,7 +28,7 @@ def backend(request, monkeypatch):
         return kernel(*args)
 
     monkeypatch.setattr(metrics, "_stationary_cost_kernel", counted)
-    with switched_backend(monkeypatch, riccati_kernel.KERNEL, request.param):
+    with switched_backend(riccati_kernel.KERNEL, request.param):
         yield request.param, calls
 
 
@@ -147,7 +147,7 @@ def test_float32_and_gradients_take_the_torch_path(backend):
     assert not backend[1]  # neither reached the kernel
 
 
-def test_the_kernel_gives_the_torch_paths_costs_on_point_mass_gains(backend, monkeypatch):
+def test_the_kernel_gives_the_torch_paths_costs_on_point_mass_gains(backend):
     """100 point-mass gains c L* (1 + 0.3 e), c from -0.5 (unstable) to 3: the same stable
     runs (one stability decision) and costs to round-off."""
     cfg = load_config("pointmass")
@@ -160,16 +160,14 @@ def test_the_kernel_gives_the_torch_paths_costs_on_point_mass_gains(backend, mon
     args = (plant.F.expand(B, n, n), plant.G.expand(B, n, m), task.Q.expand(B, n, n),
             task.R.expand(B, m, m), K, plant.noise_cov.expand(B, n, n))
     J = stationary_cost(*args)
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
-    reference = stationary_cost(*args)
+    reference = stationary_cost(*args, kernel="torch")
     assert torch.equal(torch.isinf(J), torch.isinf(reference))
     assert 10 < int(torch.isfinite(J).sum()) < B  # both kinds of run are there
     finite = torch.isfinite(J)
     torch.testing.assert_close(J[finite], reference[finite], rtol=1e-12, atol=0)
 
 
-def test_a_loop_within_round_off_of_instability_keeps_the_torch_paths_number(backend,
-                                                                             monkeypatch):
+def test_a_loop_within_round_off_of_instability_keeps_the_torch_paths_number(backend):
     """rho = 1 - 1e-9 .. 1 - 1e-15 (J up to ~1e15, decided by round-off): the kernel leaves
     these to the torch path, so they are its numbers exactly; a well-conditioned run beside
     them still agrees with the closed form."""
@@ -179,8 +177,7 @@ def test_a_loop_within_round_off_of_instability_keeps_the_torch_paths_number(bac
     G, K = torch.eye(2, dtype=F64).expand(4, 2, 2), torch.zeros(4, 2, 2, dtype=F64)
     Q, R, noise = torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), torch.eye(2, dtype=F64)
     J = stationary_cost(F, G, Q, R, K, noise)
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
-    reference = stationary_cost(F, G, Q, R, K, noise)
+    reference = stationary_cost(F, G, Q, R, K, noise, kernel="torch")
     assert torch.equal(J[1:], reference[1:])
     assert float(J[0]) == pytest.approx(scipy_cost(*(t[0].numpy() for t in (
         F, G, Q.expand(4, 2, 2), R.expand(4, 2, 2), K, noise.expand(4, 2, 2)))), rel=1e-13)

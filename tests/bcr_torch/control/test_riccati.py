@@ -19,8 +19,8 @@ F64 = torch.float64
 
 @pytest.fixture(autouse=True, params=["cpp", "torch"])
 def backend(request, monkeypatch):
-    """Run the test with ``BCR_RICCATI_BACKEND`` set to each backend."""
-    with switched_backend(monkeypatch, riccati_kernel.KERNEL, request.param):
+    """Run the test with each kernel choice as the process default."""
+    with switched_backend(riccati_kernel.KERNEL, request.param):
         yield request.param
 
 
@@ -426,7 +426,8 @@ def test_backend_switch_and_fallback_warn_once(backend, monkeypatch):
     A, B, Q, R = random_systems((3,), 2, 1, seed=32)
     X_ref = scipy_dare(A, B, Q, R)
     monkeypatch.setattr(riccati_kernel.KERNEL, "state", {"loaded": False, "warned": set(),
-                                                         "error": RuntimeError("no compiler")})
+                                                         "error": RuntimeError("no compiler"),
+                                                         "default": None})
     monkeypatch.setenv("BCR_RICCATI_BACKEND", "auto")
     with pytest.warns(RuntimeWarning, match="kernel unavailable .no compiler.; solve_dare runs "
                                             "the pure-torch solver"):
@@ -435,14 +436,19 @@ def test_backend_switch_and_fallback_warn_once(backend, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once: the second solve is silent
         solve_dare(A, B, Q, R)
-    monkeypatch.setenv("BCR_RICCATI_BACKEND", "cpp")
-    with pytest.raises(RuntimeError, match="BCR_RICCATI_BACKEND=cpp but the Riccati kernel"):
-        solve_dare(A, B, Q, R)
+        solve_dare(A, B, Q, R, kernel="torch")  # asked for: no warning
+    with pytest.raises(RuntimeError, match="kernel='cpp' but the Riccati kernel"):
+        solve_dare(A, B, Q, R, kernel="cpp")
+    with pytest.raises(InputError, match="kernel: expected one of auto, cpp, torch, got 'f'"):
+        solve_dare(A, B, Q, R, kernel="f")
+    # The variable is the process default, read once: a new value is seen by a new reading.
+    monkeypatch.setitem(riccati_kernel.KERNEL.state, "default", None)
     monkeypatch.setenv("BCR_RICCATI_BACKEND", "torch")
     with pytest.warns(RuntimeWarning, match="BCR_RICCATI_BACKEND=torch"):
         solve_dare(A, B, Q, R)
+    monkeypatch.setitem(riccati_kernel.KERNEL.state, "default", None)
     monkeypatch.setenv("BCR_RICCATI_BACKEND", "fortran")
-    with pytest.raises(InputError, match="BCR_RICCATI_BACKEND must be one of auto, torch, cpp"):
+    with pytest.raises(InputError, match="BCR_RICCATI_BACKEND must be one of auto, cpp, torch"):
         solve_dare(A, B, Q, R)
 
 
