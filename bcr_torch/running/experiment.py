@@ -11,6 +11,7 @@ import math
 import platform
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ import torch
 from bcr_torch.analysis.run_table import runs_table
 from bcr_torch.control.metrics import regret_slope
 from bcr_torch.control.metrics import run_stats as _run_stats
+from bcr_torch.controllers.base import Controller
 from bcr_torch.controllers.registry import build_controller
 from bcr_torch.errors import ConfigError, InputError, OutputError
 from bcr_torch.running.config import ExperimentConfig, config_from_json, config_to_json
@@ -38,11 +40,44 @@ from bcr_torch.systems.plant_types import config_matrix, get_plant_type
 from bcr_torch.systems.plants import LinearGaussianPlant
 from bcr_torch.systems.tasks import LQTask
 
-__all__ = ["build_controller", "build_task", "load_trace", "run_experiment", "save_trace",
-           "summarise"]
+__all__ = ["BuiltExperiment", "build_controller", "build_experiment", "build_task", "load_trace",
+           "run_experiment", "save_trace", "summarise"]
 
 # Plants and random costs are drawn from their own stream, shared by all controllers.
 TASK_STREAM = 104729
+
+
+@dataclass
+class BuiltExperiment:
+    """A loaded config turned into what runs: its task and every controller, built once.
+
+    Attributes:
+        config: the validated config.
+        task: the task (plants, costs, starts) every controller runs on.
+        controllers: ``{key: Controller}`` in the config's order, each started once on the
+            task (so every value checked only there has been checked).
+    """
+
+    config: ExperimentConfig
+    task: LQTask
+    controllers: dict[str, Controller]
+
+
+def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
+    """The one way from a config to plants, task and controllers.
+
+    First the memory estimate, from the config's sizes alone (a run that cannot fit is refused
+    before anything is allocated); then the task; then each controller, started once on the
+    task, so that a value checked only there (a prior mean of the wrong shape, a backend
+    option) fails before anything is written. :func:`simulate` starts a controller afresh,
+    so the run uses these same objects.
+    """
+    check_memory(cfg)
+    task = build_task(cfg)
+    controllers = {key: build_controller(key, cfg) for key in cfg.controllers}
+    for controller in controllers.values():
+        controller.start(task, torch.Generator().manual_seed(0))
+    return BuiltExperiment(cfg, task, controllers)
 
 
 def build_task(cfg: ExperimentConfig) -> LQTask:
@@ -213,31 +248,29 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     recomputed from its newest good checkpoint, ending with the numbers of an uninterrupted run.
     ``threads``: torch intra-op threads while simulating (see :func:`simulate`).
     """
-    check_memory(cfg)  # a run that clearly cannot fit is refused before it allocates
-    task = build_task(cfg)
-    _preflight(task, cfg)  # every bad value raises here, before anything is written
     if out_dir is not None and not str(out_dir):
         raise OutputError("--out must name a folder, got an empty path")
+    built = build_experiment(cfg)  # every bad value raises here, before anything is written
     if not out_dir:
-        return _run_all(cfg, task, None, quiet, threads)
+        return _run_all(built, None, quiet, threads)
     out = make_folder(out_dir)
     with FolderLock(out):
         _check_same_config(out, cfg)
         clean_temporaries(out)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
                                          "versions": versions()})
-        return _run_all(cfg, task, out, quiet, threads)
+        return _run_all(built, out, quiet, threads)
 
 
-def _run_all(cfg: ExperimentConfig, task: LQTask, out: Path | None, quiet: bool,
-             threads: int | None) -> dict:
+def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int | None) -> dict:
+    cfg, task = built.config, built.task
     started = time.perf_counter()
     results = {"experiment": cfg.name, "config": cfg.to_dict(), "controllers": {},
                "paper": cfg.paper, "paper_table": cfg.paper_table}
     traces, seconds = {}, {}
     for key in cfg.controllers:
         start = time.perf_counter()
-        traces[key], simulated = _controller_trace(cfg, task, key, out, quiet, threads)
+        traces[key], simulated = _controller_trace(built, key, out, quiet, threads)
         seconds[key] = time.perf_counter() - start if simulated else None
     optimal_cost = None
     if task.is_linear:  # per step where the plant changes mid-run
@@ -290,10 +323,11 @@ def reference(task: LQTask) -> dict:
     return out
 
 
-def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path | None,
-                      quiet: bool, threads: int | None) -> Trace:
+def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet: bool,
+                      threads: int | None) -> Trace:
     """``(trace, simulated)`` of controller ``key``: loaded if its file verifies (False), else
     simulated, resuming from its checkpoint folder where one is good (True)."""
+    cfg, task = built.config, built.task
     trace_file = out / f"trace_{key}.npz" if out else None
     if trace_file and trace_file.exists():
         try:
@@ -304,7 +338,7 @@ def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path |
     checkpoint = out / f"checkpoint_{key}" if out else None
     bar = _progress(f"{cfg.name}:{key}", cfg.steps, quiet)
     try:
-        trace = simulate(task, build_controller(key, cfg), cfg.steps, cfg.seed,
+        trace = simulate(task, built.controllers[key], cfg.steps, cfg.seed,
                          checkpoint and str(checkpoint), cfg.checkpoint_every,
                          bar.update if bar else False, threads=threads)
     finally:
@@ -314,13 +348,6 @@ def _controller_trace(cfg: ExperimentConfig, task: LQTask, key: str, out: Path |
         save_trace(trace, trace_file)  # atomic: the trace is whole before the checkpoint goes
         CheckpointStore(checkpoint, Trace.STEP_FIELDS).clear()
     return trace, True
-
-
-def _preflight(task: LQTask, cfg: ExperimentConfig) -> None:
-    """Build and start every controller of ``cfg`` once, so that values checked only there
-    (a prior mean of the wrong shape, backend options) fail before the first run."""
-    for key in cfg.controllers:
-        build_controller(key, cfg).start(task, torch.Generator().manual_seed(0))
 
 
 def _finite_or_none(value):

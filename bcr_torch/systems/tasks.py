@@ -33,7 +33,8 @@ class LQTask:
             0, as in a config, means one episode without resets.
         start: how trials start: ``"periphery"`` (planar point mass: positions on a circle of
             radius ``start_radius``, zero velocity), ``"sphere"`` (uniform direction in R^n at
-            radius ``start_radius``), ``"zero"`` (the origin) or ``"fixed"`` (at ``x0``).
+            radius ``start_radius``), ``"zero"`` (the origin; the default) or ``"fixed"`` (at
+            ``x0``). Every default here is the config's ``[task]`` default.
             With ``trial_length`` >= the steps and an infinite ``reset_bound`` a run is one
             long episode, as in the regret literature.
         start_radius: distance of the start from the origin (the target).
@@ -61,7 +62,7 @@ class LQTask:
     R: torch.Tensor
     num_runs: int
     trial_length: int = 0
-    start: str = "sphere"
+    start: str = "zero"
     start_radius: float = 1.0
     cost_noise_std: float = 0.0
     divergence_bound: float = 1e6

@@ -73,7 +73,7 @@ def test_quadratic_features_reproduce_the_quadratic_form():
 def massless_task(runs=6):
     eye = torch.eye(2, dtype=F64)
     return LQTask(massless_particle(), eye, eye, num_runs=runs, trial_length=50,
-                  cost_noise_std=0.316, reset_bound=10.0)
+                  start="sphere", cost_noise_std=0.316, reset_bound=10.0)
 
 
 def test_policy_iteration_improves_on_its_initial_policy():

@@ -97,3 +97,37 @@ def test_config_json_is_strict_json_and_resumes(tmp_path):
     assert saved["config"]["task"]["reset_bound"] == "inf"
     assert config_from_json(saved["config"]) == cfg.to_dict()
     run_experiment(cfg, tmp_path, quiet=True)  # the same config: resumes, no refusal
+
+
+@pytest.mark.parametrize("experiment", ["laplacian", "direct-massless", "pendulum"])
+def test_the_built_experiments_controllers_run_as_fresh_ones(experiment):
+    """A config is built once (build_experiment starts every controller to check it) and the
+    run uses those objects: start() must leave nothing of an earlier start or run behind.
+    Each controller, after the preflight start and a run on another seed, gives the trace of
+    a controller built afresh, bit for bit."""
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import build_controller, build_experiment, build_task
+    from bcr_torch.running.simulate import simulate
+
+    cfg = load_config(experiment, ["runs=3", "steps=30"])
+    built = build_experiment(cfg)
+    assert list(built.controllers) == cfg.controllers
+    for key, used in built.controllers.items():
+        simulate(built.task, used, 12, seed=cfg.seed + 7, progress=False)
+        again = simulate(built.task, used, cfg.steps, cfg.seed, progress=False)
+        fresh = simulate(build_task(cfg), build_controller(key, cfg), cfg.steps, cfg.seed,
+                         progress=False)
+        for field in (*Trace.STEP_FIELDS, *Trace.RUN_FIELDS):
+            a, b = getattr(again, field), getattr(fresh, field)
+            assert torch.equal(a.isnan(), b.isnan()) if a.is_floating_point() else True
+            assert torch.equal(a.nan_to_num(), b.nan_to_num()), (experiment, key, field)
+
+
+def test_build_experiment_refuses_a_run_that_cannot_fit_before_allocating():
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import build_experiment
+    from bcr_torch.running.resources import MemoryRefused
+
+    cfg = load_config("random-plants", ["plant.state_dim=30000", "runs=100"])
+    with pytest.raises(MemoryRefused, match="n = 30000 states"):
+        build_experiment(cfg)

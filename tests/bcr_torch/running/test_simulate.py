@@ -34,7 +34,8 @@ def test_divergent_run_is_flagged_and_others_are_untouched():
     G = torch.tensor([1.0, 1.0, 0.0], dtype=F64)[:, None, None]  # run 2: unstable, no input
     plant = LinearGaussianPlant(F, G, 0.01 * torch.eye(1, dtype=F64))
     eye = torch.eye(1, dtype=F64)
-    task = LQTask(plant, eye, eye, num_runs=3, trial_length=1000, divergence_bound=1e3)
+    task = LQTask(plant, eye, eye, num_runs=3, trial_length=1000, start="sphere",
+                  divergence_bound=1e3)
     task._optimal = type(task.optimal)(**{**task.optimal.__dict__,
                                           "K": torch.zeros(3, 1, 1, dtype=F64)})
     trace = simulate(task, Oracle(), 30, seed=0)
@@ -100,7 +101,7 @@ def test_records_after_a_divergence_match_boolean_indexing():
     plant = LinearGaussianPlant(torch.eye(2, dtype=F64), torch.eye(2, dtype=F64),
                                 torch.eye(2, dtype=F64))
     task = LQTask(plant, torch.eye(2, dtype=F64), torch.eye(2, dtype=F64), num_runs=4,
-                  trial_length=10)
+                  trial_length=10, start="sphere")
     gain = torch.randn(4, 2, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
     cost, x = torch.rand(4, dtype=F64), torch.zeros(4, 2, dtype=F64)
     for dead in ([], [1], [0, 2, 3], [0, 1, 2, 3]):
