@@ -4,13 +4,14 @@ Both sides do the same work per run and step on the point mass (Table 1 settings
 from the Gaussian posterior (a Cholesky factor of its covariance), solve the Riccati equation
 of the sampled (F, G) and keep the gain only if it stabilises the sampled model (redrawing a
 failing sample up to ``max_resamples`` times, else keeping the previous gain), act, step the
-plant, record the gain error and the cost, update the posterior with the same exact Kalman
-step (whitened downdate ``P - W^T W``, symmetrised) under the Robbins-Monro drift, and restart
-trials. The library runs 100 runs in one batch; the baseline is the straightforward
-numpy/scipy code a researcher would write for one run (``scipy.linalg.solve_discrete_are``),
-looped over runs. Common random numbers: the baseline consumes the library's own random
-numbers (starts, plant noise, posterior draws) for the runs it times. numpy/scipy BLAS threads
-are pinned to torch's thread count; both are printed. Timing ratios come from one process.
+plant, record the gain error and the cost, update the posterior with an exact Kalman step
+under the Robbins-Monro drift, and restart trials. The library runs 100 runs in one batch; the
+baseline is :func:`~bcr_torch.benchmarks.numpy_loop.numpy_loop`, the straightforward
+numpy/scipy code a researcher would write for one run (``scipy.linalg.solve_discrete_are``, a
+textbook Kalman update), looped over a few of the batch's runs, the same code the tests hold
+the library to. Common random numbers: the baseline consumes the library's own random numbers
+(starts, plant noise, posterior draws) for the runs it computes. numpy/scipy BLAS threads are
+pinned to torch's thread count; both are printed. Timing ratios come from one process.
 """
 
 from __future__ import annotations
@@ -18,109 +19,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.linalg
 import torch
 
+from bcr_torch.benchmarks.numpy_loop import numpy_loop
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_controller, build_task
-from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, simulate
+from bcr_torch.running.simulate import simulate
 
 TARGET = 100.0  # issue 12: the batched loop >= 100x the numpy/scipy loop, 100 runs
-
-
-def library_random_numbers(runs: int, steps: int, n: int, d: int, seed: int) -> dict:
-    """The random numbers the library's loop draws, in its order (for common random numbers).
-
-    Returns numpy arrays: ``angle`` `(steps + 1, runs)` start angles (row 0: the first start,
-    row t + 1: the fresh start drawn at step t), ``noise`` `(steps, runs, n)` standard normals
-    of the plant noise, ``draw`` `(steps, runs, d)` the posterior sample's standard normals
-    (the first draw of each step).
-    """
-    plant = torch.Generator().manual_seed(seed + PLANT_STREAM)
-    ctrl = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
-    f64 = torch.float64
-    angle = [2 * np.pi * torch.rand(runs, generator=plant, dtype=f64).numpy()]
-    noise, draw = [], []
-    for _ in range(steps):
-        draw.append(torch.randn(runs, d, generator=ctrl, dtype=f64).numpy())
-        noise.append(torch.randn(runs, n, generator=plant, dtype=f64).numpy())
-        torch.randn(runs, generator=plant, dtype=f64)  # the cost noise (unused here)
-        angle.append(2 * np.pi * torch.rand(runs, generator=plant, dtype=f64).numpy())
-    return {"angle": np.stack(angle), "noise": np.stack(noise), "draw": np.stack(draw)}
-
-
-def baseline_run(cfg, numbers: dict, run: int, steps: int) -> tuple[float, np.ndarray]:
-    """One run of indirect BCR in plain numpy/scipy on the library's random numbers.
-
-    Returns the seconds spent and the gain error per step `(steps,)`.
-    """
-    rng = np.random.default_rng(run)  # redraws only (the library's come from its stream)
-    dt, n, m = cfg.plant.dt, 4, 2
-    k, d = n + m, n * (n + m)
-    F = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1.0]])
-    G = np.array([[0, 0], [dt, 0], [0, 0], [0, dt]]) / cfg.plant.mass
-    scale = dt if cfg.plant.noise_reading == "std" else np.sqrt(dt)
-    noise_cov = scale * cfg.plant.noise_scale * np.diag([0, 1.0, 0, 1.0])
-    evals, evecs = np.linalg.eigh(noise_cov)
-    noise_factor = evecs * np.sqrt(np.clip(evals, 0, None))
-    Q, R = np.array(cfg.cost.Q), np.array(cfg.cost.R)
-    X = scipy.linalg.solve_discrete_are(F, G, Q, R)
-    optimal = np.linalg.solve(R + G.T @ X @ G, G.T @ X @ F)
-    obs_cov = noise_cov + cfg.bcr.noise_floor * np.eye(n)
-    mean = np.full(d, float(cfg.posterior.prior_mean))
-    cov = cfg.posterior.prior_std**2 * np.eye(d)
-    omega = cfg.posterior.drift_std**2 * np.eye(d)
-    alpha, radius = cfg.posterior.alpha, cfg.task.start_radius
-    angle, noise, draw = numbers["angle"][:, run], numbers["noise"][:, run], numbers["draw"][:, run]
-
-    def start(a):
-        return np.array([radius * np.cos(a), 0.0, radius * np.sin(a), 0.0])
-
-    def stabilising_gain(w):
-        fg = w.reshape(n, k)
-        A, B = fg[:, :n], fg[:, n:]
-        try:
-            X = scipy.linalg.solve_discrete_are(A, B, Q, R)
-        except (np.linalg.LinAlgError, ValueError):
-            return None
-        K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
-        if not (np.isfinite(K).all() and np.abs(np.linalg.eigvals(A - B @ K)).max() < 1):
-            return None
-        return K
-
-    x = start(angle[0])
-    gain = np.zeros((m, n))
-    gain_error, cost = np.zeros(steps), np.zeros(steps)
-    begin = time.perf_counter()
-    for t in range(steps):
-        tril = np.linalg.cholesky(cov)
-        new = stabilising_gain(mean + tril @ draw[t])
-        for _ in range(cfg.bcr.max_resamples):
-            if new is not None:
-                break
-            new = stabilising_gain(mean + tril @ rng.standard_normal(d))
-        if new is not None:
-            gain = new
-        u = -gain @ x
-        x_next = F @ x + G @ u + noise_factor @ noise[t]
-        gain_error[t] = np.abs(gain - optimal).mean()
-        cost[t] = x @ Q @ x + u @ R @ u
-        # Kalman step on w, as the library does it: predict with the drift, then the
-        # whitened downdate with H = kron(I_n, z^T).
-        P = cov + omega
-        H = np.kron(np.eye(n), np.concatenate([x, u])[None, :])
-        HP = H @ P
-        L = np.linalg.cholesky(HP @ H.T + obs_cov)
-        W = scipy.linalg.solve_triangular(L, HP, lower=True)
-        white_nu = scipy.linalg.solve_triangular(L, x_next - H @ mean, lower=True)
-        shift = W.T @ white_nu
-        mean = mean + shift
-        cov = P - W.T @ W
-        cov = 0.5 * (cov + cov.T)
-        omega = (1 - alpha) * omega + alpha * np.outer(shift, shift)
-        restart = np.linalg.norm(x_next) > cfg.task.reset_bound
-        x = start(angle[t + 1]) if restart or (t + 1) % cfg.task.trial_length == 0 else x_next
-    return time.perf_counter() - begin, gain_error
 
 
 def main(quick: bool = False) -> None:
@@ -150,23 +56,22 @@ def _main(quick: bool, threads: str) -> None:
 
     simulate(task, build_controller("bcr", cfg), 20, seed=0, expected_cost=False,
              progress=False, threads=None)  # warm up
-    numbers = library_random_numbers(runs, steps, 4, 24, seed=0)
-    # Both sides are timed in interleaved rounds and each keeps its best round (per baseline
-    # run): the minimum is the estimate least disturbed by other load on a shared machine,
-    # and interleaving exposes both sides to the same periods of load.
-    ours, base, errors = float("inf"), [float("inf")] * base_runs, [None] * base_runs
+    # Both sides are timed in interleaved rounds and each keeps its best round: the minimum
+    # is the estimate least disturbed by other load on a shared machine, and interleaving
+    # exposes both sides to the same periods of load. The baseline computes `base_runs` of the
+    # batch's runs (on the library's random numbers for them: common random numbers).
+    ours, base, reference = float("inf"), float("inf"), None
     for _ in range(rounds):
         seconds, trace = library()
         ours = min(ours, seconds)
-        for run in range(base_runs):
-            seconds, errors[run] = baseline_run(cfg, numbers, run, steps)
-            base[run] = min(base[run], seconds)
-    base = sum(base)
+        reference = numpy_loop(cfg, "bcr", steps, seed=0, runs=range(base_runs))
+        base = min(base, reference["seconds"])
     agree = 0
     for run in range(base_runs):
         # Same random numbers, same algorithm: the two agree until the early, chaotic steps
         # of BCR amplify round-off (see tests/bcr_torch/running/test_loop_reference.py).
-        close = np.isclose(errors[run], trace.gain_error[:, run].numpy(), rtol=1e-6)
+        close = np.isclose(reference["gain_error"][:, run], trace.gain_error[:, run].numpy(),
+                           rtol=1e-6)
         agree += int(np.argmin(close)) if not close.all() else steps
     ours_rate = runs * steps / ours
     base_rate = base_runs * steps / base
