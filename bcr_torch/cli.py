@@ -253,7 +253,7 @@ REPRODUCE = ["pointmass", "random-plants", "direct-massless", "direct-random"]
 
 def _reproduce(args) -> int:
     from bcr_torch.running.config import load_config
-    from bcr_torch.running.reproduce import run_experiments
+    from bcr_torch.sweep.reproduce import run_experiments
 
     if args.jobs < 1:
         raise _UsageError(f"--jobs must be >= 1, got {args.jobs}")
@@ -340,8 +340,8 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 def _dispatch(args) -> int:
     from bcr_torch.errors import InputError, OutputError
     from bcr_torch.inference import InferenceInputError
-    from bcr_torch.running.reproduce import WorkerDied
     from bcr_torch.running.simulate import Interrupted
+    from bcr_torch.sweep.reproduce import ExperimentFailed, WorkerDied
 
     try:
         if args.command == "list":
@@ -399,7 +399,7 @@ def _dispatch(args) -> int:
     except Interrupted as stop:
         print(f"bcr: {stop}; run the same command again to resume", file=sys.stderr)
         return 130
-    except WorkerDied as error:
+    except (WorkerDied, ExperimentFailed) as error:
         print(f"bcr: error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # Ctrl-C outside the step loop (set-up, saving, figures)

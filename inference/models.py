@@ -281,9 +281,9 @@ class KroneckerObservation(LinearObservation):
         `(*batch, c)`, without building H: `(*batch, k, d)` and `(*batch, k, k)`.
 
         Row i of ``H P`` is z^T times P's rows ``i c ... i c + c - 1``; ``H P H^T`` weights
-        the columns of ``H P`` the same way. (Measured at d = 24 and d = 192 with 100 runs: as
-        fast as the dense ``H @ P``, which reads P once too; a Kalman update here is bound by
-        its passes over the `(B, d, d)` covariances, not by these products.)
+        the columns of ``H P`` the same way. Like the dense ``H @ P`` it reads P once; a Kalman
+        update here is bound by its passes over the `(B, d, d)` covariances, not by these
+        products.
         """
         k, c = self.obs_dim, self.context_dim
         hp = torch.einsum("...j,...ijd->...id", context, cov.unflatten(-2, (k, c)))

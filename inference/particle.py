@@ -168,7 +168,7 @@ class ParticleFilter(Filter):
     fully adapted step).
 
     Gaussian draws for the drift, the proposals and the jitter are made in float32 and
-    promoted (torch's float64 normal sampler is ~5x slower on CPU and these perturbations
+    promoted (torch's float64 normal sampler is much slower on CPU and these perturbations
     need no more bits).
     """
 

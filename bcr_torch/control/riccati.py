@@ -124,7 +124,7 @@ def solve_dare(
         newton_iter: Newton steps at most, when warm-started and when polishing.
         tol: convergence tolerance (default ``sqrt(eps)``). Doubling stops an element when
             ``||A_k||_F <= tol``; since ``0 <= X - X_k <= A_k^T X A_k`` its relative error is
-            then below ``tol^2`` whatever the scaling of Q (measured against scipy: ~1e-14).
+            then below ``tol^2`` whatever the scaling of Q (docs/riccati.md: against scipy).
             Newton steps (warm start, polish) stop when the step is below ``tol`` relative
             to X, which by quadratic convergence leaves an error of about ``tol^2``.
         residual_tol: largest accepted relative residual (default ``sqrt(eps)``). Elements

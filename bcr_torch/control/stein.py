@@ -70,8 +70,8 @@ def solve_stein_small(closed: torch.Tensor, noise_cov: torch.Tensor):
     `(*b, n, n)` (broadcast): ``(Sigma, ok (*b,))``.
 
     Small n: one batched linear solve of ``(I - Acl kron Acl) vec(Sigma) = vec(Omega)``
-    (several times faster than Smith's doubling at small n, where the closed loop is evaluated
-    at every step of a run). Larger n: :func:`solve_stein`.
+    (faster than Smith's doubling at small n, where the closed loop is evaluated at every step
+    of a run). Larger n: :func:`solve_stein`.
     """
     n = closed.shape[-1]
     if n > KRONECKER_MAX_STATES:

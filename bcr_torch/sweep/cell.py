@@ -48,6 +48,8 @@ class CellOutcome:
         seconds: wall time of the attempt on the worker.
         warnings: the warning messages the cell raised, for the driver to show once.
         files: the cell folder's files by relative path (Ray: results travel as data).
+        value: what the runner returned (picklable; ``bcr reproduce`` returns the results
+            dict, the sweep's runner nothing).
     """
 
     status: str
@@ -56,6 +58,7 @@ class CellOutcome:
     seconds: float = 0.0
     warnings: list[str] = field(default_factory=list)
     files: dict[str, bytes] | None = None
+    value: object = None
 
 
 def run_cell(config: dict, folder: Path) -> None:
@@ -68,18 +71,22 @@ def run_cell(config: dict, folder: Path) -> None:
     run_experiment(from_dict(ExperimentConfig, config).validate(), folder, quiet=True)
 
 
-def execute(runner: Callable[[dict, Path], None], task: CellTask, folder: Path) -> CellOutcome:
-    """Run ``runner(task.config, folder)`` with one torch and BLAS thread and turn however it
-    ends into a :class:`CellOutcome`; thread settings are restored afterwards."""
+def execute(runner: Callable[[dict, Path], object], task: CellTask, folder: Path,
+            threads: int = 1) -> CellOutcome:
+    """Run ``runner(task.config, folder)`` with ``threads`` torch and BLAS threads and turn
+    however it ends into a :class:`CellOutcome` (the runner's return value in ``value``; an
+    interruption's message, which names the saved checkpoint, in ``detail``); thread
+    settings are restored afterwards."""
     from bcr_torch.running.simulate import Interrupted
 
     started = time.perf_counter()
-    with _one_thread(), warnings.catch_warnings(record=True) as caught:
+    with _threads(threads), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            runner(task.config, folder)
-            outcome = CellOutcome(DONE)
-        except (Interrupted, KeyboardInterrupt):
+            outcome = CellOutcome(DONE, value=runner(task.config, folder))
+        except Interrupted as stop:
+            outcome = CellOutcome(INTERRUPTED, error="interrupted", detail=str(stop))
+        except KeyboardInterrupt:
             outcome = CellOutcome(INTERRUPTED, error="interrupted")
         except Exception as error:  # a failing cell is data, not a crash
             outcome = CellOutcome(FAILED, error=_one_line(error),
@@ -96,16 +103,16 @@ def _one_line(error: BaseException) -> str:
 
 
 @contextlib.contextmanager
-def _one_thread():
-    """Several cells share the cores: each uses one torch and one BLAS thread (more threads
-    fighting for two cores are many times slower)."""
+def _threads(threads: int):
+    """Several cells share the cores: each uses ``threads`` torch and BLAS threads, one by
+    default (more threads fighting for two cores are many times slower)."""
     import torch
     from threadpoolctl import threadpool_limits
 
     previous = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     try:
-        with threadpool_limits(limits=1):
+        with threadpool_limits(limits=threads):
             yield
     finally:
         torch.set_num_threads(previous)

@@ -20,7 +20,7 @@ from bcr_torch.running.simulate import Interrupted
 from bcr_torch.storage.output import FolderLock, make_folder, write_text
 from bcr_torch.sweep.aggregate import aggregate
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
-from bcr_torch.sweep.engines import LocalEngine
+from bcr_torch.sweep.engines import LocalEngine, drive
 from bcr_torch.sweep.grid import SweepError, SweepPlan
 
 __all__ = ["SweepReport", "run_sweep"]
@@ -116,19 +116,7 @@ def _run_sweep(plan, out: Path, engine, retries: int, quiet: bool, runner) -> Sw
     try:
         if todo:
             with engine:
-                pending, running = deque(todo), 0
-                try:
-                    while pending or running:
-                        while pending and running < engine.slots:
-                            engine.submit(pending.popleft(), runner)
-                            running += 1
-                        task, outcome = engine.wait()
-                        running -= 1
-                        settle(task, outcome, pending)
-                except KeyboardInterrupt:
-                    interrupted = True
-                    for task, outcome in engine.interrupt():
-                        settle(task, outcome, None)
+                interrupted = drive(engine, deque(todo), runner, settle) == "interrupted"
     finally:
         if bar is not None:
             bar.close()

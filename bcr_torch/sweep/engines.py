@@ -3,8 +3,10 @@
 An engine is a context manager with ``slots`` (how many cells may run at once) and three
 calls: ``submit(task, runner)`` starts a cell, ``wait()`` blocks until one submitted cell ends
 and returns ``(task, outcome)`` with the cell folder already written, and ``interrupt()`` stops
-the running cells after Ctrl-C and returns their outcomes. Retries, skipping finished cells and
-aggregation live in the driver, so every engine behaves the same way.
+the running cells after Ctrl-C and returns their outcomes. :func:`drive` is the one loop over
+them (submit, wait, Ctrl-C), used by ``bcr sweep`` and ``bcr reproduce`` alike; retries,
+skipping finished cells and aggregation live in their callers, so every engine behaves the
+same way.
 
 - :class:`LocalEngine`: a pool of worker processes on this machine, writing cell folders in
   place. A worker that dies is noticed at once (its process sentinel), its cell is reported as
@@ -16,6 +18,7 @@ aggregation live in the driver, so every engine behaves the same way.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -34,10 +37,44 @@ from bcr_torch.sweep.cell import (
     write_tree,
 )
 
-__all__ = ["LocalEngine", "RayEngine", "default_workers"]
+__all__ = ["DIED", "LocalEngine", "RayEngine", "default_workers", "drive"]
 
 # Seconds that running cells get after Ctrl-C to save a checkpoint and report.
 INTERRUPT_GRACE = 60.0
+# How the error of a cell whose worker process died begins.
+DIED = "the worker process died"
+
+
+def drive(engine, pending, runner, settle) -> str | None:
+    """Run the :class:`CellTask` s of ``pending`` (a deque) on ``engine`` (entered), at most
+    ``engine.slots`` at once: the one submit/wait/Ctrl-C loop of every engine's users.
+
+    ``settle(task, outcome, pending)`` takes each outcome; it may append a retry to
+    ``pending``, or return True to stop: the running cells are then interrupted (they save
+    their checkpoints) and no new one starts. Ctrl-C does the same; outcomes gathered while
+    stopping are settled with ``pending`` None.
+
+    Returns:
+        ``"interrupted"`` after Ctrl-C, ``"stopped"`` after ``settle`` asked, None once every
+        task has ended.
+    """
+    running, ending = 0, None
+    try:
+        while pending or running:
+            while pending and running < engine.slots:
+                engine.submit(pending.popleft(), runner)
+                running += 1
+            task, outcome = engine.wait()
+            running -= 1
+            if settle(task, outcome, pending):
+                ending = "stopped"
+                break
+    except KeyboardInterrupt:
+        ending = "interrupted"
+    if ending is not None:
+        for task, outcome in engine.interrupt():
+            settle(task, outcome, None)
+    return ending
 
 
 def default_workers() -> int:
@@ -52,18 +89,21 @@ class LocalEngine:
     """Cells in ``workers`` processes on this machine (default: one per core).
 
     Workers are started with ``spawn`` (a fresh interpreter: no torch state or threads
-    inherited from the driver) and reused from cell to cell; each cell runs with one torch
-    thread. Workers sit in their own process group, so a Ctrl-C in the terminal reaches the
-    driver alone, which then sends one SIGINT to each busy worker: the cell saves its
-    checkpoint and reports, never half a step.
+    inherited from the driver) and reused from cell to cell; each cell runs with ``threads``
+    torch and BLAS threads (default one). Workers sit in their own process group, so a Ctrl-C
+    in the terminal reaches the driver alone, which then sends one SIGINT to each busy worker:
+    the cell saves its checkpoint and reports, never half a step.
     """
 
     name = "local"
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None, threads: int = 1):
         if workers is not None and workers < 1:
             raise InputError(f"workers must be >= 1, got {workers}")
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise InputError(f"threads must be an integer >= 1, got {threads!r}")
         self.slots = workers or default_workers()
+        self.threads = threads
         self._context = get_context("spawn")
         self._idle: list[_Worker] = []
         self._busy: dict[_Worker, CellTask] = {}
@@ -80,11 +120,11 @@ class LocalEngine:
     def submit(self, task: CellTask, runner) -> None:
         worker = self._idle.pop() if self._idle else _Worker(self._context)
         try:
-            worker.conn.send((runner, task))
+            worker.conn.send((runner, task, self.threads))
         except (BrokenPipeError, EOFError, OSError):  # it died while idle: start another
             worker.stop()
             worker = _Worker(self._context)
-            worker.conn.send((runner, task))
+            worker.conn.send((runner, task, self.threads))
         self._busy[worker] = task
 
     def wait(self, timeout: float | None = None) -> tuple[CellTask, CellOutcome] | None:
@@ -104,8 +144,8 @@ class LocalEngine:
         task = self._busy.pop(worker)
         outcome = worker.receive()
         if outcome is None:
-            outcome = CellOutcome(FAILED, error=f"the worker process died ({worker.death()}) "
-                                                "while running the cell")
+            outcome = CellOutcome(FAILED, error=f"{DIED} ({worker.death()}) while running "
+                                                "the cell")
             worker.stop()
         else:
             self._idle.append(worker)
@@ -135,7 +175,11 @@ class _Worker:
         self.conn, child = context.Pipe()
         self.process = context.Process(target=_worker_main, args=(child,), daemon=True,
                                        name="bcr-sweep-worker")
-        self.process.start()
+        # Started with Ctrl-C blocked (the mask is inherited): a terminal's Ctrl-C while it
+        # starts, still in the driver's process group, cannot kill it; it unblocks once in
+        # its own group.
+        with _sigint_blocked():
+            self.process.start()
         child.close()  # the driver keeps one end: the pipe reports EOF when the worker dies
 
     def receive(self) -> CellOutcome | None:
@@ -172,6 +216,8 @@ class _Worker:
 def _worker_main(conn) -> None:
     """A local worker: run the cells the driver sends until it sends ``None`` or goes away."""
     os.setpgrp()  # the terminal's Ctrl-C goes to the driver only; it forwards one SIGINT
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     while True:
         try:
             message = conn.recv()
@@ -181,8 +227,31 @@ def _worker_main(conn) -> None:
             return
         if message is None:
             return
-        runner, task = message
-        conn.send(execute(runner, task, Path(task.folder)))
+        runner, task, threads = message
+        try:
+            outcome = execute(runner, task, Path(task.folder), threads)
+        except KeyboardInterrupt:  # the driver's SIGINT as execute returned: the cell ended
+            outcome = CellOutcome(INTERRUPTED, error="interrupted")
+        # The cell has ended: a late SIGINT (the driver's, sent while it had not yet read the
+        # outcome) must not break the report; the next cell's run takes Ctrl-C again.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            conn.send(outcome)
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@contextlib.contextmanager
+def _sigint_blocked():
+    """SIGINT blocked in this thread for the block (POSIX; a no-op elsewhere)."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class RayEngine:

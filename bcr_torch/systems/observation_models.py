@@ -139,8 +139,8 @@ class DirectCostObservation(FunctionObservation):
 
 
 def _broadcast(a: tuple[int, ...], b: tuple[int, ...]) -> tuple[int, ...]:
-    """``torch.broadcast_shapes(a, b)`` in plain Python: torch's costs about 45 us a call,
-    and the UKF's cost model broadcasts at every step."""
+    """``torch.broadcast_shapes(a, b)`` in plain Python: torch's is slow for a call made at
+    every step by the UKF's cost model."""
     width = max(len(a), len(b))
     a, b = (1,) * (width - len(a)) + tuple(a), (1,) * (width - len(b)) + tuple(b)
     if any(x != y and 1 not in (x, y) for x, y in zip(a, b, strict=True)):

@@ -172,7 +172,7 @@ def test_ctrl_c_outside_the_step_loop_is_one_line(monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(experiment, "_preflight", interrupted)
+    monkeypatch.setattr(experiment, "build_experiment", interrupted)
     assert main(["run", "pointmass", "--runs", "2", "--steps", "3", "--quiet"]) == 130
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "run the same command again" in err

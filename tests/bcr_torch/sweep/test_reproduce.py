@@ -17,7 +17,7 @@ import pytest
 from bcr_torch.errors import InputError
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import _finite_or_none
-from bcr_torch.running.reproduce import run_experiments
+from bcr_torch.sweep.reproduce import run_experiments
 
 # Two small experiments, two kinds (indirect and direct), unequal sizes.
 SMALL = {"random-plants": ["runs=3", "steps=60", 'controllers=["ce", "bcr", "oracle"]'],
@@ -174,3 +174,17 @@ def test_a_killed_worker_is_one_line_and_the_others_stop(tmp_path):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "died" in lines[0] and "run the same command again" in lines[0]
     assert not _workers(proc.pid)
+
+
+def test_a_failing_unit_on_a_worker_is_one_error_naming_it(tmp_path):
+    """An experiment that raises on its worker (here: refused by the memory check there)
+    stops the pool and comes back as one ExperimentFailed naming the experiment and the
+    error; nothing of it is half-written."""
+    from bcr_torch.sweep.reproduce import ExperimentFailed
+
+    units = [(load_config("random-plants", ["runs=100", "plant.state_dim=30000"]),
+              tmp_path / "huge"),
+             (load_config("direct-massless", ["runs=2", "steps=40"]), tmp_path / "small")]
+    with pytest.raises(ExperimentFailed, match=r"^random-plants: MemoryRefused: .*n = 30000"):
+        run_experiments(units, jobs=2, quiet=True)
+    assert not (tmp_path / "huge" / "results.json").exists()
