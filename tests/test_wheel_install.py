@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -13,8 +14,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_wheel_install_lists_and_runs_experiments(tmp_path):
     wheels = tmp_path / "wheels"
+    # Built from a copy without build outputs: a stale build/ folder of an earlier layout
+    # would otherwise put files into the wheel that the tree no longer has.
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "*.egg-info", "__pycache__", ".pytest_cache", "results",
+        "runs"))
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-v", "--no-deps",
-                            "--no-build-isolation", "-w", str(wheels), str(ROOT)],
+                            "--no-build-isolation", "-w", str(wheels), str(source)],
                            check=True, capture_output=True, text=True)
     assert "BuildBackendWarning" not in build.stdout + build.stderr  # no folder left out
     (wheel,) = wheels.glob("bcr_torch-*.whl")
@@ -28,9 +35,12 @@ def test_wheel_install_lists_and_runs_experiments(tmp_path):
     # The backends install inside the package: no top-level `inference` to clobber another's.
     assert not any(n.startswith("inference/") for n in names)
     assert "bcr_torch/inference/kalman.py" in names
-    # Every module of every subpackage ships (a subpackage missing from `packages` would not).
+    # Every module of every subpackage ships (a subpackage missing from `packages` would
+    # not), and nothing else: the wheel's modules are the tree's.
     modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "bcr_torch").rglob("*.py")}
-    assert modules <= set(names), sorted(modules - set(names))
+    modules |= {"bcr_torch/" + p.relative_to(ROOT).as_posix()
+                for folder in ("inference", "experiments") for p in (ROOT / folder).rglob("*.py")}
+    assert {n for n in names if n.endswith(".py")} == modules
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     site = Path(subprocess.run([str(venv / "bin" / "python"), "-c",
