@@ -44,8 +44,8 @@ def main(args) -> int:
 
     from bcr_torch.suite.plan import load_suite, plan_suite
     from bcr_torch.suite.scoreboard import write_scoreboard
-    from bcr_torch.sweep.command import _engine
     from bcr_torch.sweep.driver import run_sweep
+    from bcr_torch.sweep.engines import make_engine
     from bcr_torch.sweep.grid import SweepError
     from bcr_torch.sweep.spec import ENGINES, SweepSpec
 
@@ -67,8 +67,9 @@ def main(args) -> int:
     for entry in skipped:
         print(f"bcr: {entry['system']} x {entry['regime']} left out: {entry['reason']}",
               file=sys.stderr)
-    engine = _engine(SweepSpec(plan.experiment, [], args.out, engine=args.engine,
-                               workers=args.workers, address=args.address))
+    flags = SweepSpec(plan.experiment, [], args.out, engine=args.engine, workers=args.workers,
+                      address=args.address)  # the sweep's checks of these flags
+    engine = make_engine(flags.engine, flags.workers, flags.address)
     report = run_sweep(plan, args.out, engine, args.retries, quiet=args.quiet)
     rows = write_scoreboard(Path(args.out), plan.to_dict(), spec.description or spec.name,
                             skipped, spec.quick)

@@ -45,7 +45,9 @@ def main(args) -> int:
     from bcr_torch.sweep.spec import spec_from_args
 
     spec = spec_from_args(args)
-    engine = _engine(spec)
+    from bcr_torch.sweep.engines import make_engine
+
+    engine = make_engine(spec.engine, spec.workers, spec.address)
     plan = plan_sweep(spec.experiment, spec.axes, spec.seeds, spec.fixed)
     report = run_sweep(plan, spec.out, engine, spec.retries, quiet=args.quiet)
     from bcr_torch.sweep.plots import plot_sweep
@@ -65,19 +67,6 @@ def main(args) -> int:
               file=sys.stderr)
         return 1
     return 0
-
-
-def _engine(spec):
-    from bcr_torch.sweep.engines import LocalEngine, RayEngine
-    from bcr_torch.sweep.grid import SweepError
-
-    if spec.engine == "local":
-        return LocalEngine(spec.workers)
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise SweepError("--engine ray needs Ray: pip install 'bcr-torch[ray]'") from None
-    return RayEngine(spec.address, spec.workers)
 
 
 def _fmt(value, spec: str = ".4g") -> str:

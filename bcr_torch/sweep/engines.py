@@ -37,12 +37,27 @@ from bcr_torch.sweep.cell import (
     write_tree,
 )
 
-__all__ = ["DIED", "LocalEngine", "RayEngine", "default_workers", "drive"]
+__all__ = ["DIED", "LocalEngine", "RayEngine", "default_workers", "drive", "make_engine"]
 
 # Seconds that running cells get after Ctrl-C to save a checkpoint and report.
 INTERRUPT_GRACE = 60.0
 # How the error of a cell whose worker process died begins.
 DIED = "the worker process died"
+
+
+def make_engine(name: str, workers: int | None = None, address: str | None = None):
+    """The engine called ``name`` (``local`` or ``ray``, as ``--engine`` names them)."""
+    if name == "local":
+        return LocalEngine(workers)
+    if name != "ray":
+        raise InputError(f"--engine must be local or ray, got {name!r}")
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        from bcr_torch.sweep.grid import SweepError
+
+        raise SweepError("--engine ray needs Ray: pip install 'bcr-torch[ray]'") from None
+    return RayEngine(address, workers)
 
 
 def drive(engine, pending, runner, settle) -> str | None:
