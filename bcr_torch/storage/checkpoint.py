@@ -10,7 +10,9 @@ A checkpoint folder holds
 
 Every file is written atomically (:func:`~bcr_torch.storage.output.atomic_path`) and loaded with
 ``torch.load(weights_only=True)``: plain tensors, numbers and strings only, so a file placed in
-the folder cannot run code.
+the folder cannot run code. A torch file is a zip archive with a CRC-32 of every member, which
+``torch.load`` does not check: the CRCs are verified first, so a flipped bit in a state or a
+chunk counts as damage (one warning line; the previous state is used), never as data.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import re
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -65,10 +68,8 @@ class CheckpointStore:
         if t > self._saved_until:
             a, b = self._saved_until, t
             chunk = {k: steps[k][a:b].clone() for k in self.step_fields}
-            with atomic_path(self.folder / f"chunk_{a:09d}_{b:09d}.pt") as tmp:
-                torch.save(chunk, tmp)
-        with atomic_path(self.folder / f"state_{t:09d}.pt") as tmp:
-            torch.save({"t": t, **state}, tmp)
+            _save(chunk, self.folder / f"chunk_{a:09d}_{b:09d}.pt")
+        _save({"t": t, **state}, self.folder / f"state_{t:09d}.pt")
         self._saved_until = t
         for old in self._states()[:-_KEEP_STATES]:
             old[1].unlink(missing_ok=True)
@@ -148,7 +149,22 @@ class CheckpointStore:
             raise ValueError(f"the records of steps {done}-{t} are missing")
 
 
+def _save(data: dict, path: Path) -> None:
+    """``torch.save`` atomically; a failed write (a full disk: torch raises RuntimeError) is
+    an OutputError naming the file."""
+    with atomic_path(path) as tmp:
+        try:
+            torch.save(data, tmp)
+        except RuntimeError as error:
+            first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise OutputError(f"cannot write checkpoint {path}: {first[:200]}") from None
+
+
 def _load(path: Path) -> dict:
+    with zipfile.ZipFile(path) as archive:  # torch.load reads past a bad CRC: check them
+        damaged = archive.testzip()
+    if damaged is not None:
+        raise ValueError(f"checksum mismatch in {path.name}")
     data = torch.load(path, weights_only=True)
     if not isinstance(data, dict):
         raise ValueError(f"holds a {type(data).__name__}, not a dict")

@@ -67,8 +67,11 @@ class FolderLock:
         if held:
             held[0] += 1
             return self
-        try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        if self.path.is_symlink():  # opening it would empty whatever file it points to
+            raise OutputError(f"cannot lock --out folder {str(self.folder)!r}: its lock file "
+                              f"{LOCK_NAME} is a symbolic link; remove it")
+        try:  # O_NOFOLLOW: a link placed after the check is refused too, never followed
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as error:
             raise OutputError(f"cannot lock --out folder {str(self.folder)!r}: "
                               f"{error.strerror or error}") from None
@@ -114,10 +117,16 @@ def atomic_path(path: str | Path):
     path = Path(path)
     tmp = path.with_name(f"{_TMP_MARK}{os.getpid()}-{path.name}")
     try:
+        if tmp.is_symlink():  # writing through it would write outside the folder
+            tmp.unlink()
         yield tmp
         with open(tmp, "rb+") as handle:  # data on disk before the rename makes it visible
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except OutputError:  # already one line naming the file (an OSError itself)
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     except OSError as error:
         with contextlib.suppress(OSError):
             tmp.unlink()

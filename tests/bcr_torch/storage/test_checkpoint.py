@@ -86,6 +86,27 @@ def test_a_broken_newest_state_falls_back_to_the_previous_one(setup, tmp_path, d
     assert resumed_at == 20 and _same(trace, setup[2])
 
 
+@pytest.mark.parametrize("name", ["state_000000030.pt", "chunk_000000020_000000030.pt"])
+def test_a_flipped_bit_in_a_tensor_is_damage_not_data(setup, tmp_path, name):
+    """One bit flipped inside a stored tensor leaves a file torch.load reads without a word;
+    the zip member's CRC-32 catches it: one warning, the previous state, the numbers of an
+    uninterrupted run."""
+    import zipfile
+
+    _interrupted(setup, tmp_path / "ck")
+    path = tmp_path / "ck" / name
+    with zipfile.ZipFile(path) as archive:  # the largest member: a tensor's bytes
+        member = max(archive.infolist(), key=lambda info: info.file_size)
+    data = bytearray(path.read_bytes())
+    start = member.header_offset + 30 + len(member.filename.encode()) + len(member.extra)
+    data[start + member.file_size // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    torch.load(path, weights_only=True)  # loads: the damage is silent without the check
+    with pytest.warns(UserWarning, match=f"is broken .ValueError: checksum mismatch in {name}"):
+        trace, resumed_at = _resume(setup, tmp_path / "ck")
+    assert resumed_at == 20 and _same(trace, setup[2])
+
+
 def test_a_broken_chunk_falls_back_to_a_state_before_it(setup, tmp_path):
     _interrupted(setup, tmp_path / "ck")
     (tmp_path / "ck" / "chunk_000000020_000000030.pt").write_bytes(b"broken")

@@ -247,3 +247,45 @@ def test_a_flipped_byte_in_a_stored_trace_member_is_reported(tmp_path, capsys):
     assert main(argv) == 0
     assert "trace_bcr.npz is broken" in capsys.readouterr().err
     assert _results(out) == expected
+
+
+def test_a_lock_file_that_is_a_symlink_is_refused_not_followed(tmp_path):
+    """A ``.bcr.lock`` linking to a file elsewhere must not get that file emptied."""
+    from bcr_torch.storage.output import LOCK_NAME
+
+    elsewhere = tmp_path / "precious.txt"
+    elsewhere.write_text("keep me\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / LOCK_NAME).symlink_to(elsewhere)
+    with pytest.raises(OutputError, match="is a symbolic link"), FolderLock(out):
+        pass
+    assert elsewhere.read_text() == "keep me\n"
+
+
+def test_a_temporary_name_that_is_a_symlink_is_not_written_through(tmp_path):
+    from bcr_torch.storage.output import write_text
+
+    elsewhere = tmp_path / "precious.txt"
+    elsewhere.write_text("keep me\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / f".tmp-{os.getpid()}-results.json").symlink_to(elsewhere)
+    write_text(out / "results.json", "{}")
+    assert elsewhere.read_text() == "keep me\n" and (out / "results.json").read_text() == "{}"
+
+
+def test_a_checkpoint_write_that_torch_fails_is_one_output_error(tmp_path, monkeypatch):
+    """torch.save reports a full disk as RuntimeError (its stream writer), not OSError."""
+    import torch
+
+    from bcr_torch.storage import checkpoint
+
+    def full_disk(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 64")
+
+    monkeypatch.setattr(checkpoint.torch, "save", full_disk)
+    store = checkpoint.CheckpointStore(tmp_path / "ck", ("cost",))
+    with pytest.raises(OutputError, match=r"^cannot write checkpoint \S*chunk_000000000_000000001.pt: \[enforce"):
+        store.save(1, {"x": 1}, {"cost": torch.zeros(1)})
+    assert not any(p.name.startswith(".tmp-") for p in (tmp_path / "ck").iterdir())
