@@ -101,7 +101,7 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
     ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
     controller.start(task, ctrl_gen)
     trace = Trace.empty(steps, task)
-    optimal = task.optimal.K
+    optimal = _reference_gain(task)
     x = task.initial_states(plant_gen)
     start = 0
     store = CheckpointStore(checkpoint_path, Trace.STEP_FIELDS) if checkpoint_path else None
@@ -147,7 +147,7 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
         for t in range(start, steps):
             if switch is not None and t == max(switch, start):  # the plant changes (or had)
                 now = task.after_switch()
-                plant, optimal = now.plant, now.optimal.K
+                plant, optimal = now.plant, _reference_gain(now)
                 expected = _ExpectedCost(now) if expected is not None else None
                 controller.plant_switched(now)
             u, gain = controller.act(x)
@@ -299,6 +299,15 @@ class _ExpectedCost:
                                             gain[i], self.noise[i])
             self.gain[i] = gain[i]
         return self.value.clone()
+
+
+def _reference_gain(task) -> torch.Tensor:
+    """L* of the true plants, NaN in the runs whose DARE failed: their gain error is then NaN,
+    never a distance to a gain that is not the optimum."""
+    solution = task.optimal
+    if bool(solution.ok.all()):
+        return solution.K
+    return torch.where(solution.ok[..., None, None], solution.K, torch.nan)
 
 
 def _record(trace: Trace, t: int, gain, optimal, cost, x, controller, all_live: bool) -> None:

@@ -28,7 +28,8 @@ class Trace:
     """Per-step records of one controller, `(T, ...)` with T the number of steps after priming.
 
     Attributes:
-        gain_error: `(T, B)` mean over gain entries of ``|L_t - L*|``.
+        gain_error: `(T, B)` mean over gain entries of ``|L_t - L*|`` (NaN in a run whose
+            reference L*, the true plant's DARE, failed).
         cost: `(T, B)` stage cost ``x'Qx + u'Ru`` (without observation noise).
         expected_cost: `(T, B)` J(L_t), the stationary average cost of the true plant under
             the executed gain (:func:`~bcr_torch.control.metrics.stationary_cost`); NaN where the

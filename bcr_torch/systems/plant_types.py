@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from bcr_torch.control.stabilizability import unstabilisable_modes
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.inference._registry import Registry
 from bcr_torch.systems.catalogue import SYSTEMS, System
@@ -132,7 +133,19 @@ def _linear_matrices(p: PlantConfig) -> tuple[torch.Tensor, torch.Tensor, torch.
 
 
 def _check_linear(p: PlantConfig) -> None:
-    _linear_matrices(p)
+    F, G, _ = _linear_matrices(p)
+    _check_stabilisable(p.type, F, G)
+
+
+def _check_stabilisable(name: str, F, G) -> None:
+    """A fixed plant that no controller can stabilise is refused at load, naming the mode."""
+    modes = unstabilisable_modes(F, G)
+    if modes:
+        shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}"
+                          for m in modes)
+        raise ConfigError(f"plant ({name}): the mode(s) lambda = {shown} of F cannot be "
+                          "stabilised: |lambda| >= 1 and [lambda I - F, G] loses rank, so no "
+                          "input reaches them and no controller can keep this plant bounded")
 
 
 def _noise_matrix(p: PlantConfig, n: int) -> torch.Tensor | None:
@@ -160,6 +173,7 @@ def _system_type(system: System) -> PlantType:
             raise ConfigError(f"plant.type {system.name!r} has its own F and G; use type = "
                               "\"linear\" to give plant.F and plant.G")
         _noise_matrix(p, matrices.state_dim)
+        _check_stabilisable(system.name, matrices.F, matrices.G)
 
     def build(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
         noise = _noise_matrix(p, matrices.state_dim)

@@ -63,19 +63,37 @@ def test_runs_whose_reference_gain_failed_are_left_out_and_counted():
     assert summarise(_trace(gain_error), window=2)["gain_error"]["mean"] > 1e72
 
 
-def test_an_unstabilizable_true_plant_is_flagged_not_scored(tmp_path, capsys):
-    import json
-
+def test_an_unstabilizable_fixed_plant_is_refused_in_one_line(tmp_path, capsys):
+    """A fixed plant no controller can stabilise never runs (random plants keep their per-run
+    flag: test_runs_whose_reference_gain_failed_are_left_out_and_counted)."""
     from bcr_torch.cli import main
     from tests.bcr_torch.helpers import linear_plant_config
 
     config = linear_plant_config(tmp_path, "unstab", "[[1.2, 0.0], [0.0, 0.5]]",
                                  "[[0.0], [1.0]]", runs=3, steps=20, controllers='["ce", "bcr"]')
-    assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 0
-    err = capsys.readouterr().err
-    assert "reference gain L*" in err and "failed in 3 of 3" in err
-    res = json.loads((tmp_path / "r" / "results.json").read_text())["controllers"]
-    assert res["bcr"]["reference_failed"] == 3 and res["bcr"]["gain_error"]["mean"] is None
+    assert main(["run", str(config), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "lambda = 1.2 of F cannot be stabilised" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_run_whose_reference_failed_has_no_gain_error():
+    """Through the API a batch may hold a plant without a stabilising L*: its gain error is
+    NaN (not a distance to a failed solve), the other runs' are as alone."""
+    from bcr_torch.controllers import Oracle
+    from bcr_torch.running.simulate import simulate
+    from bcr_torch.systems.plants import LinearGaussianPlant
+    from bcr_torch.systems.tasks import LQTask
+
+    f64 = torch.float64
+    F = torch.tensor([[[0.9]], [[1.2]]], dtype=f64)
+    G = torch.tensor([[[1.0]], [[0.0]]], dtype=f64)  # run 1: no input reaches the mode
+    task = LQTask(LinearGaussianPlant(F, G, 0.01 * torch.eye(1, dtype=f64)),
+                  torch.eye(1, dtype=f64), torch.eye(1, dtype=f64), num_runs=2)
+    assert task.optimal.ok.tolist() == [True, False]
+    trace = simulate(task, Oracle(), 10, seed=0, progress=False)
+    assert bool(trace.gain_error[:, 1].isnan().all())
+    assert bool((trace.gain_error[:, 0] == 0).all())  # the oracle acts with L* itself
 
 
 def test_config_json_is_strict_json_and_resumes(tmp_path):

@@ -286,6 +286,7 @@ def test_a_checkpoint_write_that_torch_fails_is_one_output_error(tmp_path, monke
 
     monkeypatch.setattr(checkpoint.torch, "save", full_disk)
     store = checkpoint.CheckpointStore(tmp_path / "ck", ("cost",))
-    with pytest.raises(OutputError, match=r"^cannot write checkpoint \S*chunk_000000000_000000001.pt: \[enforce"):
+    with pytest.raises(OutputError, match=r"^cannot write checkpoint "
+                                          r"\S*chunk_000000000_000000001.pt: \[enforce"):
         store.save(1, {"x": 1}, {"cost": torch.zeros(1)})
     assert not any(p.name.startswith(".tmp-") for p in (tmp_path / "ck").iterdir())

@@ -1,0 +1,31 @@
+"""Whether a fixed linear plant can be stabilised at all: the Popov-Belevitch-Hautus test.
+
+``x' = F x + G u`` is stabilisable iff ``rank [lambda I - F, G] = n`` for every eigenvalue
+``lambda`` of F with ``|lambda| >= 1``: a mode on or outside the unit circle that the input
+cannot reach grows (or stays) whatever the controller does. Used where a config fixes the
+plant, so that such a plant is refused when the config loads instead of running every
+controller into tables of NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["unstabilisable_modes"]
+
+
+def unstabilisable_modes(F, G, rtol: float = 1e-9) -> list[complex]:
+    """The eigenvalues of ``F`` `(n, n)` with ``|lambda| >= 1`` that ``G`` `(n, m)` cannot
+    reach: ``[lambda I - F, G]`` has a singular value below ``rtol`` times its norm (its
+    rank is short). Empty for a stabilisable pair."""
+    F, G = np.asarray(F, dtype=np.float64), np.asarray(G, dtype=np.float64)
+    n = F.shape[0]
+    scale = max(np.linalg.norm(F, 2), np.linalg.norm(G, 2) if G.size else 0.0, 1.0)
+    bad = []
+    for lam in np.linalg.eigvals(F):
+        if abs(lam) < 1 - 1e-12:
+            continue  # a stable mode decays on its own
+        pencil = np.concatenate([lam * np.eye(n) - F, G.astype(complex)], axis=1)
+        if np.linalg.svd(pencil, compute_uv=False)[-1] <= rtol * scale:
+            bad.append(complex(lam))
+    return bad
