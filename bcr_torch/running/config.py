@@ -377,7 +377,11 @@ def _check_type(name: str, value, hint):
     for option in options:
         base = typing.get_origin(option) or option
         if base is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
+            try:
+                return float(value)
+            except OverflowError:  # a 400-digit integer
+                raise ConfigError(f"{name} must be a number a float can hold, got an integer "
+                                  f"of {len(str(abs(value)))} digits") from None
         if base is int and isinstance(value, int) and not isinstance(value, bool):
             return value
         if base in (str, bool, list, dict) and isinstance(value, base):
@@ -416,6 +420,8 @@ def parse_override(text: str) -> tuple[list[str], object]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise ConfigError(f"--set {key.strip()}: the value nests too deeply") from None
     return key.strip().split("."), value
 
 
@@ -435,6 +441,12 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
         data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"malformed TOML in {path}: {error}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise ConfigError(f"malformed TOML in {path}: arrays or tables nest too deeply") \
+            from None
+    except OSError as error:
+        raise ConfigError(f"cannot read config file {str(path)!r}: "
+                          f"{error.strerror or error}") from None
     return config_from_data(data, overrides)
 
 

@@ -329,6 +329,9 @@ def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet:
     simulated, resuming from its checkpoint folder where one is good (True)."""
     cfg, task = built.config, built.task
     trace_file = out / f"trace_{key}.npz" if out else None
+    if trace_file and (trace_file.is_dir() or trace_file.is_symlink()):
+        raise OutputError(f"{trace_file} is a folder or a link, not a trace file; remove it and "
+                          "run the same command again")
     if trace_file and trace_file.exists():
         try:
             return load_trace(trace_file, cfg.steps, cfg.runs), False

@@ -35,9 +35,9 @@ class FolderBusy(InputError):
 def make_folder(folder: str | Path) -> Path:
     """Create ``folder`` (and parents) or raise :class:`OutputError` in one line."""
     folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
-        raise OutputError(f"--out {str(folder)!r} is a file, not a folder")
     try:
+        if folder.exists() and not folder.is_dir():
+            raise OutputError(f"--out {str(folder)!r} is a file, not a folder")
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise OutputError(f"cannot create --out folder {str(folder)!r}: "

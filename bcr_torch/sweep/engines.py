@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import time
 from multiprocessing import connection as mp_connection
 from multiprocessing import get_context
@@ -300,7 +301,14 @@ class RayEngine:
 
         if not ray.is_initialized():
             if self.address:
-                ray.init(address=self.address)
+                _check_reachable(self.address)
+                try:
+                    ray.init(address=self.address)
+                except Exception as error:  # ConnectionError (no cluster), ValueError, ...
+                    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+                    raise InputError(f"--address {self.address}: cannot join a Ray cluster "
+                                     f"({first[:200]}); start one with `ray start --head` or "
+                                     "leave --address out for a local instance") from None
             else:
                 ray.init(num_cpus=self.workers or default_workers(), include_dashboard=False)
             self._started = True
@@ -363,6 +371,23 @@ class RayEngine:
             ended.append((task, CellOutcome(INTERRUPTED, error="stopped after Ctrl-C")))
         self._refs.clear()
         return ended
+
+
+CONNECT_TIMEOUT = 10.0  # seconds to reach a cluster's HOST:PORT before giving up
+
+
+def _check_reachable(address: str) -> None:
+    """A ``HOST:PORT`` address that does not answer is one line within CONNECT_TIMEOUT, not
+    ``ray.init`` waiting minutes for a head node that is not there."""
+    if address == "auto" or "://" in address:
+        return  # Ray resolves these itself (and fails fast when nothing is running)
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), CONNECT_TIMEOUT).close()
+    except (OSError, ValueError) as error:
+        raise InputError(f"--address {address}: no Ray cluster answers there "
+                         f"({getattr(error, 'strerror', None) or error}); expected HOST:PORT of "
+                         "a head node started with `ray start --head`") from None
 
 
 def _portable_cell(runner, task: CellTask, files: dict[str, bytes]) -> CellOutcome:

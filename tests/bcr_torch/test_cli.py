@@ -1,6 +1,7 @@
 """The ``bcr`` CLI as a user meets it: listing, a tiny run with results, resume, bad input."""
 
 import json
+import time
 
 import pytest
 
@@ -204,3 +205,48 @@ def test_a_particle_count_does_not_leak_into_svi(capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "backend 'svi' has no option 'num_particles'" in err and "elbo_draws" in err
+
+
+def _one_line_error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("bcr: error: "), err
+    return err
+
+
+def test_a_huge_integer_and_a_deep_nesting_are_one_line(tmp_path, capsys):
+    huge = "9" * 400
+    err = _one_line_error(capsys, ["run", "pointmass", "--set", f"plant.mass={huge}"])
+    assert "plant.mass must be a number a float can hold" in err
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 3000 + "]" * 3000 + "\n")
+    assert "nest too deeply" in _one_line_error(capsys, ["run", str(deep)])
+    assert "nests too deeply" in _one_line_error(
+        capsys, ["run", "pointmass", "--set", "x=" + "[" * 3000 + "]" * 3000])
+
+
+def test_a_path_component_too_long_is_one_line(tmp_path, capsys):
+    err = _one_line_error(capsys, ["run", "pointmass", "--runs", "2", "--steps", "3",
+                                   "--out", str(tmp_path / ("a" * 300))])
+    assert "cannot create --out folder" in err and "too long" in err
+
+
+def test_a_trace_replaced_by_a_folder_is_one_line(tmp_path, capsys):
+    args = ["run", "pointmass", "--runs", "2", "--steps", "5", "--quiet", "--controllers",
+            "ce", "--out", str(tmp_path / "r")]
+    assert main(args) == 0
+    capsys.readouterr()
+    (tmp_path / "r" / "trace_ce.npz").unlink()
+    (tmp_path / "r" / "trace_ce.npz").mkdir()
+    assert "is a folder or a link, not a trace file" in _one_line_error(capsys, args)
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:1", "auto"])
+def test_a_ray_address_without_a_cluster_is_one_line(address, tmp_path, capsys):
+    pytest.importorskip("ray")
+    start = time.perf_counter()
+    err = _one_line_error(capsys, ["sweep", "pointmass", "--seeds", "0", "--set", "runs=2",
+                                   "--set", "steps=3", "--engine", "ray", "--address", address,
+                                   "--out", str(tmp_path / "s"), "--quiet"])
+    assert f"--address {address}:" in err
+    assert time.perf_counter() - start < 60  # not ray.init's minutes of waiting
