@@ -20,7 +20,7 @@ from scipy import stats
 
 from bcr_torch.storage.output import write_text
 
-__all__ = ["METRICS", "aggregate", "cell_rows", "seed_stats"]
+__all__ = ["METRICS", "aggregate", "cell_results_problem", "cell_rows", "seed_stats"]
 
 # Column -> path into a controller's entry of results.json.
 METRICS = {
@@ -44,6 +44,22 @@ def _metric(entry: dict, path: tuple[str, ...]):
     return math.nan if entry is None else entry  # null in results.json is NaN
 
 
+def cell_results_problem(path: Path, controllers: list[str]) -> str | None:
+    """What is wrong with a cell's ``results.json`` (unreadable, not the results of an
+    experiment, or missing a planned controller), or None when it can be trusted."""
+    try:
+        results = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as error:
+        return f"is unreadable ({type(error).__name__})"
+    entries = results.get("controllers") if isinstance(results, dict) else None
+    if not isinstance(entries, dict) or not all(isinstance(e, dict) for e in entries.values()):
+        return "holds no controller results"
+    missing = [key for key in controllers if key not in entries]
+    if missing or not entries:
+        return f"lacks the planned controller(s) {', '.join(missing) or '(any)'}"
+    return None
+
+
 def cell_rows(out: Path, cells: list[dict]) -> list[dict]:
     """One row per finished cell and controller, in plan order.
 
@@ -59,8 +75,8 @@ def cell_rows(out: Path, cells: list[dict]) -> list[dict]:
     rows = []
     for cell in cells:
         path = Path(out) / "cells" / cell["id"] / "results.json"
-        if not path.exists():
-            continue
+        if not path.exists() or cell_results_problem(path, []):
+            continue  # not finished (a bad file is rerun by the driver)
         results = json.loads(path.read_text())
         for key, entry in results["controllers"].items():
             row = {"controller": key, "seed": cell["seed"]}
@@ -149,7 +165,10 @@ def aggregate(out: Path, plan: dict, failures: list[dict] = ()) -> dict:
     rows = cell_rows(out, plan["cells"])
     write_text(out / "sweep.csv", _csv_text(rows, keys))
     metrics = [m for m in METRICS if m not in OPTIONAL or any(r[m] is not None for r in rows)]
-    controllers = [c for c in plan["controllers"] if any(r["controller"] == c for r in rows)]
+    # The plan's controllers first, then any a grid over `controllers` added, in row order.
+    seen = list(dict.fromkeys(r["controller"] for r in rows))
+    controllers = [c for c in plan["controllers"] if c in seen]
+    controllers += [c for c in seen if c not in controllers]
     values = {axis["key"]: dict(zip(axis["labels"], axis["values"], strict=True))
               for axis in plan["axes"]}
     groups = []

@@ -18,7 +18,7 @@ from bcr_torch.running.config import config_from_json
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.simulate import Interrupted
 from bcr_torch.storage.output import FolderLock, make_folder, write_text
-from bcr_torch.sweep.aggregate import aggregate
+from bcr_torch.sweep.aggregate import aggregate, cell_results_problem
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
 from bcr_torch.sweep.engines import LocalEngine, drive
 from bcr_torch.sweep.grid import SweepError, SweepPlan
@@ -145,7 +145,14 @@ def _finished(folder: Path, config: dict) -> bool:
     if not same and others:
         raise SweepError(f"{folder} holds a run of a different config than this sweep plans for "
                          "it; use another --out or delete that cell folder")
-    return same and (folder / "results.json").exists()
+    if not (same and (folder / "results.json").exists()):
+        return False
+    problem = cell_results_problem(folder / "results.json", config.get("controllers", []))
+    if problem:  # rerun: its traces and checkpoints are reused, its results rewritten
+        warnings.warn(f"{folder / 'results.json'} {problem}; the cell is run again",
+                      stacklevel=3)
+        return False
+    return True
 
 
 def _progress(total: int, initial: int, quiet: bool):

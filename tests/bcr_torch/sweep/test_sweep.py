@@ -278,3 +278,41 @@ def test_a_second_driver_on_the_same_sweep_folder_is_refused(tmp_path):
         holder.kill()
         holder.wait()
     assert not (folder / "cells").exists()  # refused before any cell ran
+
+
+@pytest.mark.parametrize("damage", ["truncated", "no controllers", "a controller missing"])
+def test_a_damaged_cell_result_is_rerun_not_trusted(local_sweep, tmp_path, damage):
+    """A cell whose results.json is truncated or lacks a planned controller is run again
+    (from its traces: the same numbers), with one warning; the summary is then whole."""
+    import shutil
+
+    out = tmp_path / "sweep"
+    shutil.copytree(local_sweep[0], out)
+    plan = _plan()
+    cell = plan.cells[1]
+    path = out / "cells" / cell.id / "results.json"
+    good = _results(path.parent)
+    text = path.read_text()
+    broken = json.loads(text)
+    if damage == "truncated":
+        path.write_text(text[: len(text) // 2])
+    elif damage == "no controllers":
+        path.write_text(json.dumps({**broken, "controllers": {}}))
+    else:
+        broken["controllers"].pop("bcr")
+        path.write_text(json.dumps(broken))
+    with pytest.warns(UserWarning, match="the cell is run again"):
+        report = run_sweep(plan, out, LocalEngine(workers=1), quiet=True)
+    assert report.ran == [cell.id] and not report.failed
+    assert _results(path.parent) == good
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cells"]["finished"] == len(plan.cells)
+
+
+def test_a_grid_over_controllers_reaches_the_summary(tmp_path):
+    plan = plan_sweep("random-plants", [parse_grid('controllers=["bcr"],["ce"]')],
+                      parse_seeds("0"), ["runs=2", "steps=10"])
+    report = run_sweep(plan, tmp_path, LocalEngine(workers=1), quiet=True)
+    assert report.summary["controllers"] == ["bcr", "ce"]
+    rows = (tmp_path / "sweep.csv").read_text().splitlines()[1:]
+    assert sorted(row.split(",")[0] for row in rows) == ["bcr", "ce"]
