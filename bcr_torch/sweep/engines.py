@@ -22,6 +22,7 @@ import contextlib
 import os
 import signal
 import socket
+import threading
 import time
 from multiprocessing import connection as mp_connection
 from multiprocessing import get_context
@@ -229,17 +230,35 @@ class _Worker:
         self.conn.close()
 
 
+# A worker whose driver died (kill -9, SIGTERM) stops its cell like a Ctrl-C (the checkpoint is
+# saved) and exits; it checks this often, and gives the cell this long to save.
+ORPHAN_POLL, ORPHAN_GRACE = 0.5, 30.0
+
+
+def _exit_when_orphaned(driver: int) -> None:
+    """Watch the parent (a daemon thread): once it is gone, Ctrl-C this process (again every
+    few seconds: one that lands in an import can be lost), then exit."""
+    while os.getppid() == driver:
+        time.sleep(ORPHAN_POLL)
+    deadline = time.monotonic() + ORPHAN_GRACE
+    while time.monotonic() < deadline:
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+        time.sleep(2.0)
+    os._exit(1)  # the cell did not stop in time; its last checkpoint stays
+
+
 def _worker_main(conn) -> None:
     """A local worker: run the cells the driver sends until it sends ``None`` or goes away."""
     os.setpgrp()  # the terminal's Ctrl-C goes to the driver only; it forwards one SIGINT
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True).start()
     while True:
         try:
             message = conn.recv()
         except KeyboardInterrupt:  # the driver's SIGINT arrived just after the cell ended
             continue
-        except EOFError:
+        except (EOFError, OSError):  # the driver is gone
             return
         if message is None:
             return
@@ -253,6 +272,8 @@ def _worker_main(conn) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             conn.send(outcome)
+        except OSError:  # BrokenPipeError: the driver is gone; nothing to report to
+            return
         finally:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 

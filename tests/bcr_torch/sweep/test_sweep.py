@@ -8,6 +8,7 @@ seconds; most of their time is worker start-up.
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -316,3 +317,79 @@ def test_a_grid_over_controllers_reaches_the_summary(tmp_path):
     assert report.summary["controllers"] == ["bcr", "ce"]
     rows = (tmp_path / "sweep.csv").read_text().splitlines()[1:]
     assert sorted(row.split(",")[0] for row in rows) == ["bcr", "ce"]
+
+
+def _children(parent: int) -> list[int]:
+    """The pids of ``parent``'s spawned worker processes (from /proc)."""
+    from pathlib import Path
+
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            command = (entry / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and b"spawn_main" in command and b"resource_tracker" not in command:
+            found.append(int(entry.name))
+    return found
+
+
+def _states(pids) -> str:
+    from pathlib import Path
+
+    lines = []
+    for pid in pids:
+        try:
+            status = Path(f"/proc/{pid}/status").read_text().splitlines()
+            threads = [(Path(t, "comm").read_text().strip(), Path(t, "wchan").read_text())
+                       for t in Path(f"/proc/{pid}/task").iterdir()]
+        except OSError:
+            continue
+        keep = [s for s in status if s.startswith(("State", "PPid", "SigPnd", "ShdPnd",
+                                                   "SigBlk", "SigIgn", "SigCgt"))]
+        lines.append(f"{pid}: {' '.join(keep)} threads {threads}")
+    return "; ".join(lines)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs /proc")
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_workers_exit_when_their_driver_dies(tmp_path, how):
+    """A killed driver leaves no worker behind holding a cell's lock: the workers notice
+    within seconds (their cells would run for minutes), save their checkpoints and exit, so a
+    rerun finds no busy cell."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from bcr_torch.storage.output import FolderLock
+
+    out = tmp_path / "sweep"
+    argv = [sys.executable, "-m", "bcr_torch.cli", "sweep", "random-plants", "--seeds", "0-1",
+            "--set", "runs=3", "--set", "steps=500000", "--set", "checkpoint_every=25",
+            "--set", 'controllers=["bcr"]', "--workers", "2", "--quiet", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])}
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:  # a file: no pipe left unread once the driver is gone
+        driver = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
+    deadline = time.time() + 120
+    while sum(any(cell.glob("checkpoint_*/state_*")) for cell in out.glob("cells/*")) < 2:
+        assert driver.poll() is None and time.time() < deadline, log.read_text()
+        time.sleep(0.05)
+    workers = _children(driver.pid)
+    assert len(workers) == 2
+    driver.send_signal(getattr(signal, how))
+    driver.wait(timeout=30)
+    deadline = time.time() + 20
+    while any(os.path.exists(f"/proc/{pid}") and
+              Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+              for pid in workers):
+        assert time.time() < deadline, f"a worker outlived its driver: {_states(workers)}"
+        time.sleep(0.1)
+    for cell in out.glob("cells/*"):
+        with FolderLock(cell):  # free: no orphan holds it
+            assert any(cell.glob("checkpoint_bcr/state_*.pt"))
