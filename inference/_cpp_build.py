@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import os
+import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -25,13 +27,33 @@ import torch
 __all__ = ["CHOICES", "CompiledKernel", "build_and_load", "cache_dir", "warn_once"]
 
 
+CFLAGS = ("-O3",)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiler_identity() -> str:
+    """The C++ compiler torch would use (``$CXX`` or ``c++``) and its version line."""
+    compiler = os.environ.get("CXX", "c++")
+    try:
+        version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
+                                 timeout=30).stdout.splitlines()[:1]
+    except (OSError, subprocess.SubprocessError):
+        version = ["(not found)"]
+    return f"{compiler} {' '.join(version)}"
+
+
 def cache_dir(source: Path, prefix: str) -> Path:
-    """The build folder of ``source`` for this torch and Python, ``<cache>/<prefix>-...``."""
+    """The build folder of ``source`` for this torch and Python, ``<cache>/<prefix>-...``;
+    its hash covers the source, the flags, the compiler and torch's exact build, so a
+    library built another way is never loaded."""
     root = os.environ.get("BCR_TORCH_CACHE")
     if root is None:
         xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
         root = os.path.join(xdg, "bcr-torch")
-    digest = hashlib.sha256(source.read_bytes()).hexdigest()[:12]
+    key = b"\0".join([source.read_bytes(), " ".join(CFLAGS).encode(),
+                      _compiler_identity().encode(),
+                      str(getattr(torch.version, "git_version", "")).encode()])
+    digest = hashlib.sha256(key).hexdigest()[:12]
     py = f"py{sys.version_info.major}{sys.version_info.minor}"
     return Path(root) / f"{prefix}-torch{torch.__version__}-{py}-{digest}"
 
@@ -52,7 +74,7 @@ def build_and_load(name: str, source: Path, build: Path, verbose: bool = False) 
                 from torch.utils.cpp_extension import load as cpp_load
 
                 cpp_load(name=name, sources=[str(source)], build_directory=str(build),
-                         extra_cflags=["-O3"], is_python_module=False, verbose=verbose)
+                         extra_cflags=list(CFLAGS), is_python_module=False, verbose=verbose)
                 done.write_text(f"{name} built for torch {torch.__version__}\n")
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)

@@ -385,3 +385,30 @@ def test_a_neighbours_fallback_leaves_a_runs_draw_bit_equal(kernel):
     for run in (0, 2):
         alone = _kalman_kernel.gaussian_draw(f.mean[run], cov[run], z[run])[0]
         assert torch.equal(draw[run], alone)
+
+
+def test_the_kernel_cache_key_covers_flags_and_compiler(tmp_path, monkeypatch):
+    """A library built with other flags or another compiler is never loaded as this one."""
+    import os
+
+    from bcr_torch.inference import _cpp_build
+
+    source = tmp_path / "k.cpp"
+    source.write_text("// a kernel\n")
+    monkeypatch.setenv("BCR_TORCH_CACHE", str(tmp_path / "cache"))
+    before = os.environ.get("CXX")
+    try:
+        _cpp_build._compiler_identity.cache_clear()
+        plain = _cpp_build.cache_dir(source, "k")
+        os.environ["CXX"] = "another-compiler-that-is-not-here"
+        _cpp_build._compiler_identity.cache_clear()
+        other_compiler = _cpp_build.cache_dir(source, "k")
+        monkeypatch.setattr(_cpp_build, "CFLAGS", ("-O0",))
+        other_flags = _cpp_build.cache_dir(source, "k")
+    finally:
+        if before is None:
+            os.environ.pop("CXX", None)
+        else:
+            os.environ["CXX"] = before
+        _cpp_build._compiler_identity.cache_clear()  # the real compiler for later loads
+    assert len({plain, other_compiler, other_flags}) == 3
