@@ -186,7 +186,7 @@ class Filter(ABC):
         drift_state = {}
         if drift is not None:
             drift_state = drift.initial_state(batch_shape, d, self.dtype, self.device)
-            omega = drift.covariance(drift_state)
+            omega = drift.covariance(drift_state, self.dtype, self.device)
             if not _broadcasts_to(omega.shape[:-2], batch_shape):
                 raise InferenceInputError(
                     f"drift covariance: expected batch dims broadcastable to "
@@ -297,7 +297,8 @@ class Filter(ABC):
     def _commit_step(self, observation, context, mask) -> None:
         """Step every run on canonical inputs, then commit the finite, unmasked runs."""
         drift_state = {k: self._state[k] for k in self._drift_keys()}
-        drift_cov = None if self.drift is None else self.drift.covariance(drift_state)
+        drift_cov = (None if self.drift is None
+                     else self.drift.covariance(drift_state, self.dtype, self.device))
         with torch.no_grad():
             new_state, mean_shift, *known = self._step(self._state, observation, context,
                                                        drift_cov)
