@@ -186,7 +186,7 @@ class Filter(ABC):
         drift_state = {}
         if drift is not None:
             drift_state = drift.initial_state(batch_shape, d, self.dtype, self.device)
-            omega = drift.covariance(drift_state, self.dtype, self.device)
+            omega = self._drift_covariance(drift_state)
             if not _broadcasts_to(omega.shape[:-2], batch_shape):
                 raise InferenceInputError(
                     f"drift covariance: expected batch dims broadcastable to "
@@ -294,11 +294,22 @@ class Filter(ABC):
                 context = torch.where(mask[..., None], context, 0.0)
         self._commit_step(observation, context, mask)
 
+    def _drift_covariance(self, drift_state) -> torch.Tensor:
+        """The drift's Omega in this filter's dtype and device, cast once per tensor the drift
+        returns (a drift object may serve filters of several dtypes: the cast is the
+        filter's, never the drift's)."""
+        cov = self.drift.covariance(drift_state)
+        if cov.dtype == self.dtype and cov.device == self.device:
+            return cov
+        cached = getattr(self, "_drift_cast", None)
+        if cached is None or cached[0] is not cov:
+            cached = self._drift_cast = (cov, cov.to(dtype=self.dtype, device=self.device))
+        return cached[1]
+
     def _commit_step(self, observation, context, mask) -> None:
         """Step every run on canonical inputs, then commit the finite, unmasked runs."""
         drift_state = {k: self._state[k] for k in self._drift_keys()}
-        drift_cov = (None if self.drift is None
-                     else self.drift.covariance(drift_state, self.dtype, self.device))
+        drift_cov = None if self.drift is None else self._drift_covariance(drift_state)
         with torch.no_grad():
             new_state, mean_shift, *known = self._step(self._state, observation, context,
                                                        drift_cov)

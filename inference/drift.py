@@ -54,10 +54,8 @@ class Drift:
         """Per-run drift state (may be empty)."""
         return {}
 
-    def covariance(self, state: dict[str, torch.Tensor], dtype: torch.dtype | None = None,
-                   device: torch.device | None = None) -> torch.Tensor:
-        """Omega `(*batch, d, d)` or `(d, d)` for the coming prediction step, in the filter's
-        ``dtype`` and ``device`` (a drift object may serve several filters at once)."""
+    def covariance(self, state: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Omega `(*batch, d, d)` or `(d, d)` for the coming prediction step."""
         raise NotImplementedError
 
     def adapt(
@@ -78,9 +76,6 @@ class RandomWalkDrift(Drift):
 
     def __init__(self, cov: torch.Tensor):
         self.cov = _as_cov(cov, "cov")
-        # Omega cast once per (dtype, device): one drift object may serve filters of several
-        # dtypes (each gets its own cast; none replaces another's).
-        self._casts: dict[tuple, torch.Tensor] = {}
 
     def __repr__(self) -> str:
         return f"RandomWalkDrift(cov of shape {tuple(self.cov.shape)})"
@@ -89,14 +84,8 @@ class RandomWalkDrift(Drift):
         _check_param_dim(self.cov, "drift.cov", param_dim)
         return {}
 
-    def covariance(self, state, dtype=None, device=None):
-        if dtype is None and device is None:
-            return self.cov
-        key = (dtype, torch.device(device) if device is not None else None)
-        cast = self._casts.get(key)
-        if cast is None:
-            cast = self._casts[key] = self.cov.to(dtype=dtype, device=device)
-        return cast
+    def covariance(self, state):
+        return self.cov  # stateless: each filter casts it to its dtype (Filter does)
 
 
 class RobbinsMonroDrift(Drift):
@@ -123,7 +112,7 @@ class RobbinsMonroDrift(Drift):
         cov = self.initial_cov.to(dtype=dtype, device=device)
         return {"drift_cov": cov.expand(*batch_shape, param_dim, param_dim).clone()}
 
-    def covariance(self, state, dtype=None, device=None):
+    def covariance(self, state):
         return state["drift_cov"]
 
     @property

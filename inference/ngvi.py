@@ -159,12 +159,15 @@ class NaturalGradientFilter(GaussianFilter):
         half = self.num_samples // 2
         rho = self.step_size
         for _ in range(steps):
-            eps = torch.randn(
-                prior_loc.shape[0], half, d, generator=self.generator, dtype=self.dtype
-            ).to(self.device)
-            eps = torch.cat([eps, -eps], dim=-2)  # antithetic: the sample mean of eps is 0
             if self.expectation == "mean":  # gradient and curvature at the mean: Gauss-Newton
-                eps = torch.zeros_like(eps[..., :1, :])
+                # (no draws: the filter's random stream is left for what needs it)
+                eps = torch.zeros(prior_loc.shape[0], 1, d, dtype=self.dtype,
+                                  device=self.device)
+            else:
+                eps = torch.randn(
+                    prior_loc.shape[0], half, d, generator=self.generator, dtype=self.dtype
+                ).to(self.device)
+                eps = torch.cat([eps, -eps], dim=-2)  # antithetic: the sample mean of eps is 0
             theta = loc.unsqueeze(-2) + eps @ scale_tril.transpose(-1, -2)  # (B, S, d)
             grad = self._log_joint_grad(theta, y, z, prior_loc, prior_tril).mean(-2)
             jac = self.model.jacobian(theta, z)  # (B, S, k, d)

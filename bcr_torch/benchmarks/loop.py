@@ -110,7 +110,7 @@ def compute_floor(controller, task) -> dict[str, float]:
     dynamics = [t.contiguous() for t in unpack_dynamics(f.sample(gen), n, m)]
     context = torch.randn(B, n + m, generator=gen, dtype=f64)
     observation = torch.randn(B, n, generator=gen, dtype=f64)
-    drift_cov = f.drift.covariance(f._state)
+    drift_cov = f._drift_covariance(f._state)
 
     def randoms():
         torch.randn(B, n, generator=gen, dtype=f64)

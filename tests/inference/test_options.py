@@ -101,3 +101,13 @@ def test_ukf_weights_must_be_finite_numbers(name, value):
     forever); it is refused where it is given."""
     with pytest.raises(InferenceInputError, match=f"^{name}: expected a number"):
         UKFOptions(**{name: value})
+
+
+def test_ngvi_at_the_mean_draws_no_random_numbers():
+    """``expectation="mean"`` evaluates at the guide's mean: its stream is not consumed."""
+    model, _, _ = random_linear_problem(3, 2, 1)
+    f = make_filter("ngvi", model, torch.zeros(3, dtype=torch.float64),
+                    torch.eye(3, dtype=torch.float64), batch_shape=(2,), expectation="mean")
+    before = f.generator.get_state()
+    f.update(torch.ones(2, 2, dtype=torch.float64), torch.ones(2, 6, dtype=torch.float64))
+    assert bool(f.ok.all()) and torch.equal(f.generator.get_state(), before)
