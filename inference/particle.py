@@ -217,7 +217,24 @@ class ParticleFilter(Filter):
                           else torch.Generator().manual_seed(opts.seed))
         #: tempering stages used by each run in the last update, `(*batch,)` int64.
         self.last_stages = None
+        self._pending_stages = None
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+
+    def _commit_step(self, observation, context, mask) -> None:
+        # The base class promises that an update which raises leaves the filter as it was: the
+        # random stream and the diagnostics included (the step draws as it goes).
+        saved = self.generator.get_state()
+        self._pending_stages = None
+        try:
+            super()._commit_step(observation, context, mask)
+        except BaseException:
+            self.generator.set_state(saved)
+            raise
+
+    def _after_commit(self) -> None:
+        super()._after_commit()
+        if self._pending_stages is not None:
+            self.last_stages = self._pending_stages
 
     # ------------------------------------------------------------------ state
     def _randn(self, *shape: int) -> torch.Tensor:
@@ -365,7 +382,7 @@ class ParticleFilter(Filter):
                 particles, log_weights = self._resample_move_subset(
                     particles, log_weights, resample, target, 1.0 - remaining
                 )
-        self.last_stages = stages
+        self._pending_stages = stages  # reported once the update is committed
         if self.tempering and self.max_stages > 1:
             # A run that needed every stage took an observation far outside what its cloud
             # predicts (a gross outlier): its update is rejected (NaN) and flagged in ``ok``

@@ -13,6 +13,7 @@ from bcr_torch.inference import (
     InferenceInputError,
     LiuWest,
     ParticleOptions,
+    RandomWalkDrift,
     RobbinsMonroDrift,
     UKFOptions,
     make_filter,
@@ -111,3 +112,27 @@ def test_ngvi_at_the_mean_draws_no_random_numbers():
     before = f.generator.get_state()
     f.update(torch.ones(2, 2, dtype=torch.float64), torch.ones(2, 6, dtype=torch.float64))
     assert bool(f.ok.all()) and torch.equal(f.generator.get_state(), before)
+
+
+def test_a_particle_update_that_raises_leaves_the_filter_as_it_was(monkeypatch):
+    """The step draws random numbers as it goes; an error inside it (here: in the move)
+    must leave the generator, the diagnostics and the cloud exactly as before."""
+    from bcr_torch.inference import ParticleFilter
+
+    model, z, y = random_linear_problem(3, 2, 2, batch=(2,))
+    drift = RandomWalkDrift(1e-3 * torch.eye(3, dtype=torch.float64))  # draws every step
+    f = make_filter("pf", model, torch.zeros(3, dtype=torch.float64),
+                    torch.eye(3, dtype=torch.float64), drift, batch_shape=(2,),
+                    num_particles=64, proposal="bootstrap")
+    f.update(y[0], z[0])
+    generator, stages = f.generator.get_state(), f.last_stages.clone()
+    particles = f.particles.clone()
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a move that fails")
+
+    monkeypatch.setattr(ParticleFilter, "_resample_move_subset", broken)
+    with pytest.raises(RuntimeError, match="a move that fails"):
+        f.update(1e3 * y[1], z[1])  # far off: tempering stages and a resample-move
+    assert torch.equal(f.generator.get_state(), generator)
+    assert torch.equal(f.last_stages, stages) and torch.equal(f.particles, particles)
