@@ -220,10 +220,10 @@ class ConditionalRandomWalkMH:
         current = log_target(particles)
         for _ in range(self.steps):
             noise = torch.randn(particles.shape, generator=generator, dtype=torch.float32)
-            proposal = particles + noise.to(particles.dtype) @ step_t
+            proposal = particles + noise.to(device=particles.device, dtype=particles.dtype) @ step_t
             candidate = log_target(proposal)
             uniform = torch.rand(current.shape, generator=generator, dtype=torch.float64)
-            accept = uniform.log() < candidate - current
+            accept = uniform.to(current.device).log() < candidate - current  # the cloud's device
             particles = torch.where(accept[..., None], proposal, particles)
             current = torch.where(accept, candidate, current)
         return particles

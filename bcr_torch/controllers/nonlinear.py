@@ -1,7 +1,9 @@
 """Controllers for nonlinear plants: LQR on the linearisation of a parameter at the target.
 
-The parameter comes from the true plant (``oracle``), the posterior mean (``ce``) or one
-posterior sample per run and step (``bcr``, the Bayesian control rule). The filter runs on
+The parameter comes from the true plant (``oracle``), the posterior's point estimate (``ce``:
+``exp`` of the posterior mean of ``log theta``, which is theta's posterior median under a
+Gaussian in ``log theta``, not its mean) or one posterior sample per run and step (``bcr``,
+the Bayesian control rule). The filter runs on
 ``phi = log(theta)`` with the nonlinear likelihood ``x_{t+1} ~ N(f(x_t, u_t; exp(phi)),
 Omega_xi)``; the UKF and the particle filter handle it as they are.
 """
@@ -22,7 +24,8 @@ class LinearizedLQR(PosteriorController):
     """``u = clip(-L(theta) x)`` with L the LQR gain of the linearisation for theta.
 
     Args:
-        mode: ``oracle`` (true theta), ``ce`` (posterior mean) or ``bcr`` (posterior sample).
+        mode: ``oracle`` (true theta), ``ce`` (``exp`` of the posterior mean of log theta:
+            theta's posterior median) or ``bcr`` (posterior sample).
         posterior: backend, prior (over log theta) and drift; unused by the oracle.
     """
 

@@ -113,7 +113,8 @@ register_controller("direct", "oracle", "the LQR gain of the true plant (the ref
                     _oracle)
 
 for _key, _text in (("oracle", "LQR on the linearisation for the true parameters"),
-                    ("ce", "LQR on the linearisation for the posterior mean"),
+                    ("ce", "LQR on the linearisation for exp(posterior mean of log theta), "
+                           "theta's posterior median"),
                     ("bcr", "LQR on the linearisation for one posterior sample per step")):
     register_controller("nonlinear", _key, _text,
                         lambda cfg, key=_key: LinearizedLQR(key, cfg.posterior))

@@ -52,3 +52,19 @@ def test_readme_custom_plant_example_runs():
     code = block.group(1).replace("runs = 50", "runs = 4").replace("steps=1000", "steps=120")
     assert len(block.group(1).strip().splitlines()) < 30
     exec(compile(code, "docs/library.md example", "exec"), {})
+
+
+def test_nonlinear_ce_acts_on_the_posterior_median_as_documented():
+    """``ce``'s theta is exp(E[log theta]): the median of the posterior over theta (checked
+    against the median of 20000 posterior draws), below its mean, and so described."""
+    from bcr_torch.controllers import CONTROLLERS
+
+    cfg = load_config("pendulum", ["runs=3", "steps=5"])
+    task = build_task(cfg)
+    ce = build_controller("ce", cfg)
+    ce.start(task, torch.Generator().manual_seed(0))
+    theta = ce._theta()
+    draws = torch.exp(ce.filter.sample(torch.Generator().manual_seed(1), (20000,)))
+    torch.testing.assert_close(theta, draws.median(0).values, rtol=0.02, atol=0)
+    assert bool((theta < draws.mean(0)).all())
+    assert "median" in CONTROLLERS["nonlinear"].lookup("ce").description
