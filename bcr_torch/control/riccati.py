@@ -585,7 +585,10 @@ def _verify(A, B, Q, R, X):
     Stability's fast path is a Lyapunov certificate: if ``X > 0`` and ``X - Acl^T X Acl > 0``
     (both with a round-off margin, checked by one batched Cholesky) then ``rho(Acl) < 1``.
     Where it is inconclusive (singular X, as for undetectable systems) repeated squaring of
-    Acl decides (:func:`_stable_by_squaring`), on those elements only.
+    Acl decides (:func:`_stable_by_squaring`), on those elements only, with the margin
+    :data:`_RETRY_MARGIN` (``1 - rho > ~6e-10``): a closed loop on the unit circle (Q = 0 on
+    a rotation leaves X = 0, K = 0) is never reported stable because round-off put its
+    computed eigenvalues a hair inside.
     """
     N, n = X.shape[0], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
@@ -601,8 +604,8 @@ def _verify(A, B, Q, R, X):
     _, info = torch.linalg.cholesky_ex(pair)
     stable = finite & (info[:N] == 0) & (info[N:] == 0)
     unsure = finite & ~stable
-    if bool(unsure.any()):
-        stable[unsure] = _stable_by_squaring(Acl[unsure])
+    if bool(unsure.any()):  # with a margin: a loop on the unit circle never passes
+        stable[unsure] = _stable_by_squaring(Acl[unsure], *_RETRY_MARGIN)
     return K, residual, stable
 
 

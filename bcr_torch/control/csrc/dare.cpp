@@ -307,7 +307,9 @@ inline Verdict verify(const Problem& p, const double* X, double* K,
   }
   const double margin = (100.0 * n * kEps) * amax;
   v.stable = cholesky2_ok(X, D, n, -margin);
-  if (!v.stable) v.stable = stable_by_squaring<NT>(Acl, n);
+  // With a margin (1 - rho > ~6e-10): a loop on the unit circle whose computed eigenvalues
+  // round-off put just inside it must not pass (64 plain squarings would let it).
+  if (!v.stable) v.stable = stable_by_squaring<NT>(Acl, n, 31, 0.5);
   return v;
 }
 

@@ -465,3 +465,21 @@ def test_float32_and_broadcast_shared_costs(backend):
     s32 = solve_dare(*(t.float() for t in (0.5 * A, B[:1, :1], Q, R)))
     assert s32.X.dtype == s32.K.dtype == torch.float32 and bool(s32.ok.all())
     assert torch.allclose(s32.X.double(), X_ref, rtol=1e-4)
+
+
+def test_a_closed_loop_on_the_unit_circle_is_never_reported_stable(backend):
+    """Q = 0 on a non-normal rotation: no stabilising solution exists (every mode is unseen
+    and on the unit circle); X = 0, K = 0 leaves the loop at rho = 1, which round-off puts a
+    hair inside. None of 200 may be ok; the eigenvalues (numpy) are the reference."""
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(0.1, np.pi - 0.1, 200)
+    rotation = np.stack([np.stack([np.cos(theta), -np.sin(theta)], -1),
+                         np.stack([np.sin(theta), np.cos(theta)], -1)], -2)
+    S = np.tile(np.eye(2), (200, 1, 1))
+    S[:, 0, 1] = rng.uniform(0, 3, 200)  # non-normal
+    A = torch.from_numpy(S @ rotation @ np.linalg.inv(S))
+    B = torch.from_numpy(rng.normal(size=(200, 2, 1)))
+    sol = solve_dare(A, B, torch.zeros(2, 2, dtype=F64), torch.eye(1, dtype=F64))
+    radius = np.abs(np.linalg.eigvals((A - B @ sol.K).numpy())).max(-1)
+    assert not bool(sol.ok.any()), f"{int(sol.ok.sum())} reported ok, rho {radius[sol.ok]}"
+    assert (sol.status[~sol.ok] != 0).all()
