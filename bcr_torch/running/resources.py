@@ -11,7 +11,6 @@ fit.
 
 from __future__ import annotations
 
-import inspect
 import warnings
 
 from bcr_torch.errors import InputError
@@ -23,6 +22,11 @@ _PER_RUN_COV = 80  # numbers per run per d^2 (Gaussian posteriors and their temp
 _PER_RUN_PARTICLE = 11  # numbers per run per P d (particles, weights, proposals)
 _PER_RUN_STEP = 7  # trace records per run and step, per controller
 _SUMMARY_COPIES = 4  # (T, B) temporaries of the summary (excess, cumulative sums, masks)
+# Controllers and backends that hold several models or draws per run at once: per model a
+# sampled (F, G) and its Riccati solve's temporaries (about 20 n^2), per draw a parameter,
+# its prediction and its Jacobian (about (k + 2) d). Not calibrated like the terms above: an
+# upper estimate, so that a size option of millions is refused before it allocates.
+_PER_MODEL_SQUARES = 20
 
 
 class MemoryRefused(InputError):
@@ -45,17 +49,47 @@ def estimate_memory(cfg) -> int:
     numbers = _PER_RUN_COV * d * d + traces
     if cfg.posterior.backend == "pf":
         numbers += _PER_RUN_PARTICLE * _particles(cfg) * d
+    models = _models(cfg)
+    if models:
+        numbers += models[1] * (d + _PER_MODEL_SQUARES * n * n)
+    draws = _draws(cfg)
+    if draws:
+        numbers += draws[1] * (n + 2) * d
     return _BASE_BYTES + 8 * cfg.runs * numbers
 
 
-def _particles(cfg) -> int:
+def _options(cfg):
+    """The active backend's options, defaults filled in (its Options dataclass)."""
     from bcr_torch.inference import BACKENDS
 
-    options = cfg.posterior.backend_options()
-    if "num_particles" in options:
-        return int(options["num_particles"])
-    default = inspect.signature(BACKENDS["pf"]).parameters["num_particles"].default
-    return int(default)
+    return BACKENDS[cfg.posterior.backend].Options(**cfg.posterior.backend_options())
+
+
+def _particles(cfg) -> int:
+    return int(_options(cfg).num_particles)
+
+
+def _models(cfg) -> tuple[str, int] | None:
+    """The largest number of models per run a controller of ``cfg`` holds at once, with the
+    option that sets it."""
+    sizes = []
+    if any(key in ("ofu", "ofu-anneal") for key in cfg.controllers):
+        sizes.append(("ofu.num_samples", int(cfg.ofu.num_samples)))
+    if "bayes-lqr" in cfg.controllers:
+        sizes.append(("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
+    return max(sizes, key=lambda s: s[1]) if sizes else None
+
+
+def _draws(cfg) -> tuple[str, int] | None:
+    """The variational backends' Monte Carlo draws per run and step, with their option."""
+    backend = cfg.posterior.backend
+    if backend not in ("svi", "ngvi"):
+        return None
+    options = _options(cfg)
+    sizes = [(f"posterior.options.{backend}.num_samples", int(options.num_samples))]
+    if backend == "svi":
+        sizes.append(("posterior.options.svi.elbo_draws", int(options.elbo_draws)))
+    return max(sizes, key=lambda s: s[1])
 
 
 def _sizes(cfg) -> str:
@@ -66,6 +100,9 @@ def _sizes(cfg) -> str:
     text = f"runs = {cfg.runs} x steps = {cfg.steps} with n = {n} states and m = {m} inputs"
     if cfg.posterior.backend == "pf":
         text += f" and {_particles(cfg)} particles"
+    for size in (_models(cfg), _draws(cfg)):
+        if size and size[1] > 1000:  # an option that matters: name it
+            text += f" and {size[0]} = {size[1]}"
     return text
 
 
@@ -92,7 +129,8 @@ def check_memory(cfg) -> int:
     if need > have:
         raise MemoryRefused(f"{_sizes(cfg)} needs about {need / gib:.1f} GiB of memory, "
                             f"{have / gib:.1f} GiB are available; use fewer --runs (or split "
-                            "them over seeds with `bcr sweep`) or a smaller plant")
+                            "them over seeds with `bcr sweep`), a smaller plant or smaller "
+                            "size options")
     if need > have / 2:
         warnings.warn(f"{cfg.name}: this run needs about {need / gib:.1f} GiB of the "
                       f"{have / gib:.1f} GiB available", stacklevel=2)

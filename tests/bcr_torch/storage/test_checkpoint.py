@@ -169,3 +169,25 @@ def test_memory_estimate_counts_every_controllers_trace():
     assert len(four.controllers) == 4
     grow = estimate_memory(four) - estimate_memory(one)
     assert grow == 8 * 100 * 7 * 10000 * 3  # three more traces of 7 numbers per run-step
+
+
+@pytest.mark.parametrize("overrides, names", [
+    (['posterior.backend="pf"'], "1000 particles"),
+    (['controllers=["ofu"]', "ofu.num_samples=50000000"], "ofu.num_samples = 50000000"),
+    (['controllers=["bayes-lqr"]', "bayes_lqr.num_samples=50000000"],
+     "bayes_lqr.num_samples = 50000000"),
+    (['posterior.backend="svi"', "posterior.options.svi.elbo_draws=20000000"],
+     "posterior.options.svi.elbo_draws = 20000000"),
+])
+def test_the_memory_check_counts_every_size_option(overrides, names):
+    """A size option of millions is refused before anything is allocated, naming the option
+    (the particle filter's default count is read from its options dataclass)."""
+    from bcr_torch.running.resources import MemoryRefused, _sizes, check_memory, estimate_memory
+
+    cfg = load_config("pointmass", ["runs=100", *overrides])
+    assert names in _sizes(cfg)
+    if "1000 particles" in names:
+        assert estimate_memory(cfg) > estimate_memory(load_config("pointmass", ["runs=100"]))
+        return
+    with pytest.raises(MemoryRefused, match=names.replace(".", r"\.")):
+        check_memory(cfg)
