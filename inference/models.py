@@ -9,6 +9,7 @@ the likelihood and how a user brings a likelihood of their own (override ``obser
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 
 import pyro
@@ -107,6 +108,19 @@ class ObservationModel:
     def noise_covariance(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """``noise_cov`` cast to dtype/device, `(k, k)` or `(*batch, k, k)`."""
         return self.noise_cov.to(dtype=dtype, device=device)
+
+    def flat_over(self, batch_shape: tuple[int, ...]) -> ObservationModel:
+        """This model for a flat batch of ``prod(batch_shape)`` runs (the backends that
+        flatten their runs: SVI, ngvi): a batched ``noise_cov`` `(*noise_batch, k, k)` is
+        broadcast to `(*batch_shape, k, k)` and flattened to `(B, k, k)`, so a partly broadcast
+        one (batch (2, 1) for runs (2, 3)) lines up run by run. An unbatched one is kept."""
+        if self.noise_cov.dim() == 2:
+            return self
+        k = self.obs_dim
+        flat = copy.copy(self)
+        flat.noise_cov = self.noise_cov.expand(*batch_shape, k, k).reshape(-1, k, k)
+        flat._noise_tril = self._noise_tril.expand(*batch_shape, k, k).reshape(-1, k, k)
+        return flat
 
     # ------------------------------------------------------------------ Pyro statements
     def observation_distribution(self, theta: torch.Tensor, context: torch.Tensor):

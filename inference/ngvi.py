@@ -88,6 +88,8 @@ class NaturalGradientFilter(GaussianFilter):
         self.generator = (opts.generator if opts.generator is not None
                           else torch.Generator().manual_seed(opts.seed))
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+        # These backends flatten the runs to one batch of B: the noise is flattened with them.
+        self._flat_model = self.model.flat_over(self._batch_shape)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def step_model(self, observation, context, prior_loc, prior_scale_tril, theta_shape=None):
@@ -103,7 +105,7 @@ class NaturalGradientFilter(GaussianFilter):
         )
         with pyro.plate("runs", runs, dim=-2), pyro.plate("draws", draws, dim=-1):
             theta = pyro.sample("theta", prior)
-            self.model.observe(theta, context, observation)
+            self._flat_model.observe(theta, context, observation)
         return theta
 
     # ------------------------------------------------------------------ algorithm
@@ -150,7 +152,7 @@ class NaturalGradientFilter(GaussianFilter):
         covariance (B, d, d))``."""
         d = self.param_dim
         prior_precision = torch.cholesky_inverse(prior_tril)
-        r_inv = torch.cholesky_inverse(self.model.noise_scale_tril(self.dtype, self.device))
+        r_inv = torch.cholesky_inverse(self._flat_model.noise_scale_tril(self.dtype, self.device))
         if r_inv.dim() > 2:
             r_inv = r_inv.reshape(-1, *r_inv.shape[-2:]).expand(prior_loc.shape[0], -1, -1)
             r_inv = r_inv.unsqueeze(-3)
@@ -170,7 +172,7 @@ class NaturalGradientFilter(GaussianFilter):
                 eps = torch.cat([eps, -eps], dim=-2)  # antithetic: the sample mean of eps is 0
             theta = loc.unsqueeze(-2) + eps @ scale_tril.transpose(-1, -2)  # (B, S, d)
             grad = self._log_joint_grad(theta, y, z, prior_loc, prior_tril).mean(-2)
-            jac = self.model.jacobian(theta, z)  # (B, S, k, d)
+            jac = self._flat_model.jacobian(theta, z)  # (B, S, k, d)
             ggn = (jac.transpose(-1, -2) @ r_inv @ jac).mean(-3)  # (B, d, d)
             precision = symmetrize((1.0 - rho) * precision + rho * (prior_precision + ggn))
             precision_tril = robust_cholesky(precision, kernel=self.kernel)

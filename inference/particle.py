@@ -117,6 +117,9 @@ class ParticleOptions(BackendOptions):
                                              high_open=True))
         int_at_least(self.max_stages, "max_stages", 1)
         self._set("ess_floor", number_in(self.ess_floor, "ess_floor", 0.0, 1.0))
+        # Checked here, whatever the move, so a bad value never waits for a run that uses it.
+        self._set("discount", number_in(self.discount, "discount", 1.0 / 3.0, 1.0,
+                                        low_text="1/3"))
         generator_or_none(self.generator)
         one_of(self.proposal, "proposal", _PROPOSALS)
         self._set("tempering", bool(self.tempering))

@@ -74,7 +74,7 @@ class SVIOptions(NGVIOptions):
     def check(self) -> None:
         super().check()
         int_at_least(self.elbo_draws, "elbo_draws", 1)
-        self._set("lr", number_in(self.lr, "lr", 0.0, math.inf))
+        self._set("lr", number_in(self.lr, "lr", 0.0, math.inf, high_open=True))
         one_of(self.elbo, "elbo", ELBOS)
         one_of(self.init, "init", INITS)
         int_at_least(self.init_steps, "init_steps", 1)
@@ -95,6 +95,8 @@ class SVIFilter(NaturalGradientFilter):
         self.elbo_draws, self.lr = opts.elbo_draws, opts.lr
         self.elbo_name, self.init, self.init_steps = opts.elbo, opts.init, opts.init_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape, opts, kernel=kernel)
+        # These backends flatten the runs to one batch of B: the noise is flattened with them.
+        self._flat_model = self.model.flat_over(self._batch_shape)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,
@@ -113,7 +115,7 @@ class SVIFilter(NaturalGradientFilter):
             # Vectorised ELBO particles add a leading dim; give the context the same dims so
             # the model sees (N, B, .) everywhere.
             lead = theta.shape[:-1]
-            self.model.observe(theta, context.expand(*lead, context.shape[-1]),
+            self._flat_model.observe(theta, context.expand(*lead, context.shape[-1]),
                                observation.expand(*lead, observation.shape[-1]))
         return theta
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
+import bcr_torch.inference as inf
 import pytest
 import torch
 from bcr_torch.inference import BACKENDS, InferenceInputError, RobbinsMonroDrift, make_filter
 
-from tests.inference.helpers import random_linear_problem
+from tests.inference.helpers import information_form_posterior, random_linear_problem
 
 D, K = 3, 2
 SMALL_OPTIONS = {"kalman": {}, "ukf": {}, "pf": {"num_particles": 64},
@@ -254,3 +258,100 @@ def test_kalman_rejects_nonlinear_model():
     model = FunctionObservation(lambda th, z: th[..., :1] ** 2, torch.eye(1), 2, 1)
     with pytest.raises(InferenceInputError, match="LinearObservation"):
         KalmanFilter(model, torch.zeros(2), torch.eye(2))
+
+
+# ---------------------------------------------------------------- what broke once, per backend
+def test_one_drift_object_serves_filters_of_two_dtypes(backend):
+    """A drift shared by a float64 and a float32 filter (built in that order, updated in
+    turn) gives each filter the numbers it gets with a drift of its own."""
+    k, c = 2, 3
+    d = k * c
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(d, d, generator=gen, dtype=torch.float64)
+    omega = 1e-3 * a @ a.T / d
+
+    def build(dtype, drift):
+        model = inf.KroneckerObservation(0.1 * torch.eye(k, dtype=dtype), obs_dim=k,
+                                         context_dim=c)
+        return make_filter(backend, model, torch.zeros(d, dtype=dtype),
+                           torch.eye(d, dtype=dtype), drift, (4,), **SMALL_OPTIONS[backend])
+
+    shared = inf.RandomWalkDrift(omega)
+    pair = [build(torch.float64, shared), build(torch.float32, shared)]
+    alone = [build(torch.float64, inf.RandomWalkDrift(omega)),
+             build(torch.float32, inf.RandomWalkDrift(omega))]
+    for _ in range(3):
+        y = torch.randn(4, k, generator=gen, dtype=torch.float64)
+        z = torch.randn(4, c, generator=gen, dtype=torch.float64)
+        for f in (*pair, *alone):
+            f.update(y.to(f.dtype), z.to(f.dtype))
+    for f, g in zip(pair, alone, strict=True):
+        assert bool(f.ok.all()) and f.mean.dtype == g.mean.dtype
+        assert torch.equal(f.mean, g.mean) and torch.equal(f.covariance, g.covariance)
+
+
+EXACT_ON_LINEAR = {"kalman", "ukf", "ngvi"}  # exact posterior of a linear-Gaussian model
+
+
+@pytest.mark.parametrize("noise_batch", [(2, 1), (1, 3), (2, 3)])
+def test_a_batched_noise_covariance_lines_up_run_by_run(backend, noise_batch):
+    """A noise covariance of batch (2, 1), (1, 3) or (2, 3) for runs (2, 3): each run sees its
+    own R. The exact backends match the information-form posterior of every run with its own R
+    (numpy); every backend gives the numbers of the same noise written out to (2, 3, k, k)."""
+    batch, steps = (2, 3), 3
+    base, z, y = random_linear_problem(D, K, steps, batch)
+    scales = torch.linspace(0.2, 1.5, 6, dtype=torch.float64).reshape(batch)
+    full_scales = scales[:, :1].expand(batch) if noise_batch == (2, 1) else \
+        scales[:1, :].expand(batch) if noise_batch == (1, 3) else scales
+    eye = torch.eye(K, dtype=torch.float64)
+    given = (full_scales[:noise_batch[0], :noise_batch[1]])[..., None, None] * eye
+    written_out = full_scales[..., None, None] * eye
+
+    def run(noise):
+        model = inf.LinearObservation(base.matrix_fn, noise, D, K, K * D)
+        f = make_filter(backend, model, torch.zeros(D, dtype=torch.float64),
+                        torch.eye(D, dtype=torch.float64), batch_shape=batch,
+                        **SMALL_OPTIONS[backend])
+        for t in range(steps):
+            f.update(y[t], z[t])
+        return f
+
+    f, g = run(given), run(written_out)
+    assert bool(f.ok.all()) and bool(torch.isfinite(f.mean).all())
+    assert torch.allclose(f.mean, g.mean, rtol=0, atol=1e-12)
+    assert torch.allclose(f.covariance, g.covariance, rtol=0, atol=1e-12)
+    if backend in EXACT_ON_LINEAR:
+        h = base.matrix_fn(z).numpy()
+        for i in range(batch[0]):
+            for j in range(batch[1]):
+                mean, cov = information_form_posterior(
+                    h[:, i, j], y[:, i, j].numpy(), written_out[i, j].numpy(),
+                    torch.zeros(D).numpy(), torch.eye(D).numpy())
+                assert torch.allclose(f.mean[i, j], torch.from_numpy(mean), atol=1e-8)
+                assert torch.allclose(f.covariance[i, j], torch.from_numpy(cov), atol=1e-8)
+
+
+def _number_options(backend):
+    return [field.name for field in dataclasses.fields(BACKENDS[backend].Options)
+            if isinstance(field.default, float)]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_every_number_option_refuses_nan_and_inf(backend, value):
+    """A NaN or infinite hyper-parameter is refused at construction, naming it (else every
+    update may be rejected forever and the controller runs on its prior without a word)."""
+    model, _, _ = random_linear_problem(D, K, 1)
+    for name in _number_options(backend):
+        with pytest.raises(InferenceInputError, match=name):
+            make_filter(backend, model, torch.zeros(D), torch.eye(D), **{name: value})
+
+
+def test_an_option_table_the_backend_does_not_declare_is_refused(backend):
+    """An option written for another backend (the table of a TOML's ``[posterior.options]``)
+    is an error naming it and this backend, never another backend's setting taken silently."""
+    model, _, _ = random_linear_problem(D, K, 1)
+    foreign = {name for other, cls in BACKENDS.items() if other != backend
+               for name in cls.Options.names()} - set(BACKENDS[backend].Options.names())
+    for name in sorted(foreign):
+        with pytest.raises(InferenceInputError, match=f"{name}.*{backend}"):
+            make_filter(backend, model, torch.zeros(D), torch.eye(D), **{name: 1})

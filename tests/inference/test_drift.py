@@ -72,33 +72,3 @@ def test_drift_dimension_mismatch_raises_at_filter_build():
         inf.KalmanFilter(
             model, torch.zeros(3), torch.eye(3), drift=inf.RandomWalkDrift(torch.eye(2))
         )
-
-
-@pytest.mark.parametrize("backend", ["kalman", "ukf", "pf", "ngvi"])
-def test_one_drift_object_serves_filters_of_two_dtypes(backend):
-    """A drift shared by a float64 and a float32 filter (built in that order, updated in
-    turn) gives each filter the numbers it gets with a drift of its own."""
-    k, c = 2, 3
-    d = k * c
-    gen = torch.Generator().manual_seed(0)
-    a = torch.randn(d, d, generator=gen, dtype=torch.float64)
-    omega = 1e-3 * a @ a.T / d
-
-    def build(dtype, drift):
-        model = inf.KroneckerObservation(0.1 * torch.eye(k, dtype=dtype), obs_dim=k,
-                                         context_dim=c)
-        return inf.make_filter(backend, model, torch.zeros(d, dtype=dtype),
-                               torch.eye(d, dtype=dtype), drift, (4,))
-
-    shared = inf.RandomWalkDrift(omega)
-    pair = [build(torch.float64, shared), build(torch.float32, shared)]
-    alone = [build(torch.float64, inf.RandomWalkDrift(omega)),
-             build(torch.float32, inf.RandomWalkDrift(omega))]
-    for _ in range(3):
-        y = torch.randn(4, k, generator=gen, dtype=torch.float64)
-        z = torch.randn(4, c, generator=gen, dtype=torch.float64)
-        for f in (*pair, *alone):
-            f.update(y.to(f.dtype), z.to(f.dtype))
-    for f, g in zip(pair, alone, strict=True):
-        assert bool(f.ok.all()) and f.mean.dtype == g.mean.dtype
-        assert torch.equal(f.mean, g.mean) and torch.equal(f.covariance, g.covariance)
