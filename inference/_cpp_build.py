@@ -163,6 +163,12 @@ class CompiledKernel:
             raise self.error(f"kernel: expected one of {', '.join(CHOICES)}, got {kernel!r}")
         return kernel
 
+    def in_use(self, kernel: str | None = None) -> str:
+        """``"cpp"`` or ``"torch"``: the path ``kernel`` (or the process default) takes for the
+        float64 CPU operands the kernel handles (``auto`` is ``cpp`` where the build loads).
+        A run records it, since the two paths agree only to round-off."""
+        return "cpp" if self.applies(kernel, torch.ones(1, dtype=torch.float64)) else "torch"
+
     def applies(self, kernel: str | None, *operands: torch.Tensor, fits: bool = True,
                 float64: bool = True, gradients: bool = False) -> bool:
         """Whether the compiled kernel runs for ``operands``: the one rule of every caller.

@@ -236,6 +236,16 @@ def versions() -> dict:
             "pyro": pyro.__version__, "numpy": np.__version__}
 
 
+def kernels_in_use() -> dict[str, str]:
+    """``{"riccati": "cpp" | "torch", "kalman": ...}``: the path each compiled kernel's process
+    default takes. Recorded in ``config.json``: the two paths agree only to round-off, which a
+    chaotic closed loop amplifies, so a run resumes only under the kernels it started with."""
+    from bcr_torch.control import riccati_kernel
+    from bcr_torch.inference import _kalman_kernel
+
+    return {"riccati": riccati_kernel.KERNEL.in_use(), "kalman": _kalman_kernel.KERNEL.in_use()}
+
+
 def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
                    quiet: bool = False, threads: int | None = 1) -> dict:
     """Simulate every controller of ``cfg`` on the same task; return the results dict.
@@ -257,8 +267,10 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     with FolderLock(out):
         _check_same_config(out, cfg)
         clean_temporaries(out)
+        kernels = kernels_in_use()
+        _check_same_kernels(out, kernels)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
-                                         "versions": versions()})
+                                         "versions": versions(), "kernels": kernels})
         return _run_all(built, out, quiet, threads)
 
 
@@ -377,6 +389,27 @@ def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
     if not same:
         raise ConfigError(f"{out} holds a run of a different (or unknown) config; use "
                           "another --out or delete the folder")
+
+
+def _check_same_kernels(out: Path, kernels: dict[str, str]) -> None:
+    """Refuse to resume under other kernels than the folder's run started with (a folder
+    written before kernels were recorded is taken as it is)."""
+    saved = out / "config.json"
+    if not saved.exists():
+        return
+    try:
+        before = json.loads(saved.read_text()).get("kernels") or {}
+    except (OSError, ValueError, AttributeError):
+        return  # _check_same_config has already refused a config.json it cannot read
+    from bcr_torch.control import riccati_kernel
+    from bcr_torch.inference import _kalman_kernel
+
+    variables = {"riccati": riccati_kernel.KERNEL.env_var, "kalman": _kalman_kernel.KERNEL.env_var}
+    for name, now in kernels.items():
+        if name in before and before[name] != now:
+            raise ConfigError(f"{out} was run with the {before[name]} {name} kernel and this "
+                              f"process uses the {now} one (the two agree only to round-off); "
+                              f"resume with {variables[name]}={before[name]} or use another --out")
 
 
 def _progress(label: str, total: int, quiet: bool):

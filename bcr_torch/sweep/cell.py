@@ -135,13 +135,14 @@ def read_tree(folder: Path) -> dict[str, bytes]:
             and not path.name.startswith(_TRANSIENT_PREFIX)}
 
 
-def write_tree(folder: Path, files: dict[str, bytes], mirror: bool = False) -> None:
+def write_tree(folder: Path, files: dict[str, bytes], remove=()) -> None:
     """Write ``files`` under ``folder``, each atomically
     (:func:`bcr_torch.storage.output.write_bytes`:
     synced, then renamed; a killed writer's temporary is removed by the next run of the cell);
-    ``results.json`` goes last, so its presence means the cell is complete.
-    With ``mirror``, files under ``folder`` that ``files`` lacks (a checkpoint the worker
-    deleted once its trace was saved) are removed."""
+    ``results.json`` goes last, so its presence means the cell is complete. Then the names in
+    ``remove`` that ``files`` lacks are deleted: only those, so a caller removes what it sent
+    and the worker deleted (a checkpoint, once its trace was saved), never a file it did not
+    know of."""
     from bcr_torch.storage.output import write_bytes
 
     folder = Path(folder)
@@ -150,6 +151,5 @@ def write_tree(folder: Path, files: dict[str, bytes], mirror: bool = False) -> N
         target = folder / name
         target.parent.mkdir(parents=True, exist_ok=True)
         write_bytes(target, files[name])
-    if mirror:
-        for name in set(read_tree(folder)) - set(files):
-            (folder / name).unlink()
+    for name in sorted(set(remove) - set(files)):
+        (folder / name).unlink(missing_ok=True)

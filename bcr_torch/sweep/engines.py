@@ -13,7 +13,8 @@ same way.
   failed and a fresh worker takes the next cell.
 - :class:`RayEngine`: one Ray task per cell (``num_cpus=1``) on a local instance or a cluster.
   The task runs in a temporary folder on its node and returns the folder's files as data; the
-  driver writes them, so the nodes need no shared filesystem.
+  driver writes them, so the nodes need no shared filesystem. The driver holds the cell
+  folder's lock from submit to write-back, as a local worker does while it runs the cell.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from multiprocessing import connection as mp_connection
 from multiprocessing import get_context
 from pathlib import Path
 
-from bcr_torch.errors import InputError
+from bcr_torch.errors import InputError, OutputError
+from bcr_torch.storage.output import LOCK_NAME, FolderLock, clean_temporaries, make_folder
 from bcr_torch.sweep.cell import (
     FAILED,
     INTERRUPTED,
@@ -316,6 +318,9 @@ class RayEngine:
         self.slots = workers or 1
         self._started = False
         self._refs: dict = {}
+        # cell id -> (its folder's held FolderLock, the file names sent to the task)
+        self._held: dict[str, tuple[FolderLock, set[str]]] = {}
+        self._ready: list[tuple[CellTask, CellOutcome]] = []  # ended at submit (busy folder)
 
     def __enter__(self) -> RayEngine:
         import ray
@@ -346,16 +351,38 @@ class RayEngine:
         for ref in self._refs:
             ray.cancel(ref, force=True)
         self._refs.clear()
+        self._release_all()
+        self._ready.clear()
         if self._started:
             ray.shutdown()
             self._started = False
 
     def submit(self, task: CellTask, runner) -> None:
-        self._refs[self._remote.remote(runner, task, read_tree(Path(task.folder)))] = task
+        """Lock the cell folder (a ``bcr run`` into it meanwhile is refused, and a busy one
+        fails this cell, as on the local engine), then send its files to a task."""
+        folder = make_folder(task.folder)
+        lock = FolderLock(folder)
+        try:
+            lock.__enter__()
+        except (InputError, OutputError) as error:  # FolderBusy, or a lock that cannot be made
+            self._ready.append((task, CellOutcome(FAILED, error=f"{type(error).__name__}: "
+                                                              f"{error}")))
+            return
+        try:
+            clean_temporaries(folder)
+            files = read_tree(folder)
+            ref = self._remote.remote(runner, task, files)
+        except BaseException:
+            lock.__exit__(None, None, None)
+            raise
+        self._refs[ref] = task
+        self._held[task.cell_id] = (lock, set(files))
 
     def wait(self, timeout: float | None = None) -> tuple[CellTask, CellOutcome] | None:
         import ray
 
+        if self._ready:
+            return self._ready.pop(0)
         if not self._refs:
             raise RuntimeError("wait() with no cell running")
         done, _ = ray.wait(list(self._refs), num_returns=1, timeout=timeout)
@@ -370,10 +397,19 @@ class RayEngine:
             text = " ".join(str(error).split())[:300]
             outcome = CellOutcome(FAILED, error=f"the Ray task failed ({type(error).__name__}: "
                                                 f"{text})")
-        if outcome.files is not None:
-            write_tree(Path(task.folder), outcome.files, mirror=True)
-            outcome.files = None
+        lock, sent = self._held.pop(task.cell_id)
+        try:
+            if outcome.files is not None:  # under the lock: removes only what it sent
+                write_tree(Path(task.folder), outcome.files, remove=sent)
+                outcome.files = None
+        finally:
+            lock.__exit__(None, None, None)
         return task, outcome
+
+    def _release_all(self) -> None:
+        for lock, _ in self._held.values():
+            lock.__exit__(None, None, None)
+        self._held.clear()
 
     def interrupt(self) -> list[tuple[CellTask, CellOutcome]]:
         import ray
@@ -391,6 +427,9 @@ class RayEngine:
             ray.cancel(ref, force=True)
             ended.append((task, CellOutcome(INTERRUPTED, error="stopped after Ctrl-C")))
         self._refs.clear()
+        self._release_all()
+        ended.extend(self._ready)
+        self._ready.clear()
         return ended
 
 
@@ -411,14 +450,53 @@ def _check_reachable(address: str) -> None:
                          "a head node started with `ray start --head`") from None
 
 
+CELL_PREFIX = "bcr-cell-"  # the temporary folders of Ray tasks
+ABANDONED_AGE = 60.0  # seconds; younger folders may belong to a task that is starting
+
+
 def _portable_cell(runner, task: CellTask, files: dict[str, bytes]) -> CellOutcome:
-    """A Ray task: the cell in a temporary folder seeded with ``files``; returns its files."""
+    """A Ray task: the cell in a temporary folder seeded with ``files``; returns its files.
+
+    The folder is locked while the task runs; a task that was killed (``ray.cancel(force=
+    True)``, a lost worker) cannot remove its folder, so each task first removes the folders
+    of dead ones on its node."""
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="bcr-cell-") as tmp:
+    remove_abandoned_cells(Path(tempfile.gettempdir()))
+    with tempfile.TemporaryDirectory(prefix=CELL_PREFIX) as tmp, FolderLock(tmp):
         folder = Path(tmp) / task.cell_id
         folder.mkdir()
         write_tree(folder, files)
         outcome = execute(runner, task, folder)
         outcome.files = read_tree(folder)
     return outcome
+
+
+def remove_abandoned_cells(root: Path) -> list[Path]:
+    """Remove the ``bcr-cell-*`` folders under ``root`` whose task is gone: older than
+    ABANDONED_AGE and with a lock nobody holds (a held ``flock`` refuses a second open file,
+    in this process too). Returns what was removed."""
+    import fcntl
+    import shutil
+
+    removed = []
+    now = time.time()
+    for folder in root.glob(f"{CELL_PREFIX}*"):
+        try:
+            if folder.is_symlink() or not folder.is_dir() or \
+                    now - folder.stat().st_mtime < ABANDONED_AGE:
+                continue
+            lock = folder / LOCK_NAME
+            if lock.exists() and not lock.is_symlink():
+                fd = os.open(lock, os.O_RDONLY | os.O_NOFOLLOW)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    continue  # a live task holds it
+                finally:
+                    os.close(fd)
+            shutil.rmtree(folder)
+            removed.append(folder)
+        except OSError:
+            continue  # another task removed it first, or it is not ours to remove
+    return removed

@@ -29,3 +29,12 @@ def exit_after_checkpoint(config: dict, folder: Path) -> None:
         run_cell(config, folder)
     finally:
         done.set()  # the worker lives on to run other cells: stop watching this one
+
+
+SLOW_START = 4.0  # seconds a cell waits before it runs: a window to try its folder's lock
+
+
+def slow_start(config: dict, folder: Path) -> None:
+    """Run the cell as usual after SLOW_START seconds."""
+    time.sleep(SLOW_START)
+    run_cell(config, folder)

@@ -412,3 +412,24 @@ def test_the_kernel_cache_key_covers_flags_and_compiler(tmp_path, monkeypatch):
             os.environ["CXX"] = before
         _cpp_build._compiler_identity.cache_clear()  # the real compiler for later loads
     assert len({plain, other_compiler, other_flags}) == 3
+
+
+@pytest.mark.parametrize("torch_threads", [2, 4])
+def test_the_compiled_step_under_several_threads_and_concurrent_callers(kernel, torch_threads):
+    """With several torch threads, and from four Python threads at once (each its own
+    filter), the compiled step gives the bits of one thread, run alone."""
+    import concurrent.futures
+
+    batch = (16,)
+    problems = [_problem(batch, 3, 4, 30, seed=seed) for seed in range(4)]
+    alone = [_run("cpp", model, z, y, batch, "rm") for model, z, y in problems]
+    previous = torch.get_num_threads()
+    torch.set_num_threads(torch_threads)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            together = list(pool.map(lambda p: _run("cpp", *p, batch, "rm"), problems))
+    finally:
+        torch.set_num_threads(previous)
+    for a, b in zip(alone, together, strict=True):
+        assert torch.equal(a.mean, b.mean) and torch.equal(a.covariance, b.covariance)
+        assert torch.equal(a._state["drift_cov"], b._state["drift_cov"])

@@ -12,6 +12,7 @@ import torch
 
 from bcr_torch import DareStatus, InputError, SolverError, lqr_gain, solve_dare
 from bcr_torch.control import riccati_kernel
+from tests.bcr_torch.control import darex
 from tests.kernels import switched_backend
 
 F64 = torch.float64
@@ -483,3 +484,57 @@ def test_a_closed_loop_on_the_unit_circle_is_never_reported_stable(backend):
     radius = np.abs(np.linalg.eigvals((A - B @ sol.K).numpy())).max(-1)
     assert not bool(sol.ok.any()), f"{int(sol.ok.sum())} reported ok, rho {radius[sol.ok]}"
     assert (sol.status[~sol.ok] != 0).all()
+
+
+# ---------------------------------------------------------------- the DAREX benchmark collection
+# Against the closed-form solution where the collection gives one: at least as accurate as
+# scipy's solve_discrete_are (10x its error, floor 1e-13). Elsewhere against scipy, within a
+# tolerance per case: 1e-13 by default; example 8 (an eigenvalue of A at -0.999982, so a
+# closed-loop pole near the unit circle) 1e-11, where both solvers are less sure.
+DAREX_AGAINST_SCIPY_TOL = {8: 1e-11}
+
+
+@pytest.mark.parametrize("number", darex.NUMBERS)
+def test_darex_collection(number, backend):
+    """Every example of the collection with R > 0, on both kernel paths (example 15, n = 100,
+    runs on the torch path under either: the compiled kernel takes n, m <= 16)."""
+    case = darex.example(number)
+    A, B, Q, R = (torch.from_numpy(np.ascontiguousarray(t)) for t in
+                  (case.A, case.B, case.Q, case.R))
+    sol = solve_dare(A, B, Q, R)
+    assert bool(sol.ok)
+    X = sol.X.numpy()
+    scipy_X = scipy.linalg.solve_discrete_are(case.A, case.B, case.Q, case.R)
+    if case.exact is not None:
+        scale = np.linalg.norm(case.exact)
+        scipy_error = np.linalg.norm(scipy_X - case.exact) / scale
+        error = np.linalg.norm(X - case.exact) / scale
+        assert error <= max(10 * scipy_error, 1e-13), (error, scipy_error)
+    else:
+        error = np.linalg.norm(X - scipy_X) / np.linalg.norm(scipy_X)
+        assert error <= DAREX_AGAINST_SCIPY_TOL.get(number, 1e-13), error
+    cross = case.A.T @ X @ case.B
+    residual = (case.A.T @ X @ case.A - X + case.Q
+                - cross @ np.linalg.solve(case.R + case.B.T @ X @ case.B, cross.T))
+    assert np.linalg.norm(residual) <= 1e-13 * max(1.0, np.linalg.norm(X))
+    closed = case.A - case.B @ sol.K.numpy()
+    assert np.abs(np.linalg.eigvals(closed)).max() < 1.0
+
+
+@pytest.mark.parametrize("torch_threads", [2, 4])
+def test_solves_under_several_threads_and_concurrent_callers(backend, torch_threads):
+    """With several torch threads, and from four Python threads at once, a batch solve gives
+    the bits of one thread, run alone."""
+    import concurrent.futures
+
+    systems = [random_systems((64,), 4, 2, seed=seed) for seed in range(4)]
+    alone = [solve_dare(*s) for s in systems]
+    previous = torch.get_num_threads()
+    torch.set_num_threads(torch_threads)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            together = list(pool.map(lambda s: solve_dare(*s), systems))
+    finally:
+        torch.set_num_threads(previous)
+    for a, b in zip(alone, together, strict=True):
+        assert torch.equal(a.X, b.X) and torch.equal(a.K, b.K) and torch.equal(a.ok, b.ok)

@@ -103,6 +103,27 @@ def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_pa
     assert sorted(p.name for p in out.iterdir() if p.name != ".bcr.lock") == before
 
 
+@pytest.mark.parametrize("kernel,variable", [("riccati", "BCR_RICCATI_BACKEND"),
+                                             ("kalman", "BCR_KALMAN_BACKEND")])
+def test_a_resume_under_another_kernel_is_refused_in_one_line(tmp_path, kernel, variable):
+    """config.json records the kernel path of each compiled kernel; the same command under the
+    other path (which agrees only to round-off) is refused, leaving the folder as it was."""
+    from bcr_torch.running.experiment import kernels_in_use
+
+    if kernels_in_use()[kernel] != "cpp":
+        pytest.skip("the compiled kernel is not built here")
+    out = tmp_path / "r"
+    assert main([*TINY, "--out", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["kernels"][kernel] == "cpp"
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    other = _bcr(*TINY, "--out", str(out), env={**os.environ, variable: "torch"})
+    assert other.returncode == 2, other.stderr
+    errors = [line for line in other.stderr.splitlines() if line.startswith("bcr: error")]
+    assert len(errors) == 1 and f"{variable}=cpp" in errors[0] and "torch one" in errors[0]
+    assert "Traceback" not in other.stderr
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
 def test_atomic_path_leaves_the_old_file_when_the_write_fails(tmp_path):
     target = tmp_path / "results.json"
     target.write_text("old")

@@ -393,3 +393,107 @@ def test_workers_exit_when_their_driver_dies(tmp_path, how):
     for cell in out.glob("cells/*"):
         with FolderLock(cell):  # free: no orphan holds it
             assert any(cell.glob("checkpoint_bcr/state_*.pt"))
+
+
+def test_write_back_removes_only_what_it_sent(tmp_path):
+    """The driver's write-back deletes the files it sent that the task no longer has (a
+    checkpoint deleted once its trace was saved), never one it did not send."""
+    from bcr_torch.sweep.cell import write_tree
+
+    (tmp_path / "checkpoint_bcr").mkdir()
+    (tmp_path / "checkpoint_bcr" / "state_1.pt").write_bytes(b"sent")
+    (tmp_path / "someone_elses.json").write_text("not sent")
+    write_tree(tmp_path, {"results.json": b"{}", "trace_bcr.npz": b"t"},
+               remove={"checkpoint_bcr/state_1.pt"})
+    assert not (tmp_path / "checkpoint_bcr" / "state_1.pt").exists()
+    assert (tmp_path / "someone_elses.json").read_text() == "not sent"
+    assert (tmp_path / "results.json").read_bytes() == b"{}"
+
+
+def test_folders_of_killed_ray_tasks_are_removed_live_ones_kept(tmp_path, monkeypatch):
+    """A Ray task first removes the temporary folders that killed tasks left on its node:
+    old and unlocked ones; a locked one (a live task), a young one (a task starting) and
+    folders of other names stay; its own folder is gone when it ends."""
+    import time
+
+    from bcr_torch.storage.output import FolderLock
+    from bcr_torch.sweep import engines
+    from bcr_torch.sweep.cell import CellTask
+
+    def folder(name, age, lock_file=True):
+        path = tmp_path / name
+        (path / "cell").mkdir(parents=True)
+        (path / "cell" / "state.pt").write_bytes(b"x")
+        if lock_file:
+            (path / ".bcr.lock").write_text("")
+        os.utime(path, (time.time() - age, time.time() - age))
+        return path
+
+    dead = folder("bcr-cell-dead", 3600)
+    dead_unlocked = folder("bcr-cell-nolock", 3600, lock_file=False)
+    young = folder("bcr-cell-young", 1, lock_file=False)
+    other = folder("not-ours", 3600)
+    live = folder("bcr-cell-live", 3600)
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    seen = []
+
+    def runner(config, cell_folder):
+        seen.append(cell_folder.parent)
+        (cell_folder / "results.json").write_text("{}")
+
+    with FolderLock(live):
+        os.utime(live, (time.time() - 3600, time.time() - 3600))
+        outcome = engines._portable_cell(runner, CellTask("c", {}, str(tmp_path / "c")), {})
+    assert outcome.status == "done" and outcome.files == {"results.json": b"{}"}
+    assert not dead.exists() and not dead_unlocked.exists()
+    assert young.exists() and other.exists() and live.exists()
+    assert seen and not seen[0].exists()
+
+
+def test_the_ray_driver_holds_each_cell_lock(tmp_path):
+    """While a Ray task runs a cell, the driver holds the cell folder's lock (a `bcr run` into
+    it is refused); a cell whose folder another process holds fails as busy, and the driver
+    leaves that folder's files as they were."""
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    ray = pytest.importorskip("ray")
+    plan = _plan()
+    busy = tmp_path / "cells" / plan.cells[0].id
+    busy.mkdir(parents=True)
+    (busy / "results.json").write_text('{"written by": "the holder"}')
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom bcr_torch.storage.output import "
+         f"FolderLock\nwith FolderLock({str(busy)!r}):\n    print('held', flush=True)\n"
+         "    time.sleep(120)"], stdout=subprocess.PIPE, text=True)
+    tries = []
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        reports = []
+        sweep = threading.Thread(target=lambda: reports.append(run_sweep(
+            plan, tmp_path, RayEngine(), retries=0, quiet=True,
+            runner=sweep_hooks.slow_start)))
+        sweep.start()
+        running = tmp_path / "cells" / plan.cells[1].id
+        deadline = time.time() + 60
+        while not (running / ".bcr.lock").exists():
+            assert time.time() < deadline and sweep.is_alive()
+            time.sleep(0.05)
+        tries.append(subprocess.run(
+            [sys.executable, "-m", "bcr_torch.cli", "run", "random-plants", "--runs", "2",
+             "--steps", "20", "--quiet", "--out", str(running)], capture_output=True, text=True))
+        sweep.join(timeout=300)
+    finally:
+        holder.kill()
+        holder.wait()
+        ray.shutdown()
+    (report,) = reports
+    assert tries[0].returncode == 2 and "is in use by pid" in tries[0].stderr, tries[0].stderr
+    assert [f["cell"] for f in report.failed] == [plan.cells[0].id]
+    assert "FolderBusy" in report.failed[0]["error"]
+    assert (busy / "results.json").read_text() == '{"written by": "the holder"}'
+    assert sorted(report.ran) == sorted(c.id for c in plan.cells[1:])
+    assert (running / "results.json").exists() and (running / "trace_bcr.npz").exists()
