@@ -5,6 +5,7 @@ Cells are tiny (random plants, 2 runs, 20 steps) so that the suite's sweep tests
 seconds; most of their time is worker start-up.
 """
 
+import contextlib
 import csv
 import json
 import math
@@ -497,3 +498,132 @@ def test_the_ray_driver_holds_each_cell_lock(tmp_path):
     assert (busy / "results.json").read_text() == '{"written by": "the holder"}'
     assert sorted(report.ran) == sorted(c.id for c in plan.cells[1:])
     assert (running / "results.json").exists() and (running / "trace_bcr.npz").exists()
+
+
+CTRL_C_FIXED = ["runs=2", "steps=3000", "checkpoint_every=25", 'controllers=["bcr"]']
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The Ctrl-C test's cells as `bcr run` runs them, without a stop."""
+    base = tmp_path_factory.mktemp("uninterrupted")
+    for seed in (0, 1):
+        cfg = load_config("random-plants", [*CTRL_C_FIXED, f"seed={seed}"])
+        run_experiment(cfg, base / f"seed={seed}", quiet=True)
+    return base
+
+
+def _sweep_command(out, engine):
+    import sys
+
+    argv = [sys.executable, "-m", "bcr_torch.cli", "sweep", "random-plants", "--seeds", "0-1",
+            "--workers", "2", "--engine", engine, "--quiet", "--out", str(out)]
+    for setting in CTRL_C_FIXED:
+        argv += ["--set", setting]
+    return argv
+
+
+def _checkpoint_seen(out, engine, since):
+    """Both cells are in their loops: a checkpoint state on disk (Ray: in the tasks'
+    temporary folders, made after ``since``)."""
+    import tempfile
+    from pathlib import Path
+
+    if engine == "local":
+        return sum(any(c.glob("checkpoint_*/state_*.pt")) for c in out.glob("cells/*")) == 2
+    found = {p.parents[1].name for p in Path(tempfile.gettempdir()).glob(
+        "bcr-cell-*/*/checkpoint_*/state_*.pt") if p.stat().st_mtime >= since}
+    return found >= {"seed=0", "seed=1"}
+
+
+@pytest.mark.parametrize("engine", ["local", "ray"])
+def test_ctrl_c_saves_every_cell_and_the_same_command_resumes_exactly(tmp_path, engine,
+                                                                      uninterrupted):
+    """Ctrl-C to the sweep driver: exit 130 in one line, each cell's checkpoint in its folder
+    (Ray: written back by the driver); the same command then ends with the numbers of cells
+    run without a stop (``bcr run``'s own)."""
+    import signal
+    import subprocess
+    import time
+
+    if engine == "ray":
+        pytest.importorskip("ray")
+    out = tmp_path / "sweep"
+    started = time.time() - 1
+    driver = subprocess.Popen(_sweep_command(out, engine), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not _checkpoint_seen(out, engine, started):
+        assert driver.poll() is None and time.time() < deadline, driver.communicate()
+        time.sleep(0.05)
+    driver.send_signal(signal.SIGINT)
+    _, err = driver.communicate(timeout=120)
+    assert driver.returncode == 130 and "Traceback" not in err, err
+    for seed in (0, 1):
+        cell = out / "cells" / f"seed={seed}"
+        assert any(cell.glob("checkpoint_bcr/state_*.pt")) and not (cell / "results.json").exists()
+    again = subprocess.run(_sweep_command(out, engine), capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr
+    for seed in (0, 1):
+        cell = f"seed={seed}"
+        assert _results(out / "cells" / cell) == _results(uninterrupted / cell)
+
+
+def _ray_processes() -> dict[int, bytes]:
+    from pathlib import Path
+
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                command = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"ray::" in command or b"/site-packages/ray/" in command:
+                found[int(entry.name)] = command
+    return found
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs /proc")
+def test_a_killed_ray_driver_leaves_no_task_running_and_a_rerun_completes(tmp_path,
+                                                                           uninterrupted):
+    """kill -9 of a Ray sweep's driver: its local Ray instance and tasks go with it (no task
+    outlives it to hold a node's CPU), the cells' locks are free and the same command then
+    runs every cell to the numbers of an uninterrupted run (the running cells' progress is
+    lost: their checkpoints were on the nodes, not yet written back)."""
+    import signal
+    import subprocess
+    import time
+
+    pytest.importorskip("ray")
+    from bcr_torch.storage.output import FolderLock
+
+    before = set(_ray_processes())
+    out = tmp_path / "sweep"
+    started = time.time() - 1
+    driver = subprocess.Popen(_sweep_command(out, "ray"), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not _checkpoint_seen(out, "ray", started):
+            assert driver.poll() is None and time.time() < deadline
+            time.sleep(0.05)
+        driver.send_signal(signal.SIGKILL)
+        driver.wait(timeout=30)
+        deadline = time.time() + 30
+        while any(b"_portable_cell" in c for c in _ray_processes().values()):
+            assert time.time() < deadline, "a Ray task outlived its driver"
+            time.sleep(0.2)
+        for cell in out.glob("cells/*"):
+            with FolderLock(cell):
+                pass
+    finally:  # Ray's own agents may linger a while after their head node: not ours to keep
+        for pid in set(_ray_processes()) - before:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    again = subprocess.run(_sweep_command(out, "ray"), capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr
+    for cell in ("seed=0", "seed=1"):
+        assert _results(out / "cells" / cell) == _results(uninterrupted / cell)
