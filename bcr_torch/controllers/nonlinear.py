@@ -40,15 +40,10 @@ class LinearizedLQR(PosteriorController):
 
     def _start(self):
         plant = self.task.plant
-        n, m = plant.state_dim, plant.control_dim
         self.filter = None
         if self.mode != "oracle":
-            def predict(phi, context):
-                return plant.dynamics(context[..., :n], context[..., n:], torch.exp(phi))
-
-            model = FunctionObservation(predict, plant.noise_cov, plant.param_dim, n,
-                                        context_dim=n + m)
-            self.filter = self.posterior.build(model, self.task.num_runs, self.task.dtype)
+            self.filter = self.posterior.build(parameter_model(plant), self.task.num_runs,
+                                               self.task.dtype)
 
     def _theta(self) -> torch.Tensor:
         if self.mode == "oracle":
@@ -68,3 +63,14 @@ class LinearizedLQR(PosteriorController):
     def observe(self, x, u, x_next, cost, alive):
         if self.filter is not None:
             self._learn(x_next, torch.cat([x, u], dim=-1), alive)
+
+
+def parameter_model(plant) -> FunctionObservation:
+    """The likelihood of ``phi = log(theta)`` given a transition of ``plant``:
+    ``x_{t+1} ~ N(f(x_t, u_t; exp(phi)), noise_cov)``, context ``[x_t, u_t]`` `(n + m)`."""
+    n, m = plant.state_dim, plant.control_dim
+
+    def predict(phi, context):
+        return plant.dynamics(context[..., :n], context[..., n:], torch.exp(phi))
+
+    return FunctionObservation(predict, plant.noise_cov, plant.param_dim, n, context_dim=n + m)

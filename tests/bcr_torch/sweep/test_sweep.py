@@ -536,7 +536,9 @@ def _checkpoint_seen(out, engine, since):
     return found >= {"seed=0", "seed=1"}
 
 
-@pytest.mark.parametrize("engine", ["local", "ray"])
+# local is marked slow: the same engine and Ctrl-C protocol run in every `make test` through
+# sweep/test_reproduce.py's Ctrl-C tests; `make test-slow` runs it here too.
+@pytest.mark.parametrize("engine", [pytest.param("local", marks=pytest.mark.slow), "ray"])
 def test_ctrl_c_saves_every_cell_and_the_same_command_resumes_exactly(tmp_path, engine,
                                                                       uninterrupted):
     """Ctrl-C to the sweep driver: exit 130 in one line, each cell's checkpoint in its folder
@@ -585,6 +587,7 @@ def _ray_processes() -> dict[int, bytes]:
     return found
 
 
+@pytest.mark.slow  # half a minute; `make test-slow`
 @pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs /proc")
 def test_a_killed_ray_driver_leaves_no_task_running_and_a_rerun_completes(tmp_path,
                                                                            uninterrupted):

@@ -1,0 +1,168 @@
+"""Model-predictive control on sampled models: MPPI planning against the true parameters, the
+posterior's point estimate, one posterior sample, or the expected cost over several draws.
+
+The planner is pytorch-mppi's ``MPPI_Batched`` (a maintained library): it batches the runs
+into one dynamics call per horizon step, clips the inputs to the plant's limit and warm-starts
+each plan from the last. Planning against S models at once (``bayes-mpc``) folds the models
+into the planner's state: a state `(S * n)` holds one copy of the plant state per model, each
+stepped under its own parameters, and the stage cost is their mean, so every candidate input
+sequence is scored by its expected cost over the draws. The library draws its perturbations
+from torch's global generator; each call runs inside ``torch.random.fork_rng`` seeded from
+the controller's own generator, so plans are reproducible, common to a resume, and the
+caller's global random state is left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+
+from bcr_torch.controllers.base import PosteriorController
+from bcr_torch.controllers.nonlinear import parameter_model
+from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.errors import InputError
+
+__all__ = ["MPC_MODES", "MPPISettings", "SampledModelMPC"]
+
+MPC_MODES = ("oracle", "ce", "bcr", "bayes-mpc")
+
+
+@dataclass(frozen=True)
+class MPPISettings:
+    """The planner's settings: one set for every controller of a comparison.
+
+    Attributes:
+        samples: K candidate input sequences per run and step.
+        horizon: T steps planned ahead.
+        mppi_lambda: the MPPI temperature (smaller: the plan follows the best candidates).
+        noise_fraction: std of the input perturbations, as a fraction of ``u_max``.
+        draws: posterior draws a ``bayes-mpc`` plan averages its cost over.
+    """
+
+    samples: int = 128
+    horizon: int = 30
+    mppi_lambda: float = 0.1
+    noise_fraction: float = 2.0 / 3.0
+    draws: int = 8
+
+    def __post_init__(self):
+        for name in ("samples", "horizon", "draws"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"mpc.{name} must be an integer >= 1, got {value!r}")
+        for name in ("mppi_lambda", "noise_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not 0 < value < float("inf"):
+                raise InputError(f"mpc.{name} must be a finite number > 0, got {value!r}")
+
+
+class SampledModelMPC(PosteriorController):
+    """MPPI against a model of the plant; the model comes from ``mode``:
+
+    - ``oracle``: the true parameters;
+    - ``ce``: ``exp`` of the posterior mean of ``log theta`` (theta's posterior median);
+    - ``bcr``: one posterior draw per run and step (the Bayesian control rule), its spread
+      scaled by ``temperature`` as for the linear sampling controllers;
+    - ``bayes-mpc``: ``settings.draws`` posterior draws per run and step, the plan minimising
+      the mean cost over them.
+
+    Args:
+        mode: one of :data:`MPC_MODES`.
+        posterior: backend, prior over ``log theta`` and drift; unused by the oracle.
+        settings: the planner's :class:`MPPISettings`.
+        temperature: T >= 0 for ``bcr``'s draws (1: the posterior).
+    """
+
+    def __init__(self, mode: str, posterior: PosteriorSpec | None = None,
+                 settings: MPPISettings | None = None, temperature: float = 1.0):
+        if mode not in MPC_MODES:
+            raise InputError(f"mode must be one of {', '.join(MPC_MODES)}, got {mode!r}")
+        if mode != "oracle" and posterior is None:
+            raise InputError(f"mode {mode!r} needs a posterior")
+        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or \
+                not 0 <= temperature < float("inf"):
+            raise InputError(f"temperature must be a finite number >= 0, got {temperature!r}")
+        self.key = mode
+        self.mode = mode
+        self.posterior = posterior
+        self.settings = settings or MPPISettings()
+        self.temperature = float(temperature)
+
+    @property
+    def models(self) -> int:
+        """S, the models each plan is scored against."""
+        return self.settings.draws if self.mode == "bayes-mpc" else 1
+
+    def _start(self):
+        from pytorch_mppi.mppi import MPPI_Batched  # imported where MPC is used
+
+        task, plant, settings = self.task, self.task.plant, self.settings
+        n, m, S, K = plant.state_dim, plant.control_dim, self.models, settings.samples
+        self.filter = None
+        if self.mode != "oracle":
+            self.filter = self.posterior.build(parameter_model(plant), task.num_runs,
+                                               task.dtype)
+        self._plan_theta = None  # (B * K, S, p): the models of the current plan
+        limit = torch.full((m,), float(plant.u_max), dtype=task.dtype)
+
+        def dynamics(state, u):  # state (B K, S n), u (B K, m)
+            x = state.reshape(-1, S, n)
+            nxt = plant.dynamics(x, plant.clip(u).unsqueeze(-2), self._plan_theta)
+            return nxt.reshape(-1, S * n)
+
+        def running_cost(state, u):
+            return task.cost(state.reshape(-1, S, n), u.unsqueeze(-2)).mean(-1)
+
+        sigma = (settings.noise_fraction * plant.u_max) ** 2 * torch.eye(m, dtype=task.dtype)
+        with self._planner_random_state():
+            self.planner = MPPI_Batched(dynamics, running_cost, S * n, sigma,
+                                        num_envs=task.num_runs, num_samples=K,
+                                        horizon=settings.horizon,
+                                        lambda_=settings.mppi_lambda, u_min=-limit,
+                                        u_max=limit)
+
+    @contextlib.contextmanager
+    def _planner_random_state(self):
+        """A scope in which torch's global generator is seeded from this controller's own
+        stream; the caller's global state comes back when it ends."""
+        seed = int(torch.randint(0, 2**62, (), generator=self.generator))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            yield
+
+    def _models(self) -> torch.Tensor:
+        """`(B, S, p)` the parameters to plan against this step."""
+        plant = self.task.plant
+        if self.mode == "oracle":
+            return plant.theta.unsqueeze(1)
+        if self.mode == "ce":
+            return torch.exp(self.filter.mean).unsqueeze(1)
+        if self.mode == "bcr":
+            draw = self.filter.sample(self.generator, temperature=self.temperature)
+            return torch.exp(draw).unsqueeze(1)
+        draws = self.filter.sample(self.generator, (self.models,))  # (S, B, p)
+        return torch.exp(draws).transpose(0, 1)
+
+    def act(self, x):
+        theta = self._models()
+        if self.mode != "oracle":
+            self.new_models += 1
+        K = self.settings.samples
+        self._plan_theta = theta.repeat_interleave(K, dim=0)  # row r: run r // K
+        with self._planner_random_state():
+            u = self.planner.command(x.repeat(1, self.models))
+        return self.task.plant.clip(u), self.gain
+
+    def observe(self, x, u, x_next, cost, alive):
+        if self.filter is not None:
+            self._learn(x_next, torch.cat([x, u], dim=-1), alive)
+
+    def _extra_state(self):
+        return {**super()._extra_state(), "plan": self.planner.U.clone()}
+
+    def _load_extra_state(self, state):
+        super()._load_extra_state(state)
+        self.planner.U = state["plan"].clone()
