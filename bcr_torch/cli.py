@@ -7,7 +7,7 @@
     bcr plot DIR
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
-    bcr bench riccati|inference|loop|sweep|regimes|swingup [--quick]
+    bcr bench riccati|inference|loop|sweep|regimes|swingup|swingup-posterior [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
 traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
@@ -32,6 +32,7 @@ BENCHMARKS = {
     "sweep": "bcr_torch.benchmarks.sweep",
     "regimes": "bcr_torch.benchmarks.regimes",
     "swingup": "bcr_torch.benchmarks.swingup",
+    "swingup-posterior": "bcr_torch.benchmarks.swingup_posterior",
 }
 
 
@@ -288,6 +289,16 @@ def _run(args) -> int:
         from bcr_torch.running.plots import plot_folder
 
         plot_folder(args.out)
+    if res.get("kind") == "swingup":
+        from bcr_torch.running.swingup import format_summary
+
+        print("swing-up: success = upright by the time limit and held; 95% CI: Wilson; "
+              "t_up: median time to success over the runs that succeeded; cost: total over "
+              "the episode; /oracle: mean cost over the oracle's")
+        print(format_summary(res["controllers"]))
+        print(f"wall time {res['wall_seconds']:.1f} s" + (f"; results in {args.out}"
+                                                          if args.out else ""))
+        return 0
     _print_table([res])
     _warn_undefined(res)
     print(f"wall time {res['wall_seconds']:.1f} s" + (f"; results in {args.out}"

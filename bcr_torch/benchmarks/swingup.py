@@ -1,13 +1,12 @@
-"""``bcr bench swingup``: pendulum swing-up under unknown (m, l, b), MPC on sampled models.
+"""``bcr bench swingup``: the ``pendulum-swingup`` experiment against the issue's targets.
 
-Every controller plans with the same MPPI settings (:class:`~bcr_torch.controllers.mpc.
-MPPISettings` defaults) against a different model: the true parameters (``oracle``), the
-posterior's point estimate (``ce``), one posterior draw per step (``bcr``) or the mean cost
-over eight draws (``bayes-mpc``). The posterior is the ``pendulum`` experiment's (UKF over
-``log theta``, prior around the nominal, no drift). Same task, same plant noise (common random
-numbers), one torch and one BLAS thread. Printed per controller: success rate with its Wilson
-95% interval, median time to success, mean and median total cost, mean cost over the
-oracle's, and milliseconds per closed-loop step for all runs.
+Every controller plans with the experiment's one set of MPPI settings against a different
+model: the true parameters (``oracle``), the posterior's point estimate (``ce``), one
+posterior draw per step (``bcr``) or the mean cost over ``mpc.draws`` draws (``bayes-mpc``).
+Same task, same plant noise (common random numbers), one torch and one BLAS thread. Printed
+per controller: success rate with its Wilson 95% interval, median time to success, mean and
+median total cost, mean cost over the oracle's, and milliseconds per closed-loop step for
+all runs.
 """
 
 from __future__ import annotations
@@ -15,26 +14,22 @@ from __future__ import annotations
 import torch
 
 from bcr_torch.benchmarks.timing import pinned_threads
-from bcr_torch.controllers.mpc import MPC_MODES, MPPISettings, SampledModelMPC
 from bcr_torch.running.config import load_config
-from bcr_torch.running.swingup import simulate_swingup, summarise_swingup
-from bcr_torch.systems.swingup import pendulum_swingup
+from bcr_torch.running.experiment import run_experiment
+from bcr_torch.running.swingup import format_summary
 
+EXPERIMENT = "pendulum-swingup"
 RUNS, QUICK_RUNS = 100, 8
-SEED = 0
 # The issue's targets: success >= 95% for ce, bcr and bayes-mpc, cost <= 1.2x the oracle's,
 # <= 50 ms per closed-loop step for 100 runs on one core.
 SUCCESS_TARGET, COST_TARGET, MS_TARGET = 0.95, 1.2, 50.0
 
 
-def compare(runs: int, seed: int = SEED, modes=MPC_MODES, settings: MPPISettings | None = None,
-            dt: float = 0.05) -> dict[str, dict]:
-    """The summary of :func:`~bcr_torch.running.swingup.summarise_swingup` per mode."""
-    task = pendulum_swingup(runs, seed, dt=dt)
-    posterior = load_config("pendulum", []).posterior
-    results = {mode: simulate_swingup(task, SampledModelMPC(mode, posterior, settings), seed)
-               for mode in modes}
-    return summarise_swingup(results, dt)
+def compare(experiment: str, runs: int) -> dict[str, dict]:
+    """The summary of ``bcr run EXPERIMENT --runs RUNS`` (every controller of the
+    experiment, its own [mpc] settings), without an output folder."""
+    cfg = load_config(experiment, [f"runs={runs}"])
+    return run_experiment(cfg, None, quiet=True, threads=None)["controllers"]
 
 
 def main(quick: bool = False) -> None:
@@ -43,20 +38,13 @@ def main(quick: bool = False) -> None:
     torch.set_num_threads(1)
     try:
         with pinned_threads() as threads:
-            print(f"pendulum swing-up, {runs} runs, seed {SEED}; {threads}")
-            settings = MPPISettings()
-            print(f"MPPI: {settings}")
-            summary = compare(runs, settings=settings)
+            cfg = load_config(EXPERIMENT, [f"runs={runs}"])
+            print(f"{EXPERIMENT}, {runs} runs, seed {cfg.seed}; {threads}")
+            print(f"MPPI: {cfg.mpc}; posterior: {cfg.posterior.backend}")
+            summary = compare(EXPERIMENT, runs)
     finally:
         torch.set_num_threads(previous)
-    print(f"{'controller':<10} {'success':>8} {'95% CI':>15} {'t_up med':>9} {'cost mean':>10}"
-          f" {'cost med':>9} {'/oracle':>8} {'ms/step':>8}")
-    for key, s in summary.items():
-        low, high = s["success_ci"]
-        print(f"{key:<10} {s['success_rate']:>8.2f} [{low:5.2f}, {high:5.2f}] "
-              f"{s['time_to_success_median']:>8.2f}s {s['cost_mean']:>10.1f} "
-              f"{s['cost_median']:>9.1f} {s.get('cost_over_oracle', float('nan')):>8.3f} "
-              f"{s['ms_per_step']:>8.1f}")
+    print(format_summary(summary))
     print("\ntargets")
     for key in ("ce", "bcr", "bayes-mpc"):
         s = summary[key]
@@ -64,6 +52,13 @@ def main(quick: bool = False) -> None:
         print(f"  {key:<10} success {s['success_rate']:.2f} (>= {SUCCESS_TARGET}), cost over "
               f"oracle {s['cost_over_oracle']:.3f} (<= {COST_TARGET}): "
               f"{'met' if ok else 'NOT met'}")
+    if "oracle" in summary:
+        hard = set(summary["oracle"]["failed_runs"])
+        print(f"  the oracle (the planner on the true parameters) fails {len(hard)} runs; of "
+              "each learner's failures, those the oracle fails too:")
+        for key in ("ce", "bcr", "bayes-mpc"):
+            failed = set(summary[key]["failed_runs"])
+            print(f"    {key:<10} {len(failed & hard)} of {len(failed)}")
     worst = max(summary[key]["ms_per_step"] for key in ("oracle", "ce", "bcr"))
     print(f"  single-model MPC: {worst:.1f} ms per closed-loop step for {runs} runs (<= "
           f"{MS_TARGET:g} ms at 100 runs: {'met' if worst <= MS_TARGET else 'NOT met'})")

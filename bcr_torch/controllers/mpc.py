@@ -35,24 +35,24 @@ class MPPISettings:
 
     Attributes:
         samples: K candidate input sequences per run and step.
-        horizon: T steps planned ahead.
+        horizon_s: seconds planned ahead (``round(horizon_s / dt)`` steps of the task).
         mppi_lambda: the MPPI temperature (smaller: the plan follows the best candidates).
         noise_fraction: std of the input perturbations, as a fraction of ``u_max``.
         draws: posterior draws a ``bayes-mpc`` plan averages its cost over.
     """
 
     samples: int = 128
-    horizon: int = 30
+    horizon_s: float = 1.5
     mppi_lambda: float = 0.1
     noise_fraction: float = 2.0 / 3.0
     draws: int = 8
 
     def __post_init__(self):
-        for name in ("samples", "horizon", "draws"):
+        for name in ("samples", "draws"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"mpc.{name} must be an integer >= 1, got {value!r}")
-        for name in ("mppi_lambda", "noise_fraction"):
+        for name in ("horizon_s", "mppi_lambda", "noise_fraction"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or \
                     not 0 < value < float("inf"):
@@ -96,6 +96,11 @@ class SampledModelMPC(PosteriorController):
         """S, the models each plan is scored against."""
         return self.settings.draws if self.mode == "bayes-mpc" else 1
 
+    @property
+    def horizon_steps(self) -> int:
+        """The planning horizon in steps of the task's ``dt`` (at least one)."""
+        return max(1, round(self.settings.horizon_s / self.task.dt))
+
     def _start(self):
         from pytorch_mppi.mppi import MPPI_Batched  # imported where MPC is used
 
@@ -120,7 +125,7 @@ class SampledModelMPC(PosteriorController):
         with self._planner_random_state():
             self.planner = MPPI_Batched(dynamics, running_cost, S * n, sigma,
                                         num_envs=task.num_runs, num_samples=K,
-                                        horizon=settings.horizon,
+                                        horizon=self.horizon_steps,
                                         lambda_=settings.mppi_lambda, u_min=-limit,
                                         u_max=limit)
 

@@ -21,6 +21,7 @@ from bcr_torch.controllers.indirect import (
     OptimisticSampling,
     ThompsonSampling,
 )
+from bcr_torch.controllers.mpc import MPPISettings, SampledModelMPC
 from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.errors import ConfigError
 from bcr_torch.inference._registry import Registry
@@ -29,7 +30,7 @@ from bcr_torch.inference._registry import Registry
 # tables by name and sit below the config, which checks keys against this registry.
 ExperimentConfig = Any
 
-KINDS = ("indirect", "direct", "nonlinear")
+KINDS = ("indirect", "direct", "nonlinear", "swingup")
 
 
 @dataclass(frozen=True)
@@ -118,3 +119,17 @@ for _key, _text in (("oracle", "LQR on the linearisation for the true parameters
                     ("bcr", "LQR on the linearisation for one posterior sample per step")):
     register_controller("nonlinear", _key, _text,
                         lambda cfg, key=_key: LinearizedLQR(key, cfg.posterior))
+
+
+def _sampled_model_mpc(mode: str, cfg) -> SampledModelMPC:
+    settings = MPPISettings(cfg.mpc.samples, cfg.mpc.horizon_s, cfg.mpc.mppi_lambda,
+                            cfg.mpc.noise_fraction, cfg.mpc.draws)
+    return SampledModelMPC(mode, cfg.posterior, settings, cfg.bcr.temperature)
+
+
+for _key, _text in (("oracle", "MPPI on the true parameters"),
+                    ("ce", "MPPI on exp(posterior mean of log theta), theta's posterior median"),
+                    ("bcr", "MPPI on one posterior sample per step"),
+                    ("bayes-mpc", "MPPI on the mean cost over mpc.draws posterior samples")):
+    register_controller("swingup", _key, _text,
+                        lambda cfg, key=_key: _sampled_model_mpc(key, cfg))

@@ -152,6 +152,35 @@ class PIConfig:
 
 
 @dataclass
+class SwingUpConfig:
+    """Swing-up episodes (kind ``swingup``): every run starts hanging at rest and has
+    ``steps`` steps; it succeeds if it is upright (``|wrap(angle)| <= angle_tol``,
+    ``|rate| <= rate_tol``, on the track) from some step on for the last ``hold_s`` seconds'
+    worth of steps, starting no later than ``steps - hold``. Stage cost
+    ``sum_i state_weights_i x_i^2`` (the angle wrapped) ``+ input_weight |u|^2``; a cart
+    beyond ``track_limit`` has failed. See :class:`~bcr_torch.systems.swingup.SwingUpTask`."""
+
+    hold_s: float = 1.0
+    angle_tol: float = 0.2
+    rate_tol: float = 1.0
+    state_weights: list = field(default_factory=list)  # n numbers; empty: the plant's default
+    input_weight: float = 0.001
+    track_limit: float = math.inf  # cart-pole: half-length of the track
+
+
+@dataclass
+class MPCConfig:
+    """The swing-up controllers' MPPI planner, one setting for all of them (see
+    :class:`~bcr_torch.controllers.mpc.MPPISettings`)."""
+
+    samples: int = 128
+    horizon_s: float = 1.5
+    mppi_lambda: float = 0.1
+    noise_fraction: float = 2.0 / 3.0
+    draws: int = 8
+
+
+@dataclass
 class ExperimentConfig:
     name: str = "experiment"
     description: str = ""
@@ -173,6 +202,8 @@ class ExperimentConfig:
     ofu: OFUConfig = field(default_factory=OFUConfig)
     bayes_lqr: BayesLQRConfig = field(default_factory=BayesLQRConfig)
     pi: PIConfig = field(default_factory=PIConfig)
+    swingup: SwingUpConfig = field(default_factory=SwingUpConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
     paper: dict = field(default_factory=dict)  # {"ce": [mean, sem], ...}: the paper's numbers
     paper_table: str = ""
 
@@ -185,9 +216,10 @@ class ExperimentConfig:
         if self.task.trial_length == 0 and isinstance(self.steps, int):
             self.task.trial_length = max(1, self.steps)  # one episode: no reset inside it
         plant_type = get_plant_type(self.plant.type)
-        if (plant_type.kind == NONLINEAR) != (self.kind == "nonlinear"):
+        nonlinear_kind = self.kind in ("nonlinear", "swingup")
+        if (plant_type.kind == NONLINEAR) != nonlinear_kind:
             fits = [name for name, t in PLANT_TYPES.items()
-                    if (t.kind == NONLINEAR) == (self.kind == "nonlinear")]
+                    if (t.kind == NONLINEAR) == nonlinear_kind]
             raise ConfigError(f"plant.type {self.plant.type!r} does not fit kind {self.kind!r} "
                               f"(plant types for it: {', '.join(fits)})")
         _one_of("plant.noise_reading", self.plant.noise_reading, ("covariance", "std"))
@@ -258,6 +290,8 @@ class ExperimentConfig:
             raise ConfigError("task.switch_step: a plant switch needs a linear plant")
         if self.window > self.steps:
             raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
+        if self.kind == "swingup":
+            self._check_swingup()
         for key in self.controllers:
             _one_of("controllers", key, controller_keys(self.kind))
         if len(set(self.controllers)) != len(self.controllers):
@@ -269,6 +303,27 @@ class ExperimentConfig:
             if not ok:
                 raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
         return self
+
+    def _check_swingup(self) -> None:
+        from bcr_torch.systems.swingup import SWINGUP_LAYOUTS
+
+        _one_of("plant.type", self.plant.type, tuple(SWINGUP_LAYOUTS))
+        hold = round(self.swingup.hold_s / self.plant.dt)
+        if not 1 <= hold < self.steps:
+            raise ConfigError(f"swingup.hold_s ({self.swingup.hold_s} s = {hold} steps of "
+                              f"plant.dt {self.plant.dt}) must be at least one step and "
+                              f"shorter than the episode (steps = {self.steps})")
+        n = len(SWINGUP_LAYOUTS[self.plant.type].state_weights)
+        weights = self.swingup.state_weights
+        if weights and not (len(weights) == n and _all_numbers_in(weights, 0, _LARGEST)):
+            raise ConfigError(f"swingup.state_weights must be {n} numbers >= 0 (one per "
+                              f"state) or empty, got {weights!r}")
+        if not self.swingup.track_limit > 0:
+            raise ConfigError(f"swingup.track_limit must be > 0 (inf: no track), got "
+                              f"{self.swingup.track_limit}")
+        if not isinstance(self.bcr.temperature, float):
+            raise ConfigError(f"bcr.temperature must be a number for the swing-up "
+                              f"controllers, got {self.bcr.temperature!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -298,11 +353,15 @@ _RANGES = {
     "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
     "ofu.num_samples": (1, True), "bayes_lqr.num_samples": (2, True),
     "bayes_lqr.cap": (1, False), "bayes_lqr.max_iter": (0, True),
+    "swingup.hold_s": (0, False), "swingup.angle_tol": (0, False),
+    "swingup.rate_tol": (0, False), "swingup.input_weight": (0, True),
+    "mpc.samples": (1, True), "mpc.horizon_s": (0, False), "mpc.mppi_lambda": (0, False),
+    "mpc.noise_fraction": (0, False), "mpc.draws": (1, True),
 }
 
 
 # Fields that may be infinite (a bound that never triggers); every other number must be finite.
-_MAY_BE_INFINITE = ("task.reset_bound", "task.divergence_bound")
+_MAY_BE_INFINITE = ("task.reset_bound", "task.divergence_bound", "swingup.track_limit")
 
 
 def config_to_json(data: dict) -> dict:

@@ -73,7 +73,12 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     so the run uses these same objects.
     """
     check_memory(cfg)
-    task = build_task(cfg)
+    if cfg.kind == "swingup":
+        from bcr_torch.running.swingup import build_swingup_task
+
+        task = build_swingup_task(cfg)
+    else:
+        task = build_task(cfg)
     controllers = {key: build_controller(key, cfg) for key in cfg.controllers}
     for controller in controllers.values():
         controller.start(task, torch.Generator().manual_seed(0))
@@ -261,8 +266,11 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
     if out_dir is not None and not str(out_dir):
         raise OutputError("--out must name a folder, got an empty path")
     built = build_experiment(cfg)  # every bad value raises here, before anything is written
+    run_all = _run_all
+    if cfg.kind == "swingup":
+        from bcr_torch.running.swingup import run_swingup as run_all
     if not out_dir:
-        return _run_all(built, None, quiet, threads)
+        return run_all(built, None, quiet, threads)
     out = make_folder(out_dir)
     with FolderLock(out):
         _check_same_config(out, cfg)
@@ -271,7 +279,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         _check_same_kernels(out, kernels)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
                                          "versions": versions(), "kernels": kernels})
-        return _run_all(built, out, quiet, threads)
+        return run_all(built, out, quiet, threads)
 
 
 def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int | None) -> dict:

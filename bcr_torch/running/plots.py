@@ -33,6 +33,8 @@ def plot_folder(folder: str | Path) -> list[Path]:
                         config_from_json(json.loads(config_file.read_text())["config"]))
     except (ValueError, KeyError, TypeError) as error:
         raise InputError(f"{config_file} is not a bcr config.json ({error})") from None
+    if cfg.kind == "swingup":
+        return [_swingup_figure(folder, cfg)]
     traces = {}
     for path in sorted(folder.glob("trace_*.npz")):
         try:
@@ -253,3 +255,45 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
             ax.text(0.5, 0.5, "no run with a positive regret to draw", ha="center",
                     transform=ax.transAxes)
     return save_figure(fig, folder / "regret.png")
+
+
+def _swingup_figure(folder: Path, cfg: ExperimentConfig) -> Path:
+    """The pole's angle from upright (wrapped) over the episode, the first 10 runs of each
+    controller, the upright tolerance shaded and each run's success marked."""
+    from bcr_torch.running.swingup import _load_episodes, build_swingup_task
+    from bcr_torch.systems.swingup import wrap_angle
+
+    task = build_swingup_task(cfg)
+    episodes = {}
+    for key in cfg.controllers:
+        path = folder / f"episodes_{key}.npz"
+        if path.exists():
+            loaded = _load_episodes(path, task)
+            if loaded is None:
+                raise InputError(f"{path} is not readable; rerun the same `bcr run` to "
+                                 "recompute it")
+            episodes[key] = loaded
+    if not episodes:
+        raise FileNotFoundError(f"{folder} has no episodes_*.npz files yet")
+    fig = Figure(figsize=(3.2 * len(episodes), 3.0), layout="constrained")
+    axes = fig.subplots(1, len(episodes), sharey=True, squeeze=False)[0]
+    time_s = (np.arange(task.steps) + 1) * task.dt
+    for ax, (key, result) in zip(axes, episodes.items(), strict=True):
+        angle = wrap_angle(result.states[..., task.angle_index]).numpy()
+        jumps = np.abs(np.diff(angle, axis=0, prepend=angle[:1])) > np.pi
+        angle = np.where(jumps, np.nan, angle)  # no line across the wrap at +-pi
+        for run in range(min(10, task.num_runs)):
+            ax.plot(time_s, angle[:, run], lw=0.8, color=COLORS.get(key, "tab:gray"),
+                    alpha=0.7)
+            step = int(result.success_step[run])
+            if step >= 0:
+                ax.plot(time_s[step], angle[step, run], "k.", ms=4)
+        ax.axhspan(-task.angle_tol, task.angle_tol, color="0.85", zorder=0)
+        ax.set_title(f"{key}: {float(result.success.double().mean()):.0%} up", fontsize=9)
+        ax.set_xlabel("time [s]")
+    axes[0].set_ylabel("angle from upright [rad]")
+    fig.suptitle(f"{cfg.name}: first runs (dots: upright from here on)", fontsize=10)
+    path = folder / "swingup_angles.png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    return path

@@ -77,6 +77,9 @@ def _models(cfg) -> tuple[str, int] | None:
         sizes.append(("ofu.num_samples", int(cfg.ofu.num_samples)))
     if "bayes-lqr" in cfg.controllers:
         sizes.append(("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
+    if cfg.kind == "swingup":  # the planner's candidates, times the draws of bayes-mpc
+        draws = int(cfg.mpc.draws) if "bayes-mpc" in cfg.controllers else 1
+        sizes.append(("mpc.samples x mpc.draws", int(cfg.mpc.samples) * draws))
     return max(sizes, key=lambda s: s[1]) if sizes else None
 
 

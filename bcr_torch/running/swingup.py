@@ -35,7 +35,10 @@ class SwingUpResult:
         success_step: `(B,)` the step from which the run was upright for the hold time (-1:
             it never was within the time limit; see :func:`success_steps`).
         diverged: `(B,)` a run whose state stopped being finite (held where it was since).
+        off_track: `(B,)` a run whose cart left its track (held where it left; failed).
         seconds_per_step: wall time of one closed-loop step for all B runs.
+        diagnostics: the controller's filter diagnostics at the end (a particle filter's
+            ``ess`` and ``resamples``, `(B,)` each), or None.
     """
 
     states: torch.Tensor
@@ -43,16 +46,20 @@ class SwingUpResult:
     cost: torch.Tensor
     success_step: torch.Tensor
     diverged: torch.Tensor
+    off_track: torch.Tensor
     seconds_per_step: float
+    diagnostics: dict | None = None
 
     @property
     def success(self) -> torch.Tensor:
         return self.success_step >= 0
 
 
-def simulate_swingup(task: SwingUpTask, controller: Controller, seed: int) -> SwingUpResult:
+def simulate_swingup(task: SwingUpTask, controller: Controller, seed: int,
+                     stop: list | None = None) -> SwingUpResult | None:
     """Run ``controller`` for one episode of every run of ``task``; streams as
-    :func:`~bcr_torch.running.simulate.simulate` takes them from ``seed``."""
+    :func:`~bcr_torch.running.simulate.simulate` takes them from ``seed``. ``stop``: a
+    one-element list checked between steps (a deferred Ctrl-C): once true, None is returned."""
     plant = task.plant
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
     controller.start(task, torch.Generator().manual_seed(seed + CONTROLLER_STREAM))
@@ -62,22 +69,29 @@ def simulate_swingup(task: SwingUpTask, controller: Controller, seed: int) -> Sw
     inputs = torch.empty(T, B, m, dtype=task.dtype)
     cost = torch.empty(T, B, dtype=task.dtype)
     diverged = torch.zeros(B, dtype=torch.bool)
+    off_track = torch.zeros(B, dtype=torch.bool)
     started = time.perf_counter()
     for t in range(T):
+        if stop is not None and stop[0]:
+            return None
+        stopped = diverged | off_track
         u, _ = controller.act(x)
-        u = plant.clip(torch.where(diverged[:, None], torch.zeros_like(u), u))
+        u = plant.clip(torch.where(stopped[:, None], torch.zeros_like(u), u))
         noise = plant.sample_noise((B,), plant_gen)  # drawn whatever happens: the same noise
         x_next = plant.step(x, u, noise)
         cost[t] = task.cost(x, u)
-        alive = torch.isfinite(x_next).all(-1) & ~diverged
+        finite = torch.isfinite(x_next).all(-1)
+        alive = finite & ~stopped
         controller.observe(x, u, torch.where(alive[:, None], x_next, x), cost[t], alive)
-        diverged |= ~alive
-        x = torch.where(alive[:, None], x_next, x)
+        diverged |= ~finite & ~stopped
+        x = torch.where((finite & ~stopped)[:, None], x_next, x)  # a stopped run stays put
+        off_track |= task.off_track(x)
         states[t], inputs[t] = x, u
     seconds = (time.perf_counter() - started) / T
     upright = task.upright(states) & ~diverged
     return SwingUpResult(states, inputs, cost, success_steps(upright, task.time_limit,
-                                                             task.hold), diverged, seconds)
+                                                             task.hold), diverged, off_track,
+                         seconds, controller.filter_diagnostics())
 
 
 def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
@@ -90,8 +104,9 @@ def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[f
 
 def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str, dict]:
     """Per controller: success rate with its Wilson 95% interval, median time to success
-    (over the runs that succeeded), mean and median total cost, and the mean total cost over
-    the oracle's on the same runs (where an ``oracle`` is among the results)."""
+    (over the runs that succeeded), mean and median total cost, the mean total cost over the
+    oracle's on the same runs (where an ``oracle`` is among the results), the runs that
+    diverged or left the track, and the indices of the runs that did not succeed."""
     oracle = results.get("oracle")
     summary = {}
     for key, result in results.items():
@@ -102,8 +117,128 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
         entry = {"success_rate": wins / runs, "success_ci": wilson_interval(wins, runs),
                  "time_to_success_median": float(times.median()) if wins else math.nan,
                  "cost_mean": float(np.mean(total)), "cost_median": float(np.median(total)),
-                 "ms_per_step": 1000 * result.seconds_per_step}
+                 "ms_per_step": 1000 * result.seconds_per_step,
+                 "diverged_runs": int(result.diverged.sum()),
+                 "off_track_runs": int(result.off_track.sum()),
+                 "failed_runs": torch.nonzero(~result.success).flatten().tolist()}
+        if result.diagnostics is not None:  # a particle filter: its health at the end
+            entry["ess_final_mean"] = float(result.diagnostics["ess"].double().mean())
+            entry["resamples_mean"] = float(result.diagnostics["resamples"].double().mean())
         if oracle is not None:
             entry["cost_over_oracle"] = float(np.mean(total) / oracle.cost.sum(0).mean())
         summary[key] = entry
     return summary
+
+
+# ------------------------------------------------------------------ experiments (kind "swingup")
+TASK_STREAM = 104729  # as bcr_torch.running.experiment's: plants drawn from their own stream
+EPISODE_FIELDS = ("states", "inputs", "cost", "success_step", "diverged", "off_track")
+
+
+def build_swingup_task(cfg) -> SwingUpTask:
+    """The swing-up task of a validated ``kind = "swingup"`` config (same for every
+    controller: same seed, same plants)."""
+    from bcr_torch.systems.plant_types import get_plant_type
+    from bcr_torch.systems.swingup import swingup_task
+
+    gen = torch.Generator().manual_seed(cfg.seed + TASK_STREAM)
+    plant = get_plant_type(cfg.plant.type).build(cfg.plant, cfg.runs, gen)
+    s = cfg.swingup
+    return swingup_task(plant, cfg.plant.type, cfg.plant.dt, cfg.steps, s.hold_s, s.angle_tol,
+                        s.rate_tol, tuple(s.state_weights) or None, s.input_weight,
+                        s.track_limit)
+
+
+def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
+    """Every controller of ``built`` (a :class:`~bcr_torch.running.experiment.BuiltExperiment`
+    of kind ``swingup``) for one episode per run; with ``out`` each controller's episodes go
+    to ``episodes_KEY.npz`` (a rerun loads those that read back whole and runs the rest) and
+    the summary to ``results.json``. Ctrl-C stops between controllers' steps; the finished
+    controllers are kept."""
+    import warnings
+
+    from bcr_torch.running.runtime import intra_op_threads
+    from bcr_torch.running.simulate import Interrupted, _deferred_interrupt
+    from bcr_torch.storage.output import write_json
+
+    cfg, task = built.config, built.task
+    started = time.perf_counter()
+    results, seconds = {}, {}
+    for key in cfg.controllers:
+        path = out / f"episodes_{key}.npz" if out else None
+        loaded = _load_episodes(path, task) if path is not None and path.exists() else None
+        if path is not None and path.exists() and loaded is None:
+            warnings.warn(f"{path.name} did not read back whole; running {key} again",
+                          stacklevel=2)
+        if loaded is not None:
+            results[key], seconds[key] = loaded, None
+            continue
+        with intra_op_threads(threads), _deferred_interrupt() as stop:
+            begin = time.perf_counter()
+            results[key] = simulate_swingup(task, built.controllers[key], cfg.seed,
+                                            stop=stop)
+            seconds[key] = time.perf_counter() - begin
+        if results[key] is None:
+            raise Interrupted(f"{cfg.name}: stopped during {key}; the finished controllers' "
+                              f"episodes are kept" + (f" in {out}" if out else ""))
+        if path is not None:
+            _save_episodes(path, results[key])
+        if not quiet:
+            print(f"{cfg.name}: {key} done in {seconds[key]:.1f} s")
+    summary = {"experiment": cfg.name, "kind": "swingup", "config": cfg.to_dict(),
+               "controllers": summarise_swingup(results, task.dt), "paper": {},
+               "paper_table": "", "wall_seconds": time.perf_counter() - started,
+               "wall_seconds_by_controller": seconds}
+    if out:
+        from bcr_torch.running.experiment import _finite_or_none
+
+        write_json(out / "results.json", _finite_or_none(summary))
+    return summary
+
+
+def _save_episodes(path, result: SwingUpResult) -> None:
+    from bcr_torch.storage.output import atomic_path
+
+    arrays = {name: getattr(result, name).numpy() for name in EPISODE_FIELDS}
+    arrays["seconds_per_step"] = np.array(result.seconds_per_step)
+    for name, value in (result.diagnostics or {}).items():
+        arrays[f"diagnostics_{name}"] = value.numpy()
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+        np.savez(handle, **arrays)
+
+
+def _load_episodes(path, task: SwingUpTask) -> SwingUpResult | None:
+    """The saved episodes, or None where the file does not read back whole (zip CRCs are
+    checked as each member is read) or does not fit ``task``."""
+    import zipfile
+
+    shapes = {"states": (task.steps, task.num_runs, task.state_dim),
+              "inputs": (task.steps, task.num_runs, task.control_dim),
+              "cost": (task.steps, task.num_runs)}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: torch.from_numpy(data[name].copy()) for name in EPISODE_FIELDS}
+            seconds = float(data["seconds_per_step"])
+            diagnostics = {name.removeprefix("diagnostics_"): torch.from_numpy(data[name].copy())
+                           for name in data.files if name.startswith("diagnostics_")} or None
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
+        return None
+    if any(tuple(arrays[name].shape) != shape for name, shape in shapes.items()):
+        return None
+    return SwingUpResult(**arrays, seconds_per_step=seconds, diagnostics=diagnostics)
+
+
+def format_summary(summary: dict[str, dict]) -> str:
+    """The table of :func:`summarise_swingup`'s summary, one line per controller."""
+    lines = [f"{'controller':<10} {'success':>8} {'95% CI':>15} {'t_up med':>9} "
+             f"{'cost mean':>10} {'cost med':>9} {'/oracle':>8} {'ms/step':>8}"]
+    for key, s in summary.items():
+        low, high = s["success_ci"]
+        t_up = s["time_to_success_median"]
+        t_text = "-" if t_up is None or t_up != t_up else f"{t_up:.2f}s"
+        ratio = s.get("cost_over_oracle")
+        lines.append(f"{key:<10} {s['success_rate']:>8.2f} [{low:5.2f}, {high:5.2f}] "
+                     f"{t_text:>9} {s['cost_mean']:>10.1f} {s['cost_median']:>9.1f} "
+                     f"{'-' if ratio is None else format(ratio, '.3f'):>8} "
+                     f"{s['ms_per_step']:>8.1f}")
+    return "\n".join(lines)

@@ -31,9 +31,12 @@ METRICS = {
     "cost_mean": ("cost", "mean"),
     "diverged_runs": ("diverged_runs",),
     "failed_solves": ("failed_solves",),
+    "success_rate": ("success_rate",),  # swing-up experiments
+    "episode_cost_mean": ("cost_mean",),  # swing-up: total cost of an episode
 }
-# Columns that exist only where the experiment has them (a linear plant, an oracle).
-OPTIONAL = ("regret_mean", "regret_vs_oracle_mean")
+# Columns that exist only where the experiment has them (a linear plant, an oracle, a
+# swing-up): every one but the diverged runs, which every experiment counts.
+OPTIONAL = tuple(name for name in METRICS if name != "diverged_runs")
 
 
 def _metric(entry: dict, path: tuple[str, ...]):

@@ -75,9 +75,12 @@ def _fmt(value, spec: str = ".4g") -> str:
 
 def print_summary(summary: dict) -> None:
     """Per grid setting and controller: mean [95% CI] over seeds of the gain error (and
-    regret), then the paired differences of the gain error."""
+    regret; a swing-up's success rate and episode cost), then the paired differences of the
+    gain error (a swing-up's: of the episode cost)."""
     metrics = [m for m in ("gain_error_mean", "regret_mean", "regret_vs_oracle_mean",
-                           "cost_mean") if m in summary["metrics"]]
+                           "cost_mean", "success_rate", "episode_cost_mean")
+               if m in summary["metrics"]]
+    paired = "gain_error_mean" if "gain_error_mean" in metrics else "episode_cost_mean"
     print("mean [95% CI] over seeds of each cell's mean over runs; paired: 'a - b' on the same "
           "seed (same plants and noise), with the share of seeds where a is lower")
     header = f"{'setting':<34} {'controller':<11} {'seeds':>5}" + "".join(
@@ -99,9 +102,10 @@ def print_summary(summary: dict) -> None:
         for pair, entry in group["paired"].items():
             if "oracle" in pair.split(" - "):  # its gain error is 0: the difference says nothing
                 continue
-            s = entry["gain_error_mean"]
+            s = entry[paired]
             ci = s["ci95"]
             share = s["share_first_lower"]
             text = _fmt(s["mean"]) + (f" [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else "")
             lower = "-" if share is None else f"{share:.0%} lower"
-            print(f"{setting:<34} {pair:<23} gain error diff {text}, {lower}")
+            what = "gain error" if paired == "gain_error_mean" else "episode cost"
+            print(f"{setting:<34} {pair:<23} {what} diff {text}, {lower}")

@@ -22,7 +22,9 @@ TITLES = {"gain_error_mean": "gain error |L - L*| (mean over runs)",
           "regret_mean": "regret vs J* (mean over runs)",
           "regret_vs_oracle_mean": "regret vs the oracle (mean over runs)",
           "cost_mean": "cost per step (mean over runs)",
-          "diverged_runs": "diverged runs"}
+          "diverged_runs": "diverged runs",
+          "success_rate": "swing-up success rate",
+          "episode_cost_mean": "swing-up episode cost (mean over runs)"}
 
 
 def is_sweep_folder(folder: str | Path) -> bool:

@@ -22,12 +22,16 @@ import torch
 from bcr_torch.errors import InputError
 from bcr_torch.systems.nonlinear import NonlinearPlant, log_normal_plant, pendulum_dynamics
 
-__all__ = ["SwingUpTask", "pendulum_swingup", "success_steps", "wrap_angle"]
+__all__ = ["SWINGUP_LAYOUTS", "SwingUpLayout", "SwingUpTask", "pendulum_swingup", "success_steps",
+           "swingup_task", "wrap_angle"]
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
     """The angle in ``[-pi, pi)``, elementwise."""
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+OFF_TRACK_PENALTY = 100.0  # stage cost added while a cart is beyond its track
 
 
 @dataclass
@@ -36,39 +40,62 @@ class SwingUpTask:
 
     Attributes:
         plant: the true plants `(B,)` (:class:`NonlinearPlant`; its ``u_max`` is the limit).
+        dt: the plant's time step (planning horizons are set in seconds).
         time_limit: steps within which the pendulum must be upright.
         hold: steps it must then stay upright; an episode has ``time_limit + hold`` steps.
+        start: `(n,)` the start of every episode (hanging at rest).
         angle_index, rate_index: where the pole's angle from upright and its rate sit in x.
+        state_weights: `(n,)` the stage cost's weights ``w``: ``sum_i w_i x_i^2`` with the
+            angle wrapped to ``[-pi, pi)``, plus ``input_weight * |u|^2``.
+        input_weight: see ``state_weights``.
         angle_tol, rate_tol: upright means ``|wrap(angle)| <= angle_tol`` and
             ``|rate| <= rate_tol``.
-        angle_weight, rate_weight, input_weight: the stage cost
-            ``w_a wrap(angle)^2 + w_r rate^2 + w_u u^2``.
-        start: `(n,)` the start of every episode (hanging at rest).
+        position_index, track_limit: a cart's position and the half-length of its track: a
+            run whose cart leaves it has failed (it stays where it left, costing
+            OFF_TRACK_PENALTY more per step, and never counts as upright). None / inf: no
+            track.
     """
 
     plant: NonlinearPlant
+    dt: float
     time_limit: int
     hold: int
     start: torch.Tensor
     angle_index: int = 0
     rate_index: int = 1
+    state_weights: tuple[float, ...] = (1.0, 0.1)
+    input_weight: float = 0.001
     angle_tol: float = 0.2
     rate_tol: float = 1.0
-    angle_weight: float = 1.0
-    rate_weight: float = 0.1
-    input_weight: float = 0.001
+    position_index: int | None = None
+    track_limit: float = math.inf
 
     def __post_init__(self):
+        n = self.plant.state_dim
         for name, low in (("time_limit", 1), ("hold", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
-        for name in ("angle_tol", "rate_tol", "angle_weight", "rate_weight", "input_weight"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                    not 0 <= value < math.inf:
-                raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
-        n = self.plant.state_dim
+        for name in ("angle_tol", "rate_tol", "input_weight"):
+            _check_number(name, getattr(self, name))
+        if not (isinstance(self.dt, (int, float)) and 0 < self.dt < math.inf):
+            raise InputError(f"dt must be a finite number > 0, got {self.dt!r}")
+        if not (isinstance(self.track_limit, (int, float)) and self.track_limit > 0):
+            raise InputError(f"track_limit must be a number > 0 (inf: no track), got "
+                             f"{self.track_limit!r}")
+        weights = tuple(self.state_weights)
+        if len(weights) != n:
+            raise InputError(f"state_weights must be {n} numbers (one per state), got "
+                             f"{len(weights)}")
+        for value in weights:
+            _check_number("state_weights", value)
+        self.state_weights = weights
+        indices = [self.angle_index, self.rate_index] + (
+            [] if self.position_index is None else [self.position_index])
+        if len(set(indices)) != len(indices) or not all(
+                isinstance(i, int) and 0 <= i < n for i in indices):
+            raise InputError(f"angle_index, rate_index and position_index must be distinct "
+                             f"state indices in [0, {n}), got {indices}")
         self.start = torch.as_tensor(self.start, dtype=self.plant.dtype)
         if self.start.shape != (n,) or not bool(torch.isfinite(self.start).all()):
             raise InputError(f"start must be {n} finite numbers (the state), got {self.start}")
@@ -95,14 +122,32 @@ class SwingUpTask:
 
     def cost(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Stage cost `(*b)` of states x `(*b, n)` and inputs u `(*b, m)`."""
-        angle = wrap_angle(x[..., self.angle_index])
-        return (self.angle_weight * angle.square() + self.rate_weight
-                * x[..., self.rate_index].square() + self.input_weight * u.square().sum(-1))
+        weights = torch.tensor(self.state_weights, dtype=x.dtype)
+        squares = x.square()
+        angle = wrap_angle(x[..., self.angle_index]).square()
+        squares = torch.cat([squares[..., :self.angle_index], angle[..., None],
+                             squares[..., self.angle_index + 1:]], dim=-1)
+        cost = squares @ weights + self.input_weight * u.square().sum(-1)
+        if self.position_index is not None and math.isfinite(self.track_limit):
+            cost = cost + OFF_TRACK_PENALTY * self.off_track(x)
+        return cost
+
+    def off_track(self, x: torch.Tensor) -> torch.Tensor:
+        """`(*b)` bool: the cart is beyond its track (never, without a track)."""
+        if self.position_index is None:
+            return torch.zeros(x.shape[:-1], dtype=torch.bool)
+        return x[..., self.position_index].abs() > self.track_limit
 
     def upright(self, x: torch.Tensor) -> torch.Tensor:
-        """`(*b)` bool: inside the upright tolerance."""
+        """`(*b)` bool: inside the upright tolerance (and on the track)."""
         return (wrap_angle(x[..., self.angle_index]).abs() <= self.angle_tol) & \
-            (x[..., self.rate_index].abs() <= self.rate_tol)
+            (x[..., self.rate_index].abs() <= self.rate_tol) & ~self.off_track(x)
+
+
+def _check_number(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not 0 <= value < math.inf:
+        raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def success_steps(upright: torch.Tensor, time_limit: int, hold: int) -> torch.Tensor:
@@ -141,5 +186,43 @@ def pendulum_swingup(runs: int, seed: int, dt: float = 0.05, u_max: float = 3.0,
     generator = torch.Generator().manual_seed(seed)
     plant = log_normal_plant(pendulum_dynamics(dt), PENDULUM_NOMINAL, PENDULUM_NAMES, 2, runs,
                              generator, u_max, noise_std, prior_log_std, dtype)
-    return SwingUpTask(plant, time_limit=round(time_limit_s / dt), hold=round(hold_s / dt),
+    return SwingUpTask(plant, dt, time_limit=round(time_limit_s / dt), hold=round(hold_s / dt),
                        start=torch.tensor([math.pi, 0.0], dtype=dtype))
+
+
+@dataclass(frozen=True)
+class SwingUpLayout:
+    """Where a plant type keeps its pole, its cart and the default stage-cost weights."""
+
+    angle_index: int
+    rate_index: int
+    position_index: int | None
+    state_weights: tuple[float, ...]
+
+
+# The plant types that swing up (names of :mod:`bcr_torch.systems.plant_types`). Weights: the
+# angle dominates; the cart-pole's cart is kept near the middle of its track.
+SWINGUP_LAYOUTS = {
+    "pendulum": SwingUpLayout(0, 1, None, (1.0, 0.1)),
+    "cartpole": SwingUpLayout(2, 3, 0, (0.1, 0.01, 1.0, 0.1)),
+}
+
+
+def swingup_task(plant: NonlinearPlant, plant_type: str, dt: float, steps: int, hold_s: float,
+                 angle_tol: float = 0.2, rate_tol: float = 1.0,
+                 state_weights: tuple[float, ...] | None = None, input_weight: float = 0.001,
+                 track_limit: float = math.inf) -> SwingUpTask:
+    """The swing-up episode of ``steps`` steps for a plant of ``plant_type`` (a key of
+    :data:`SWINGUP_LAYOUTS`): hanging at rest at the start, ``hold_s`` seconds to hold."""
+    if plant_type not in SWINGUP_LAYOUTS:
+        raise InputError(f"plant_type must be one of {', '.join(SWINGUP_LAYOUTS)}, got "
+                         f"{plant_type!r}")
+    layout = SWINGUP_LAYOUTS[plant_type]
+    hold = round(hold_s / dt)
+    start = torch.zeros(plant.state_dim, dtype=plant.dtype)
+    start[layout.angle_index] = math.pi
+    return SwingUpTask(plant, dt, time_limit=steps - hold, hold=hold, start=start,
+                       angle_index=layout.angle_index, rate_index=layout.rate_index,
+                       state_weights=tuple(state_weights or layout.state_weights),
+                       input_weight=input_weight, angle_tol=angle_tol, rate_tol=rate_tol,
+                       position_index=layout.position_index, track_limit=track_limit)

@@ -13,7 +13,7 @@ from bcr_torch.running.config import load_config
 from bcr_torch.running.swingup import simulate_swingup
 from bcr_torch.systems.swingup import pendulum_swingup
 
-SMALL = MPPISettings(samples=32, horizon=10, draws=3)
+SMALL = MPPISettings(samples=32, horizon_s=0.5, draws=3)
 
 
 def _posterior():
@@ -99,7 +99,7 @@ def test_bad_controller_arguments_name_them(kwargs, match):
         SampledModelMPC(**values)
 
 
-@pytest.mark.parametrize("field, value", [("samples", 0), ("horizon", 2.5), ("draws", True),
+@pytest.mark.parametrize("field, value", [("samples", 0), ("horizon_s", 0.0), ("draws", True),
                                           ("mppi_lambda", 0.0), ("noise_fraction", float("nan"))])
 def test_bad_planner_settings_name_them(field, value):
     with pytest.raises(InputError, match=f"mpc.{field}"):

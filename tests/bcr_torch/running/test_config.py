@@ -116,11 +116,14 @@ def _numeric_fields(cls=None, prefix=""):
 def test_nan_and_inf_are_rejected_in_every_numeric_field(key, value):
     from bcr_torch.running.config import load_config
 
-    if value == "inf" and key in ("task.reset_bound", "task.divergence_bound"):
-        cfg = load_config("pointmass", [f"{key}={value}"])  # a bound that never triggers
+    experiment = "random-plants" if key.startswith("plant.") else "pointmass"
+    if key.startswith(("swingup.", "mpc.")):
+        experiment = "pendulum-swingup"  # checked where they are used
+    if value == "inf" and key in ("task.reset_bound", "task.divergence_bound",
+                                  "swingup.track_limit"):
+        cfg = load_config(experiment, [f"{key}={value}"])  # a bound that never triggers
         assert cfg.task.reset_bound > 0
         return
-    experiment = "random-plants" if key.startswith("plant.") else "pointmass"
     with pytest.raises(ConfigError, match=key.split(".")[-1]):
         load_config(experiment, [f"{key}={value}"])
 

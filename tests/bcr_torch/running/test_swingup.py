@@ -3,11 +3,14 @@ over the same noise stream), the success rule on the states, and the summary's i
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+import pytest
 import torch
 
+from bcr_torch.cli import main
 from bcr_torch.controllers.base import Controller
 from bcr_torch.running.simulate import PLANT_STREAM
 from bcr_torch.running.swingup import simulate_swingup, summarise_swingup, wilson_interval
@@ -72,3 +75,76 @@ def test_the_wilson_interval_is_the_closed_form():
         low, high = wilson_interval(wins, n)
         assert math.isclose(low, max(0.0, centre - half), abs_tol=1e-12)
         assert math.isclose(high, min(1.0, centre + half), abs_tol=1e-12)
+
+
+# ------------------------------------------------------------------ `bcr run` of a swing-up
+TINY = ["--runs", "3", "--steps", "40", "--quiet", "--set", "mpc.samples=16",
+        "--set", "mpc.horizon_s=0.5", "--set", "mpc.draws=2"]
+
+
+def _results(folder):
+    res = json.loads((folder / "results.json").read_text())
+    return {key: {k: v for k, v in entry.items() if k != "ms_per_step"}
+            for key, entry in res["controllers"].items()}, res
+
+
+def test_bcr_run_writes_each_controllers_episodes_and_a_rerun_loads_them(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "pendulum-swingup", *TINY, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "success" in printed and "bayes-mpc" in printed
+    first, res = _results(out)
+    assert list(first) == ["oracle", "ce", "bcr", "bayes-mpc"]
+    assert all(0.0 <= entry["success_rate"] <= 1.0 for entry in first.values())
+    assert (out / "swingup_angles.png").exists()
+    assert main(["run", "pendulum-swingup", *TINY, "--out", str(out)]) == 0
+    again, res = _results(out)
+    assert again == first
+    assert all(seconds is None for seconds in res["wall_seconds_by_controller"].values())
+
+
+def test_a_damaged_episodes_file_is_run_again_to_the_same_numbers(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["run", "pendulum-swingup", *TINY, "--controllers", "oracle,bcr", "--out", str(out)]
+    assert main(argv) == 0
+    first, _ = _results(out)
+    path = out / "episodes_bcr.npz"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # one flipped byte inside a stored array
+    path.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "episodes_bcr.npz did not read back whole; running bcr again" in \
+        capsys.readouterr().err
+    again, res = _results(out)
+    assert again == first
+    assert res["wall_seconds_by_controller"]["oracle"] is None
+    assert res["wall_seconds_by_controller"]["bcr"] is not None
+
+
+def test_a_cartpole_swingup_flags_carts_that_leave_the_track(tmp_path):
+    """A track of +-1 mm: the first push takes every cart off it; none succeeds, each is
+    counted off the track, and its episode costs the penalty from then on."""
+    out = tmp_path / "run"
+    assert main(["run", "cartpole-swingup", *TINY, "--steps", "60", "--set",
+                 "swingup.hold_s=0.2", "--controllers", "oracle", "--set",
+                 "swingup.track_limit=0.001", "--out", str(out)]) == 0
+    _, res = _results(out)
+    entry = res["controllers"]["oracle"]
+    assert entry["off_track_runs"] == 3 and entry["success_rate"] == 0.0
+    assert entry["cost_median"] > 100.0 * 40  # the penalty on most of the 60 steps
+
+
+@pytest.mark.parametrize("setting, match", [
+    ("swingup.hold_s=100", "swingup.hold_s (100.0 s = 2000 steps"),
+    ("swingup.state_weights=[1.0]", "swingup.state_weights must be 2 numbers"),
+    ("swingup.track_limit=0", "swingup.track_limit must be > 0"),
+    ("mpc.samples=0", "mpc.samples must be >= 1"),
+    ("mpc.horizon_s=nan", "mpc.horizon_s must be a number"),
+    ("bcr.temperature=\"information\"", "bcr.temperature must be a number for the swing-up"),
+    ("plant.type=\"point_mass\"", "does not fit kind 'swingup'"),
+])
+def test_bad_swingup_settings_exit_2_in_one_line(setting, match, capsys):
+    assert main(["run", "pendulum-swingup", *TINY, "--set", setting]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err

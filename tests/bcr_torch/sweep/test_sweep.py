@@ -630,3 +630,23 @@ def test_a_killed_ray_driver_leaves_no_task_running_and_a_rerun_completes(tmp_pa
     assert again.returncode == 0, again.stderr
     for cell in ("seed=0", "seed=1"):
         assert _results(out / "cells" / cell) == _results(uninterrupted / cell)
+
+
+def test_a_swingup_sweep_aggregates_success_and_episode_cost(tmp_path):
+    """A sweep of a swing-up experiment reports each cell's success rate and episode cost
+    (the LQ metrics it has not are left out), the numbers of the cells' own results."""
+    out = tmp_path / "sweep"
+    assert main(["sweep", "pendulum-swingup", "--seeds", "0-1", "--workers", "1", "--quiet",
+                 "--set", "runs=2", "--set", "steps=30", "--set", "mpc.samples=8",
+                 "--set", "mpc.horizon_s=0.3", "--set", "swingup.hold_s=0.2",
+                 "--set", 'controllers=["oracle", "bcr"]', "--out", str(out)]) == 0
+    with open(out / "sweep.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert "gain_error_mean" not in rows[0] and len(rows) == 4
+    for row in rows:
+        entry = json.loads((out / "cells" / row["cell"] / "results.json").read_text())[
+            "controllers"][row["controller"]]
+        assert float(row["success_rate"]) == entry["success_rate"]
+        assert float(row["episode_cost_mean"]) == entry["cost_mean"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert "success_rate" in summary["metrics"] and "gain_error_mean" not in summary["metrics"]

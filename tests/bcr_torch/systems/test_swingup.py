@@ -28,7 +28,8 @@ def test_the_cost_is_periodic_in_the_angle_and_zero_upright_at_rest():
                      dtype=torch.float64)
     u = torch.full((3, 1), 0.7, dtype=torch.float64)
     cost = task.cost(x, u)
-    expected = 0.3**2 * task.angle_weight + 0.25 * task.rate_weight + 0.49 * task.input_weight
+    w_angle, w_rate = task.state_weights
+    expected = 0.3**2 * w_angle + 0.25 * w_rate + 0.49 * task.input_weight
     torch.testing.assert_close(cost, torch.full((3,), expected, dtype=torch.float64))
     assert float(task.cost(torch.zeros(1, 2, dtype=torch.float64),
                            torch.zeros(1, 1, dtype=torch.float64))) == 0.0
@@ -61,11 +62,14 @@ def test_success_steps_is_the_first_held_window(time_limit, hold):
     ({"hold": 1.5}, "hold must be an integer >= 1"),
     ({"angle_tol": math.nan}, "angle_tol must be a finite number >= 0"),
     ({"input_weight": -1.0}, "input_weight must be a finite number >= 0"),
+    ({"state_weights": (1.0,)}, "state_weights must be 2 numbers"),
+    ({"rate_index": 0}, "must be distinct state indices"),
+    ({"dt": 0.0}, "dt must be a finite number > 0"),
     ({"start": [0.0, 1.0, 2.0]}, "start must be 2 finite numbers"),
 ])
 def test_bad_task_settings_name_the_argument(change, match):
     task = pendulum_swingup(2, seed=0)
-    values = {"plant": task.plant, "time_limit": task.time_limit, "hold": task.hold,
-              "start": task.start, **change}
+    values = {"plant": task.plant, "dt": task.dt, "time_limit": task.time_limit,
+              "hold": task.hold, "start": task.start, **change}
     with pytest.raises(InputError, match=match):
         SwingUpTask(**values)
