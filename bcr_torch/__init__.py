@@ -13,36 +13,24 @@ from pathlib import Path as _Path
 if not (_Path(__file__).parent / "inference").is_dir():
     __path__.append(str(_Path(__file__).resolve().parent.parent))  # noqa: F821
 
-from bcr_torch.analysis.run_table import load_runs
-from bcr_torch.control.riccati import DareSolution, DareStatus, lqr_gain, solve_dare
-from bcr_torch.control.stein import solve_stein
-from bcr_torch.errors import InputError, SolverError  # noqa: E402
-from bcr_torch.running.simulate import simulate
-from bcr_torch.storage.trace import Trace
-from bcr_torch.systems.nonlinear import NonlinearPlant
-from bcr_torch.systems.plants import (
-    LinearGaussianPlant,
-    massless_particle,
-    point_mass,
-    random_plants,
-)
-from bcr_torch.systems.tasks import LQTask
+from bcr_torch.inference._lazy import lazy_exports  # noqa: E402
 
-__all__ = [
-    "DareSolution",
-    "DareStatus",
-    "InputError",
-    "LQTask",
-    "LinearGaussianPlant",
-    "NonlinearPlant",
-    "SolverError",
-    "Trace",
-    "load_runs",
-    "lqr_gain",
-    "massless_particle",
-    "point_mass",
-    "random_plants",
-    "solve_dare",
-    "simulate",
-    "solve_stein",
-]
+# The public names, imported on first use (PEP 562): `import bcr_torch` and the command line
+# load only what they touch, not scipy.stats, Pyro and the rest behind every name at once.
+_EXPORTS = {
+    "load_runs": "bcr_torch.analysis.run_table",
+    "DareSolution": "bcr_torch.control.riccati", "DareStatus": "bcr_torch.control.riccati",
+    "lqr_gain": "bcr_torch.control.riccati", "solve_dare": "bcr_torch.control.riccati",
+    "solve_stein": "bcr_torch.control.stein",
+    "InputError": "bcr_torch.errors", "SolverError": "bcr_torch.errors",
+    "simulate": "bcr_torch.running.simulate",
+    "Trace": "bcr_torch.storage.trace",
+    "NonlinearPlant": "bcr_torch.systems.nonlinear",
+    "LinearGaussianPlant": "bcr_torch.systems.plants",
+    "massless_particle": "bcr_torch.systems.plants", "point_mass": "bcr_torch.systems.plants",
+    "random_plants": "bcr_torch.systems.plants",
+    "LQTask": "bcr_torch.systems.tasks",
+}
+__all__ = sorted(_EXPORTS)
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

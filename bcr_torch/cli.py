@@ -7,7 +7,7 @@
     bcr plot DIR
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
-    bcr bench riccati|inference|loop|sweep|regimes|swingup|swingup-posterior [--quick]
+    bcr bench riccati|inference|loop|sweep|regimes|swingup|swingup-posterior|startup [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
 traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
@@ -33,6 +33,7 @@ BENCHMARKS = {
     "regimes": "bcr_torch.benchmarks.regimes",
     "swingup": "bcr_torch.benchmarks.swingup",
     "swingup-posterior": "bcr_torch.benchmarks.swingup_posterior",
+    "startup": "bcr_torch.benchmarks.startup",
 }
 
 

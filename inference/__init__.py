@@ -5,24 +5,41 @@ One protocol, five backends: ``KalmanFilter`` (exact, linear models), ``Unscente
 ``docs/inference.md``.
 """
 
-from .base import Filter, GaussianFilter
-from .drift import Drift, RandomWalkDrift, RobbinsMonroDrift
-from .errors import InferenceInputError
-from .kalman import KalmanFilter
-from .models import (
-    FunctionObservation,
-    KroneckerObservation,
-    LinearObservation,
-    ObservationModel,
-)
-from .ngvi import NaturalGradientFilter, NGVIOptions
-from .options import BackendOptions
-from .particle import ParticleFilter, ParticleOptions, systematic_resample
-from .particle_moves import MOVES, ExactGaussianMH, GaussianTarget, LiuWest, Move
-from .registry import BACKENDS, make_filter
-from .svi import SVIFilter, SVIOptions
-from .transforms import CholeskyTransform
-from .ukf import SIGMA_POINT_PRESETS, UKFOptions, UnscentedKalmanFilter
+# The public names, imported on first use (PEP 562): importing the package (or one of its
+# light modules, such as the kernel switch) does not load Pyro and every backend.
+_EXPORTS = {
+    "Filter": ".base",
+    "GaussianFilter": ".base",
+    "Drift": ".drift",
+    "RandomWalkDrift": ".drift",
+    "RobbinsMonroDrift": ".drift",
+    "InferenceInputError": ".errors",
+    "KalmanFilter": ".kalman",
+    "FunctionObservation": ".models",
+    "KroneckerObservation": ".models",
+    "LinearObservation": ".models",
+    "ObservationModel": ".models",
+    "NaturalGradientFilter": ".ngvi",
+    "NGVIOptions": ".ngvi",
+    "BackendOptions": ".options",
+    "ParticleFilter": ".particle",
+    "ParticleOptions": ".particle",
+    "systematic_resample": ".particle",
+    "MOVES": ".particle_moves",
+    "ExactGaussianMH": ".particle_moves",
+    "GaussianTarget": ".particle_moves",
+    "LiuWest": ".particle_moves",
+    "Move": ".particle_moves",
+    "BACKENDS": ".registry",
+    "make_filter": ".registry",
+    "SVIFilter": ".svi",
+    "SVIOptions": ".svi",
+    "CholeskyTransform": ".transforms",
+    "SIGMA_POINT_PRESETS": ".ukf",
+    "UKFOptions": ".ukf",
+    "UnscentedKalmanFilter": ".ukf",
+}
+
 
 __all__ = [
     "BACKENDS",
@@ -56,3 +73,7 @@ __all__ = [
     "make_filter",
     "systematic_resample",
 ]
+
+from ._lazy import lazy_exports  # noqa: E402
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

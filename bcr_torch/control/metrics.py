@@ -20,7 +20,6 @@ import warnings
 
 import numpy as np
 import torch
-from scipy import stats
 
 from bcr_torch.control import riccati_kernel
 from bcr_torch.control.stein import solve_stein_small
@@ -152,6 +151,8 @@ def _bootstrap_ci(kept: np.ndarray, statistic, method: str) -> list[float]:
         return [float(kept[0]), float(kept[0])]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # degenerate-data warnings: NaN is the answer
+        from scipy import stats  # on first use: scipy.stats costs ~1 s to import
+
         res = stats.bootstrap((kept,), statistic, n_resamples=BOOTSTRAP_RESAMPLES,
                               method=method, rng=np.random.default_rng(BOOTSTRAP_SEED))
     return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
@@ -202,6 +203,8 @@ def regret_slope(regret_curves: np.ndarray, max_points: int = 256) -> dict:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            from scipy import stats
+
             res = stats.bootstrap((np.arange(B),), slope_of_resample, vectorized=True,
                                   n_resamples=BOOTSTRAP_RESAMPLES, batch=200,
                                   method="percentile",

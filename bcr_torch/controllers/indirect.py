@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import torch
-from scipy.stats import chi2
 
 from bcr_torch.control.riccati import solve_dare, solve_dare_trusted
 from bcr_torch.controllers.base import PosteriorController, feedback
@@ -368,6 +367,8 @@ class OptimisticSampling(_LazyController):
         mean, cov = self.filter.mean[index], self.filter.covariance[index]
         factor, info = torch.linalg.cholesky_ex(cov)
         white = torch.linalg.solve_triangular(factor, (w - mean).permute(1, 2, 0), upper=False)
+        from scipy.stats import chi2  # on first use: scipy.stats is slow to import
+
         inside = (white.square().sum(-2).T <= chi2.ppf(1 - self.delta, d)) & (info == 0)
         sol = self._gains(w, index)
         noise = self.task.plant.noise_cov

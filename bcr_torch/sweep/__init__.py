@@ -9,19 +9,27 @@ A cell is one (grid values, seed) pair run exactly as ``bcr run`` runs it, into
 (``docs/sweeps.md``).
 """
 
-from bcr_torch.sweep.aggregate import aggregate, seed_stats
-from bcr_torch.sweep.cell import CellOutcome, CellTask, run_cell
-from bcr_torch.sweep.driver import SweepReport, run_sweep
-from bcr_torch.sweep.engines import LocalEngine, RayEngine
-from bcr_torch.sweep.grid import (
-    Cell,
-    GridAxis,
-    SweepError,
-    SweepPlan,
-    parse_grid,
-    parse_seeds,
-    plan_sweep,
-)
+from bcr_torch.inference._lazy import lazy_exports
+
+# Imported on first use: `bcr --help` registers the subcommand without loading the engines.
+_EXPORTS = {
+    "aggregate": "bcr_torch.sweep.aggregate",
+    "seed_stats": "bcr_torch.sweep.aggregate",
+    "CellOutcome": "bcr_torch.sweep.cell",
+    "CellTask": "bcr_torch.sweep.cell",
+    "run_cell": "bcr_torch.sweep.cell",
+    "SweepReport": "bcr_torch.sweep.driver",
+    "run_sweep": "bcr_torch.sweep.driver",
+    "LocalEngine": "bcr_torch.sweep.engines",
+    "RayEngine": "bcr_torch.sweep.engines",
+    "Cell": "bcr_torch.sweep.grid",
+    "GridAxis": "bcr_torch.sweep.grid",
+    "SweepError": "bcr_torch.sweep.grid",
+    "SweepPlan": "bcr_torch.sweep.grid",
+    "parse_grid": "bcr_torch.sweep.grid",
+    "parse_seeds": "bcr_torch.sweep.grid",
+    "plan_sweep": "bcr_torch.sweep.grid",
+}
 
 __all__ = [
     "Cell",
@@ -41,3 +49,5 @@ __all__ = [
     "run_sweep",
     "seed_stats",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

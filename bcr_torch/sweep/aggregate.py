@@ -16,7 +16,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from bcr_torch.storage.output import write_text
 
@@ -122,6 +121,8 @@ def seed_stats(values) -> dict:
         result["median"] = float(np.median(kept))
     if n > 1:
         sd = float(kept.std(ddof=1))
+        from scipy import stats  # on first use: scipy.stats is slow to import
+
         half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
         result["sd"] = sd
         result["ci95"] = [result["mean"] - half, result["mean"] + half]
