@@ -31,6 +31,7 @@ from bcr_torch.storage.checkpoint import CheckpointStore
 from bcr_torch.storage.output import (
     FolderLock,
     clean_temporaries,
+    finite_or_none,
     make_folder,
     write_json,
     write_text,
@@ -318,7 +319,7 @@ def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int
     results["wall_seconds_by_controller"] = seconds
     if out:
         write_text(out / "runs.csv", runs_table(traces, cfg.window, optimal_cost, reference_ok))
-        write_json(out / "results.json", _finite_or_none(results))
+        write_json(out / "results.json", finite_or_none(results))
     return results
 
 
@@ -371,17 +372,6 @@ def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet:
         save_trace(trace, trace_file)  # atomic: the trace is whole before the checkpoint goes
         CheckpointStore(checkpoint, Trace.STEP_FIELDS).clear()
     return trace, True
-
-
-def _finite_or_none(value):
-    """NaN and inf become null, so results.json is strict JSON every parser reads."""
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite_or_none(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:

@@ -159,7 +159,7 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
 
     from bcr_torch.running.runtime import intra_op_threads
     from bcr_torch.running.simulate import Interrupted, _deferred_interrupt
-    from bcr_torch.storage.output import write_json
+    from bcr_torch.storage.output import finite_or_none, write_json
 
     cfg, task = built.config, built.task
     started = time.perf_counter()
@@ -190,9 +190,7 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
                "paper_table": "", "wall_seconds": time.perf_counter() - started,
                "wall_seconds_by_controller": seconds}
     if out:
-        from bcr_torch.running.experiment import _finite_or_none
-
-        write_json(out / "results.json", _finite_or_none(summary))
+        write_json(out / "results.json", finite_or_none(summary))
     return summary
 
 

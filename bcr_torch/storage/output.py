@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import socket
 from pathlib import Path
@@ -147,6 +148,18 @@ def write_bytes(path: str | Path, data: bytes) -> None:
     """``data`` written atomically (:func:`atomic_path`): the file is whole or absent."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def finite_or_none(value):
+    """``value`` with every NaN and infinite float (in dicts, lists and tuples) made None:
+    strict JSON that every parser reads."""
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def write_json(path: str | Path, data, strict: bool = True) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bcr_torch.storage.output import write_text
+from bcr_torch.storage.output import finite_or_none, write_text
 
 __all__ = ["METRICS", "aggregate", "cell_results_problem", "cell_rows", "seed_stats"]
 
@@ -199,7 +199,7 @@ def aggregate(out: Path, plan: dict, failures: list[dict] = ()) -> dict:
         "failed_cells": list(failures),
         "groups": groups,
     }
-    write_text(out / "summary.json", json.dumps(_strict(summary), indent=2, allow_nan=False))
+    write_text(out / "summary.json", json.dumps(finite_or_none(summary), indent=2, allow_nan=False))
     return summary
 
 
@@ -210,14 +210,3 @@ def _settings_in_order(plan: dict) -> list[tuple]:
         if settings not in seen:
             seen.append(settings)
     return seen
-
-
-def _strict(value):
-    """NaN and inf become null: strict JSON."""
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_strict(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value

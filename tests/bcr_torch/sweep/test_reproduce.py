@@ -16,7 +16,7 @@ import pytest
 
 from bcr_torch.errors import InputError
 from bcr_torch.running.config import load_config
-from bcr_torch.running.experiment import _finite_or_none
+from bcr_torch.storage.output import finite_or_none
 from bcr_torch.sweep.reproduce import run_experiments
 
 # Two small experiments, two kinds (indirect and direct), unequal sizes.
@@ -139,7 +139,7 @@ def test_ctrl_c_stops_the_workers_and_the_same_command_resumes_exactly(tmp_path,
     for folder in folders:
         got = json.loads((folder / "results.json").read_text())["controllers"]
         assert json.dumps(got, sort_keys=True) == json.dumps(
-            _finite_or_none(reference[folder.name]), sort_keys=True)
+            finite_or_none(reference[folder.name]), sort_keys=True)
         assert not any(folder.glob("checkpoint_*"))
 
 
