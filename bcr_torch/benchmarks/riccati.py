@@ -20,6 +20,7 @@ SIZES = [(4, 2), (2, 2), (12, 4)]
 BATCHES = [1, 64, 1024, 16384]
 SCIPY_SAMPLE = 128  # the scipy loop costs the same per solve at any batch size
 TARGETS = {(4, 2, 1): 1.0, (4, 2, 64): 100.0, (4, 2, 1024): 300.0}  # speed-up over scipy
+SINGLE_SOLVE_TARGET_US = 20.0  # a single (4, 2) solve, unbatched: below raw SLICOT's ~37 us
 
 
 def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
@@ -105,9 +106,12 @@ def main(quick: bool = False) -> None:
                   f"{'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
         print(header)
         print("-" * len(header))
+        single = None
         for n, m in sizes:
             for batch in batches:
                 r = measure(n, m, batch, min_seconds)
+                if (n, m, batch) == (4, 2, 1):
+                    single = r["fwd_us"]
                 target = TARGETS.get((n, m, batch))
                 mark = "" if target is None else f">={target:.0f}x"
                 print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>8.2f} {r['torch_us']:>9.2f} "
@@ -116,3 +120,7 @@ def main(quick: bool = False) -> None:
                       f"{r['iters']:>6.1f} {r['ok_frac']:>5.2f}", flush=True)
     print("bcr us / warm us: microseconds per solve (cold doubling / warm-started Newton); "
           "bwd/fwd: backward time over forward time; speedup: scipy us / bcr us")
+    if single is not None:
+        verdict = "met" if single <= SINGLE_SOLVE_TARGET_US else "NOT met"
+        print(f"single (4, 2) solve through solve_dare: {single:.1f} us per call (target <= "
+              f"{SINGLE_SOLVE_TARGET_US:g} us: {verdict})")

@@ -155,6 +155,11 @@ def solve_dare(
         >>> bool(sol.ok)
         True
     """
+    if X0 is None and K0 is None and not throw:
+        fast = _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol,
+                          validate)
+        if fast is not None:
+            return fast
     A, B, Q, R, X0, K0, batch = _check_inputs(A, B, Q, R, X0, K0)
     n, m = B.shape[-2:]
     args = dict(max_iter=max_iter, newton_iter=newton_iter, tol=tol, residual_tol=residual_tol,
@@ -319,6 +324,54 @@ def _retry_regularised(A, B, Q, R, max_iter, newton_iter, tol, residual_tol):
 
 
 # --------------------------------------------------------------------------- compiled kernel
+_EPS64 = torch.finfo(torch.float64).eps
+
+
+def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, validate):
+    """The compiled solve called directly for canonical inputs, or None for the general path.
+
+    Canonical: four contiguous float64 CPU tensors without gradients, each `(n, n)`,
+    `(n, m)`, `(n, n)`, `(m, m)` (one system) or `(N, ., .)` with Q and R `(N, ., .)` or
+    shared, n, m <= 16, and the kernel built and chosen. The value checks (finiteness,
+    symmetry, definiteness) run inside the kernel as on the general path; an input that
+    fails them goes the general way, which raises the same error as always. The shape work
+    of :func:`_check_inputs` and the reshapes are what a small solve spends its time on.
+    """
+    for t in (A, B, Q, R):
+        if type(t) is not torch.Tensor or t.dtype is not torch.float64 or t.requires_grad \
+                or not t.is_cpu or not t.is_contiguous():
+            return None
+    dims = A.dim()
+    if dims == 2:
+        if B.dim() != 2 or Q.dim() != 2 or R.dim() != 2:
+            return None
+        N = 1
+    elif dims == 3:
+        N = A.shape[0]
+        if B.dim() != 3 or B.shape[0] != N or N == 0 or not (
+                Q.dim() == 2 or (Q.dim() == 3 and Q.shape[0] == N)) or not (
+                R.dim() == 2 or (R.dim() == 3 and R.shape[0] == N)):
+            return None
+    else:
+        return None
+    n, m = B.shape[-2], B.shape[-1]
+    if A.shape[-2:] != (n, n) or Q.shape[-2:] != (n, n) or R.shape[-2:] != (m, m) or \
+            not 0 < max(n, m) <= riccati_kernel.MAX_SIZE or min(n, m) == 0:
+        return None
+    state = riccati_kernel.KERNEL.state
+    if not state["loaded"] or riccati_kernel.KERNEL.choice(kernel) == "torch":
+        return None  # the general path loads the kernel (or reports why it cannot)
+    # (n, n) operands are shared matrices to the kernel, and a single system's results come
+    # back unbatched: no reshapes either way.
+    X, K, status, residual, iters, invalid = torch.ops.bcr_torch.dare(
+        A, B, Q, R, None, None, N, max_iter, newton_iter, _EPS64**0.5 if tol is None else tol,
+        _EPS64**0.5 if residual_tol is None else residual_tol, validate, _EPS64)
+    if validate and (invalid.item() if N == 1 else bool(invalid.any())):
+        return None
+    return DareSolution(X=X, K=K, ok=status == 0, status=status, residual=residual,
+                        iterations=iters)
+
+
 def _kernel_applies(kernel, A, n, m) -> bool:
     """The kernel takes CPU inputs of any float dtype (it solves in float64) with n, m <= 16,
     and runs around the implicit adjoint where gradients are needed."""

@@ -19,6 +19,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <vector>
 
 namespace {
 
@@ -617,7 +618,8 @@ int64_t solve_element(const Problem& p, const Options& o, const double* X0, cons
   }
 }
 
-// A batch operand: (1 or N, r, c) contiguous float64; batch 1 is shared by every element.
+// A batch operand: (1 or N, r, c) contiguous float64; batch 1 is shared by every element. A
+// (r, c) operand is one shared matrix too (a single system's call needs no reshapes).
 struct Operand {
   const double* data;
   int64_t step;
@@ -625,8 +627,10 @@ struct Operand {
 };
 
 Operand operand(const at::Tensor& t, int64_t N, const char* name) {
-  TORCH_CHECK(t.scalar_type() == at::kDouble && t.dim() == 3 && t.is_contiguous(),
-              "bcr_torch::dare: ", name, " must be a contiguous float64 (batch, r, c) tensor");
+  TORCH_CHECK(t.scalar_type() == at::kDouble && (t.dim() == 3 || t.dim() == 2) &&
+              t.is_contiguous(), "bcr_torch::dare: ", name,
+              " must be a contiguous float64 (batch, r, c) or (r, c) tensor");
+  if (t.dim() == 2) return Operand{t.data_ptr<double>(), 0};
   TORCH_CHECK(t.size(0) == N || t.size(0) == 1, "bcr_torch::dare: ", name, " has batch ",
               t.size(0), ", expected 1 or ", N);
   return Operand{t.data_ptr<double>(), t.size(0) == 1 ? 0 : t.size(1) * t.size(2)};
@@ -647,9 +651,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
   if (K0) k0 = operand(*K0, N, "K0");
   const auto f64 = A.options();
   const auto i64 = A.options().dtype(at::kLong);
-  at::Tensor X = at::empty({N, n, n}, f64), K = at::empty({N, m, n}, f64);
-  at::Tensor status = at::empty({N}, i64), res = at::empty({N}, f64),
-             iters = at::empty({N}, i64), invalid = at::zeros({N}, i64);
+  // A single system given as (n, n) A (batch 1) gets unbatched results: X (n, n), status ().
+  const bool single = A.dim() == 2 && N == 1;
+  const std::vector<int64_t> lead = single ? std::vector<int64_t>{} : std::vector<int64_t>{N};
+  auto shape = [&](std::initializer_list<int64_t> core) {
+    std::vector<int64_t> out = lead;
+    out.insert(out.end(), core);
+    return out;
+  };
+  at::Tensor X = at::empty(shape({n, n}), f64), K = at::empty(shape({m, n}), f64);
+  at::Tensor status = at::empty(lead, i64), res = at::empty(lead, f64),
+             iters = at::empty(lead, i64), invalid = at::zeros(lead, i64);
   double *Xp = X.data_ptr<double>(), *Kp = K.data_ptr<double>(), *rp = res.data_ptr<double>();
   int64_t *sp = status.data_ptr<int64_t>(), *ip = iters.data_ptr<int64_t>(),
           *vp = invalid.data_ptr<int64_t>();

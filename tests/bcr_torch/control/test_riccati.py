@@ -538,3 +538,40 @@ def test_solves_under_several_threads_and_concurrent_callers(backend, torch_thre
         torch.set_num_threads(previous)
     for a, b in zip(alone, together, strict=True):
         assert torch.equal(a.X, b.X) and torch.equal(a.K, b.K) and torch.equal(a.ok, b.ok)
+
+
+def _general_path_copy(t):
+    """The same values in a non-contiguous layout: solve_dare takes its general path."""
+    return t.mT.contiguous().mT if t.dim() >= 2 and t.shape[-1] > 1 else t.unsqueeze(-1)[..., 0]
+
+
+@pytest.mark.parametrize("layout", ["single", "batch shared Q R", "batch per-run Q R"])
+def test_the_fast_path_gives_the_general_paths_numbers_and_scipys(backend, layout):
+    """Canonical float64 inputs go straight to the kernel; same statuses and bits as the
+    general path (the same values laid out so that it is taken), and scipy's X."""
+    A, B, Q, R = random_systems((5,), 4, 2, seed=11)
+    if layout == "single":
+        A, B, Q, R = A[0], B[0], Q[0], R[0]
+    elif layout == "batch shared Q R":
+        Q, R = Q[0], R[0]
+    fast = solve_dare(A, B, Q, R)
+    general = solve_dare(*(_general_path_copy(t) for t in (A, B, Q, R)))
+    for name in ("X", "K", "ok", "status", "residual", "iterations"):
+        got, want = getattr(fast, name), getattr(general, name)
+        assert got.shape == want.shape and got.dtype == want.dtype, name
+        assert torch.equal(got, want), name
+    Qb = Q.expand(A.shape) if Q.dim() < A.dim() else Q
+    Rb = R.expand(*A.shape[:-2], 2, 2) if R.dim() < A.dim() else R
+    torch.testing.assert_close(fast.X, scipy_dare(A, B, Qb, Rb), rtol=1e-9, atol=1e-10)
+
+
+def test_the_fast_path_refuses_bad_values_as_the_general_path_does(backend):
+    A, B, Q, R = random_systems((), 3, 1, seed=2)
+    bad_q = Q.clone()
+    bad_q[0, 1] += 1.0  # not symmetric
+    with pytest.raises(InputError, match="Q must be symmetric"):
+        solve_dare(A, B, bad_q, R)
+    bad_a = A.clone()
+    bad_a[1, 1] = float("nan")
+    with pytest.raises(InputError, match="A has non-finite entries"):
+        solve_dare(bad_a, B, Q, R)
