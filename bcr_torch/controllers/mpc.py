@@ -20,13 +20,14 @@ from dataclasses import dataclass
 import torch
 
 from bcr_torch.controllers.base import PosteriorController
+from bcr_torch.controllers.indirect import LazySchedule, precision_logdet
 from bcr_torch.controllers.nonlinear import parameter_model
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.errors import InputError
 
 __all__ = ["MPC_MODES", "MPPISettings", "SampledModelMPC"]
 
-MPC_MODES = ("oracle", "ce", "bcr", "bayes-mpc")
+MPC_MODES = ("oracle", "ce", "bcr", "ts", "bayes-mpc")
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ class SampledModelMPC(PosteriorController):
     - ``ce``: ``exp`` of the posterior mean of ``log theta`` (theta's posterior median);
     - ``bcr``: one posterior draw per run and step (the Bayesian control rule), its spread
       scaled by ``temperature`` as for the linear sampling controllers;
+    - ``ts``: one posterior draw per run, renewed on the lazy schedule
+      (:class:`~bcr_torch.controllers.indirect.LazySchedule`: when the posterior's precision
+      determinant has doubled, or after ``max_period`` steps), as the linear ``ts``;
     - ``bayes-mpc``: ``settings.draws`` posterior draws per run and step, the plan minimising
       the mean cost over them.
 
@@ -73,11 +77,13 @@ class SampledModelMPC(PosteriorController):
         mode: one of :data:`MPC_MODES`.
         posterior: backend, prior over ``log theta`` and drift; unused by the oracle.
         settings: the planner's :class:`MPPISettings`.
-        temperature: T >= 0 for ``bcr``'s draws (1: the posterior).
+        temperature: T >= 0 for the draws of ``bcr`` and ``ts`` (1: the posterior).
+        max_period: ``ts``: the longest a draw is kept, in steps.
     """
 
     def __init__(self, mode: str, posterior: PosteriorSpec | None = None,
-                 settings: MPPISettings | None = None, temperature: float = 1.0):
+                 settings: MPPISettings | None = None, temperature: float = 1.0,
+                 max_period: int = 100):
         if mode not in MPC_MODES:
             raise InputError(f"mode must be one of {', '.join(MPC_MODES)}, got {mode!r}")
         if mode != "oracle" and posterior is None:
@@ -90,6 +96,7 @@ class SampledModelMPC(PosteriorController):
         self.posterior = posterior
         self.settings = settings or MPPISettings()
         self.temperature = float(temperature)
+        self.schedule = LazySchedule(max_period) if mode == "ts" else None
 
     @property
     def models(self) -> int:
@@ -111,6 +118,9 @@ class SampledModelMPC(PosteriorController):
             self.filter = self.posterior.build(parameter_model(plant), task.num_runs,
                                                task.dtype)
         self._plan_theta = None  # (B * K, S, p): the models of the current plan
+        self._kept = None  # ts: each run's current draw (B, 1, p)
+        if self.schedule is not None:
+            self.schedule.start(task.num_runs, task.dtype)
         limit = torch.full((m,), float(plant.u_max), dtype=task.dtype)
 
         def dynamics(state, u):  # state (B K, S n), u (B K, m)
@@ -145,15 +155,27 @@ class SampledModelMPC(PosteriorController):
             return plant.theta.unsqueeze(1)
         if self.mode == "ce":
             return torch.exp(self.filter.mean).unsqueeze(1)
-        if self.mode == "bcr":
-            draw = self.filter.sample(self.generator, temperature=self.temperature)
-            return torch.exp(draw).unsqueeze(1)
+        if self.mode in ("bcr", "ts"):
+            draw = torch.exp(self.filter.sample(self.generator, temperature=self.temperature))
+            if self.mode == "bcr":
+                return draw.unsqueeze(1)
+            # ts: every run draws (one random stream whatever is due); the due ones take it.
+            logdet = precision_logdet(self.filter.covariance)
+            due = self.schedule.due(logdet)
+            self._kept = draw.unsqueeze(1) if self._kept is None else torch.where(
+                due[:, None, None], draw.unsqueeze(1), self._kept)
+            self.schedule.renewed(due, logdet)
+            self.schedule.tick()
+            self._renewed = due
+            return self._kept
         draws = self.filter.sample(self.generator, (self.models,))  # (S, B, p)
         return torch.exp(draws).transpose(0, 1)
 
     def act(self, x):
         theta = self._models()
-        if self.mode != "oracle":
+        if self.mode == "ts":
+            self.new_models += self._renewed.long()
+        elif self.mode != "oracle":
             self.new_models += 1
         K = self.settings.samples
         self._plan_theta = theta.repeat_interleave(K, dim=0)  # row r: run r // K
@@ -166,8 +188,15 @@ class SampledModelMPC(PosteriorController):
             self._learn(x_next, torch.cat([x, u], dim=-1), alive)
 
     def _extra_state(self):
-        return {**super()._extra_state(), "plan": self.planner.U.clone()}
+        extra = {**super()._extra_state(), "plan": self.planner.U.clone()}
+        if self.schedule is not None:
+            extra["schedule"] = self.schedule.state_dict()
+            extra["kept"] = None if self._kept is None else self._kept.clone()
+        return extra
 
     def _load_extra_state(self, state):
         super()._load_extra_state(state)
         self.planner.U = state["plan"].clone()
+        if self.schedule is not None:
+            self.schedule.load_state_dict(state["schedule"])
+            self._kept = None if state["kept"] is None else state["kept"].clone()

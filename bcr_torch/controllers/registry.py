@@ -124,12 +124,14 @@ for _key, _text in (("oracle", "LQR on the linearisation for the true parameters
 def _sampled_model_mpc(mode: str, cfg) -> SampledModelMPC:
     settings = MPPISettings(cfg.mpc.samples, cfg.mpc.horizon_s, cfg.mpc.mppi_lambda,
                             cfg.mpc.noise_fraction, cfg.mpc.draws)
-    return SampledModelMPC(mode, cfg.posterior, settings, cfg.bcr.temperature)
+    temperature = cfg.ts.temperature if mode == "ts" else cfg.bcr.temperature
+    return SampledModelMPC(mode, cfg.posterior, settings, temperature, cfg.ts.max_period)
 
 
 for _key, _text in (("oracle", "MPPI on the true parameters"),
                     ("ce", "MPPI on exp(posterior mean of log theta), theta's posterior median"),
                     ("bcr", "MPPI on one posterior sample per step"),
+                    ("ts", "MPPI on one posterior sample renewed on the lazy schedule"),
                     ("bayes-mpc", "MPPI on the mean cost over mpc.draws posterior samples")):
     register_controller("swingup", _key, _text,
                         lambda cfg, key=_key: _sampled_model_mpc(key, cfg))

@@ -321,9 +321,10 @@ class ExperimentConfig:
         if not self.swingup.track_limit > 0:
             raise ConfigError(f"swingup.track_limit must be > 0 (inf: no track), got "
                               f"{self.swingup.track_limit}")
-        if not isinstance(self.bcr.temperature, float):
-            raise ConfigError(f"bcr.temperature must be a number for the swing-up "
-                              f"controllers, got {self.bcr.temperature!r}")
+        for name in ("bcr.temperature", "ts.temperature"):
+            if not isinstance(_get(self, name), float):
+                raise ConfigError(f"{name} must be a number for the swing-up controllers, "
+                                  f"got {_get(self, name)!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -89,7 +89,7 @@ def test_the_oracle_swings_every_pendulum_of_a_batch_up():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"mode": "mean"}, "mode must be one of oracle, ce, bcr, bayes-mpc"),
+    ({"mode": "mean"}, "mode must be one of oracle, ce, bcr, ts, bayes-mpc"),
     ({"mode": "bcr", "posterior": None}, "needs a posterior"),
     ({"mode": "bcr", "temperature": -1.0}, "temperature must be a finite number >= 0"),
 ])
@@ -104,3 +104,32 @@ def test_bad_controller_arguments_name_them(kwargs, match):
 def test_bad_planner_settings_name_them(field, value):
     with pytest.raises(InputError, match=f"mpc.{field}"):
         MPPISettings(**{field: value})
+
+
+def test_ts_keeps_its_draw_until_the_lazy_schedule_renews_it():
+    """Without new data the posterior does not sharpen: a ts draw is renewed only at the start
+    and every max_period steps, and held in between; a checkpoint carries the draw and the
+    schedule (the resumed controller plans exactly as the uninterrupted one)."""
+    task = pendulum_swingup(3, seed=4)
+    controller = SampledModelMPC("ts", _posterior(), SMALL, max_period=3)
+    controller.start(task, torch.Generator().manual_seed(0))
+    x = task.start.expand(3, 2).clone()
+    models, renewals = [], []
+    for step in range(7):
+        controller.act(x)
+        models.append(controller._kept.clone())
+        renewals.append(int(controller.new_models[0]))
+        if step == 4:
+            saved = controller.state_dict()
+    assert renewals == [1, 1, 1, 2, 2, 2, 3]
+    assert torch.equal(models[0], models[2]) and not torch.equal(models[2], models[3])
+    assert torch.equal(models[3], models[5]) and not torch.equal(models[5], models[6])
+    resumed = SampledModelMPC("ts", _posterior(), SMALL, max_period=3)
+    resumed.start(task, torch.Generator().manual_seed(99))
+    resumed.load_state_dict(saved)
+    again = SampledModelMPC("ts", _posterior(), SMALL, max_period=3)
+    again.start(task, torch.Generator().manual_seed(0))
+    for _ in range(5):
+        again.act(x)
+    for _ in range(2):
+        assert torch.equal(resumed.act(x)[0], again.act(x)[0])
