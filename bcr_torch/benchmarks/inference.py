@@ -7,7 +7,8 @@ drift) and the mass-less particle (direct, d = 10, nonlinear cost model; referen
 posterior per run by importance sampling around its MAP, which the Pyro NUTS comparison in
 ``tests/inference/test_direct_problem.py -m slow`` confirms on one data set). Error = mean
 over runs and coordinates of |mean - reference mean| / reference posterior sd; sd ratio = mean
-of backend sd / reference sd. ``--quick`` runs the PF rows on 20 of the 100 runs.
+of backend sd / reference sd. Times: the best of TIMING_ROUNDS passes, interleaved over the
+backends. ``--quick`` runs one pass, the PF rows on 20 of the 100 runs.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from bcr_torch.systems.observation_models import (
 )
 
 RUNS = 100
+TIMING_ROUNDS = 3  # passes over the data per backend, interleaved; the best is printed
 
 
 def _point_mass_data(steps: int, gen: torch.Generator):
@@ -269,14 +271,23 @@ def _main(quick: bool, threads: str) -> None:
     rows = []
     gen = torch.Generator().manual_seed(0)
 
+    rounds = 1 if quick else TIMING_ROUNDS
+
     def measure(problem, problem_data, reference, backends, drift=None):
-        for name, options in backends:
-            options = dict(options)
-            runs = options.pop("runs", RUNS)
-            f, ms = _run(name, *problem_data, runs=runs, drift=drift() if drift else None,
-                         **options)
+        # Rounds interleaved over the backends (a load spike hits them alike), the best round
+        # kept; every round computes the same numbers (fixed seeds), the errors are the last's.
+        best, last = {}, {}
+        for _ in range(rounds):
+            for i, (name, options) in enumerate(backends):
+                options = dict(options)
+                runs = options.pop("runs", RUNS)
+                f, ms = _run(name, *problem_data, runs=runs, drift=drift() if drift else None,
+                             **options)
+                best[i] = min(best.get(i, math.inf), ms)
+                last[i] = (name, options, runs, f)
+        for i, (name, options, runs, f) in last.items():
             label = name + ("*" if options.get("trusted") else "")
-            rows.append((problem, label, ms * RUNS / runs, runs, *_compare(f, reference)))
+            rows.append((problem, label, best[i] * RUNS / runs, runs, *_compare(f, reference)))
 
     problem_data = _point_mass_data(steps, gen)
     reference = _linear_reference(*problem_data)
@@ -317,6 +328,8 @@ def _main(quick: bool, threads: str) -> None:
         f"({ref_draws} draws per run, 3 adaptive rounds; ESS min {ess[0]:.0%}, "
         f"median {ess[1]:.0%})"
     )
+    print(f"ms/update: the best of {rounds} passes over the data, interleaved over the "
+          "backends")
     print("kalman*: Filter.trusted_update, the controllers' path (no per-step input checks)")
     print(f"kalman step: {_kalman_backend()} "
           f"(BCR_KALMAN_BACKEND={_kalman_kernel.KERNEL.default()})")
