@@ -89,6 +89,36 @@ def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
     }
 
 
+def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
+    """Microseconds per call for one (4, 2) system: ``solve_dare``, the compiled op it calls
+    (its floor) and scipy, interleaved over ``rounds`` rounds of ``seconds``, best kept (a
+    busy machine slows one round, not the minimum). Garbage collection stays on, as a user's
+    loop has it."""
+    import time
+
+    A, B, Q, R = well_conditioned_systems(1, 4, 2)
+    A, B = A[0], B[0]
+    an, bn, qn, rn = (t.numpy() for t in (A, B, Q, R))
+    eps = torch.finfo(torch.float64).eps
+    calls = {
+        "solve_dare": lambda: solve_dare(A, B, Q, R),
+        "compiled op": lambda: torch.ops.bcr_torch.dare(A, B, Q, R, None, None, 1, 100, 8,
+                                                        eps**0.5, eps**0.5, True, eps),
+        "scipy": lambda: scipy.linalg.solve_discrete_are(an, bn, qn, rn),
+    }
+    if not riccati_kernel.applies(None, A):
+        del calls["compiled op"]
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(rounds):
+        for name, call in calls.items():
+            count, start = 0, time.perf_counter()
+            while (elapsed := time.perf_counter() - start) < seconds:
+                call()
+                count += 1
+            best[name] = min(best[name], elapsed / count)
+    return {name: 1e6 * value for name, value in best.items()}
+
+
 def main(quick: bool = False) -> None:
     sizes = SIZES[:1] if quick else SIZES
     batches = [1, 64, 1024] if quick else BATCHES
@@ -106,12 +136,9 @@ def main(quick: bool = False) -> None:
                   f"{'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
         print(header)
         print("-" * len(header))
-        single = None
         for n, m in sizes:
             for batch in batches:
                 r = measure(n, m, batch, min_seconds)
-                if (n, m, batch) == (4, 2, 1):
-                    single = r["fwd_us"]
                 target = TARGETS.get((n, m, batch))
                 mark = "" if target is None else f">={target:.0f}x"
                 print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>8.2f} {r['torch_us']:>9.2f} "
@@ -120,7 +147,11 @@ def main(quick: bool = False) -> None:
                       f"{r['iters']:>6.1f} {r['ok_frac']:>5.2f}", flush=True)
     print("bcr us / warm us: microseconds per solve (cold doubling / warm-started Newton); "
           "bwd/fwd: backward time over forward time; speedup: scipy us / bcr us")
-    if single is not None:
-        verdict = "met" if single <= SINGLE_SOLVE_TARGET_US else "NOT met"
-        print(f"single (4, 2) solve through solve_dare: {single:.1f} us per call (target <= "
-              f"{SINGLE_SOLVE_TARGET_US:g} us: {verdict})")
+    with pinned_threads():
+        single = single_solve(rounds=5 if quick else 15)
+    floor = single.get("compiled op")
+    verdict = "met" if single["solve_dare"] <= SINGLE_SOLVE_TARGET_US else "NOT met"
+    print(f"a single (4, 2) solve, best of interleaved rounds: solve_dare "
+          f"{single['solve_dare']:.1f} us (target <= {SINGLE_SOLVE_TARGET_US:g} us: {verdict})"
+          + (f", the compiled op alone {floor:.1f} us" if floor else "")
+          + f", scipy {single['scipy']:.0f} us")
