@@ -180,11 +180,13 @@ class CompiledKernel:
         the kernel is built (tried once; with ``cpp`` a failed build raises).
         """
         choice = self.choice(kernel)
-        if not fits or any(t.device.type != "cpu" or t.numel() == 0
-                           or (float64 and t.dtype != torch.float64)
-                           or (not gradients and t.requires_grad and torch.is_grad_enabled())
-                           for t in operands):
+        if not fits:
             return False
+        grad_matters = not gradients and torch.is_grad_enabled()
+        for t in operands:  # a plain loop: this runs on every small solve (~1 us a generator)
+            if not t.is_cpu or t.numel() == 0 or (float64 and t.dtype is not torch.float64) \
+                    or (grad_matters and t.requires_grad):
+                return False
         if choice == "torch":
             if kernel is None and not self.state.get("default_set"):  # the environment chose
                 self._warn_once("env", f"{self.owner}: {self.env_var}=torch, {self.fallback}")

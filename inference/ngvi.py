@@ -153,8 +153,7 @@ class NaturalGradientFilter(GaussianFilter):
         d = self.param_dim
         prior_precision = torch.cholesky_inverse(prior_tril)
         r_inv = torch.cholesky_inverse(self._flat_model.noise_scale_tril(self.dtype, self.device))
-        if r_inv.dim() > 2:
-            r_inv = r_inv.reshape(-1, *r_inv.shape[-2:]).expand(prior_loc.shape[0], -1, -1)
+        if r_inv.dim() > 2:  # (B, k, k), one per flat run (flat_over): broadcast over draws
             r_inv = r_inv.unsqueeze(-3)
         loc, precision, scale_tril = prior_loc, prior_precision, prior_tril
         covariance = prior_tril @ prior_tril.transpose(-1, -2)

@@ -95,8 +95,6 @@ class SVIFilter(NaturalGradientFilter):
         self.elbo_draws, self.lr = opts.elbo_draws, opts.lr
         self.elbo_name, self.init, self.init_steps = opts.elbo, opts.init, opts.init_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape, opts, kernel=kernel)
-        # These backends flatten the runs to one batch of B: the noise is flattened with them.
-        self._flat_model = self.model.flat_over(self._batch_shape)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def svi_model(self, observation, context, prior_loc, prior_scale_tril, init_loc=None,

@@ -16,7 +16,8 @@ import torch
 from bcr_torch.benchmarks.timing import pinned_threads
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import run_experiment
-from bcr_torch.running.swingup import format_summary
+from bcr_torch.running.swingup import build_swingup_task, format_summary
+from bcr_torch.systems.nonlinear import GRAVITY
 
 EXPERIMENT = "pendulum-swingup"
 RUNS, QUICK_RUNS = 100, 8
@@ -52,8 +53,16 @@ def main(quick: bool = False) -> None:
         print(f"  {key:<10} success {s['success_rate']:.2f} (>= {SUCCESS_TARGET}), cost over "
               f"oracle {s['cost_over_oracle']:.3f} (<= {COST_TARGET}): "
               f"{'met' if ok else 'NOT met'}")
+    cfg = load_config(EXPERIMENT, [f"runs={runs}"])
+    theta = build_swingup_task(cfg).plant.theta  # (m, l, b) per run
+    weight = (theta[:, 0] * GRAVITY * theta[:, 1]).numpy()  # m g l: torque to hold it level
+    print(f"  m g l over the runs: {weight.min():.1f} to {weight.max():.1f} (torque limit "
+          f"{cfg.plant.u_max:g})")
     if "oracle" in summary:
         hard = set(summary["oracle"]["failed_runs"])
+        if hard:
+            values = ", ".join(f"{weight[i]:.1f}" for i in sorted(hard))
+            print(f"  m g l of the runs the oracle fails: {values}")
         print(f"  the oracle (the planner on the true parameters) fails {len(hard)} runs; of "
               "each learner's failures, those the oracle fails too:")
         for key in ("ce", "bcr", "bayes-mpc"):

@@ -27,7 +27,6 @@ import numpy as np
 import torch
 
 from bcr_torch.benchmarks.timing import pinned_threads
-from bcr_torch.controllers.mpc import SampledModelMPC
 from bcr_torch.controllers.nonlinear import parameter_model
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_experiment
@@ -47,7 +46,7 @@ def swingup_data(runs: int, steps: int):
     first transitions on the experiment's task."""
     cfg = load_config(EXPERIMENT, [f"runs={runs}", 'controllers=["oracle"]'])
     built = build_experiment(cfg)
-    result = simulate_swingup(built.task, SampledModelMPC("oracle", settings=None), cfg.seed)
+    result = simulate_swingup(built.task, built.controllers["oracle"], cfg.seed)
     x = torch.cat([built.task.start.expand(1, runs, -1), result.states])
     contexts = torch.cat([x[:steps], result.inputs[:steps]], dim=-1)
     return cfg, built.task.plant, contexts, x[1:steps + 1]

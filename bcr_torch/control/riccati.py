@@ -332,14 +332,14 @@ def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, val
 
     Canonical: four contiguous float64 CPU tensors without gradients, each `(n, n)`,
     `(n, m)`, `(n, n)`, `(m, m)` (one system) or `(N, ., .)` with Q and R `(N, ., .)` or
-    shared, n, m <= 16, and the kernel built and chosen. The value checks (finiteness,
-    symmetry, definiteness) run inside the kernel as on the general path; an input that
-    fails them goes the general way, which raises the same error as always. The shape work
-    of :func:`_check_inputs` and the reshapes are what a small solve spends its time on.
+    shared, n, m <= 16, and the kernel applies (``riccati_kernel.applies``). The value checks
+    (finiteness, symmetry, definiteness) run inside the kernel as on the general path; an
+    input that fails them goes the general way, which raises the same error as always. The
+    shape work of :func:`_check_inputs` and the reshapes are what a small solve spends its
+    time on.
     """
     for t in (A, B, Q, R):
-        if type(t) is not torch.Tensor or t.dtype is not torch.float64 or t.requires_grad \
-                or not t.is_cpu or not t.is_contiguous():
+        if type(t) is not torch.Tensor or not t.is_contiguous():
             return None
     dims = A.dim()
     if dims == 2:
@@ -355,12 +355,10 @@ def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, val
     else:
         return None
     n, m = B.shape[-2], B.shape[-1]
-    if A.shape[-2:] != (n, n) or Q.shape[-2:] != (n, n) or R.shape[-2:] != (m, m) or \
-            not 0 < max(n, m) <= riccati_kernel.MAX_SIZE or min(n, m) == 0:
+    fits = A.shape[-2:] == (n, n) and Q.shape[-2:] == (n, n) and R.shape[-2:] == (m, m) \
+        and 0 < min(n, m) and max(n, m) <= riccati_kernel.MAX_SIZE
+    if not riccati_kernel.applies(kernel, A, B, Q, R, fits=fits):
         return None
-    state = riccati_kernel.KERNEL.state
-    if not state["loaded"] or riccati_kernel.KERNEL.choice(kernel) == "torch":
-        return None  # the general path loads the kernel (or reports why it cannot)
     # (n, n) operands are shared matrices to the kernel, and a single system's results come
     # back unbatched: no reshapes either way.
     X, K, status, residual, iters, invalid = torch.ops.bcr_torch.dare(
@@ -442,13 +440,12 @@ def lqr_gain(A, B, Q, R, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
 
 def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, *,
                        max_iter: int = 100, kernel: str | None = None) -> DareSolution:
-    """:func:`solve_dare` with ``validate=False`` for a controller's hot loop, without the
-    Python-side shape checks and reshapes (on small batches they cost as much as the
-    kernel's own work).
+    """:func:`solve_dare` with ``validate=False`` for a controller's hot loop: the compiled
+    op directly (:func:`solve_dare`'s fast path, without its value checks).
 
     Args:
         A: `(N, n, n)`, B: `(N, n, m)`; Q: `(n, n)` or `(N, n, n)`, R: `(m, m)` or
-            `(N, m, m)`; float64, CPU, the caller's checked inputs (not re-checked here).
+            `(N, m, m)`; float64, CPU, the caller's checked inputs (values not re-checked).
         max_iter, kernel: as in :func:`solve_dare`.
 
     Returns:
@@ -456,21 +453,10 @@ def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: tor
         max_iter=max_iter)``, the same numbers. Inputs the compiled kernel does not take
         (other dtypes or devices, n or m > 16, gradients) go through :func:`solve_dare`.
     """
-    n, m = B.shape[-2:]
-    if not riccati_kernel.applies(kernel, A, B, Q, R, fits=A.dim() == 3
-                                  and max(n, m) <= riccati_kernel.MAX_SIZE):
-        return solve_dare(A, B, Q, R, validate=False, max_iter=max_iter, kernel=kernel)
-    N = A.shape[0]
-    eps = torch.finfo(torch.float64).eps
-
-    def flat(t):
-        return t.reshape(-1, *t.shape[-2:]).contiguous()
-
-    X, K, status, residual, iters, _ = torch.ops.bcr_torch.dare(
-        flat(A), flat(B), flat(Q), flat(R), None, None, N, max_iter, 8, eps**0.5, eps**0.5,
-        False, eps)
-    return DareSolution(X=X, K=K, ok=status == 0, status=status, residual=residual,
-                        iterations=iters)
+    fast = _fast_path(A, B, Q, R, kernel, max_iter, 8, None, None, False)
+    if fast is not None:
+        return fast
+    return solve_dare(A, B, Q, R, validate=False, max_iter=max_iter, kernel=kernel)
 
 
 # --------------------------------------------------------------------------- input checks

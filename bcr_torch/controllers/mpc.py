@@ -123,9 +123,9 @@ class SampledModelMPC(PosteriorController):
             self.schedule.start(task.num_runs, task.dtype)
         limit = torch.full((m,), float(plant.u_max), dtype=task.dtype)
 
-        def dynamics(state, u):  # state (B K, S n), u (B K, m)
+        def dynamics(state, u):  # state (B K, S n), u (B K, m), already within the limit
             x = state.reshape(-1, S, n)
-            nxt = plant.dynamics(x, plant.clip(u).unsqueeze(-2), self._plan_theta)
+            nxt = plant.dynamics(x, u.unsqueeze(-2), self._plan_theta)
             return nxt.reshape(-1, S * n)
 
         def running_cost(state, u):

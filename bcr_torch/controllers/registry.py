@@ -7,6 +7,7 @@ config to another process and build the same controller there. A new controller 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -122,8 +123,7 @@ for _key, _text in (("oracle", "LQR on the linearisation for the true parameters
 
 
 def _sampled_model_mpc(mode: str, cfg) -> SampledModelMPC:
-    settings = MPPISettings(cfg.mpc.samples, cfg.mpc.horizon_s, cfg.mpc.mppi_lambda,
-                            cfg.mpc.noise_fraction, cfg.mpc.draws)
+    settings = MPPISettings(**dataclasses.asdict(cfg.mpc))  # the [mpc] table, field by field
     temperature = cfg.ts.temperature if mode == "ts" else cfg.bcr.temperature
     return SampledModelMPC(mode, cfg.posterior, settings, temperature, cfg.ts.max_period)
 

@@ -26,7 +26,7 @@ from bcr_torch.errors import ConfigError, InputError, OutputError
 from bcr_torch.running.config import ExperimentConfig, config_from_json, config_to_json
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.resources import check_memory
-from bcr_torch.running.simulate import simulate
+from bcr_torch.running.simulate import TASK_STREAM, simulate
 from bcr_torch.storage.checkpoint import CheckpointStore
 from bcr_torch.storage.output import (
     FolderLock,
@@ -44,8 +44,6 @@ from bcr_torch.systems.tasks import LQTask
 __all__ = ["BuiltExperiment", "build_controller", "build_experiment", "build_task", "load_trace",
            "run_experiment", "save_trace", "summarise"]
 
-# Plants and random costs are drawn from their own stream, shared by all controllers.
-TASK_STREAM = 104729
 
 
 @dataclass

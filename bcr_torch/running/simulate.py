@@ -24,8 +24,10 @@ from bcr_torch.storage.checkpoint import CheckpointStore
 from bcr_torch.storage.trace import Trace
 from bcr_torch.systems.tasks import LQTask
 
-# Offsets that separate the random streams of one experiment seed.
+# Offsets that separate the random streams of one experiment seed (the task's plants and
+# costs are drawn from TASK_STREAM, the same for every controller).
 PLANT_STREAM, CONTROLLER_STREAM, PRIMING_STREAM = 0, 7919, 15485863
+TASK_STREAM = 104729
 
 
 class Interrupted(Exception):

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from bcr_torch.controllers.base import Controller
-from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM
+from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, TASK_STREAM
 from bcr_torch.systems.swingup import SwingUpTask, success_steps
 
 __all__ = ["SwingUpResult", "simulate_swingup", "summarise_swingup"]
@@ -113,9 +113,9 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
         total = result.cost.sum(0).numpy()
         wins = int(result.success.sum())
         runs = result.success.numel()
-        times = (result.success_step[result.success].double() + 1) * dt
+        times = ((result.success_step[result.success].double() + 1) * dt).numpy()
         entry = {"success_rate": wins / runs, "success_ci": wilson_interval(wins, runs),
-                 "time_to_success_median": float(times.median()) if wins else math.nan,
+                 "time_to_success_median": float(np.median(times)) if wins else math.nan,
                  "cost_mean": float(np.mean(total)), "cost_median": float(np.median(total)),
                  "ms_per_step": 1000 * result.seconds_per_step,
                  "diverged_runs": int(result.diverged.sum()),
@@ -131,7 +131,6 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
 
 
 # ------------------------------------------------------------------ experiments (kind "swingup")
-TASK_STREAM = 104729  # as bcr_torch.running.experiment's: plants drawn from their own stream
 EPISODE_FIELDS = ("states", "inputs", "cost", "success_step", "diverged", "off_track")
 
 

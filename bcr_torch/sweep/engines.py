@@ -317,9 +317,8 @@ class RayEngine:
         self.workers = workers
         self.slots = workers or 1
         self._started = False
+        # ref -> (task, its folder's held FolderLock, the file names sent to the task)
         self._refs: dict = {}
-        # cell id -> (its folder's held FolderLock, the file names sent to the task)
-        self._held: dict[str, tuple[FolderLock, set[str]]] = {}
         self._ready: list[tuple[CellTask, CellOutcome]] = []  # ended at submit (busy folder)
 
     def __enter__(self) -> RayEngine:
@@ -350,7 +349,6 @@ class RayEngine:
 
         for ref in self._refs:
             ray.cancel(ref, force=True)
-        self._refs.clear()
         self._release_all()
         self._ready.clear()
         if self._started:
@@ -360,23 +358,21 @@ class RayEngine:
     def submit(self, task: CellTask, runner) -> None:
         """Lock the cell folder (a ``bcr run`` into it meanwhile is refused, and a busy one
         fails this cell, as on the local engine), then send its files to a task."""
-        folder = make_folder(task.folder)
-        lock = FolderLock(folder)
         try:
+            lock = FolderLock(make_folder(task.folder))
             lock.__enter__()
-        except (InputError, OutputError) as error:  # FolderBusy, or a lock that cannot be made
+        except (InputError, OutputError) as error:  # FolderBusy, or a folder or lock not made
             self._ready.append((task, CellOutcome(FAILED, error=f"{type(error).__name__}: "
                                                               f"{error}")))
             return
         try:
-            clean_temporaries(folder)
-            files = read_tree(folder)
+            clean_temporaries(lock.folder)
+            files = read_tree(lock.folder)
             ref = self._remote.remote(runner, task, files)
         except BaseException:
             lock.__exit__(None, None, None)
             raise
-        self._refs[ref] = task
-        self._held[task.cell_id] = (lock, set(files))
+        self._refs[ref] = (task, lock, set(files))
 
     def wait(self, timeout: float | None = None) -> tuple[CellTask, CellOutcome] | None:
         import ray
@@ -388,8 +384,7 @@ class RayEngine:
         done, _ = ray.wait(list(self._refs), num_returns=1, timeout=timeout)
         if not done:
             return None
-        task = self._refs.pop(done[0])
-        try:
+        try:  # the ref stays in _refs until its result is in hand: a Ctrl-C here loses nothing
             outcome = ray.get(done[0])
         except ray.exceptions.TaskCancelledError:
             outcome = CellOutcome(INTERRUPTED, error="cancelled after Ctrl-C")
@@ -397,7 +392,7 @@ class RayEngine:
             text = " ".join(str(error).split())[:300]
             outcome = CellOutcome(FAILED, error=f"the Ray task failed ({type(error).__name__}: "
                                                 f"{text})")
-        lock, sent = self._held.pop(task.cell_id)
+        task, lock, sent = self._refs.pop(done[0])
         try:
             if outcome.files is not None:  # under the lock: removes only what it sent
                 write_tree(Path(task.folder), outcome.files, remove=sent)
@@ -407,9 +402,10 @@ class RayEngine:
         return task, outcome
 
     def _release_all(self) -> None:
-        for lock, _ in self._held.values():
+        """Cancelled cells: release their folders' locks (the driver held them)."""
+        for _, lock, _ in self._refs.values():
             lock.__exit__(None, None, None)
-        self._held.clear()
+        self._refs.clear()
 
     def interrupt(self) -> list[tuple[CellTask, CellOutcome]]:
         import ray
@@ -423,10 +419,9 @@ class RayEngine:
             if result is None:
                 break
             ended.append(result)
-        for ref, task in list(self._refs.items()):
+        for ref, (task, _, _) in list(self._refs.items()):
             ray.cancel(ref, force=True)
             ended.append((task, CellOutcome(INTERRUPTED, error="stopped after Ctrl-C")))
-        self._refs.clear()
         self._release_all()
         ended.extend(self._ready)
         self._ready.clear()
@@ -487,7 +482,9 @@ def remove_abandoned_cells(root: Path) -> list[Path]:
                     now - folder.stat().st_mtime < ABANDONED_AGE:
                 continue
             lock = folder / LOCK_NAME
-            if lock.exists() and not lock.is_symlink():
+            if lock.is_symlink():
+                continue  # not a folder this code made: left alone
+            if lock.exists():
                 fd = os.open(lock, os.O_RDONLY | os.O_NOFOLLOW)
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

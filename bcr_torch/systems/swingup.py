@@ -186,8 +186,7 @@ def pendulum_swingup(runs: int, seed: int, dt: float = 0.05, u_max: float = 3.0,
     generator = torch.Generator().manual_seed(seed)
     plant = log_normal_plant(pendulum_dynamics(dt), PENDULUM_NOMINAL, PENDULUM_NAMES, 2, runs,
                              generator, u_max, noise_std, prior_log_std, dtype)
-    return SwingUpTask(plant, dt, time_limit=round(time_limit_s / dt), hold=round(hold_s / dt),
-                       start=torch.tensor([math.pi, 0.0], dtype=dtype))
+    return swingup_task(plant, "pendulum", dt, round((time_limit_s + hold_s) / dt), hold_s)
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@ itself is the benchmark's to print (``bcr bench startup``), not a test's to asse
 
 from __future__ import annotations
 
+import inspect
 import json
 import subprocess
 import sys
@@ -29,13 +30,26 @@ def test_list_loads_no_heavy_library_it_does_not_need():
     assert not loaded & set(HEAVY), loaded & set(HEAVY)
 
 
-def test_the_public_names_still_import():
+def test_the_public_names_are_the_objects_of_their_modules():
+    """Every lazily exported name is the object its module defines, also after every
+    submodule has been imported (a submodule of the same name must not shadow it)."""
+    import importlib
+    import pkgutil
+
     import bcr_torch.inference as inference
 
     import bcr_torch
     import bcr_torch.sweep as sweep
 
+    for package in (sweep, inference):
+        for info in pkgutil.iter_modules(package.__path__):
+            importlib.import_module(f"{package.__name__}.{info.name}")
     for package in (bcr_torch, inference, sweep):
+        exports = getattr(package, "_EXPORTS", {})
         for name in package.__all__:
-            assert getattr(package, name) is not None, (package.__name__, name)
+            value = getattr(package, name)
+            if name in exports:
+                home = importlib.import_module(exports[name], package.__name__)
+                assert value is getattr(home, name), (package.__name__, name)
+            assert not inspect.ismodule(value), (package.__name__, name)
         assert set(package.__all__) <= set(dir(package))

@@ -575,3 +575,19 @@ def test_the_fast_path_refuses_bad_values_as_the_general_path_does(backend):
     bad_a[1, 1] = float("nan")
     with pytest.raises(InputError, match="A has non-finite entries"):
         solve_dare(bad_a, B, Q, R)
+
+
+def test_canonical_inputs_take_the_fast_path_and_others_do_not(backend, monkeypatch):
+    """Under the compiled kernel a canonical call never reaches the general path's input
+    handling; a non-contiguous one does (under torch every call does)."""
+    import bcr_torch.control.riccati as riccati
+
+    calls = []
+    general = riccati._check_inputs
+    monkeypatch.setattr(riccati, "_check_inputs", lambda *a: calls.append(1) or general(*a))
+    A, B, Q, R = random_systems((3,), 4, 2, seed=5)
+    solve_dare(A, B, Q, R)
+    solve_dare(A[0], B[0], Q[0], R[0])
+    assert len(calls) == (0 if backend == "cpp" else 2)
+    solve_dare(A.mT.contiguous().mT, B, Q, R)
+    assert len(calls) == (1 if backend == "cpp" else 3)
