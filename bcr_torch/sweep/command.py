@@ -100,8 +100,8 @@ def print_summary(summary: dict) -> None:
             print(f"{setting:<34} {key:<11} {entry[metrics[0]]['n']:>5}{cells} "
                   f"{_fmt(diverged, '.1f'):>8}")
         for pair, entry in group["paired"].items():
-            if "oracle" in pair.split(" - "):  # its gain error is 0: the difference says nothing
-                continue
+            if paired == "gain_error_mean" and "oracle" in pair.split(" - "):
+                continue  # the oracle's gain error is 0: the difference says nothing
             s = entry[paired]
             ci = s["ci95"]
             share = s["share_first_lower"]

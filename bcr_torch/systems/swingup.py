@@ -90,6 +90,7 @@ class SwingUpTask:
         for value in weights:
             _check_number("state_weights", value)
         self.state_weights = weights
+        self._weights: dict[torch.dtype, torch.Tensor] = {}
         indices = [self.angle_index, self.rate_index] + (
             [] if self.position_index is None else [self.position_index])
         if len(set(indices)) != len(indices) or not all(
@@ -122,7 +123,9 @@ class SwingUpTask:
 
     def cost(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Stage cost `(*b)` of states x `(*b, n)` and inputs u `(*b, m)`."""
-        weights = torch.tensor(self.state_weights, dtype=x.dtype)
+        weights = self._weights.get(x.dtype)
+        if weights is None:  # made once per dtype: the planner calls this every horizon step
+            weights = self._weights[x.dtype] = torch.tensor(self.state_weights, dtype=x.dtype)
         squares = x.square()
         angle = wrap_angle(x[..., self.angle_index]).square()
         squares = torch.cat([squares[..., :self.angle_index], angle[..., None],
