@@ -11,11 +11,10 @@ all runs.
 
 from __future__ import annotations
 
-import torch
-
 from bcr_torch.benchmarks.timing import pinned_threads
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import run_experiment
+from bcr_torch.running.runtime import intra_op_threads
 from bcr_torch.running.swingup import build_swingup_task, format_summary
 from bcr_torch.systems.nonlinear import GRAVITY
 
@@ -35,16 +34,11 @@ def compare(experiment: str, runs: int) -> dict[str, dict]:
 
 def main(quick: bool = False) -> None:
     runs = QUICK_RUNS if quick else RUNS
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with pinned_threads() as threads:
-            cfg = load_config(EXPERIMENT, [f"runs={runs}"])
-            print(f"{EXPERIMENT}, {runs} runs, seed {cfg.seed}; {threads}")
-            print(f"MPPI: {cfg.mpc}; posterior: {cfg.posterior.backend}")
-            summary = compare(EXPERIMENT, runs)
-    finally:
-        torch.set_num_threads(previous)
+    with intra_op_threads(1), pinned_threads() as threads:  # one torch and BLAS thread
+        cfg = load_config(EXPERIMENT, [f"runs={runs}"])
+        print(f"{EXPERIMENT}, {runs} runs, seed {cfg.seed}; {threads}")
+        print(f"MPPI: {cfg.mpc}; posterior: {cfg.posterior.backend}")
+        summary = compare(EXPERIMENT, runs)
     print(format_summary(summary))
     print("\ntargets")
     for key in ("ce", "bcr", "bayes-mpc"):
@@ -53,7 +47,6 @@ def main(quick: bool = False) -> None:
         print(f"  {key:<10} success {s['success_rate']:.2f} (>= {SUCCESS_TARGET}), cost over "
               f"oracle {s['cost_over_oracle']:.3f} (<= {COST_TARGET}): "
               f"{'met' if ok else 'NOT met'}")
-    cfg = load_config(EXPERIMENT, [f"runs={runs}"])
     theta = build_swingup_task(cfg).plant.theta  # (m, l, b) per run
     weight = (theta[:, 0] * GRAVITY * theta[:, 1]).numpy()  # m g l: torque to hold it level
     print(f"  m g l over the runs: {weight.min():.1f} to {weight.max():.1f} (torque limit "

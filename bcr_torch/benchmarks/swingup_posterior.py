@@ -30,6 +30,7 @@ from bcr_torch.benchmarks.timing import pinned_threads
 from bcr_torch.controllers.nonlinear import parameter_model
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_experiment
+from bcr_torch.running.runtime import intra_op_threads
 from bcr_torch.running.swingup import simulate_swingup
 
 EXPERIMENT = "pendulum-swingup"
@@ -171,32 +172,27 @@ def _print_closed_loop(runs: int) -> None:
 
 def main(quick: bool = False) -> None:
     sizes = QUICK if quick else FULL
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with pinned_threads() as threads:
-            print(f"{EXPERIMENT}: posteriors after the oracle's first {sizes['steps']} steps "
-                  f"of {sizes['runs']} runs; {threads}")
-            cfg, plant, contexts, observations = swingup_data(sizes["runs"], sizes["steps"])
-            start = time.perf_counter()
-            reference = nuts_reference(cfg, plant, contexts, observations, sizes["warmup"],
-                                       sizes["samples"])
-            _print_reference(reference, time.perf_counter() - start)
-            accuracy = backend_accuracy(cfg, plant, contexts, observations, reference)
-            print("mean error: |posterior mean - NUTS mean| in NUTS sd, the largest of the "
-                  "three parameters (max) or their average (avg), averaged over the runs")
-            print(f"{'backend':<8} {'mean err max':>13} {'mean err avg':>13} "
-                  f"{'|sd ratio - 1|':>15} {'ms/update':>10}")
-            for name, a in accuracy.items():
-                print(f"{name:<8} {a['mean_error_sd']:>13.3f} {a['mean_error_sd_average']:>13.3f} "
-                      f"{a['sd_ratio_error']:>15.3f} {a['ms_per_update']:>10.2f}"
-                      + ("" if a["ok"] else "  (rejected updates)"))
-            print(f"  target: pf within {PF_TARGET} reference sd: "
-                  f"{'met' if accuracy['pf']['mean_error_sd'] <= PF_TARGET else 'NOT met'} "
-                  "(by the max over parameters)")
-            _print_closed_loop(sizes["closed_loop_runs"])
-    finally:
-        torch.set_num_threads(previous)
+    with intra_op_threads(1), pinned_threads() as threads:  # one torch and BLAS thread
+        print(f"{EXPERIMENT}: posteriors after the oracle's first {sizes['steps']} steps "
+              f"of {sizes['runs']} runs; {threads}")
+        cfg, plant, contexts, observations = swingup_data(sizes["runs"], sizes["steps"])
+        start = time.perf_counter()
+        reference = nuts_reference(cfg, plant, contexts, observations, sizes["warmup"],
+                                   sizes["samples"])
+        _print_reference(reference, time.perf_counter() - start)
+        accuracy = backend_accuracy(cfg, plant, contexts, observations, reference)
+        print("mean error: |posterior mean - NUTS mean| in NUTS sd, the largest of the "
+              "three parameters (max) or their average (avg), averaged over the runs")
+        print(f"{'backend':<8} {'mean err max':>13} {'mean err avg':>13} "
+              f"{'|sd ratio - 1|':>15} {'ms/update':>10}")
+        for name, a in accuracy.items():
+            print(f"{name:<8} {a['mean_error_sd']:>13.3f} {a['mean_error_sd_average']:>13.3f} "
+                  f"{a['sd_ratio_error']:>15.3f} {a['ms_per_update']:>10.2f}"
+                  + ("" if a["ok"] else "  (rejected updates)"))
+        print(f"  target: pf within {PF_TARGET} reference sd: "
+              f"{'met' if accuracy['pf']['mean_error_sd'] <= PF_TARGET else 'NOT met'} "
+              "(by the max over parameters)")
+        _print_closed_loop(sizes["closed_loop_runs"])
     if quick:
         print("(--quick: small sizes, not the targets')")
 
