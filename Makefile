@@ -18,12 +18,13 @@ install: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-# Builds (or loads from the cache) the compiled Riccati and Kalman kernels first, so the suite
-# runs both backends of each and a broken kernel build fails here instead of falling back
-# quietly.
+# Builds (or loads from the cache) the compiled Riccati, Kalman and closed-loop kernels first,
+# so the suite runs both paths of each and a broken kernel build fails here instead of
+# falling back quietly.
 kernel: $(STAMP)
 	$(BIN)/python -c 'import bcr_torch.control.riccati_kernel as k; k.load()'
 	$(BIN)/python -c 'import bcr_torch.inference._kalman_kernel as k; k.load()'
+	$(BIN)/python -c 'import bcr_torch.running.loop_kernel as k; k.load()'
 
 test: lint kernel
 	$(BIN)/python -m pytest -q

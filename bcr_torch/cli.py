@@ -327,8 +327,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from bcr_torch.control import riccati_kernel
     from bcr_torch.inference import _kalman_kernel
+    from bcr_torch.running import loop_kernel
 
-    for kernel in (riccati_kernel.KERNEL, _kalman_kernel.KERNEL):
+    for kernel in (riccati_kernel.KERNEL, _kalman_kernel.KERNEL, loop_kernel.KERNEL):
         try:  # the process defaults, read once here rather than mid-run
             kernel.load_default()
         except ValueError as error:  # InputError, InferenceInputError
@@ -351,10 +352,8 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def _dispatch(args) -> int:
-    from bcr_torch.errors import InputError, OutputError
+    from bcr_torch.errors import ExperimentFailed, InputError, Interrupted, OutputError, WorkerDied
     from bcr_torch.inference import InferenceInputError
-    from bcr_torch.running.simulate import Interrupted
-    from bcr_torch.sweep.reproduce import ExperimentFailed, WorkerDied
 
     try:
         if args.command == "list":

@@ -20,3 +20,15 @@ class ConfigError(InputError):
 
 class OutputError(OSError):
     """An output file or folder cannot be created or written; the message names it."""
+
+
+class Interrupted(Exception):
+    """Raised after Ctrl-C once the checkpoint is safely written."""
+
+
+class WorkerDied(Exception):
+    """A worker process ended without a result (killed, or out of memory)."""
+
+
+class ExperimentFailed(Exception):
+    """An experiment raised on a worker; the message names it and the error."""

@@ -42,15 +42,16 @@ def _compiler_identity() -> str:
     return f"{compiler} {' '.join(version)}"
 
 
-def cache_dir(source: Path, prefix: str) -> Path:
+def cache_dir(source: Path, prefix: str, headers: tuple[Path, ...] = ()) -> Path:
     """The build folder of ``source`` for this torch and Python, ``<cache>/<prefix>-...``;
-    its hash covers the source, the flags, the compiler and torch's exact build, so a
-    library built another way is never loaded."""
+    its hash covers the source and the ``headers`` it includes, the flags, the compiler and
+    torch's exact build, so a library built another way is never loaded."""
     root = os.environ.get("BCR_TORCH_CACHE")
     if root is None:
         xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
         root = os.path.join(xdg, "bcr-torch")
-    key = b"\0".join([source.read_bytes(), " ".join(CFLAGS).encode(),
+    key = b"\0".join([source.read_bytes(), *(h.read_bytes() for h in headers),
+                      " ".join(CFLAGS).encode(),
                       _compiler_identity().encode(),
                       str(getattr(torch.version, "git_version", "")).encode()])
     digest = hashlib.sha256(key).hexdigest()[:12]
@@ -58,8 +59,10 @@ def cache_dir(source: Path, prefix: str) -> Path:
     return Path(root) / f"{prefix}-torch{torch.__version__}-{py}-{digest}"
 
 
-def build_and_load(name: str, source: Path, build: Path, verbose: bool = False) -> None:
-    """Build ``source`` into ``build/<name>.so`` (first time) and load it; raise on failure."""
+def build_and_load(name: str, source: Path, build: Path, verbose: bool = False,
+                   headers: tuple[Path, ...] = ()) -> None:
+    """Build ``source`` into ``build/<name>.so`` (first time) and load it; raise on failure.
+    The folders of ``headers`` are on the include path."""
     build.mkdir(parents=True, exist_ok=True)
     library = build / f"{name}.so"
     done = build / "built.ok"  # written after a build that loaded, so a torn .so is rebuilt
@@ -73,8 +76,10 @@ def build_and_load(name: str, source: Path, build: Path, verbose: bool = False) 
                 (build / "lock").unlink(missing_ok=True)
                 from torch.utils.cpp_extension import load as cpp_load
 
+                includes = sorted({str(h.parent) for h in headers})
                 cpp_load(name=name, sources=[str(source)], build_directory=str(build),
-                         extra_cflags=list(CFLAGS), is_python_module=False, verbose=verbose)
+                         extra_cflags=list(CFLAGS), extra_include_paths=includes,
+                         is_python_module=False, verbose=verbose)
                 done.write_text(f"{name} built for torch {torch.__version__}\n")
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
@@ -105,25 +110,35 @@ class CompiledKernel:
             sub-folder; env_var: the variable of the default; label: what the kernel is, for
             messages (e.g. "Riccati kernel"); fallback: what runs instead (e.g. "solve_dare
             runs the pure-torch solver"); owner: the warning's prefix; error: the exception
-            class for a bad choice.
+            class for a bad choice; headers: the files the build depends on besides the
+            source (they key the cache; their folders are on the include path): the headers
+            it includes, and the sources of operators it calls by schema; requires: kernels
+            whose operators this one calls (loaded first; one whose build failed fails it).
     """
 
     def __init__(self, name: str, source: Path, prefix: str, env_var: str, label: str,
-                 fallback: str, owner: str, error: type[Exception]):
+                 fallback: str, owner: str, error: type[Exception],
+                 headers: tuple[Path, ...] = (), requires: tuple[CompiledKernel, ...] = ()):
         self.name, self.source, self.prefix, self.env_var = name, source, prefix, env_var
         self.label, self.fallback, self.owner, self.error = label, fallback, owner, error
+        self.headers, self.requires = tuple(headers), tuple(requires)
         self.state: dict[str, object] = {"loaded": False, "error": None, "warned": set(),
                                          "default": None}
 
     def cache_dir(self) -> Path:
         """The build folder for this torch, Python and kernel source."""
-        return cache_dir(self.source, self.prefix)
+        return cache_dir(self.source, self.prefix, self.headers)
 
     def load(self, verbose: bool = False) -> None:
-        """Build (first time) and load the kernel into this process; raise if that fails."""
+        """Build (first time) and load the kernel (and those it requires) into this process;
+        raise if that fails."""
         if self.state["loaded"]:
             return
-        build_and_load(self.name, self.source, self.cache_dir(), verbose)
+        for kernel in self.requires:
+            if kernel.state["error"] is not None:  # its build failed once: not again
+                raise kernel.state["error"]
+            kernel.load(verbose)
+        build_and_load(self.name, self.source, self.cache_dir(), verbose, self.headers)
         self.state["loaded"] = True
 
     def read_default(self) -> str:

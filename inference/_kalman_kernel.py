@@ -35,12 +35,13 @@ from . import _cpp_build
 from .errors import InferenceInputError
 
 SOURCE = Path(__file__).parent / "csrc" / "kalman.cpp"
+HEADER = SOURCE.parent / "kalman_core.h"  # the per-run arithmetic, shared with the loop kernel
 NAME = "inference_kalman"
 
 KERNEL = _cpp_build.CompiledKernel(
     NAME, SOURCE, "kalman", "BCR_KALMAN_BACKEND", "Kalman kernel",
     "the Kalman filter and the Cholesky factorisations run on torch", "inference",
-    InferenceInputError)
+    InferenceInputError, headers=(HEADER,))
 cache_dir, load, applies = KERNEL.cache_dir, KERNEL.load, KERNEL.applies
 
 

@@ -7,6 +7,7 @@ import torch
 from . import _kalman_kernel
 from ._linalg import batched_mv, symmetrize
 from .base import GaussianFilter
+from .drift import RandomWalkDrift, RobbinsMonroDrift
 from .errors import InferenceInputError
 from .models import KroneckerObservation, LinearObservation
 
@@ -38,6 +39,45 @@ class KalmanFilter(GaussianFilter):
                 "(use 'ukf', 'pf' or 'svi' for nonlinear models)"
             )
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
+
+    def compiled_operands(self):
+        """The operands of a fused closed-loop step that runs this filter's compiled step
+        (``bcr_torch.running.compiled_step``): ``(mean (B, d), cov (B, d, d), drift_cov (d, d)
+        or (B, d, d) or None, alpha (the Robbins-Monro step) or None, noise_cov (k, k) or
+        (B, k, k))``, contiguous; None where the compiled Kronecker step would not run (a
+        float32 or non-Kronecker filter, ``kernel="torch"``, a flat batch other than one
+        dimension, or a drift other than the library's random walk or Robbins-Monro)."""
+        mean, cov = self._state["mean"], self._state["cov"]
+        if mean.dim() != 2 or not _kalman_kernel.applies(
+                self.kernel, mean, cov, fits=isinstance(self.model, KroneckerObservation)):
+            return None
+        if self.drift is not None and type(self.drift) not in (RandomWalkDrift,
+                                                               RobbinsMonroDrift):
+            return None  # a drift of its own: its adapt must run
+        alpha = None if self.drift is None else self.drift.innovation_step
+        keys = self._drift_keys()
+        if isinstance(self.drift, RobbinsMonroDrift) and (alpha is None
+                                                           or "drift_cov" not in self._state):
+            return None
+        drift_cov = None if self.drift is None else self._drift_covariance(
+            {key: self._state[key] for key in keys})
+        noise = self.model.noise_covariance(self.dtype, self.device)
+        return (mean.contiguous(), cov.contiguous(),
+                None if drift_cov is None else drift_cov.contiguous(), alpha,
+                noise.contiguous())
+
+    def commit_compiled(self, mean: torch.Tensor, cov: torch.Tensor,
+                        drift_cov: torch.Tensor | None, ok: torch.Tensor) -> None:
+        """Take the state a fused step computed from :meth:`compiled_operands`: the new
+        mean `(B, d)`, cov `(B, d, d)`, adapted drift `(B, d, d)` (None where the drift is not
+        adapted) and ``ok`` `(B,)` (a run whose update was not finite kept its old state in
+        those tensors, as :meth:`update` keeps it)."""
+        state = {"mean": mean, "cov": cov}
+        if drift_cov is not None:
+            state["drift_cov"] = drift_cov
+        self._state = state
+        self.ok = ok
+        self._after_commit()
 
     def _step(self, state, observation, context, drift_cov):
         mean, cov = state["mean"], state["cov"]

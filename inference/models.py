@@ -12,14 +12,14 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
-import pyro
-import pyro.distributions as dist
 import torch
-from pyro import poutine
 
 from ._checks import int_at_least
 from ._linalg import is_positive_definite
 from .errors import InferenceInputError
+
+# Pyro is imported where it is used, on first use: the closed-form paths (the Kalman filter,
+# the UKF) and `bcr list` never need it, and it costs ~0.15 s to import.
 
 __all__ = ["ObservationModel", "LinearObservation", "KroneckerObservation", "FunctionObservation"]
 
@@ -129,6 +129,8 @@ class ObservationModel:
         tril = self.noise_scale_tril(pred.dtype, pred.device)
         if _has_particle_dim(theta, context) and tril.dim() > 2:
             tril = tril.unsqueeze(-3)
+        import pyro.distributions as dist  # Pyro on first use (see the note at the imports)
+
         return dist.MultivariateNormal(pred, scale_tril=tril, validate_args=False)
 
     def observe(
@@ -148,6 +150,8 @@ class ObservationModel:
         if observation is not None and _has_particle_dim(theta, context):
             if observation.dim() == context.dim():
                 observation = observation.unsqueeze(-2)
+        import pyro  # on first use (see the note at the imports)
+
         return pyro.sample("obs", self.observation_distribution(theta, context), obs=observation)
 
     def log_likelihood(
@@ -158,6 +162,8 @@ class ObservationModel:
         Args:
             observation: `(*batch, k)`; theta: `(*batch, [P,] d)`; context: `(*batch, c)`.
         """
+        from pyro import poutine  # Pyro on first use (see the note at the imports)
+
         trace = poutine.trace(self.observe).get_trace(theta, context, observation)
         site = trace.nodes["obs"]
         return site["fn"].log_prob(site["value"])
@@ -196,6 +202,9 @@ class ObservationModel:
         Returns:
             theta after the drift, `(B, d)`.
         """
+        import pyro  # on first use (see the note at the imports)
+        import pyro.distributions as dist
+
         with pyro.plate("runs", prior_loc.shape[0]):
             prior = dist.MultivariateNormal(prior_loc, scale_tril=prior_scale_tril)
             theta = pyro.sample("theta", prior)

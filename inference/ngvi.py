@@ -23,10 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import pyro
-import pyro.distributions as dist
 import torch
-from pyro import poutine
 
 from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky, symmetrize
@@ -99,6 +96,9 @@ class NaturalGradientFilter(GaussianFilter):
             observation: `(B, k)`; context: `(B, c)`; prior_loc: `(B, d)`;
             prior_scale_tril: `(B, d, d)`; theta_shape: `(B, S)` to draw S values per run.
         """
+        import pyro  # on first use (see inference/models.py)
+        import pyro.distributions as dist
+
         runs, draws = (prior_loc.shape[0], 1) if theta_shape is None else theta_shape
         prior = dist.MultivariateNormal(
             prior_loc.unsqueeze(-2), scale_tril=prior_scale_tril.unsqueeze(-3), validate_args=False
@@ -117,6 +117,8 @@ class NaturalGradientFilter(GaussianFilter):
 
     def _log_joint_grad(self, theta, observation, context, prior_loc, prior_tril):
         """grad_theta log p(y, theta) `(B, S, d)` through a trace of :meth:`step_model`."""
+        from pyro import poutine  # Pyro on first use (see inference/models.py)
+
         with torch.enable_grad():
             theta = theta.detach().requires_grad_(True)
             conditioned = poutine.condition(self.step_model, data={"theta": theta})

@@ -240,9 +240,15 @@ class ParticleFilter(Filter):
             self.last_stages = self._pending_stages
 
     # ------------------------------------------------------------------ state
-    def _randn(self, *shape: int) -> torch.Tensor:
+    def _correlated_noise(self, tril: torch.Tensor, *shape: int) -> torch.Tensor:
+        """Draws ``L e`` `(*shape, d)`, e standard normal, for the factor ``tril`` `(*b, d, d)`
+        or `(d, d)`: made in float32 (the normals and their product with the factor; the
+        cloud is promoted after) and returned in the filter's dtype. These perturbations need
+        no more bits (docs/inference.md: the accuracy is unchanged), and the product is the
+        largest matrix product of a step, a full pass over the cloud."""
         noise = torch.randn(*shape, generator=self.generator, dtype=torch.float32)
-        return noise.to(device=self.device, dtype=self.dtype)
+        noise = noise.to(self.device) @ tril.to(torch.float32).transpose(-1, -2)
+        return noise.to(self.dtype)
 
     def _initial_state(self, mean, cov):
         tril = torch.linalg.cholesky(cov)
@@ -323,26 +329,28 @@ class ParticleFilter(Filter):
         return torch.linalg.solve_triangular(tril, eye.expand_as(tril), upper=False)
 
     def _predicted_target_prior(self, state, drift_cov):
-        """``(A, b)`` of ``p(theta_t | y_{1:t-1})``: the statistics widened by the drift."""
+        """``(A, b, mean)`` of ``p(theta_t | y_{1:t-1})``: the statistics widened by the drift,
+        and the exact posterior mean `(*b, d)` they carry (the drift moves no mean) where an
+        adaptive drift needs it, else None."""
         stat_a, stat_b = state["stat_a"], state["stat_b"]
         if drift_cov is None:
-            return stat_a, stat_b
+            return stat_a, stat_b, None
         tril = robust_cholesky(stat_a, kernel=self.kernel)
         cov = torch.cholesky_inverse(tril)
         mean = torch.cholesky_solve(stat_b.unsqueeze(-1), tril)
         widened = robust_cholesky(0.5 * (cov + cov.transpose(-1, -2)) + drift_cov,
                                   kernel=self.kernel)
         precision = torch.cholesky_inverse(widened)
-        return 0.5 * (precision + precision.transpose(-1, -2)), (precision @ mean).squeeze(-1)
+        return (0.5 * (precision + precision.transpose(-1, -2)), (precision @ mean).squeeze(-1),
+                mean.squeeze(-1) if self._adaptive_drift else None)
 
     def _step(self, state, observation, context, drift_cov):
         particles, log_weights = state["particles"], state["log_weights"]
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        old_mean = _weighted_mean(particles, log_weights.exp())
         threshold = self.ess_threshold * num
-        target = None
+        target, exact_mean = None, None
         if self.exact:
-            prior_a, prior_b = self._predicted_target_prior(state, drift_cov)
+            prior_a, prior_b, exact_mean = self._predicted_target_prior(state, drift_cov)
             a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
             target = GaussianTarget(prior_a, prior_b, a_t.expand(*batch, d, d),
                                     b_t.expand(*batch, d))
@@ -353,14 +361,14 @@ class ParticleFilter(Filter):
                 else self._linearized
             particles, log_weights, adapted, resampled, innovation_shift = adapt(
                 particles, log_weights, observation, context, drift_cov.expand(*batch, d, d),
-                target, threshold)
+                target, threshold, cloud_shift=exact_mean is None)
             remaining = torch.where(adapted, 0.0, remaining)
         else:
             resampled = torch.zeros(batch, dtype=torch.int64, device=self.device)
         tempered = remaining > 0
         if drift_cov is not None and bool(tempered.any()):
             tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
-            drifted = particles + self._randn(*batch, num, d) @ tril.transpose(-1, -2)
+            drifted = particles + self._correlated_noise(tril, *batch, num, d)
             particles = torch.where(tempered[..., None, None], drifted, particles)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         resamples = resampled
@@ -392,20 +400,30 @@ class ParticleFilter(Filter):
             # rather than ending silently on a collapsed cloud.
             exhausted = stages >= self.max_stages
             log_weights = torch.where(exhausted[..., None], torch.nan, log_weights)
-        mean = _weighted_mean(particles, log_weights.exp())
-        # The adaptive drift's "K nu": the gain times the innovation of the cloud's predicted
-        # observation where the proposal has a gain, else the change of the cloud's mean
-        # (which also carries the Monte Carlo noise of the step).
-        shift = mean - old_mean if innovation_shift is None else innovation_shift
         new_state = {"particles": particles, "log_weights": log_weights,
                      "resample_count": state["resample_count"] + resamples}
         if target is not None:
             new_state["stat_a"] = target.prior_precision + target.lik_precision
             new_state["stat_b"] = target.prior_linear + target.lik_linear
+        # The adaptive drift's "K nu". Where the exact statistics are carried (a quadratic
+        # likelihood), the exact change of the posterior mean, K nu itself: the drift then
+        # adapts as the Kalman filter's would, and the cloud's Monte Carlo error never feeds
+        # back into Omega. Otherwise the gain times the innovation of the cloud's predicted
+        # observation where the proposal has a gain, else the change of the cloud's mean
+        # (which also carries the Monte Carlo noise of the step).
+        if exact_mean is not None:
+            tril = robust_cholesky(new_state["stat_a"], kernel=self.kernel)
+            shift = torch.cholesky_solve(new_state["stat_b"].unsqueeze(-1),
+                                         tril).squeeze(-1) - exact_mean
+        elif innovation_shift is not None:
+            shift = innovation_shift
+        else:
+            shift = (_weighted_mean(particles, log_weights.exp())
+                     - _weighted_mean(state["particles"], state["log_weights"].exp()))
         return new_state, shift
 
     def _locally_optimal(self, particles, log_weights, observation, context, drift_cov, target,
-                         threshold):
+                         threshold, cloud_shift=True):
         """The fully adapted step: weights times ``p(y_t | theta_{t-1})``; where the ESS falls
         below ``threshold`` systematic resampling by those weights; then every particle drawn
         from ``p(theta_t | theta_{t-1}, y_t)``; after a resampling, :attr:`move` on the exact
@@ -415,7 +433,8 @@ class ParticleFilter(Filter):
 
         Returns ``(particles (*b, P, d), log_weights (*b, P), adapted (*b,), resampled (*b,),
         shift (*b, d))``, ``shift = K (y - H mean)`` the gain times the innovation of the
-        cloud's weighted mean (for every run: the Robbins-Monro drift adapts on it).
+        cloud's weighted mean (for every run: the Robbins-Monro drift adapts on it), or None
+        unless ``cloud_shift`` (the caller has the exact one).
         """
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
@@ -430,7 +449,7 @@ class ParticleFilter(Filter):
         log_w = torch.log_softmax(log_weights - 0.5 * white.square().sum(-2).to(torch.float64),
                                   dim=-1)
         shift = None
-        if self._adaptive_drift:
+        if self._adaptive_drift and cloud_shift:
             # The cloud's own Kalman gain and innovation: C = cov + Omega predicted from the
             # cloud's moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
             cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
@@ -449,8 +468,8 @@ class ParticleFilter(Filter):
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
         omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        perturbed = particles + self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
-        v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
+        perturbed = particles + self._correlated_noise(omega_tril, *batch, num, d)
+        v = self._correlated_noise(r_tril, *batch, num, k)
         innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
         moved = perturbed + innovation @ gain_t
         if bool(resample.any()) and target is not None:
@@ -471,7 +490,7 @@ class ParticleFilter(Filter):
         return particles, log_weights, adapted, resample.to(torch.int64), shift
 
     def _linearized(self, particles, log_weights, observation, context, drift_cov, target,
-                    threshold):
+                    threshold, cloud_shift=True):
         """The adapted step for a nonlinear model: the locally optimal proposal of the model
         linearised at the cloud's mean (``H`` its Jacobian there, one per run, so the proposal
         covariance is shared), importance-corrected: ``w *= p(y | theta_t) p(theta_t |
@@ -492,8 +511,8 @@ class ParticleFilter(Filter):
         predicted = self.model.predict(particles, context)  # (*b, P, k)
         omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        omega = self._randn(*batch, num, d) @ omega_tril.transpose(-1, -2)
-        v = self._randn(*batch, num, k) @ r_tril.transpose(-1, -2)
+        omega = self._correlated_noise(omega_tril, *batch, num, d)
+        v = self._correlated_noise(r_tril, *batch, num, k)
         centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means
         moved = centre + omega - (omega @ h.transpose(-1, -2) + v) @ gain_t
         sigma = drift_cov - gain_t.transpose(-1, -2) @ s_cov @ gain_t
@@ -539,7 +558,7 @@ class ParticleFilter(Filter):
                 *batch, num, d)
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
         shift = None
-        if self._adaptive_drift:  # the Robbins-Monro innovation from the cloud, linearised
+        if self._adaptive_drift and cloud_shift:  # the RM innovation from the cloud, linearised
             c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
             c_tril = robust_cholesky(h @ c_h + r, kernel=self.kernel)
             innovation = observation - (weights.to(self.dtype).unsqueeze(-2)

@@ -27,11 +27,7 @@ import math
 import warnings
 from dataclasses import dataclass
 
-import pyro
-import pyro.distributions as dist
-import pyro.optim
 import torch
-from pyro.infer import SVI, Trace_ELBO, TraceMeanField_ELBO
 from torch.distributions import constraints
 
 from ._checks import int_at_least, number_in, one_of
@@ -40,7 +36,8 @@ from .ngvi import NaturalGradientFilter, NGVIOptions
 
 __all__ = ["SVIFilter", "SVIOptions"]
 
-ELBOS = {"meanfield": TraceMeanField_ELBO, "trace": Trace_ELBO}
+# The ELBOs by name, as pyro.infer's class names: Pyro is imported on first use.
+ELBOS = {"meanfield": "TraceMeanField_ELBO", "trace": "Trace_ELBO"}
 INITS = ("gauss-newton", "prior")
 
 
@@ -107,6 +104,9 @@ class SVIFilter(NaturalGradientFilter):
             prior_scale_tril: `(B, d, d)`; init_loc, init_tril: the guide's (unused here; SVI
             hands model and guide the same arguments).
         """
+        import pyro  # on first use (see inference/models.py)
+        import pyro.distributions as dist
+
         with pyro.plate("runs", prior_loc.shape[0], dim=-1):
             theta = pyro.sample("theta", dist.MultivariateNormal(prior_loc,
                                                                  scale_tril=prior_scale_tril))
@@ -121,6 +121,9 @@ class SVIFilter(NaturalGradientFilter):
         """One full-rank Gaussian per run: ``loc = init_loc + init_tril delta``, ``scale_tril =
         init_tril T``, with ``pyro.param`` sites ``delta`` `(B, d)` and ``T`` `(B, d, d)`
         (``constraints.lower_cholesky``)."""
+        import pyro  # on first use (see inference/models.py)
+        import pyro.distributions as dist
+
         runs, d = init_loc.shape
         with pyro.plate("runs", runs, dim=-1):
             delta = pyro.param("delta", lambda: torch.zeros_like(init_loc))
@@ -157,11 +160,14 @@ class SVIFilter(NaturalGradientFilter):
 
     def _svi(self, y, z, prior_loc, prior_tril, init_loc, init_tril):
         """Pyro SVI from the initialisation: ``(loc (B, d), scale_tril (B, d, d))``."""
-        loss = ELBOS[self.elbo_name](num_particles=self.elbo_draws,
+        import pyro.infer  # Pyro on first use (see inference/models.py)
+        import pyro.optim
+
+        loss = getattr(pyro.infer, ELBOS[self.elbo_name])(num_particles=self.elbo_draws,
                                      vectorize_particles=self.elbo_draws > 1,
                                      max_plate_nesting=1)
         optimiser = pyro.optim.Adam({"lr": self.lr})
-        svi = SVI(self.svi_model, self.guide, optimiser, loss)
+        svi = pyro.infer.SVI(self.svi_model, self.guide, optimiser, loss)
         seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
         store = pyro.get_param_store()
         with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad(), \

@@ -91,6 +91,28 @@ class IndirectController(PosteriorController):
         """Set ``self.gain`` `(B, m, n)` for this step (and count failures / new models)."""
         raise NotImplementedError
 
+    def compiled_draw(self) -> tuple[float, bool] | None:
+        """How this controller picks its model, for the compiled closed-loop step
+        (:mod:`bcr_torch.running.compiled_step`): ``(T, draws)`` where every step's gain is the
+        LQR gain of one posterior draw at a fixed temperature T, renewed for every run
+        (``draws``: the step consumes the controller's normals, as
+        :meth:`inference.Filter.sample` does, and redraws where a model has no stabilising
+        solution; without, it keeps the run's previous gain there); None where the step is of
+        another kind (a lazy schedule, exploration, an annealed temperature, a subclass)."""
+        return None
+
+    def adopt_compiled_gain(self, gain: torch.Tensor, solved: torch.Tensor) -> None:
+        """A compiled step's gains `(B, m, n)`, ``solved`` `(B,)` where the run's model had a
+        stabilising solution (elsewhere the gain is the run's previous one, counted in
+        ``failed_solves``): the bookkeeping of :meth:`act`."""
+        self.gain = gain
+        if bool(solved.all()):
+            self.new_models += 1
+        else:
+            self.failed_solves += (~solved).long()
+            self.new_models += solved.long()
+        self.steps += 1
+
     def _cost_matrices(self, index: torch.Tensor | None):
         Q, R = self.task.Q, self.task.R
         if index is not None:
@@ -205,6 +227,12 @@ class CertaintyEquivalent(IndirectController):
         sol = self._gains(self.filter.mean[index], index)
         return sol.K, sol.ok
 
+    def compiled_draw(self):
+        # The mean, no random numbers; a subclass may change what a step does: not it.
+        if type(self) is not CertaintyEquivalent or self.schedule is not None:
+            return None
+        return 0.0, False
+
 
 class ExploringCertaintyEquivalent(CertaintyEquivalent):
     """CE plus input exploration: ``u = -L x + e``, ``e ~ N(0, sigma_t^2 I)`` with
@@ -245,6 +273,11 @@ class BayesianControlRule(IndirectController):
     """
 
     key = "bcr"
+
+    def compiled_draw(self):
+        if type(self) is not BayesianControlRule or self.temperature == INFORMATION:
+            return None  # a subclass may change what a step does
+        return self.temperature, True
 
     def _update_gain(self):
         gain, ok = self._sampled_gains()

@@ -240,14 +240,26 @@ def versions() -> dict:
             "pyro": pyro.__version__, "numpy": np.__version__}
 
 
-def kernels_in_use() -> dict[str, str]:
-    """``{"riccati": "cpp" | "torch", "kalman": ...}``: the path each compiled kernel's process
-    default takes. Recorded in ``config.json``: the two paths agree only to round-off, which a
-    chaotic closed loop amplifies, so a run resumes only under the kernels it started with."""
+def compiled_kernels() -> dict:
+    """``{"riccati": CompiledKernel, "kalman": ..., "loop": ...}``: the compiled kernels a
+    run's numbers depend on."""
     from bcr_torch.control import riccati_kernel
     from bcr_torch.inference import _kalman_kernel
+    from bcr_torch.running import loop_kernel
 
-    return {"riccati": riccati_kernel.KERNEL.in_use(), "kalman": _kalman_kernel.KERNEL.in_use()}
+    return {"riccati": riccati_kernel.KERNEL, "kalman": _kalman_kernel.KERNEL,
+            "loop": loop_kernel.KERNEL}
+
+
+def kernels_in_use() -> dict[str, str]:
+    """``{"riccati": "cpp" | "torch", "kalman": ..., "loop": ...}``: the path each compiled
+    kernel's process default takes. Recorded in ``config.json``: the paths agree only to
+    round-off, which a chaotic closed loop amplifies, so a run resumes only under the kernels
+    it started with."""
+    paths = {name: kernel.in_use() for name, kernel in compiled_kernels().items()}
+    if paths["riccati"] != "cpp" or paths["kalman"] != "cpp":
+        paths["loop"] = "torch"  # the closed-loop step runs only on their compiled arithmetic
+    return paths
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
@@ -397,15 +409,15 @@ def _check_same_kernels(out: Path, kernels: dict[str, str]) -> None:
         before = json.loads(saved.read_text()).get("kernels") or {}
     except (OSError, ValueError, AttributeError):
         return  # _check_same_config has already refused a config.json it cannot read
-    from bcr_torch.control import riccati_kernel
-    from bcr_torch.inference import _kalman_kernel
-
-    variables = {"riccati": riccati_kernel.KERNEL.env_var, "kalman": _kalman_kernel.KERNEL.env_var}
+    variables = {name: kernel.env_var for name, kernel in compiled_kernels().items()}
     for name, now in kernels.items():
-        if name in before and before[name] != now:
-            raise ConfigError(f"{out} was run with the {before[name]} {name} kernel and this "
+        # A kernel the record does not name did not exist when the folder was written: the
+        # numbers there came from the torch path.
+        then = before.get(name, "torch") if before else now
+        if then != now:
+            raise ConfigError(f"{out} was run with the {then} {name} kernel and this "
                               f"process uses the {now} one (the two agree only to round-off); "
-                              f"resume with {variables[name]}={before[name]} or use another --out")
+                              f"resume with {variables[name]}={then} or use another --out")
 
 
 def _progress(label: str, total: int, quiet: bool):

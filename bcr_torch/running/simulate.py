@@ -17,7 +17,9 @@ import torch
 
 from bcr_torch.control.metrics import stationary_cost
 from bcr_torch.controllers.base import Controller, feedback
-from bcr_torch.errors import InputError
+from bcr_torch.errors import InputError, Interrupted
+from bcr_torch.running import loop_kernel
+from bcr_torch.running.compiled_step import CompiledStep
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.runtime import flush_denormal, intra_op_threads
 from bcr_torch.storage.checkpoint import CheckpointStore
@@ -28,10 +30,6 @@ from bcr_torch.systems.tasks import LQTask
 # costs are drawn from TASK_STREAM, the same for every controller).
 PLANT_STREAM, CONTROLLER_STREAM, PRIMING_STREAM = 0, 7919, 15485863
 TASK_STREAM = 104729
-
-
-class Interrupted(Exception):
-    """Raised after Ctrl-C once the checkpoint is safely written."""
 
 
 @contextlib.contextmanager
@@ -63,7 +61,8 @@ def _signals(flag):
 
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
              checkpoint_path: str | None = None, checkpoint_every: int = 500,
-             progress=None, expected_cost: bool = True, threads: int | None = 1) -> Trace:
+             progress=None, expected_cost: bool = True, threads: int | None = 1,
+             kernel: str | None = None) -> Trace:
     """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
     priming, see :func:`prime`).
 
@@ -85,6 +84,12 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             whose gain changed); False leaves ``trace.expected_cost`` NaN.
         threads: torch intra-op threads while simulating (the caller's count is restored);
             one is fastest for these small matrices. None leaves the count as it is.
+        kernel: the compiled closed-loop step, ``"auto"`` (where it applies: ``bcr`` at a
+            fixed temperature and ``ce`` with a Kalman posterior on a linear plant, the
+            Kalman and Riccati kernels in use, see :mod:`bcr_torch.running.compiled_step`),
+            ``"cpp"`` (the same, raising if it applies but cannot be built) or ``"torch"``
+            (the controller's Python path every step); None takes the process default
+            (``BCR_LOOP_BACKEND``). The two agree to round-off.
 
     Returns:
         The :class:`Trace`. A run whose state diverges (non-finite or beyond
@@ -92,13 +97,14 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         held at the origin; the other runs are untouched.
     """
     steps = _check_steps(steps, checkpoint_every)
+    loop_kernel.KERNEL.choice(kernel)  # a bad choice raises here, whatever the controller
     with intra_op_threads(threads), _progress_bar(progress, steps) as report:
         return _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every,
-                         report, expected_cost)
+                         report, expected_cost, kernel)
 
 
 def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, progress,
-              expected_cost) -> Trace:
+              expected_cost, kernel) -> Trace:
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
     ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
     controller.start(task, ctrl_gen)
@@ -131,7 +137,7 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
                            "controller": controller.state_dict(), "runs": runs},
                        trace.as_dict())
 
-    B = task.num_runs
+    compiled = CompiledStep.build(task, controller, optimal, kernel)
     with _deferred_interrupt() as interrupted:
         if not resume and task.prime_steps:
             x, lost = prime(task, controller, x, seed)
@@ -152,41 +158,25 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
                 plant, optimal = now.plant, _reference_gain(now)
                 expected = _ExpectedCost(now) if expected is not None else None
                 controller.plant_switched(now)
-            u, gain = controller.act(x)
-            noise = plant.sample_noise((B,), plant_gen)
-            cost_noise = torch.randn(B, generator=plant_gen, dtype=task.dtype)
-            if lost_any:
-                live = ~trace.diverged
-                u = torch.where(live[:, None], u, 0.0)
-            x_next = plant.step(x, u, noise)
-            cost = task.stage_cost(x, u)
-            norm = torch.linalg.vector_norm(x_next, dim=-1)
-            # False for a NaN or infinite norm, i.e. exactly where x_next is not finite (or
-            # so large that its norm overflows) or beyond the bound.
-            fine = norm < task.divergence_bound
-            all_fine = bool(fine.all())
-            alive = live & fine if lost_any else fine
-            controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
-            if not all_fine:
-                trace.diverged |= ~fine
-            _record(trace, t, gain, optimal, cost, x, controller,
-                    all_live=not lost_any and all_fine)
-            if lost_any or not all_fine:
-                if not lost_any:
-                    live = torch.ones(B, dtype=torch.bool)
-                trace.max_state_norm = torch.where(
-                    live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
-                    trace.max_state_norm)
-            else:  # every norm is finite (below the bound)
-                trace.max_state_norm = torch.maximum(trace.max_state_norm, norm)
+            # The compiled step, while no run is lost; a step it hands back runs below.
+            done = (compiled(x, plant_gen, trace, t) if compiled is not None and not lost_any
+                    else None)
+            if done is not None:  # it wrote the step's records but the failed solves
+                gain, x_next, norm, fresh = done
+                all_fine, live = True, None
+                trace.failed_solves[t] = controller.failed_solves.sum()
+            else:
+                gain, x_next, norm, all_fine, live = _reference_step(
+                    task, plant, controller, trace, t, optimal, x, plant_gen, lost_any)
+                # Fresh starts are drawn every step, used or not, so that the random stream
+                # does not depend on which runs end a trial early.
+                fresh = task.draw_starts(plant_gen)
             if expected is not None:
                 value = expected(gain)
                 if lost_any:
                     value = torch.where(live, value, torch.nan)
                 trace.expected_cost[t] = torch.where(torch.isfinite(value), value, torch.nan)
-            # Fresh starts are drawn every step, used or not, so that the random stream does
-            # not depend on which runs end a trial early; states are built only when needed.
-            fresh = task.draw_starts(plant_gen)
+            # States are built from the fresh starts only when some run restarts.
             if (t + 1) % task.trial_length == 0:
                 x = task.starts_from(fresh)
             else:
@@ -210,6 +200,44 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
     if diagnostics is not None:
         trace.resamples = diagnostics["resamples"].clone()
     return trace
+
+
+def _reference_step(task, plant, controller, trace, t, optimal, x, plant_gen, lost_any):
+    """One step through the controller's Python path (act, plant step, observe, records).
+
+    Returns ``(gain (B, m, n), x_next (B, n), norm (B,), all_fine, live)``: ``all_fine``
+    whether every run stayed within the divergence bound; ``live`` `(B,)` the runs not
+    diverged before this step (only meaningful when ``lost_any``).
+    """
+    B = task.num_runs
+    live = None
+    u, gain = controller.act(x)
+    noise = plant.sample_noise((B,), plant_gen)
+    cost_noise = torch.randn(B, generator=plant_gen, dtype=task.dtype)
+    if lost_any:
+        live = ~trace.diverged
+        u = torch.where(live[:, None], u, 0.0)
+    x_next = plant.step(x, u, noise)
+    cost = task.stage_cost(x, u)
+    norm = torch.linalg.vector_norm(x_next, dim=-1)
+    # False for a NaN or infinite norm, i.e. exactly where x_next is not finite (or so large
+    # that its norm overflows) or beyond the bound.
+    fine = norm < task.divergence_bound
+    all_fine = bool(fine.all())
+    alive = live & fine if lost_any else fine
+    controller.observe(x, u, x_next, cost + task.cost_noise_std * cost_noise, alive)
+    if not all_fine:
+        trace.diverged |= ~fine
+    _record(trace, t, gain, optimal, cost, x, controller, all_live=not lost_any and all_fine)
+    if lost_any or not all_fine:
+        if not lost_any:
+            live = torch.ones(B, dtype=torch.bool)
+        trace.max_state_norm = torch.where(
+            live, torch.maximum(trace.max_state_norm, norm.nan_to_num(nan=torch.inf)),
+            trace.max_state_norm)
+    else:  # every norm is finite (below the bound)
+        trace.max_state_norm = torch.maximum(trace.max_state_norm, norm)
+    return gain, x_next, norm, all_fine, live
 
 
 @contextlib.contextmanager

@@ -11,12 +11,11 @@ A cell is one (grid values, seed) pair run exactly as ``bcr run`` runs it, into
 
 from bcr_torch.inference._lazy import lazy_exports
 
-# `aggregate` is also a submodule's name: importing the submodule (the driver does) would set
-# the package attribute to the module, so the function is bound here, first.
-from bcr_torch.sweep.aggregate import aggregate, seed_stats  # noqa: E402
-
-# Imported on first use: `bcr --help` registers the subcommand without loading the engines.
+# Imported on first use: `bcr --help` and `bcr list` register the subcommand without loading
+# the engines or numpy.
 _EXPORTS = {
+    "aggregate": "bcr_torch.sweep.aggregation",
+    "seed_stats": "bcr_torch.sweep.aggregation",
     "CellOutcome": "bcr_torch.sweep.cell",
     "CellTask": "bcr_torch.sweep.cell",
     "run_cell": "bcr_torch.sweep.cell",

@@ -18,7 +18,7 @@ from bcr_torch.running.config import config_from_json
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.simulate import Interrupted
 from bcr_torch.storage.output import FolderLock, make_folder, write_text
-from bcr_torch.sweep.aggregate import aggregate, cell_results_problem
+from bcr_torch.sweep.aggregation import aggregate, cell_results_problem
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
 from bcr_torch.sweep.engines import LocalEngine, drive
 from bcr_torch.sweep.grid import SweepError, SweepPlan

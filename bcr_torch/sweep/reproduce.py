@@ -16,7 +16,7 @@ unit per idle worker; the results come back in the order of the units.
 Ctrl-C: the workers sit in their own process group, so the terminal's Ctrl-C reaches this
 process alone; it passes one to each running worker, whose simulation saves its checkpoint
 and stops (as the serial run); no new experiment starts, and the call raises
-:class:`~bcr_torch.running.simulate.Interrupted` naming the saved checkpoints. A unit that
+:class:`~bcr_torch.errors.Interrupted` naming the saved checkpoints. A unit that
 fails or whose worker dies stops the others the same way.
 """
 
@@ -27,17 +27,10 @@ import time
 from collections import deque
 from pathlib import Path
 
+from bcr_torch.errors import ExperimentFailed, WorkerDied
 from bcr_torch.running.config import ExperimentConfig
 
 __all__ = ["ExperimentFailed", "WorkerDied", "run_experiments"]
-
-
-class WorkerDied(Exception):
-    """A worker process ended without a result (killed, or out of memory)."""
-
-
-class ExperimentFailed(Exception):
-    """An experiment raised on a worker; the message names it and the error."""
 
 
 def run_experiments(units: list[tuple[ExperimentConfig, Path]], jobs: int = 1,
@@ -131,7 +124,7 @@ def _run_parallel(units, workers: int, quiet: bool) -> list[dict]:
         raise failure[0]
     if ending is not None:
         if stopped_at:
-            from bcr_torch.running.simulate import Interrupted
+            from bcr_torch.errors import Interrupted
 
             raise Interrupted("; ".join(stopped_at))
         raise KeyboardInterrupt

@@ -82,8 +82,10 @@ def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
     import sys
     import time
 
-    common = ["-m", "bcr_torch.cli", "run", "random-plants", "--runs", "3", "--steps", "1200",
-              "--controllers", "bcr", "--quiet", "--set", "checkpoint_every=20"]
+    # Long enough to be still running when the stop arrives (the compiled closed-loop step
+    # runs 1200 steps in well under a second).
+    common = ["-m", "bcr_torch.cli", "run", "random-plants", "--runs", "3", "--steps", "3000",
+              "--controllers", "bcr", "--quiet", "--set", "checkpoint_every=100"]
     ref_dir, run_dir = tmp_path / "ref", tmp_path / "run"
     subprocess.run([sys.executable, *common, "--out", str(ref_dir)], check=True,
                    capture_output=True)

@@ -150,8 +150,10 @@ def test_particle_filter_matches_kalman_d24():
 def test_particle_filter_with_drift_matches_kalman_d24(drift):
     """Locally optimal proposal plus tempered resample-move, d = 24, under a drift. Seeded,
     8 runs x 150 steps, 1000 particles. Random walk (the same Omega for both filters):
-    measured mean error 0.04 sd. Robbins-Monro: each filter adapts Omega on its own
-    innovations, so Monte Carlo error of the cloud feeds back (measured ~0.15 sd)."""
+    measured mean error 0.038 sd. Robbins-Monro: the PF adapts Omega on the exact change of
+    the posterior mean its sufficient statistics carry, the Kalman filter's own K nu, so
+    both adapt the same Omega and only the cloud's Monte Carlo error remains (measured
+    0.040 sd; 0.15 when the PF adapted on its cloud's innovations)."""
     model, z, y = random_linear_problem(24, 4, 150, (RUNS,), noise=1.0, seed=1)
     eye = torch.eye(24, dtype=torch.float64)
     make_drift = {"random_walk": lambda: inf.RandomWalkDrift(1e-4 * eye),
@@ -167,8 +169,7 @@ def test_particle_filter_with_drift_matches_kalman_d24(drift):
     sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
     z_score = (pf.mean - exact.mean).abs() / sd
     ratio = pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd
-    bound = 0.1 if drift == "random_walk" else 0.3
-    assert float(z_score.mean()) < bound
+    assert float(z_score.mean()) < 0.1
     assert abs(float(ratio.mean()) - 1) < 0.1
     assert int(pf.resample_count.min()) > 0  # the early, informative steps resampled
     assert pf.effective_sample_size.shape == (RUNS,)
@@ -245,3 +246,22 @@ def test_linearized_proposal_is_exact_on_a_linear_model_seen_as_nonlinear():
     ratio = pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd
     assert abs(float(ratio.mean()) - 1) < 0.1
     assert int(pf.last_stages.max()) == 0  # late updates take the adapted step
+
+
+def test_particle_filter_adapts_the_robbins_monro_drift_as_the_kalman_filter():
+    """Under a quadratic likelihood the PF's drift adapts on the exact change of the posterior
+    mean (its sufficient statistics), so its Omega is the Kalman filter's to round-off: the
+    cloud's Monte Carlo error never feeds back into the drift."""
+    model, z, y = random_linear_problem(24, 4, 40, (RUNS,), noise=1.0, seed=2)
+    eye = torch.eye(24, dtype=torch.float64)
+    filters = [inf.make_filter(name, model, torch.zeros(24, dtype=torch.float64), eye,
+                               drift=inf.RobbinsMonroDrift(1e-4 * eye), batch_shape=(RUNS,),
+                               **options)
+               for name, options in (("kalman", {}), ("pf", {"num_particles": 200}))]
+    for t in range(40):
+        for f in filters:
+            f.update(y[t], z[t])
+    exact, pf = filters
+    omega_kalman, omega_pf = exact._state["drift_cov"], pf._state["drift_cov"]
+    scale = omega_kalman.abs().amax(dim=(-2, -1), keepdim=True)
+    assert float(((omega_pf - omega_kalman).abs() / scale).max()) < 1e-8

@@ -5,14 +5,21 @@ import re
 from bcr_torch.benchmarks import loop
 
 
-def test_quick_bench_prints_both_sides_the_target_and_a_floor_below_the_loop(capsys):
+def test_quick_bench_prints_every_side_the_targets_and_a_floor_below_the_loop(capsys):
     loop.main(quick=True)
     out = capsys.readouterr().out
     assert "torch threads=1, numpy/scipy BLAS threads=1" in out
-    ours = float(re.search(r"100 runs in one batch\s+\d+\s+([\d.]+)", out).group(1))
-    assert re.search(r"speed-up: [\d.]+x   target: >= 100x   met: (yes|NO)", out)
-    floor = re.search(r"compiled work alone, ms per step: ([\d.]+) \(posterior draw [\d.]+, "
-                      r"Riccati [\d.]+, Kalman [\d.]+, random numbers [\d.]+\)", out)
-    # The floor times a subset of the loop's own work on the same sizes: it must come out
-    # below the whole step (a floor above it would mean it timed something else).
-    assert floor and 0 < float(floor.group(1)) < ours
+    row = r"\s+\d+\s+([\d.]+)\s+([\d.]+)x"
+    compiled = re.search(r"compiled closed-loop step, 100 runs" + row, out)
+    python = re.search(r"Python path \(kernel='torch'\), 100 runs" + row, out)
+    assert compiled and python and re.search(r"numpy/scipy loop, one run at a time" + row, out)
+    assert re.search(r"compiled step vs the numpy loop: [\d.]+x \(>= 100x\): (met|NOT met)", out)
+    assert re.search(r"compiled step over its floor: [\d.]+x \(<= 2x\): (met|NOT met)", out)
+    floor = re.search(r"compiled work alone \(each part timed by itself\), ms per step: "
+                      r"([\d.]+) \(posterior draw [\d.]+, Riccati [\d.]+, Kalman [\d.]+, "
+                      r"random numbers [\d.]+\)", out)
+    # The floor times a subset of the Python path's own work on the same sizes, each part
+    # through the same compiled kernels: it must come out below that whole step (a floor
+    # above it would mean it timed something else). The compiled step fuses those parts and
+    # may come close to it.
+    assert floor and 0 < float(floor.group(1)) < float(python.group(1))

@@ -19,8 +19,10 @@ F64 = torch.float64
 
 
 @pytest.fixture(autouse=True, params=["cpp", "torch"])
-def backend(request, monkeypatch):
-    """Run the test with each kernel choice as the process default."""
+def backend(request):
+    """Run the test with each kernel choice as the process default. (It takes no
+    monkeypatch: a test's own monkeypatch of the kernel state must be undone before this
+    fixture restores the default, or the default it set leaks into later tests.)"""
     with switched_backend(riccati_kernel.KERNEL, request.param):
         yield request.param
 

@@ -13,6 +13,9 @@ step: the library against itself with ``prior_std`` moved by one ulp differs by 
 gains after ~10 steps), so no two implementations agree there beyond a few steps. After
 priming, the loop is well conditioned and round-off stays round-off; the unprimed loop is
 compared over its first steps.
+
+Both steps of the library are held to it: the compiled closed-loop step
+(:mod:`bcr_torch.running.compiled_step`) and the controller's Python path.
 """
 
 from __future__ import annotations
@@ -21,9 +24,18 @@ import numpy as np
 import pytest
 
 from bcr_torch.benchmarks.numpy_loop import numpy_loop
+from bcr_torch.running import loop_kernel
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_controller, build_task
 from bcr_torch.running.simulate import simulate
+from tests.kernels import switched_backend
+
+
+@pytest.fixture(autouse=True, params=["cpp", "torch"])
+def loop_backend(request):
+    """Each test with the compiled closed-loop step, then with the Python path."""
+    with switched_backend(loop_kernel.KERNEL, request.param):
+        yield request.param
 
 
 def _compare(trace, ref, steps, rtol):

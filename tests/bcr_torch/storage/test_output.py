@@ -104,7 +104,8 @@ def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_pa
 
 
 @pytest.mark.parametrize("kernel,variable", [("riccati", "BCR_RICCATI_BACKEND"),
-                                             ("kalman", "BCR_KALMAN_BACKEND")])
+                                             ("kalman", "BCR_KALMAN_BACKEND"),
+                                             ("loop", "BCR_LOOP_BACKEND")])
 def test_a_resume_under_another_kernel_is_refused_in_one_line(tmp_path, kernel, variable):
     """config.json records the kernel path of each compiled kernel; the same command under the
     other path (which agrees only to round-off) is refused, leaving the folder as it was."""
@@ -122,6 +123,23 @@ def test_a_resume_under_another_kernel_is_refused_in_one_line(tmp_path, kernel, 
     assert len(errors) == 1 and f"{variable}=cpp" in errors[0] and "torch one" in errors[0]
     assert "Traceback" not in other.stderr
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_a_folder_recorded_before_a_kernel_existed_resumes_only_without_it(tmp_path, capsys):
+    """A kernel that config.json does not name did not exist when the folder was written: its
+    numbers came from the torch path, so a resume under the compiled one is refused."""
+    from bcr_torch.running.experiment import kernels_in_use
+
+    if kernels_in_use()["loop"] != "cpp":
+        pytest.skip("the compiled closed-loop kernel is not built here")
+    out = tmp_path / "r"
+    assert main([*TINY, "--out", str(out)]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    del saved["kernels"]["loop"]
+    (out / "config.json").write_text(json.dumps(saved))
+    capsys.readouterr()
+    assert main([*TINY, "--out", str(out)]) == 2
+    assert "BCR_LOOP_BACKEND=torch" in capsys.readouterr().err
 
 
 def test_atomic_path_leaves_the_old_file_when_the_write_fails(tmp_path):

@@ -108,7 +108,10 @@ def reference(tmp_path_factory):
     return {res["experiment"]: res["controllers"] for res in run_experiments(units, quiet=True)}
 
 
-@pytest.mark.parametrize("to", ["parent", "group"])
+# "parent" (kill -INT of the parent alone, which passes it on) is marked slow to keep `make
+# test` under ten minutes: "group", a terminal's Ctrl-C, runs the same protocol in every
+# `make test`, and `make test-slow` runs both.
+@pytest.mark.parametrize("to", [pytest.param("parent", marks=pytest.mark.slow), "group"])
 def test_ctrl_c_stops_the_workers_and_the_same_command_resumes_exactly(tmp_path, to,
                                                                        reference):
     """``group``: a terminal's Ctrl-C reaches every process; ``parent``: ``kill -INT`` of the

@@ -501,15 +501,24 @@ def test_the_ray_driver_holds_each_cell_lock(tmp_path):
 
 
 CTRL_C_FIXED = ["runs=2", "steps=3000", "checkpoint_every=25", 'controllers=["bcr"]']
+# These tests stop a sweep mid-run: its cells step through the controllers' Python path, whose
+# pace (~1.5 s a cell) leaves the stop time to arrive while both cells run; the compiled
+# closed-loop step ends a cell within ~0.3 s. (Its own Ctrl-C and resume are tested in
+# test_cli.py and running/test_compiled_step.py.)
+SWEEP_ENV = {**os.environ, "BCR_LOOP_BACKEND": "torch"}
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     """The Ctrl-C test's cells as `bcr run` runs them, without a stop."""
+    from bcr_torch.running import loop_kernel
+    from tests.kernels import switched_backend
+
     base = tmp_path_factory.mktemp("uninterrupted")
-    for seed in (0, 1):
-        cfg = load_config("random-plants", [*CTRL_C_FIXED, f"seed={seed}"])
-        run_experiment(cfg, base / f"seed={seed}", quiet=True)
+    with switched_backend(loop_kernel.KERNEL, "torch"):
+        for seed in (0, 1):
+            cfg = load_config("random-plants", [*CTRL_C_FIXED, f"seed={seed}"])
+            run_experiment(cfg, base / f"seed={seed}", quiet=True)
     return base
 
 
@@ -523,17 +532,36 @@ def _sweep_command(out, engine):
     return argv
 
 
-def _checkpoint_seen(out, engine, since):
-    """Both cells are in their loops: a checkpoint state on disk (Ray: in the tasks'
-    temporary folders, made after ``since``)."""
+def _task_folders():
+    """The Ray tasks' temporary cell folders on this machine now."""
     import tempfile
     from pathlib import Path
 
+    return set(Path(tempfile.gettempdir()).glob("bcr-cell-*"))
+
+
+def _checkpoint_seen(out, engine, since, old=frozenset()):
+    """Both cells are in their loops: a checkpoint state on disk (Ray: in the tasks'
+    temporary folders, made after ``since``, in folders not in ``old``: a task of an earlier
+    test still winding down writes checkpoints of cells of the same names)."""
     if engine == "local":
         return sum(any(c.glob("checkpoint_*/state_*.pt")) for c in out.glob("cells/*")) == 2
-    found = {p.parents[1].name for p in Path(tempfile.gettempdir()).glob(
-        "bcr-cell-*/*/checkpoint_*/state_*.pt") if p.stat().st_mtime >= since}
+    found = set()
+    for folder in _task_folders() - old:
+        for state in folder.glob("*/checkpoint_*/state_*.pt"):
+            with contextlib.suppress(FileNotFoundError):  # a task cleaning up
+                if state.stat().st_mtime >= since:
+                    found.add(state.parents[1].name)
     return found >= {"seed=0", "seed=1"}
+
+
+def _takes_ctrl_c():
+    """Run in the driver before it starts: SIGINT's default action, as under a terminal. A
+    test run started as a background job of a shell without job control (`make test &`)
+    passes SIGINT on ignored, and a Python driver keeps it so: the stop would never arrive."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 # local is marked slow: the same engine and Ctrl-C protocol run in every `make test` through
@@ -551,11 +579,12 @@ def test_ctrl_c_saves_every_cell_and_the_same_command_resumes_exactly(tmp_path, 
     if engine == "ray":
         pytest.importorskip("ray")
     out = tmp_path / "sweep"
-    started = time.time() - 1
+    started, old = time.time() - 1, _task_folders()
     driver = subprocess.Popen(_sweep_command(out, engine), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True)
+                              stderr=subprocess.PIPE, text=True, env=SWEEP_ENV,
+                              preexec_fn=_takes_ctrl_c)
     deadline = time.time() + 120
-    while not _checkpoint_seen(out, engine, started):
+    while not _checkpoint_seen(out, engine, started, old):
         assert driver.poll() is None and time.time() < deadline, driver.communicate()
         time.sleep(0.05)
     driver.send_signal(signal.SIGINT)
@@ -565,7 +594,7 @@ def test_ctrl_c_saves_every_cell_and_the_same_command_resumes_exactly(tmp_path, 
         cell = out / "cells" / f"seed={seed}"
         assert any(cell.glob("checkpoint_bcr/state_*.pt")) and not (cell / "results.json").exists()
     again = subprocess.run(_sweep_command(out, engine), capture_output=True, text=True,
-                           timeout=300)
+                           timeout=300, env=SWEEP_ENV)
     assert again.returncode == 0, again.stderr
     for seed in (0, 1):
         cell = f"seed={seed}"
@@ -604,12 +633,12 @@ def test_a_killed_ray_driver_leaves_no_task_running_and_a_rerun_completes(tmp_pa
 
     before = set(_ray_processes())
     out = tmp_path / "sweep"
-    started = time.time() - 1
+    started, old = time.time() - 1, _task_folders()
     driver = subprocess.Popen(_sweep_command(out, "ray"), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+                              stderr=subprocess.DEVNULL, env=SWEEP_ENV)
     try:
         deadline = time.time() + 120
-        while not _checkpoint_seen(out, "ray", started):
+        while not _checkpoint_seen(out, "ray", started, old):
             assert driver.poll() is None and time.time() < deadline
             time.sleep(0.05)
         driver.send_signal(signal.SIGKILL)
@@ -626,7 +655,7 @@ def test_a_killed_ray_driver_leaves_no_task_running_and_a_rerun_completes(tmp_pa
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
     again = subprocess.run(_sweep_command(out, "ray"), capture_output=True, text=True,
-                           timeout=300)
+                           timeout=300, env=SWEEP_ENV)
     assert again.returncode == 0, again.stderr
     for cell in ("seed=0", "seed=1"):
         assert _results(out / "cells" / cell) == _results(uninterrupted / cell)
