@@ -71,8 +71,10 @@ def _weighted_moments(
     """Mean `(*b, d)` and covariance `(*b, d, d)` of particles `(*b, P, d)`, weights `(*b, P)`."""
     w = weights.to(particles.dtype)
     mean = torch.einsum("...p,...pd->...d", w, particles)
-    centred = particles - mean.unsqueeze(-2)
-    cov = centred.transpose(-1, -2) @ (centred * w.unsqueeze(-1))
+    # One pass and one cloud-sized temporary: sqrt(w) (x - mean), then its Gram matrix
+    # (a fresh 19 MB tensor per pass costs more in page faults than the pass itself).
+    scaled = (particles - mean.unsqueeze(-2)).mul_(w.sqrt().unsqueeze(-1))
+    cov = scaled.transpose(-1, -2) @ scaled
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
@@ -242,13 +244,20 @@ class ParticleFilter(Filter):
     # ------------------------------------------------------------------ state
     def _correlated_noise(self, tril: torch.Tensor, *shape: int) -> torch.Tensor:
         """Draws ``L e`` `(*shape, d)`, e standard normal, for the factor ``tril`` `(*b, d, d)`
-        or `(d, d)`: made in float32 (the normals and their product with the factor; the
-        cloud is promoted after) and returned in the filter's dtype. These perturbations need
-        no more bits (docs/inference.md: the accuracy is unchanged), and the product is the
-        largest matrix product of a step, a full pass over the cloud."""
+        or `(d, d)`: made and returned in float32 (the normals and their product with the
+        factor); adding it to the float64 cloud promotes it exactly, without a float64 copy.
+        These perturbations need no more bits (docs/inference.md: the accuracy is unchanged),
+        and the product is the largest matrix product of a step, a full pass over the cloud."""
         noise = torch.randn(*shape, generator=self.generator, dtype=torch.float32)
-        noise = noise.to(self.device) @ tril.to(torch.float32).transpose(-1, -2)
-        return noise.to(self.dtype)
+        return noise.to(self.device) @ tril.to(torch.float32).transpose(-1, -2)
+
+    def _add_drift_noise(self, particles, tril, in_place: bool) -> torch.Tensor:
+        """``particles + L e`` `(*b, P, d)` in the filter's dtype, e standard normal (drawn as
+        :meth:`_correlated_noise`), the float32 perturbation promoted by the add; written into
+        ``particles`` where ``in_place`` (one cloud-sized temporary fewer: each costs its page
+        faults, more than the pass that fills it)."""
+        noise = self._correlated_noise(tril, *particles.shape)
+        return particles.add_(noise) if in_place else particles + noise
 
     def _initial_state(self, mean, cov):
         tril = torch.linalg.cholesky(cov)
@@ -368,7 +377,7 @@ class ParticleFilter(Filter):
         tempered = remaining > 0
         if drift_cov is not None and bool(tempered.any()):
             tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
-            drifted = particles + self._correlated_noise(tril, *batch, num, d)
+            drifted = self._add_drift_noise(particles, tril, in_place=False)
             particles = torch.where(tempered[..., None, None], drifted, particles)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         resamples = resampled
@@ -391,7 +400,8 @@ class ParticleFilter(Filter):
             if bool(resample.any()):
                 resamples = resamples + resample.to(torch.int64)
                 particles, log_weights = self._resample_move_subset(
-                    particles, log_weights, resample, target, 1.0 - remaining
+                    particles, log_weights, resample, target, 1.0 - remaining,
+                    owned=particles is not state["particles"],
                 )
         self._pending_stages = stages  # reported once the update is committed
         if self.tempering and self.max_stages > 1:
@@ -468,21 +478,31 @@ class ParticleFilter(Filter):
             log_w = torch.where(resample[..., None], -math.log(num), log_w)
         omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        perturbed = particles + self._correlated_noise(omega_tril, *batch, num, d)
+        # Each cloud-sized temporary costs a pass plus its page faults, more than the
+        # arithmetic: the drift is added in place where the cloud is already a fresh copy
+        # (resampled), and the gain's correction accumulates in place (baddbmm).
+        fresh = bool(resample.any())
+        # The resampled cloud may be overwritten unless a run left to the tempered step needs
+        # its particles back unchanged.
+        perturbed = self._add_drift_noise(particles, omega_tril,
+                                          in_place=fresh and bool(adapted.all()))
         v = self._correlated_noise(r_tril, *batch, num, k)
         innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
-        moved = perturbed + innovation @ gain_t
-        if bool(resample.any()) and target is not None:
+        moved = perturbed.reshape(-1, num, d).baddbmm_(
+            innovation.reshape(-1, num, k), gain_t.expand(*batch, k, d).reshape(-1, k, d),
+        ).reshape(perturbed.shape)
+        if fresh and target is not None:
             rows = resample.reshape(-1).nonzero().squeeze(-1)
+            every = bool(resample.all())
             flat = moved.reshape(-1, num, d)
-            sub = flat[rows]
+            sub = flat if every else flat[rows]
             mean, cov = _weighted_moments(sub, torch.full(sub.shape[:-1], 1.0 / num,
                                                           dtype=torch.float64))
             power = torch.ones(rows.shape, dtype=torch.float64, device=self.device)
             sub = self.move(sub, mean, robust_cholesky(cov, kernel=self.kernel),
                             target.rows(rows, len(batch)),
                             power, self.generator)
-            moved = flat.index_copy(0, rows, sub).reshape(moved.shape)
+            moved = (sub if every else flat.index_copy_(0, rows, sub)).reshape(moved.shape)
         if bool(adapted.all()):  # the usual late update: no copies
             return moved, log_w, adapted, resample.to(torch.int64), shift
         particles = torch.where(adapted[..., None, None], moved, particles)
@@ -511,8 +531,8 @@ class ParticleFilter(Filter):
         predicted = self.model.predict(particles, context)  # (*b, P, k)
         omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        omega = self._correlated_noise(omega_tril, *batch, num, d)
-        v = self._correlated_noise(r_tril, *batch, num, k)
+        omega = self._correlated_noise(omega_tril, *batch, num, d).to(self.dtype)
+        v = self._correlated_noise(r_tril, *batch, num, k).to(self.dtype)
         centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means
         moved = centre + omega - (omega @ h.transpose(-1, -2) + v) @ gain_t
         sigma = drift_cov - gain_t.transpose(-1, -2) @ s_cov @ gain_t
@@ -581,8 +601,10 @@ class ParticleFilter(Filter):
         offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
         return (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
 
-    def _resample_move_subset(self, particles, log_weights, resample, target, power):
-        """:meth:`_resample_move` computed only on the runs that resample (often a few)."""
+    def _resample_move_subset(self, particles, log_weights, resample, target, power,
+                              owned=False):
+        """:meth:`_resample_move` computed only on the runs that resample (often a few);
+        ``owned``: ``particles`` is this step's own temporary, written in place."""
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         if bool(resample.all()):
             return self._resample_move(particles, log_weights, target, power)
@@ -593,7 +615,8 @@ class ParticleFilter(Filter):
         moved, moved_log_w = self._resample_move(
             flat_particles[rows], flat_log_w[rows], sub_target, power.reshape(-1)[rows],
         )
-        flat_particles = flat_particles.index_copy(0, rows, moved)
+        flat_particles = (flat_particles.index_copy_ if owned else flat_particles.index_copy)(
+            0, rows, moved)
         flat_log_w = flat_log_w.index_copy(0, rows, moved_log_w)
         return flat_particles.reshape(particles.shape), flat_log_w.reshape(log_weights.shape)
 

@@ -122,7 +122,14 @@ class ExactGaussianMH(Move):
         # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
         eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
         inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
-        current = ((particles - mean.unsqueeze(-2)) @ inv_tril_t).to(torch.float32)
+        # (x - mean) L^-T as x L^-T - mean L^-T: one cloud-sized temporary, not two (each
+        # costs a pass plus its page faults, more than the arithmetic).
+        def flat(x, rows):  # (*b, rows, d) -> (prod(b), rows, d), broadcasting b
+            return x.expand(*batch, rows, x.shape[-1]).reshape(-1, rows, x.shape[-1])
+
+        shift = -(mean.unsqueeze(-2) @ inv_tril_t)  # (*b, 1, d)
+        current = torch.baddbmm(flat(shift, 1), flat(particles, num), flat(inv_tril_t, d))
+        current = current.to(torch.float32).reshape(*batch, num, d)
         current_log_ratio = log_ratio(current)
         moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
         for _ in range(self.steps):
@@ -131,11 +138,13 @@ class ExactGaussianMH(Move):
             proposal_log_ratio = log_ratio(noise)
             uniform = torch.rand(*batch, num, generator=generator, dtype=torch.float64)
             accept = uniform.to(particles.device).log() < proposal_log_ratio - current_log_ratio
-            current = torch.where(accept[..., None], noise, current)
+            torch.where(accept[..., None], noise, current, out=current)
             current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
             moved = moved | accept
-        proposal = mean.unsqueeze(-2) + current.to(particles.dtype) @ tril_t
-        return torch.where(moved[..., None], proposal, particles)
+        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1),
+                                 flat(current.to(particles.dtype), num), flat(tril_t, d))
+        proposal = proposal.reshape(*batch, num, d)
+        return torch.where(moved[..., None], proposal, particles, out=proposal)
 
 
 class LiuWest(Move):
