@@ -219,3 +219,29 @@ def test_a_gross_outlier_is_rejected_and_flagged_for_its_run_only():
     pf.update(bad, z[19])
     assert pf.ok.tolist() == [True, False, True]
     assert torch.equal(pf.particles[1], before[1])  # the outlier's run kept its state
+
+
+@pytest.mark.parametrize("drift", ["random-walk", "none"])
+def test_an_update_never_writes_into_a_cloud_the_caller_holds(drift):
+    """The step works in place on its own temporaries only: the particles, weights and
+    statistics a caller took before an update (tempered, resampled and moved ones among
+    them) keep their values. Seeded, 3 runs x 500 particles, 12 updates."""
+    d, k, runs = 3, 2, 3
+    model, contexts, observations = _linear_model_k(d, k)
+    omega = inf.RandomWalkDrift(1e-3 * torch.eye(d, dtype=torch.float64)) \
+        if drift == "random-walk" else None
+    f = inf.ParticleFilter(model, torch.zeros(d, dtype=torch.float64),
+                           torch.eye(d, dtype=torch.float64), omega, (runs,),
+                           num_particles=500, seed=1)
+    y, z = observations[0].expand(runs, k), contexts[0].expand(runs, -1)
+    held = []
+    for step in range(12):
+        # The live tensors (state_dict would clone them), as a caller's f.particles is.
+        assert f.particles is f._state["particles"]
+        held.append({key: (value, value.clone()) for key, value in f._state.items()
+                     if isinstance(value, torch.Tensor)})
+        f.update(y + 0.1 * step, z)
+    assert int(f.resample_count.sum()) > 0  # resample-move steps were taken
+    for tensors in held:
+        for key, (value, copy) in tensors.items():
+            assert torch.equal(value, copy), key
