@@ -59,9 +59,10 @@ class Drift:
         raise NotImplementedError
 
     def adapt(
-        self, state: dict[str, torch.Tensor], mean_shift: torch.Tensor
+        self, state: dict[str, torch.Tensor], mean_shift: torch.Tensor | None
     ) -> dict[str, torch.Tensor]:
-        """State after an update whose posterior-mean change was ``mean_shift`` `(*batch, d)`."""
+        """State after an update whose posterior-mean change was ``mean_shift`` `(*batch, d)`
+        (None from a filter whose drift does not adapt)."""
         return state
 
     @property

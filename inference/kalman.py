@@ -54,11 +54,9 @@ class KalmanFilter(GaussianFilter):
         if self.drift is not None and type(self.drift) not in (RandomWalkDrift,
                                                                RobbinsMonroDrift):
             return None  # a drift of its own: its adapt must run
+        # The exact types above: Robbins-Monro's alpha is its own, the random walk's None.
         alpha = None if self.drift is None else self.drift.innovation_step
         keys = self._drift_keys()
-        if isinstance(self.drift, RobbinsMonroDrift) and (alpha is None
-                                                           or "drift_cov" not in self._state):
-            return None
         drift_cov = None if self.drift is None else self._drift_covariance(
             {key: self._state[key] for key in keys})
         noise = self.model.noise_covariance(self.dtype, self.device)

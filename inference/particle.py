@@ -421,7 +421,9 @@ class ParticleFilter(Filter):
         # back into Omega. Otherwise the gain times the innovation of the cloud's predicted
         # observation where the proposal has a gain, else the change of the cloud's mean
         # (which also carries the Monte Carlo noise of the step).
-        if exact_mean is not None:
+        if not self._adaptive_drift:
+            shift = None  # nothing adapts on it: no pass over the cloud for it
+        elif exact_mean is not None:
             tril = robust_cholesky(new_state["stat_a"], kernel=self.kernel)
             shift = torch.cholesky_solve(new_state["stat_b"].unsqueeze(-1),
                                          tril).squeeze(-1) - exact_mean

@@ -156,8 +156,9 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
     controllers are kept."""
     import warnings
 
+    from bcr_torch.errors import Interrupted
     from bcr_torch.running.runtime import intra_op_threads
-    from bcr_torch.running.simulate import Interrupted, _deferred_interrupt
+    from bcr_torch.running.simulate import _deferred_interrupt
     from bcr_torch.storage.output import finite_or_none, write_json
 
     cfg, task = built.config, built.task

@@ -77,7 +77,7 @@ def execute(runner: Callable[[dict, Path], object], task: CellTask, folder: Path
     however it ends into a :class:`CellOutcome` (the runner's return value in ``value``; an
     interruption's message, which names the saved checkpoint, in ``detail``); thread
     settings are restored afterwards."""
-    from bcr_torch.running.simulate import Interrupted
+    from bcr_torch.errors import Interrupted
 
     started = time.perf_counter()
     with _threads(threads), warnings.catch_warnings(record=True) as caught:

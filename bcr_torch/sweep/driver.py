@@ -14,9 +14,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bcr_torch.errors import Interrupted
 from bcr_torch.running.config import config_from_json
 from bcr_torch.running.progress import progress_bar
-from bcr_torch.running.simulate import Interrupted
 from bcr_torch.storage.output import FolderLock, make_folder, write_text
 from bcr_torch.sweep.aggregation import aggregate, cell_results_problem
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell

@@ -99,7 +99,10 @@ def test_a_single_run_matches_the_python_path(steps_taken):
 def test_ce_keeps_its_gain_where_the_mean_model_fails_in_the_kernel(steps_taken):
     reference, compiled = _both("pointmass", "ce", [])
     assert int(reference.failed_solves[-1]) > 0  # the case is exercised
-    assert steps_taken[1].handed_back[StepStatus.SOLVE_FAILED] == 0
+    # The kernel kept the last gain itself on every failed solve (no step handed back), and
+    # the failures it counted are the reference's, run by run and step by step.
+    assert steps_taken[1].done == 120 and not any(steps_taken[1].handed_back.values())
+    _assert_same(reference, compiled, rtol=1e-12)
 
 
 def test_a_diverging_run_is_handed_back_and_flagged_as_on_the_python_path(steps_taken):
