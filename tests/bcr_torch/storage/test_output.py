@@ -70,18 +70,26 @@ def test_the_lock_of_a_killed_holder_is_released(tmp_path):
 
 
 def test_two_runs_into_one_folder_the_second_is_refused(tmp_path):
+    import signal
+
     ref, shared = tmp_path / "ref", tmp_path / "shared"
-    # Long enough (~10 s) that the first run still holds the lock when the second, started
-    # after it, has imported and checks (~2 s).
-    long_run = ["run", "random-plants", "--runs", "3", "--steps", "12000", "--controllers",
-                "bcr", "--quiet"]
-    assert _bcr(*long_run, "--out", str(ref)).returncode == 0
-    first = subprocess.Popen([sys.executable, "-m", "bcr_torch.cli", *long_run, "--out",
+    run = ["run", "random-plants", "--runs", "3", "--steps", "300", "--controllers", "bcr",
+           "--quiet"]
+    assert main([*run, "--out", str(ref)]) == 0  # the undisturbed reference, in process
+    first = subprocess.Popen([sys.executable, "-m", "bcr_torch.cli", *run, "--out",
                               str(shared)], stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while not (shared / ".bcr.lock").exists() and time.time() < deadline:
-        time.sleep(0.02)
-    second = _bcr(*long_run, "--seed", "1", "--out", str(shared))
+    try:
+        lock, deadline = shared / ".bcr.lock", time.time() + 120
+        # The holder writes its pid into the lock file once it holds the lock (before any
+        # step runs); frozen then, it holds the lock however fast or slow the machine is.
+        while time.time() < deadline and not (
+                lock.exists() and lock.read_text().startswith(f"{first.pid} ")):
+            time.sleep(0.01)
+        first.send_signal(signal.SIGSTOP)
+        assert first.poll() is None, "the first run ended before it could be held"
+        second = _bcr(*run, "--seed", "1", "--out", str(shared))
+    finally:
+        first.send_signal(signal.SIGCONT)
     _, first_err = first.communicate(timeout=300)
     assert first.returncode == 0, first_err
     assert second.returncode == 2
