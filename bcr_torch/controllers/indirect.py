@@ -31,6 +31,10 @@ from bcr_torch.errors import InputError
 from bcr_torch.systems.observation_models import indirect_observation_model, unpack_dynamics
 
 INFORMATION = "information"  # the annealed temperature (see IndirectController)
+# Doubling steps of the controllers' solves (the compiled closed-loop step passes the same):
+# 50 cover closed loops within 1e-12 of the unit circle; more would only prolong the failure
+# of unstabilizable models (the prior mean G = 0 is one).
+GAIN_MAX_ITER = 50
 
 
 class IndirectController(PosteriorController):
@@ -125,11 +129,9 @@ class IndirectController(PosteriorController):
         when None)."""
         F, G = unpack_dynamics(w, self.task.state_dim, self.task.control_dim)
         Q, R = self._cost_matrices(index)
-        # 50 doubling steps cover closed loops within 1e-12 of the unit circle; more would only
-        # prolong the failure of unstabilizable models (the prior mean G = 0 is one).
         if w.dim() == 2:  # one model per run: the lean entry (the task's Q, R were checked)
-            return solve_dare_trusted(F, G, Q, R, max_iter=50)
-        return solve_dare(F, G, Q, R, validate=False, max_iter=50)
+            return solve_dare_trusted(F, G, Q, R, max_iter=GAIN_MAX_ITER)
+        return solve_dare(F, G, Q, R, validate=False, max_iter=GAIN_MAX_ITER)
 
     def draw_temperature(self) -> float | torch.Tensor:
         """The temperature of this step's draws: a number, or `(B,)` for ``"information"``."""

@@ -25,12 +25,11 @@ import enum
 import torch
 
 from bcr_torch.control import riccati_kernel
+from bcr_torch.controllers.indirect import GAIN_MAX_ITER
 from bcr_torch.running import loop_kernel
 from bcr_torch.storage.trace import Trace
 from bcr_torch.systems.plants import LinearGaussianPlant
 from bcr_torch.systems.tasks import LQTask
-
-MAX_ITER = 50  # the doubling steps of the controllers' own solves (IndirectController._gains)
 
 
 class StepStatus(enum.IntEnum):
@@ -138,7 +137,7 @@ class CompiledStep:
         status, gain, solved, x_next, norm, new_mean, new_cov, new_drift, ok = \
             torch.ops.bcr_loop.step(mean, cov, drift, alpha, obs_noise, z, self.temperature,
                                     self.Q, self.R, self.F, self.G, self.noise_factor, noise,
-                                    self.optimal, x.contiguous(), self.bound, MAX_ITER, keep,
+                                    self.optimal, x.contiguous(), self.bound, GAIN_MAX_ITER, keep,
                                     t, records)
         if status != StepStatus.DONE:
             ctrl_gen.set_state(ctrl_state)
