@@ -287,6 +287,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         _check_same_config(out, cfg)
         clean_temporaries(out)
         kernels = kernels_in_use()
+        if kernels["loop"] == "cpp" and not _takes_compiled_loop(built):
+            kernels["loop"] = UNUSED  # its path cannot change this experiment's numbers
         _check_same_kernels(out, kernels)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
                                          "versions": versions(), "kernels": kernels})
@@ -399,9 +401,26 @@ def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
                           "another --out or delete the folder")
 
 
+UNUSED = "unused"  # config.json's kernel path where no controller of the run can take it
+
+
+def _takes_compiled_loop(built: BuiltExperiment) -> bool:
+    """Whether some controller of the experiment takes the compiled closed-loop step: the
+    simulator's own test (:meth:`CompiledStep.build`) on the started controllers."""
+    if built.config.kind == "swingup":
+        return False
+    from bcr_torch.running.compiled_step import CompiledStep
+    from bcr_torch.running.simulate import _reference_gain
+
+    optimal = _reference_gain(built.task)
+    return any(CompiledStep.build(built.task, controller, optimal) is not None
+               for controller in built.controllers.values())
+
+
 def _check_same_kernels(out: Path, kernels: dict[str, str]) -> None:
     """Refuse to resume under other kernels than the folder's run started with (a folder
-    written before kernels were recorded is taken as it is)."""
+    written before kernels were recorded is taken as it is; a kernel no controller of the
+    run can take, recorded ``"unused"`` on either side, is not compared)."""
     saved = out / "config.json"
     if not saved.exists():
         return
@@ -414,7 +433,7 @@ def _check_same_kernels(out: Path, kernels: dict[str, str]) -> None:
         # A kernel the record does not name did not exist when the folder was written: the
         # numbers there came from the torch path.
         then = before.get(name, "torch") if before else now
-        if then != now:
+        if then != now and UNUSED not in (then, now):
             raise ConfigError(f"{out} was run with the {then} {name} kernel and this "
                               f"process uses the {now} one (the two agree only to round-off); "
                               f"resume with {variables[name]}={then} or use another --out")

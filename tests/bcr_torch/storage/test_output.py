@@ -150,6 +150,29 @@ def test_a_folder_recorded_before_a_kernel_existed_resumes_only_without_it(tmp_p
     assert "BCR_LOOP_BACKEND=torch" in capsys.readouterr().err
 
 
+def test_a_run_no_controller_of_which_takes_the_loop_kernel_resumes_without_its_record(
+        tmp_path, capsys):
+    """An experiment whose controllers all take the Python path (here the UKF posterior)
+    records the closed-loop kernel as unused, and a folder written before that kernel existed
+    resumes under it: its path cannot change the numbers."""
+    from bcr_torch.running.experiment import kernels_in_use
+
+    if kernels_in_use()["loop"] != "cpp":
+        pytest.skip("the compiled closed-loop kernel is not built here")
+    out = tmp_path / "r"
+    command = [*TINY, "--backend", "ukf", "--out", str(out)]
+    assert main(command) == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["kernels"]["loop"] == "unused"
+    first = _results(out)
+    del saved["kernels"]["loop"]
+    (out / "config.json").write_text(json.dumps(saved))
+    (out / "trace_bcr.npz").unlink()  # recomputed on the resume
+    capsys.readouterr()
+    assert main(command) == 0, capsys.readouterr().err
+    assert _results(out) == first
+
+
 def test_atomic_path_leaves_the_old_file_when_the_write_fails(tmp_path):
     target = tmp_path / "results.json"
     target.write_text("old")
