@@ -41,23 +41,31 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
 
     Returns:
         The average stage cost, ``inf`` where the closed loop ``F - G K`` is not Schur stable
-        (spectral radius >= 1, from its eigenvalues: a zero or singular noise would let the
-        Stein series "converge" on an unstable loop).
+        (spectral radius >= 1) or not finite.
 
-    The stability decision is always torch's (the same eigenvalues on either path); the
-    Stein solve runs in the compiled kernel for float64 CPU inputs with n <= 8 and no
-    gradients (``kernel``, see :mod:`bcr_torch.control.riccati_kernel`), else in torch;
-    the two agree to round-off, and the kernel leaves ill-conditioned elements (a loop within
-    round-off of instability) to the torch path.
+    The Stein solve runs in the compiled kernel for float64 CPU inputs with n <= 8 and no
+    gradients (``kernel``, see :mod:`bcr_torch.control.riccati_kernel`), else in torch; the
+    two agree to round-off. Stability: on the torch path from the closed loop's eigenvalues
+    (a zero or singular noise would let the Stein series "converge" on an unstable loop); in
+    the kernel by the Lyapunov inertia test on the same LU (``P = Acl P Acl' + I`` is
+    ``>= I`` exactly when the loop is stable, and has a negative eigenvalue when it is not).
+    The kernel leaves the elements it cannot decide cleanly (an ill-conditioned system, a loop
+    within round-off of instability) to the torch path, so they keep its numbers and verdict.
     """
     closed = F - G @ K
+    if _kernel_applies(kernel, closed, Q, R, K, noise_cov):
+        return _stationary_cost_kernel(closed, Q, R, K, noise_cov)
+    safe, stable = _stability(closed)
+    return _stationary_cost_torch(safe, Q, R, K, noise_cov, stable)
+
+
+def _stability(closed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(safe, stable)``: the closed loops with the non-finite ones zeroed `(*b, n, n)`, and
+    `(*b,)` whether each is finite with spectral radius < 1 (torch's eigenvalues)."""
     finite = torch.isfinite(closed).all(-1).all(-1)
     # eigvals of a matrix with NaN/inf makes LAPACK fail (and hang here): zero those first.
     safe = torch.where(finite[..., None, None], closed, 0.0)
-    stable = finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
-    if _kernel_applies(kernel, safe, Q, R, K, noise_cov):
-        return _stationary_cost_kernel(safe, Q, R, K, noise_cov, stable)
-    return _stationary_cost_torch(safe, Q, R, K, noise_cov, stable)
+    return safe, finite & (torch.linalg.eigvals(safe).abs().amax(-1) < 1)
 
 
 def _stationary_cost_torch(safe, Q, R, K, noise_cov, stable) -> torch.Tensor:
@@ -78,13 +86,13 @@ def _kernel_applies(kernel, closed, Q, R, K, noise_cov) -> bool:
     return riccati_kernel.applies(kernel, closed, Q, R, K, noise_cov, fits=fits)
 
 
-def _stationary_cost_kernel(closed, Q, R, K, noise_cov, stable) -> torch.Tensor:
+def _stationary_cost_kernel(closed, Q, R, K, noise_cov) -> torch.Tensor:
     """J by ``bcr_torch::stationary_cost``: operands `(1 or N, r, c)` (a shared matrix is
     not copied per element), the result `(*batch,)` with ``batch`` their broadcast shape.
 
-    The elements the kernel flags as ill-conditioned (a loop within round-off of instability,
-    where J is decided by round-off) are computed on the torch path instead, so they keep
-    its numbers exactly."""
+    The elements the kernel flags (an ill-conditioned system or an inconclusive stability
+    test: a loop within round-off of instability, where J is decided by round-off) are
+    computed on the torch path instead, so they keep its numbers and verdict exactly."""
     lead = closed.shape[:-2]
     shapes = {t.shape[:-2] for t in (Q, R, K, noise_cov)} - {lead, ()}
     batch = torch.broadcast_shapes(lead, *shapes) if shapes else lead
@@ -99,12 +107,12 @@ def _stationary_cost_kernel(closed, Q, R, K, noise_cov, stable) -> torch.Tensor:
         return t.reshape(-1, *core).contiguous()
 
     operands = [flat(t) for t in (closed, Q, R, K, noise_cov)]
-    verdict = stable.expand(batch).reshape(N).contiguous()
-    value, ill = torch.ops.bcr_torch.stationary_cost(*operands, verdict, N)
+    value, ill = torch.ops.bcr_torch.stationary_cost(*operands, N)
     if bool(ill.any()):
         i = ill.nonzero()[:, 0]
         picked = [t.expand(N, *t.shape[-2:])[i] for t in operands]
-        value[i] = _stationary_cost_torch(*picked, verdict[i])
+        safe, stable = _stability(picked[0])
+        value[i] = _stationary_cost_torch(safe, *picked[1:], stable)
     return value.reshape(batch)
 
 

@@ -707,19 +707,24 @@ TORCH_LIBRARY_IMPL(bcr_torch, CPU, m) { m.impl("dare", &dare_cpu); }
 // The operator bcr_torch::stationary_cost, for bcr_torch.metrics.stationary_cost (the
 // per-step J(L_t) of a closed-loop run): per element
 //     J = trace((Q + K^T R K) Sigma),   Sigma = Acl Sigma Acl^T + Omega,
-// with the closed loop Acl given. The caller decides stability (the eigenvalues of Acl, in
-// torch, so that the decision is the torch path's own); an element marked unstable, a
-// singular system (a zero pivot) or a non-finite result gives inf, as on the torch path.
+// with the closed loop Acl given; inf where Acl is not Schur stable or not finite.
 // Sigma is symmetric, so the Stein equation is solved for its n(n+1)/2 upper-triangle
 // entries: one LU solve of size 10 for n = 4 instead of the torch path's n^2 = 16 Kronecker
 // system, with no Python dispatch per operation. Self-contained (its own LU), so that it
 // shares no helper with the DARE code above.
 //
+// Stability is decided from the same LU, by the Lyapunov inertia theorem: with
+// P = Acl P Acl^T + I (a second right-hand side), Acl is Schur stable iff P > 0, and then
+// P >= I (P = sum_k Acl^k Acl^Tk); an unstable Acl (no eigenvalue pair with
+// lambda_i lambda_j = 1, which makes the system singular) gives a P with a negative
+// eigenvalue. So: P - I/2 > 0 (a Cholesky) is stable, P not > 0 is unstable, and anything
+// between, impossible in exact arithmetic, is round-off and flagged as below.
+//
 // An element whose system is ill-conditioned (smallest LU pivot below kIllPivot times the
 // largest: a closed loop within round-off of instability, where J ~ 1 / (1 - rho^2) is
 // decided by round-off and two correct solvers can disagree in every digit, even in sign)
-// is flagged; the caller computes those few on the torch path, so that they keep exactly
-// the torch path's numbers.
+// is flagged; the caller computes those few on the torch path (stability from torch's
+// eigenvalues), so that they keep exactly the torch path's numbers and verdict.
 
 namespace {
 namespace stationary {
@@ -729,10 +734,10 @@ constexpr int64_t kMaxM = 16;
 constexpr int64_t kMaxP = kMaxN * (kMaxN + 1) / 2;  // unknowns of the symmetric system
 constexpr double kIllPivot = 1e-6;  // smallest / largest LU pivot below this: ill-conditioned
 
-// Solve M y = s in place (M p x p destroyed, s becomes y) by LU with partial pivoting;
-// false on a zero (or nan) pivot, as torch.linalg.solve_ex's info != 0. ratio: the smallest
-// over the largest pivot magnitude.
-BCR_INLINE bool lu_solve_vector(double* M, double* s, int64_t p, double* ratio) {
+// Solve M y = s and M z = t in place (M p x p destroyed, s becomes y, t becomes z) by LU
+// with partial pivoting; false on a zero (or nan) pivot, as torch.linalg.solve_ex's info != 0.
+// ratio: the smallest over the largest pivot magnitude.
+BCR_INLINE bool lu_solve_two(double* M, double* s, double* t, int64_t p, double* ratio) {
   double low = kInf, high = 0.0;
   for (int64_t k = 0; k < p; ++k) {
     int64_t piv = k;
@@ -745,6 +750,7 @@ BCR_INLINE bool lu_solve_vector(double* M, double* s, int64_t p, double* ratio) 
     if (piv != k) {
       for (int64_t j = k; j < p; ++j) std::swap(M[k * p + j], M[piv * p + j]);
       std::swap(s[k], s[piv]);
+      std::swap(t[k], t[piv]);
     }
     const double inv = 1.0 / M[k * p + k];
     for (int64_t i = k + 1; i < p; ++i) {
@@ -752,34 +758,68 @@ BCR_INLINE bool lu_solve_vector(double* M, double* s, int64_t p, double* ratio) 
       if (f == 0.0) continue;
       for (int64_t j = k + 1; j < p; ++j) M[i * p + j] -= f * M[k * p + j];
       s[i] -= f * s[k];
+      t[i] -= f * t[k];
     }
   }
   for (int64_t k = p - 1; k >= 0; --k) {
-    double v = s[k];
-    for (int64_t j = k + 1; j < p; ++j) v -= M[k * p + j] * s[j];
+    double v = s[k], w = t[k];
+    for (int64_t j = k + 1; j < p; ++j) {
+      v -= M[k * p + j] * s[j];
+      w -= M[k * p + j] * t[j];
+    }
     s[k] = v / M[k * p + k];
+    t[k] = w / M[k * p + k];
   }
   *ratio = low / high;
   return true;
 }
 
-// J of one element: Acl, Q, W (n x n), R (m x m), K (m x n), all row-major; *ill set when
-// the system is ill-conditioned (see above).
+// Whether the symmetric n x n matrix S - shift I (upper triangle given as the packed
+// unknowns z, z[r] = S[row[r], col[r]]) is positive definite: an unpivoted Cholesky.
+BCR_INLINE bool positive_definite(const double* z, const int64_t* index, double shift,
+                                  int64_t n) {
+  double L[kMaxN * kMaxN];
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j <= i; ++j) {
+      double v = z[index[j * n + i]] - (i == j ? shift : 0.0);
+      for (int64_t l = 0; l < j; ++l) v -= L[i * n + l] * L[j * n + l];
+      if (i == j) {
+        if (!(v > 0.0)) return false;
+        L[i * n + i] = std::sqrt(v);
+      } else {
+        L[i * n + j] = v / L[j * n + j];
+      }
+    }
+  return true;
+}
+
+// J of one element: Acl, Q, W (n x n), R (m x m), K (m x n), all row-major; inf where Acl
+// is not finite or not stable; *ill set when the system is ill-conditioned or the stability
+// test inconclusive (see above).
 template <int NT>
 double cost_one(const double* Acl, const double* Q, const double* R, const double* K,
                 const double* W, int64_t n_, int64_t m, bool* ill) {
   const int64_t n = NT > 0 ? NT : n_;
   const int64_t p = n * (n + 1) / 2;
+  for (int64_t i = 0; i < n * n; ++i)
+    if (!std::isfinite(Acl[i])) return kInf;  // as the torch path: not finite is not stable
   int64_t row[kMaxP], col[kMaxP];  // unknown r is Sigma[row[r], col[r]], row <= col
+  int64_t index[kMaxN * kMaxN];    // index[a * n + b] = index[b * n + a]: the unknown of (a, b)
   for (int64_t a = 0, r = 0; a < n; ++a)
-    for (int64_t b = a; b < n; ++b, ++r) { row[r] = a; col[r] = b; }
+    for (int64_t b = a; b < n; ++b, ++r) {
+      row[r] = a;
+      col[r] = b;
+      index[a * n + b] = index[b * n + a] = r;
+    }
   // Equation (i, j), i <= j: Sigma_ij - sum_ab Acl_ia Acl_jb Sigma_ab = Omega_ij, the
-  // unknowns Sigma_ab and Sigma_ba merged (the symmetric part of Omega on the right).
-  double M[kMaxP * kMaxP], s[kMaxP];
+  // unknowns Sigma_ab and Sigma_ba merged (the symmetric part of Omega on the right); the
+  // second right-hand side is the identity's, for the stability test.
+  double M[kMaxP * kMaxP], s[kMaxP], unit[kMaxP];
   for (int64_t r = 0; r < p; ++r) {
     const double* Ai = Acl + row[r] * n;
     const double* Aj = Acl + col[r] * n;
     s[r] = 0.5 * W[row[r] * n + col[r]] + 0.5 * W[col[r] * n + row[r]];
+    unit[r] = row[r] == col[r] ? 1.0 : 0.0;
     for (int64_t c = 0; c < p; ++c) {
       const int64_t a = row[c], b = col[c];
       double coef = Ai[a] * Aj[b];
@@ -788,11 +828,14 @@ double cost_one(const double* Acl, const double* Q, const double* R, const doubl
     }
   }
   double ratio = 0.0;
-  if (!lu_solve_vector(M, s, p, &ratio)) {
-    *ill = true;  // singular in this LU: the torch path's own LU decides
+  if (!lu_solve_two(M, s, unit, p, &ratio) || !(ratio >= kIllPivot)) {
+    *ill = true;  // singular or nearly so in this LU: the torch path decides
     return kInf;
   }
-  *ill = !(ratio >= kIllPivot);
+  if (!positive_definite(unit, index, 0.5, n)) {  // not P >= I/2
+    *ill = positive_definite(unit, index, 0.0, n);  // 0 < P, not >= I/2: round-off
+    return kInf;
+  }
   // trace(S Sigma) = sum_ij S_ij Sigma_ij with S = Q + K^T R K (symmetric Sigma).
   double RK[kMaxM * kMaxN];
   for (int64_t i = 0; i < m; ++i)
@@ -830,24 +873,19 @@ Batch batch_operand(const at::Tensor& t, int64_t N, int64_t r, int64_t c, const 
 
 std::tuple<at::Tensor, at::Tensor> stationary_cost_cpu(
     const at::Tensor& closed, const at::Tensor& Q, const at::Tensor& R, const at::Tensor& K,
-    const at::Tensor& noise, const at::Tensor& stable, int64_t batch) {
+    const at::Tensor& noise, int64_t batch) {
   const int64_t N = batch, n = closed.size(-1), m = K.size(-2);
   TORCH_CHECK(n >= 1 && n <= kMaxN && m >= 1 && m <= kMaxM, "bcr_torch::stationary_cost: n "
               "must be in [1, ", kMaxN, "] and m in [1, ", kMaxM, "], got n=", n, ", m=", m);
   const Batch a = batch_operand(closed, N, n, n, "closed"), q = batch_operand(Q, N, n, n, "Q"),
               r = batch_operand(R, N, m, m, "R"), k = batch_operand(K, N, m, n, "K"),
               w = batch_operand(noise, N, n, n, "noise");
-  TORCH_CHECK(stable.scalar_type() == at::kBool && stable.dim() == 1 && stable.size(0) == N &&
-                  stable.is_contiguous(),
-              "bcr_torch::stationary_cost: stable must be a contiguous bool (", N, ",) tensor");
   at::Tensor out = at::empty({N}, closed.options());
-  at::Tensor ill = at::zeros({N}, stable.options());
+  at::Tensor ill = at::zeros({N}, closed.options().dtype(at::kBool));
   double* op = out.data_ptr<double>();
   bool* ip = ill.data_ptr<bool>();
-  const bool* sp = stable.data_ptr<bool>();
   at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
-      if (!sp[i]) { op[i] = kInf; continue; }
       const double *Ai = a.at(i), *Qi = q.at(i), *Ri = r.at(i), *Ki = k.at(i), *Wi = w.at(i);
       switch (n) {
 #define BCR_COST_CASE(d) \
@@ -866,7 +904,7 @@ std::tuple<at::Tensor, at::Tensor> stationary_cost_cpu(
 
 TORCH_LIBRARY_FRAGMENT(bcr_torch, m) {
   m.def("stationary_cost(Tensor closed, Tensor Q, Tensor R, Tensor K, Tensor noise, "
-        "Tensor stable, int batch) -> (Tensor cost, Tensor ill_conditioned)");
+        "int batch) -> (Tensor cost, Tensor ill_conditioned)");
 }
 
 TORCH_LIBRARY_IMPL(bcr_torch, CPU, m) {

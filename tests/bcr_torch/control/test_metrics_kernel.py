@@ -182,3 +182,39 @@ def test_a_loop_within_round_off_of_instability_keeps_the_torch_paths_number(bac
     assert float(J[0]) == pytest.approx(scipy_cost(*(t[0].numpy() for t in (
         F, G, Q.expand(4, 2, 2), R.expand(4, 2, 2), K, noise.expand(4, 2, 2)))), rel=1e-13)
     assert bool(torch.isfinite(J).all()) and float(J[1]) > 1e8
+
+
+def test_the_stability_verdict_agrees_with_numpys_eigenvalues(backend):
+    """2000 random closed loops (n = 1..6), spectral radius 0.5-1.5 and within 1e-3..1e-9 of
+    1 on either side, some with a pair lambda_i lambda_j = 1 (unstable, a singular Stein
+    system): J is finite exactly where numpy's eigenvalues give rho < 1, and agrees with
+    scipy's Lyapunov solve there. The kernel decides by the Lyapunov inertia test and leaves
+    what it cannot decide cleanly to torch's eigenvalues."""
+    g = np.random.default_rng(2026)
+    gaps = np.array([0.5, 0.2, 0.05, 1e-3, 1e-6, 1e-9])
+    for n in range(1, 7):
+        count = 333 if n > 1 else 335
+        closed = g.normal(size=(count, n, n))
+        rho = np.abs(np.linalg.eigvals(closed)).max(-1)
+        target = 1 + g.choice(gaps, count) * g.choice([-1.0, 1.0], count)
+        closed *= (target / rho)[:, None, None]
+        if n >= 2:  # eigenvalues 2 and 1/2 (and the rest inside): unstable, singular Stein
+            pair = closed[:40]
+            basis = g.normal(size=(40, n, n))
+            diag = np.zeros((40, n, n))
+            diag[:, 0, 0], diag[:, 1, 1] = 2.0, 0.5
+            for j in range(2, n):
+                diag[:, j, j] = g.uniform(-0.9, 0.9, 40)
+            pair[:] = basis @ diag @ np.linalg.inv(basis)
+        eye = np.broadcast_to(np.eye(n), closed.shape)
+        t = [torch.tensor(v, dtype=F64) for v in (closed, eye, eye, np.eye(n)[None],
+                                                    np.zeros((1, n, n)), eye)]
+        J = stationary_cost(*t[:3], t[3].expand(count, n, n), t[4].expand(count, n, n),
+                            t[5])
+        radius = np.abs(np.linalg.eigvals(closed)).max(-1)
+        clear = np.abs(radius - 1) > 1e-7  # numpy's own verdict is round-off closer in
+        assert np.array_equal(np.isfinite(J.numpy())[clear], (radius < 1)[clear]), n
+        for i in np.flatnonzero(clear & (radius < 1 - 1e-2))[:20]:
+            expected = scipy_cost(closed[i], np.eye(n), np.eye(n), np.eye(n), np.zeros((n, n)),
+                                  np.eye(n))
+            assert float(J[i]) == pytest.approx(expected, rel=1e-8 / (1 - radius[i]))
