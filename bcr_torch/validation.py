@@ -70,11 +70,11 @@ def broadcast_batch(names_and_tensors: dict[str, torch.Tensor], core_dims: int =
     """Broadcast the leading dims of several tensors; raise naming them if they do not broadcast."""
     shapes = {k: v.shape[: v.dim() - core_dims] for k, v in names_and_tensors.items()}
     distinct = {s for s in shapes.values() if len(s)}
-    if len(distinct) <= 1:  # one batch shape (or none): torch.broadcast_shapes costs ~50 us
+    if len(distinct) <= 1:  # one batch shape (or none): nothing to broadcast
         return next(iter(distinct), torch.Size())
-    try:
-        return torch.broadcast_shapes(*shapes.values())
-    except RuntimeError:
+    try:  # numpy's: torch.broadcast_shapes imports sympy (~0.5 s) on first use
+        return torch.Size(np.broadcast_shapes(*shapes.values()))
+    except ValueError:
         desc = ", ".join(f"{k} {tuple(s)}" for k, s in shapes.items())
         raise InputError(f"batch shapes do not broadcast: {desc}") from None
 

@@ -14,6 +14,7 @@ import math
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
+import numpy as np
 import torch
 
 from . import _kalman_kernel
@@ -76,11 +77,11 @@ def temper(draws: torch.Tensor, mean: torch.Tensor, temperature) -> torch.Tensor
 
 
 def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
-    if shape == target or not shape:  # the usual cases; torch.broadcast_shapes: ~50 us
+    if shape == target or not shape:  # the usual cases
         return True
-    try:
-        return torch.broadcast_shapes(shape, target) == target
-    except RuntimeError:
+    try:  # numpy's: torch.broadcast_shapes imports sympy (~0.5 s) on first use
+        return np.broadcast_shapes(shape, target) == tuple(target)
+    except ValueError:
         return False
 
 
@@ -152,8 +153,8 @@ class Filter(ABC):
                 "prior_cov: expected a symmetric positive-definite matrix, got one that is not"
             )
         try:
-            implied = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
-        except RuntimeError as error:
+            implied = torch.Size(np.broadcast_shapes(mean.shape[:-1], cov.shape[:-2]))
+        except ValueError as error:
             raise InferenceInputError(
                 f"prior_mean/prior_cov: batch dims {tuple(mean.shape[:-1])} and "
                 f"{tuple(cov.shape[:-2])} do not broadcast"

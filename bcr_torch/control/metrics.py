@@ -16,11 +16,11 @@ Every per-run number is summarised by :func:`run_stats` (mean, s.e., median, boo
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import torch
 
+from bcr_torch.analysis.bootstrap import bootstrap
 from bcr_torch.control import riccati_kernel
 from bcr_torch.control.stein import solve_stein_small
 
@@ -95,7 +95,8 @@ def _stationary_cost_kernel(closed, Q, R, K, noise_cov) -> torch.Tensor:
     computed on the torch path instead, so they keep its numbers and verdict exactly."""
     lead = closed.shape[:-2]
     shapes = {t.shape[:-2] for t in (Q, R, K, noise_cov)} - {lead, ()}
-    batch = torch.broadcast_shapes(lead, *shapes) if shapes else lead
+    # numpy's: torch.broadcast_shapes imports sympy (~0.5 s) on first use
+    batch = torch.Size(np.broadcast_shapes(lead, *shapes)) if shapes else lead
     N = math.prod(batch)
 
     def flat(t):
@@ -157,13 +158,9 @@ def _bootstrap_ci(kept: np.ndarray, statistic, method: str) -> list[float]:
         return [math.nan, math.nan]
     if np.ptp(kept) == 0:  # every run the same: the interval is that point
         return [float(kept[0]), float(kept[0])]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # degenerate-data warnings: NaN is the answer
-        from scipy import stats  # on first use: scipy.stats costs ~1 s to import
-
-        res = stats.bootstrap((kept,), statistic, n_resamples=BOOTSTRAP_RESAMPLES,
-                              method=method, rng=np.random.default_rng(BOOTSTRAP_SEED))
-    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+    res = bootstrap(kept, statistic, method=method, n_resamples=BOOTSTRAP_RESAMPLES,
+                    rng=np.random.default_rng(BOOTSTRAP_SEED))
+    return [res.low, res.high]
 
 
 def loglog_slope(curve: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -209,14 +206,8 @@ def regret_slope(regret_curves: np.ndarray, max_points: int = 256) -> dict:
         def slope_of_resample(index, axis=-1):
             return loglog_slope(curves[index].mean(-2), t)
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            from scipy import stats
-
-            res = stats.bootstrap((np.arange(B),), slope_of_resample, vectorized=True,
-                                  n_resamples=BOOTSTRAP_RESAMPLES, batch=200,
-                                  method="percentile",
-                                  rng=np.random.default_rng(BOOTSTRAP_SEED))
-        sem = float(res.standard_error)
-        ci = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+        res = bootstrap(np.arange(B), slope_of_resample, method="percentile",
+                        n_resamples=BOOTSTRAP_RESAMPLES, batch=200,
+                        rng=np.random.default_rng(BOOTSTRAP_SEED))
+        sem, ci = res.standard_error, [res.low, res.high]
     return {"mean": mean, "sem": sem, "median": median, "ci95": ci, "runs": int(B)}

@@ -6,6 +6,7 @@ Hand-written because no maintained library solves this batched in torch: scipy's
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from bcr_torch.validation import as_tensor, broadcast_batch, check_matrix
@@ -76,9 +77,10 @@ def solve_stein_small(closed: torch.Tensor, noise_cov: torch.Tensor):
     n = closed.shape[-1]
     if n > KRONECKER_MAX_STATES:
         return solve_stein(closed, noise_cov)
-    # Usually noise_cov is shared or per run: skip torch.broadcast_shapes (~50 us in Python).
+    # Usually noise_cov is shared or per run: skip broadcasting the shapes (~5 us). numpy's,
+    # as torch.broadcast_shapes imports sympy (~0.5 s) on first use.
     lead, noise_lead = closed.shape[:-2], noise_cov.shape[:-2]
-    batch = lead if noise_lead in (lead, ()) else torch.broadcast_shapes(lead, noise_lead)
+    batch = lead if noise_lead in (lead, ()) else np.broadcast_shapes(lead, noise_lead)
     closed = closed.expand(*batch, n, n)
     kron = (closed[..., :, None, :, None] * closed[..., None, :, None, :]).reshape(
         *batch, n * n, n * n)

@@ -6,6 +6,7 @@ seed), so a sweep can send it to another process unchanged.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import platform
@@ -234,10 +235,9 @@ def summarise(trace: Trace, window: int, optimal_cost: torch.Tensor | None = Non
 
 
 def versions() -> dict:
-    import pyro
-
+    # Pyro's version from its metadata: importing Pyro costs ~0.2 s, and a Kalman run needs none
     return {"python": platform.python_version(), "torch": torch.__version__,
-            "pyro": pyro.__version__, "numpy": np.__version__}
+            "pyro": importlib.metadata.version("pyro-ppl"), "numpy": np.__version__}
 
 
 def compiled_kernels() -> dict:

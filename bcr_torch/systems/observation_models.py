@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from bcr_torch.errors import InputError
@@ -58,7 +59,7 @@ def pack_dynamics(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
             f"F, G: expected shapes (*batch, n, n) and (*batch, n, m), "
             f"got {tuple(f.shape)} and {tuple(g.shape)}"
         )
-    batch = torch.broadcast_shapes(f.shape[:-2], g.shape[:-2])
+    batch = np.broadcast_shapes(f.shape[:-2], g.shape[:-2])  # torch's first call imports sympy
     fg = torch.cat([f.expand(*batch, *f.shape[-2:]), g.expand(*batch, *g.shape[-2:])], dim=-1)
     return fg.reshape(*batch, -1)
 
@@ -126,7 +127,7 @@ class DirectCostObservation(FunctionObservation):
         z, x_next = context[..., :k], context[..., k:]
         batch = q.shape[:-2]
         if batch != context.shape[:-1]:  # (*b, P) against (*b, 1) in a sigma-point filter
-            batch = _broadcast(batch, context.shape[:-1])
+            batch = np.broadcast_shapes(batch, context.shape[:-1])
         q = q.expand(*batch, k, k)
         z, x_next = z.expand(*batch, k), x_next.expand(*batch, n)
         gain = gain_from_q_matrix(q, n)
@@ -136,16 +137,6 @@ class DirectCostObservation(FunctionObservation):
         now = z.unsqueeze(-2) @ q @ z.unsqueeze(-1)
         later = z_next.unsqueeze(-2) @ q @ z_next.unsqueeze(-1)
         return (now - later)[..., 0]
-
-
-def _broadcast(a: tuple[int, ...], b: tuple[int, ...]) -> tuple[int, ...]:
-    """``torch.broadcast_shapes(a, b)`` in plain Python: torch's is slow for a call made at
-    every step by the UKF's cost model."""
-    width = max(len(a), len(b))
-    a, b = (1,) * (width - len(a)) + tuple(a), (1,) * (width - len(b)) + tuple(b)
-    if any(x != y and 1 not in (x, y) for x, y in zip(a, b, strict=True)):
-        raise RuntimeError(f"shapes {a} and {b} cannot be broadcast to a single shape")
-    return tuple(y if x == 1 else x for x, y in zip(a, b, strict=True))
 
 
 def direct_cost_observation_model(
