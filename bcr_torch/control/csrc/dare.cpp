@@ -721,9 +721,9 @@ TORCH_LIBRARY_IMPL(bcr_torch, CPU, m) { m.impl("dare", &dare_cpu); }
 // between, impossible in exact arithmetic, is round-off and flagged as below.
 //
 // An element whose system is ill-conditioned (smallest LU pivot below kIllPivot times the
-// largest: a closed loop within round-off of instability, where J ~ 1 / (1 - rho^2) is
-// decided by round-off and two correct solvers can disagree in every digit, even in sign)
-// is flagged; the caller computes those few on the torch path (stability from torch's
+// largest, or an entry of P above kIllLyapunov: a closed loop within round-off of
+// instability, where J ~ 1 / (1 - rho^2) is decided by round-off and two correct solvers
+// can disagree in every digit, even in sign) is flagged; the caller computes those few on the torch path (stability from torch's
 // eigenvalues), so that they keep exactly the torch path's numbers and verdict.
 
 namespace {
@@ -733,6 +733,11 @@ constexpr int64_t kMaxN = 8;                        // n above this: the torch p
 constexpr int64_t kMaxM = 16;
 constexpr int64_t kMaxP = kMaxN * (kMaxN + 1) / 2;  // unknowns of the symmetric system
 constexpr double kIllPivot = 1e-6;  // smallest / largest LU pivot below this: ill-conditioned
+// |P_ij| above this: the stability test's P = Acl P Acl^T + I is ~1 / (1 - rho^2) and a lower
+// bound on ||M^-1||, so a loop within ~1e-6 of the unit circle (or one so non-normal that
+// round-off decides) is ill-conditioned even where the pivots do not show it (an M whose
+// columns differ in scale by 1e4 hid a unit eigenvalue from them).
+constexpr double kIllLyapunov = 1e6;
 
 // Solve M y = s and M z = t in place (M p x p destroyed, s becomes y, t becomes z) by LU
 // with partial pivoting; false on a zero (or nan) pivot, as torch.linalg.solve_ex's info != 0.
@@ -828,8 +833,11 @@ double cost_one(const double* Acl, const double* Q, const double* R, const doubl
     }
   }
   double ratio = 0.0;
-  if (!lu_solve_two(M, s, unit, p, &ratio) || !(ratio >= kIllPivot)) {
-    *ill = true;  // singular or nearly so in this LU: the torch path decides
+  double largest = 0.0;
+  const bool solved = lu_solve_two(M, s, unit, p, &ratio);
+  for (int64_t r = 0; solved && r < p; ++r) largest = std::max(largest, std::fabs(unit[r]));
+  if (!solved || !(ratio >= kIllPivot) || !(largest <= kIllLyapunov)) {
+    *ill = true;  // singular or nearly so: the torch path decides
     return kInf;
   }
   if (!positive_definite(unit, index, 0.5, n)) {  // not P >= I/2

@@ -218,3 +218,18 @@ def test_the_stability_verdict_agrees_with_numpys_eigenvalues(backend):
             expected = scipy_cost(closed[i], np.eye(n), np.eye(n), np.eye(n), np.zeros((n, n)),
                                   np.eye(n))
             assert float(J[i]) == pytest.approx(expected, rel=1e-8 / (1 - radius[i]))
+
+
+def test_a_unit_eigenvalue_the_lu_pivots_do_not_show_is_not_called_stable(backend):
+    """A closed loop met in a direct-massless run (F = G = I, zero noise): eigenvalues 1 to
+    round-off and 0.37, the Stein system's columns so differently scaled that its LU pivots
+    look well-conditioned (ratio 2e-4) while it is singular to round-off. numpy's eigenvalues
+    put the radius at 1 (not stable); the kernel must not call it stable with J = 0 (it
+    flags it by the size of its Lyapunov solution, ~6e15, and the torch path decides)."""
+    closed = np.array([[1.0000000264010793, 0.00025973639107966897],
+                       [-6.390264006566282e-05, 0.37131960155294785]])
+    assert np.abs(np.linalg.eigvals(closed)).max() >= 1
+    eye = torch.eye(2, dtype=F64)
+    K = eye - torch.tensor(closed, dtype=F64)  # F = G = I
+    J = stationary_cost(eye, eye, eye, eye, K, torch.zeros(2, 2, dtype=F64))
+    assert math.isinf(J)
