@@ -107,14 +107,56 @@ def _stationary_cost_kernel(closed, Q, R, K, noise_cov) -> torch.Tensor:
             t = t[:1]  # an expanded (stride-0) batch is one shared matrix
         return t.reshape(-1, *core).contiguous()
 
-    operands = [flat(t) for t in (closed, Q, R, K, noise_cov)]
+    return _kernel_on_flat([flat(t) for t in (closed, Q, R, K, noise_cov)], N).reshape(batch)
+
+
+def _kernel_on_flat(operands: list[torch.Tensor], N: int) -> torch.Tensor:
+    """`(N,)` J of the flat operands ``closed, Q, R, K, noise_cov``, each a contiguous
+    float64 `(1 or N, r, c)`; the elements the kernel flags go the torch path."""
     value, ill = torch.ops.bcr_torch.stationary_cost(*operands, N)
     if bool(ill.any()):
         i = ill.nonzero()[:, 0]
         picked = [t.expand(N, *t.shape[-2:])[i] for t in operands]
         safe, stable = _stability(picked[0])
         value[i] = _stationary_cost_torch(safe, *picked[1:], stable)
-    return value.reshape(batch)
+    return value
+
+
+class GainCost:
+    """J(K) of B fixed plants for gain after gain (the per-step J(L_t) of a run):
+    :func:`stationary_cost` with the plants' operands checked and flattened once.
+
+    Args:
+        F: `(n, n)` or `(B, n, n)`; G: `(n, m)` or `(B, n, m)`; Q: `(n, n)` or `(B, n, n)`;
+            R: `(m, m)` or `(B, m, m)`; noise_cov: `(n, n)` or `(B, n, n)`; num_plants: B.
+
+    Calling it with K `(B, m, n)` gives `(B,)`; with ``index`` `(k,)` (the plants whose
+    gain changed) and K `(k, m, n)` gives `(k,)`. The same numbers as
+    :func:`stationary_cost` on the expanded operands, the kernel choice the process default
+    at construction.
+    """
+
+    def __init__(self, F, G, Q, R, noise_cov, num_plants: int):
+        B = num_plants
+        n, m = G.shape[-2:]
+        self.full = [t.expand(B, *t.shape[-2:]) for t in (F, G, Q, R, noise_cov)]
+        probe = torch.empty(1, m, n, dtype=F.dtype)
+        self.kernel = _kernel_applies(None, F, Q, R, probe, noise_cov) and all(
+            t.dim() in (2, 3) for t in (F, G, Q, R, noise_cov))
+        # (1 or B, r, c) contiguous: a shared matrix stays one matrix
+        self.flat = [(t if t.dim() == 3 else t[None]).contiguous() for t in (F, G, Q, R,
+                                                                             noise_cov)]
+
+    def __call__(self, K: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        if not (self.kernel and K.dtype is torch.float64 and not K.requires_grad):
+            full = self.full if index is None else [t[index] for t in self.full]
+            F, G, Q, R, noise = full
+            return stationary_cost(F, G, Q, R, K, noise)
+        flat = self.flat if index is None else [t if t.shape[0] == 1 else t[index]
+                                                 for t in self.flat]
+        F, G, Q, R, noise = flat
+        closed = F - G @ K
+        return _kernel_on_flat([closed, Q, R, K.contiguous(), noise], K.shape[0])
 
 
 def run_stats(values, valid=None, among=None) -> dict:

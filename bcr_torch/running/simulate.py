@@ -15,7 +15,7 @@ import threading
 
 import torch
 
-from bcr_torch.control.metrics import stationary_cost
+from bcr_torch.control.metrics import GainCost
 from bcr_torch.controllers.base import Controller, feedback
 from bcr_torch.errors import InputError, Interrupted
 from bcr_torch.running import loop_kernel
@@ -308,25 +308,18 @@ class _ExpectedCost:
     def __init__(self, task: LQTask):
         B, n, m = task.num_runs, task.state_dim, task.control_dim
         plant = task.plant
-
-        def per_run(t, *core):
-            return t.expand(B, *core)
-
-        self.F, self.G = per_run(plant.F, n, n), per_run(plant.G, n, m)
-        self.Q, self.R = per_run(task.Q, n, n), per_run(task.R, m, m)
-        self.noise = per_run(plant.noise_cov, n, n)
+        self.cost = GainCost(plant.F, plant.G, task.Q, task.R, plant.noise_cov, B)
         self.gain = torch.full((B, m, n), torch.nan, dtype=task.dtype)
         self.value = torch.full((B,), torch.nan, dtype=task.dtype)
 
     def __call__(self, gain: torch.Tensor) -> torch.Tensor:
         changed = (gain != self.gain).any(-1).any(-1)
         if bool(changed.all()):  # BCR: a new gain every step; no gathers and scatters
-            self.value = stationary_cost(self.F, self.G, self.Q, self.R, gain, self.noise)
+            self.value = self.cost(gain)
             self.gain = gain.clone()
         elif bool(changed.any()):
             i = changed.nonzero()[:, 0]
-            self.value[i] = stationary_cost(self.F[i], self.G[i], self.Q[i], self.R[i],
-                                            gain[i], self.noise[i])
+            self.value[i] = self.cost(gain[i], i)
             self.gain[i] = gain[i]
         return self.value.clone()
 

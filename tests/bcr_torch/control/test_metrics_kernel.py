@@ -233,3 +233,35 @@ def test_a_unit_eigenvalue_the_lu_pivots_do_not_show_is_not_called_stable(backen
     K = eye - torch.tensor(closed, dtype=F64)  # F = G = I
     J = stationary_cost(eye, eye, eye, eye, K, torch.zeros(2, 2, dtype=F64))
     assert math.isinf(J)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_gain_cost_gives_scipys_costs_for_all_runs_and_for_a_subset(shared, backend):
+    """GainCost (the simulator's per-step J(L_t)): one shared plant or one plant per run,
+    every gain or the changed ones by index, stable and unstable loops, against scipy's
+    Lyapunov solve."""
+    from bcr_torch.control.metrics import GainCost
+
+    g = np.random.default_rng(21 + shared)
+    if shared:  # one plant x' = 1.2 x + u + xi, gains c I: radii 1.2, 0.7, 0.2, 0.3, 1.8
+        _, _, Q, R, _, noise = random_problem(g, 2, 2, 0.5)
+        F, G = 1.2 * np.eye(2) + [[0.0, 0.01], [0.0, 0.0]], np.eye(2)
+        problems = [(F, G, Q, R, c * np.eye(2), noise) for c in (0.0, 0.5, 1.0, 1.5, 3.0)]
+        args = [torch.tensor(v, dtype=F64) for v in (F, G, Q, R, noise)]
+    else:
+        problems = [random_problem(g, 4, 2, r) for r in (0.3, 0.9, 1.2, 0.99, 0.6)]
+        args = [torch.tensor(np.stack([p[j] for p in problems]), dtype=F64)
+                for j in (0, 1, 2, 3, 5)]
+    cost = GainCost(*args, num_plants=5)
+    assert cost.kernel == (backend[0] == "cpp")
+    K = torch.tensor(np.stack([p[4] for p in problems]), dtype=F64)
+    expected = [scipy_cost(*p) for p in problems]
+    assert 0 < sum(map(math.isinf, expected)) < 5  # both kinds of loop
+    for index in (None, torch.tensor([0, 2, 4])):
+        picked = range(5) if index is None else index.tolist()
+        J = cost(K if index is None else K[index], index)
+        for j, i in zip(J.tolist(), picked, strict=True):
+            if math.isinf(expected[i]):
+                assert math.isinf(j)
+            else:
+                assert j == pytest.approx(expected[i], rel=1e-9)
