@@ -1,2 +1,1 @@
-"""Reading finished runs back (runs.csv, load_runs), scoring them against baselines, and the
-bootstrap intervals of the run summaries."""
+"""Reading finished runs back (runs.csv, load_runs) and scoring them against baselines."""

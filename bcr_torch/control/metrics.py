@@ -20,7 +20,7 @@ import math
 import numpy as np
 import torch
 
-from bcr_torch.analysis.bootstrap import bootstrap
+from bcr_torch.bootstrap import bootstrap
 from bcr_torch.control import riccati_kernel
 from bcr_torch.control.stein import solve_stein_small
 

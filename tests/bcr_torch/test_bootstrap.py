@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from bcr_torch.analysis.bootstrap import bootstrap
+from bcr_torch.bootstrap import bootstrap
 
 
 def scipy_interval(sample, statistic, method, seed, batch=None, vectorized=None):
