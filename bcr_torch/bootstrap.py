@@ -36,7 +36,8 @@ def bootstrap(sample: np.ndarray, statistic, *, method: str, n_resamples: int,
     """Two-sided bootstrap interval of ``statistic`` over the 1-D ``sample``.
 
     Args:
-        sample: `(n,)` observations (n >= 2).
+        sample: `(n,)` observations (n >= 2; else ValueError, as for a bad ``method`` or
+            ``n_resamples``).
         statistic: ``statistic(x, axis=-1)`` reducing the last axis, e.g. ``np.mean``;
             called on `(size, n)` resamples and, for BCa, `(n, n - 1)` jackknife samples.
         method: ``"percentile"`` or ``"BCa"`` (bias-corrected and accelerated).
@@ -52,7 +53,11 @@ def bootstrap(sample: np.ndarray, statistic, *, method: str, n_resamples: int,
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     sample = np.asarray(sample)
-    n = sample.shape[-1]
+    n = sample.shape[-1] if sample.ndim else 0
+    if sample.ndim != 1 or n < 2:
+        raise ValueError(f"sample must be 1-D with at least 2 values, got shape {sample.shape}")
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an integer >= 1, got {n_resamples!r}")
     size = batch or n_resamples
     draws = []
     for start in range(0, n_resamples, size):
@@ -62,10 +67,8 @@ def bootstrap(sample: np.ndarray, statistic, *, method: str, n_resamples: int,
     alpha = (1 - confidence) / 2
     levels = (_bca_levels(sample, statistic, alpha, theta_b) if method == "BCa"
               else (alpha, 1 - alpha))
-    if all(math.isfinite(level) for level in levels):
-        low, high = (float(v) for v in np.quantile(theta_b, levels))
-    else:
-        low = high = math.nan
+    low, high = (float(np.quantile(theta_b, level)) if math.isfinite(level) else math.nan
+                 for level in levels)
     return BootstrapResult(low, high, float(np.std(theta_b, ddof=1)))
 
 

@@ -48,9 +48,10 @@ def stationary_cost(F: torch.Tensor, G: torch.Tensor, Q: torch.Tensor, R: torch.
     two agree to round-off. Stability: on the torch path from the closed loop's eigenvalues
     (a zero or singular noise would let the Stein series "converge" on an unstable loop); in
     the kernel by the Lyapunov inertia test on the same LU (``P = Acl P Acl' + I`` is
-    ``>= I`` exactly when the loop is stable, and has a negative eigenvalue when it is not).
-    The kernel leaves the elements it cannot decide cleanly (an ill-conditioned system, a loop
-    within round-off of instability) to the torch path, so they keep its numbers and verdict.
+    ``>= I`` exactly when the loop is stable, and has a negative eigenvalue when it is not and
+    the system is nonsingular). The kernel leaves the elements it cannot decide cleanly (an
+    ill-conditioned system, a loop within round-off of instability) to the torch path, which
+    computes them (as a sub-batch) with its own verdict.
     """
     closed = F - G @ K
     if _kernel_applies(kernel, closed, Q, R, K, noise_cov):
@@ -92,7 +93,7 @@ def _stationary_cost_kernel(closed, Q, R, K, noise_cov) -> torch.Tensor:
 
     The elements the kernel flags (an ill-conditioned system or an inconclusive stability
     test: a loop within round-off of instability, where J is decided by round-off) are
-    computed on the torch path instead, so they keep its numbers and verdict exactly."""
+    computed on the torch path instead, with its verdict."""
     lead = closed.shape[:-2]
     shapes = {t.shape[:-2] for t in (Q, R, K, noise_cov)} - {lead, ()}
     # numpy's: torch.broadcast_shapes imports sympy (~0.5 s) on first use
@@ -132,23 +133,27 @@ class GainCost:
 
     Calling it with K `(B, m, n)` gives `(B,)`; with ``index`` `(k,)` (the plants whose
     gain changed) and K `(k, m, n)` gives `(k,)`. The same numbers as
-    :func:`stationary_cost` on the expanded operands, the kernel choice the process default
-    at construction.
+    :func:`stationary_cost` on the expanded operands (differentiable where gradients are
+    wanted, through that function), the kernel choice the process default at construction.
     """
 
     def __init__(self, F, G, Q, R, noise_cov, num_plants: int):
         B = num_plants
         n, m = G.shape[-2:]
-        self.full = [t.expand(B, *t.shape[-2:]) for t in (F, G, Q, R, noise_cov)]
+        plants = (F, G, Q, R, noise_cov)
+        self.full = [t.expand(B, *t.shape[-2:]) for t in plants]
         probe = torch.empty(1, m, n, dtype=F.dtype)
-        self.kernel = _kernel_applies(None, F, Q, R, probe, noise_cov) and all(
-            t.dim() in (2, 3) for t in (F, G, Q, R, noise_cov))
+        with torch.no_grad():  # gradients are decided at each call
+            self.kernel = _kernel_applies(None, F, Q, R, probe, noise_cov) and all(
+                t.dim() in (2, 3) and t.is_cpu and t.dtype is torch.float64 for t in plants)
+        self.plant_grad = any(t.requires_grad for t in plants)
         # (1 or B, r, c) contiguous: a shared matrix stays one matrix
         self.flat = [(t if t.dim() == 3 else t[None]).contiguous() for t in (F, G, Q, R,
                                                                              noise_cov)]
 
     def __call__(self, K: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
-        if not (self.kernel and K.dtype is torch.float64 and not K.requires_grad):
+        grad = torch.is_grad_enabled() and (self.plant_grad or K.requires_grad)
+        if not self.kernel or grad or K.dtype is not torch.float64:
             full = self.full if index is None else [t[index] for t in self.full]
             F, G, Q, R, noise = full
             return stationary_cost(F, G, Q, R, K, noise)

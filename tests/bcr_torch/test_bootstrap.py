@@ -67,3 +67,14 @@ def test_a_bad_method_is_named():
     with pytest.raises(ValueError, match="method must be one of"):
         bootstrap(np.arange(3.0), np.mean, method="bca", n_resamples=10,
                   rng=np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("sample, resamples, match", [
+    (np.arange(1.0), 10, "sample must be 1-D with at least 2 values"),
+    (np.ones((3, 2)), 10, "sample must be 1-D"),
+    (np.arange(3.0), 0, "n_resamples must be an integer >= 1"),
+])
+def test_bad_input_is_named(sample, resamples, match):
+    with pytest.raises(ValueError, match=match):
+        bootstrap(sample, np.mean, method="percentile", n_resamples=resamples,
+                  rng=np.random.default_rng(0))

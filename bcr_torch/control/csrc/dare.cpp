@@ -738,6 +738,7 @@ constexpr double kIllPivot = 1e-6;  // smallest / largest LU pivot below this: i
 // round-off decides) is ill-conditioned even where the pivots do not show it (an M whose
 // columns differ in scale by 1e4 hid a unit eigenvalue from them).
 constexpr double kIllLyapunov = 1e6;
+constexpr double kTrustUnstable = 1e4;  // |P_ij| up to this: an indefinite P means unstable
 
 // Solve M y = s and M z = t in place (M p x p destroyed, s becomes y, t becomes z) by LU
 // with partial pivoting; false on a zero (or nan) pivot, as torch.linalg.solve_ex's info != 0.
@@ -841,7 +842,9 @@ double cost_one(const double* Acl, const double* Q, const double* R, const doubl
     return kInf;
   }
   if (!positive_definite(unit, index, 0.5, n)) {  // not P >= I/2
-    *ill = positive_definite(unit, index, 0.0, n);  // 0 < P, not >= I/2: round-off
+    // 0 < P but not >= I/2 is round-off; and "not P > 0" is trusted only for a P of modest
+    // size, where the solve's forward error (~cond * eps * |P|) cannot hide P >= I.
+    *ill = positive_definite(unit, index, 0.0, n) || largest > kTrustUnstable;
     return kInf;
   }
   // trace(S Sigma) = sum_ij S_ij Sigma_ij with S = Q + K^T R K (symmetric Sigma).

@@ -265,3 +265,25 @@ def test_gain_cost_gives_scipys_costs_for_all_runs_and_for_a_subset(shared, back
                 assert math.isinf(j)
             else:
                 assert j == pytest.approx(expected[i], rel=1e-9)
+
+
+def test_gain_cost_differentiates_like_stationary_cost(backend):
+    """A plant operand or the gain that needs a gradient takes the differentiable path: the
+    same gradient as stationary_cost's (which the implicit adjoint gives; checked against
+    finite differences of scipy's cost)."""
+    from bcr_torch.control.metrics import GainCost
+
+    g = np.random.default_rng(4)
+    F, G, Q, R, K, noise = random_problem(g, 3, 2, 0.7)
+    t = [torch.tensor(v, dtype=F64) for v in (F, G, Q, R, noise)]
+    t[1].requires_grad_(True)
+    J = GainCost(*t, num_plants=1)(torch.tensor(K, dtype=F64)[None])
+    J.sum().backward()
+    step = 1e-6
+    numeric = np.zeros_like(G)
+    for i, j in np.ndindex(G.shape):
+        dG = np.zeros_like(G)
+        dG[i, j] = step
+        numeric[i, j] = (scipy_cost(F, G + dG, Q, R, K, noise)
+                         - scipy_cost(F, G - dG, Q, R, K, noise)) / (2 * step)
+    np.testing.assert_allclose(t[1].grad.numpy(), numeric, rtol=1e-5, atol=1e-8)
