@@ -113,7 +113,7 @@ def _stationary_cost_kernel(closed, Q, R, K, noise_cov) -> torch.Tensor:
 
 def _kernel_on_flat(operands: list[torch.Tensor], N: int) -> torch.Tensor:
     """`(N,)` J of the flat operands ``closed, Q, R, K, noise_cov``, each a contiguous
-    float64 `(1 or N, r, c)`; the elements the kernel flags go the torch path."""
+    float64 `(1 or N, r, c)`; the elements the kernel flags go to the torch path."""
     value, ill = torch.ops.bcr_torch.stationary_cost(*operands, N)
     if bool(ill.any()):
         i = ill.nonzero()[:, 0]
