@@ -16,6 +16,7 @@ import contextlib
 import fcntl
 import functools
 import hashlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -60,9 +61,11 @@ def cache_dir(source: Path, prefix: str, headers: tuple[Path, ...] = ()) -> Path
 
 
 def build_and_load(name: str, source: Path, build: Path, verbose: bool = False,
-                   headers: tuple[Path, ...] = ()) -> None:
+                   headers: tuple[Path, ...] = (), python_module: bool = False):
     """Build ``source`` into ``build/<name>.so`` (first time) and load it; raise on failure.
-    The folders of ``headers`` are on the include path."""
+    The folders of ``headers`` are on the include path. With ``python_module`` the library's
+    own pybind11 module (``PYBIND11_MODULE(TORCH_EXTENSION_NAME, ...)``) is returned too, else
+    None: its functions skip the dispatcher, for calls where its overhead is the cost."""
     build.mkdir(parents=True, exist_ok=True)
     library = build / f"{name}.so"
     done = build / "built.ok"  # written after a build that loaded, so a torn .so is rebuilt
@@ -83,6 +86,13 @@ def build_and_load(name: str, source: Path, build: Path, verbose: bool = False,
                 done.write_text(f"{name} built for torch {torch.__version__}\n")
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+    if not python_module:
+        return None
+    # The same file, already loaded: the import only runs its module initialiser.
+    spec = importlib.util.spec_from_file_location(name, library)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def warn_once(warned: set, key: str, message: str, stacklevel: int) -> None:
@@ -113,17 +123,21 @@ class CompiledKernel:
             class for a bad choice; headers: the files the build depends on besides the
             source (they key the cache; their folders are on the include path): the headers
             it includes, and the sources of operators it calls by schema; requires: kernels
-            whose operators this one calls (loaded first; one whose build failed fails it).
+            whose operators this one calls (loaded first; one whose build failed fails it);
+            python_module: the library defines a pybind11 module too (:attr:`module`).
     """
 
     def __init__(self, name: str, source: Path, prefix: str, env_var: str, label: str,
                  fallback: str, owner: str, error: type[Exception],
-                 headers: tuple[Path, ...] = (), requires: tuple[CompiledKernel, ...] = ()):
+                 headers: tuple[Path, ...] = (), requires: tuple[CompiledKernel, ...] = (),
+                 python_module: bool = False):
         self.name, self.source, self.prefix, self.env_var = name, source, prefix, env_var
         self.label, self.fallback, self.owner, self.error = label, fallback, owner, error
         self.headers, self.requires = tuple(headers), tuple(requires)
+        self.python_module = python_module
         self.state: dict[str, object] = {"loaded": False, "error": None, "warned": set(),
                                          "default": None}
+        self.module = None  # the library's pybind11 module once loaded, with python_module
 
     def cache_dir(self) -> Path:
         """The build folder for this torch, Python and kernel source."""
@@ -138,7 +152,8 @@ class CompiledKernel:
             if kernel.state["error"] is not None:  # its build failed once: not again
                 raise kernel.state["error"]
             kernel.load(verbose)
-        build_and_load(self.name, self.source, self.cache_dir(), verbose, self.headers)
+        self.module = build_and_load(self.name, self.source, self.cache_dir(), verbose,
+                                     self.headers, self.python_module)
         self.state["loaded"] = True
 
     def read_default(self) -> str:

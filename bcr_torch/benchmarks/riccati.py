@@ -90,10 +90,11 @@ def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
 
 
 def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
-    """Microseconds per call for one (4, 2) system: ``solve_dare``, the compiled op it calls
-    (its floor) and scipy, interleaved over ``rounds`` rounds of ``seconds``, best kept (a
-    busy machine slows one round, not the minimum). Garbage collection stays on, as a user's
-    loop has it."""
+    """Microseconds per call for one (4, 2) system: ``solve_dare``, the kernel's binding it
+    calls (``dare_canonical``, its floor), the same solve through the torch operator
+    ``bcr_torch::dare`` (the dispatcher's cost) and scipy, interleaved over ``rounds`` rounds
+    of ``seconds``, best kept (a busy machine slows one round, not the minimum). Garbage
+    collection stays on, as a user's loop has it."""
     import time
 
     A, B, Q, R = well_conditioned_systems(1, 4, 2)
@@ -102,12 +103,14 @@ def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
     eps = torch.finfo(torch.float64).eps
     calls = {
         "solve_dare": lambda: solve_dare(A, B, Q, R),
+        "binding": lambda: riccati_kernel.KERNEL.module.dare_canonical(
+            A, B, Q, R, 100, 8, eps**0.5, eps**0.5, True),
         "compiled op": lambda: torch.ops.bcr_torch.dare(A, B, Q, R, None, None, 1, 100, 8,
                                                         eps**0.5, eps**0.5, True, eps),
         "scipy": lambda: scipy.linalg.solve_discrete_are(an, bn, qn, rn),
     }
     if not riccati_kernel.applies(None, A):
-        del calls["compiled op"]
+        del calls["compiled op"], calls["binding"]
     best = dict.fromkeys(calls, float("inf"))
     for _ in range(rounds):
         for name, call in calls.items():
@@ -149,9 +152,9 @@ def main(quick: bool = False) -> None:
           "bwd/fwd: backward time over forward time; speedup: scipy us / bcr us")
     with pinned_threads():
         single = single_solve(rounds=5 if quick else 15)
-    floor = single.get("compiled op")
     verdict = "met" if single["solve_dare"] <= SINGLE_SOLVE_TARGET_US else "NOT met"
     print(f"a single (4, 2) solve, best of interleaved rounds: solve_dare "
           f"{single['solve_dare']:.1f} us (target <= {SINGLE_SOLVE_TARGET_US:g} us: {verdict})"
-          + (f", the compiled op alone {floor:.1f} us" if floor else "")
+          + (f", the kernel's binding alone {single['binding']:.1f} us, through the torch "
+             f"operator {single['compiled op']:.1f} us" if "binding" in single else "")
           + f", scipy {single['scipy']:.0f} us")

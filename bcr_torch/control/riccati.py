@@ -325,6 +325,7 @@ def _retry_regularised(A, B, Q, R, max_iter, newton_iter, tol, residual_tol):
 
 # --------------------------------------------------------------------------- compiled kernel
 _EPS64 = torch.finfo(torch.float64).eps
+_SQRT_EPS64 = _EPS64**0.5
 
 
 def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, validate):
@@ -332,42 +333,26 @@ def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, val
 
     Canonical: four contiguous float64 CPU tensors without gradients, each `(n, n)`,
     `(n, m)`, `(n, n)`, `(m, m)` (one system) or `(N, ., .)` with Q and R `(N, ., .)` or
-    shared, n, m <= 16, and the kernel applies (``riccati_kernel.applies``). The value checks
-    (finiteness, symmetry, definiteness) run inside the kernel as on the general path; an
-    input that fails them goes the general way, which raises the same error as always. The
-    shape work of :func:`_check_inputs` and the reshapes are what a small solve spends its
-    time on.
+    shared, n, m <= 16, and the kernel applies (``riccati_kernel.applies``). One call into the
+    kernel's pybind11 binding (``dare_canonical`` in csrc/dare.cpp) tests all that and solves:
+    the shape work of :func:`_check_inputs`, the reshapes and the dispatcher's handling of
+    the operator's arguments are what a small solve would otherwise spend its time on. The
+    value checks (finiteness, symmetry, definiteness) run inside the kernel as on the general
+    path; an input that fails them goes the general way, which raises the same error as always.
     """
-    for t in (A, B, Q, R):
-        if type(t) is not torch.Tensor or not t.is_contiguous():
+    module = riccati_kernel.KERNEL.module
+    if module is None:  # not loaded in this process: build it only for inputs it may take
+        if not (isinstance(A, torch.Tensor) and isinstance(B, torch.Tensor)) or not A.is_cpu \
+                or A.dim() < 2 or B.dim() < 2 or A.shape[-1] > riccati_kernel.MAX_SIZE or \
+                B.shape[-1] > riccati_kernel.MAX_SIZE or not riccati_kernel.applies(kernel):
             return None
-    dims = A.dim()
-    if dims == 2:
-        if B.dim() != 2 or Q.dim() != 2 or R.dim() != 2:
-            return None
-        N = 1
-    elif dims == 3:
-        N = A.shape[0]
-        if B.dim() != 3 or B.shape[0] != N or N == 0 or not (
-                Q.dim() == 2 or (Q.dim() == 3 and Q.shape[0] == N)) or not (
-                R.dim() == 2 or (R.dim() == 3 and R.shape[0] == N)):
-            return None
-    else:
+        module = riccati_kernel.KERNEL.module
+    elif not riccati_kernel.applies(kernel):  # the choice: kernel="torch", or a default of it
         return None
-    n, m = B.shape[-2], B.shape[-1]
-    fits = A.shape[-2:] == (n, n) and Q.shape[-2:] == (n, n) and R.shape[-2:] == (m, m) \
-        and 0 < min(n, m) and max(n, m) <= riccati_kernel.MAX_SIZE
-    if not riccati_kernel.applies(kernel, A, B, Q, R, fits=fits):
-        return None
-    # (n, n) operands are shared matrices to the kernel, and a single system's results come
-    # back unbatched: no reshapes either way.
-    X, K, status, residual, iters, invalid = torch.ops.bcr_torch.dare(
-        A, B, Q, R, None, None, N, max_iter, newton_iter, _EPS64**0.5 if tol is None else tol,
-        _EPS64**0.5 if residual_tol is None else residual_tol, validate, _EPS64)
-    if validate and (invalid.item() if N == 1 else bool(invalid.any())):
-        return None
-    return DareSolution(X=X, K=K, ok=status == 0, status=status, residual=residual,
-                        iterations=iters)
+    solved = None if module is None else module.dare_canonical(
+        A, B, Q, R, max_iter, newton_iter, _SQRT_EPS64 if tol is None else tol,
+        _SQRT_EPS64 if residual_tol is None else residual_tol, validate)
+    return None if solved is None else DareSolution(*solved)
 
 
 def _kernel_applies(kernel, A, n, m) -> bool:

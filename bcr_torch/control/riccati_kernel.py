@@ -1,6 +1,7 @@
 """The compiled CPU kernel of :func:`bcr_torch.solve_dare`: build, cache, load, choose.
 
-``csrc/dare.cpp`` registers the torch operator ``bcr_torch::dare`` (``torch.library``). It is
+``csrc/dare.cpp`` registers the torch operator ``bcr_torch::dare`` (``torch.library``) and a
+pybind11 module whose ``dare_canonical`` is ``solve_dare``'s small-solve fast path. It is
 compiled on first use and cached by :mod:`inference._cpp_build` (shared with the compiled
 Kalman step): ``torch.utils.cpp_extension`` (needs a C++ compiler and ninja) builds into
 ``$XDG_CACHE_HOME/bcr-torch`` or ``~/.cache/bcr-torch`` (``BCR_TORCH_CACHE`` overrides), keyed
@@ -28,5 +29,5 @@ MAX_SIZE = 16  # the kernel's fixed-size arrays; larger n or m run on the torch 
 
 KERNEL = _cpp_build.CompiledKernel(
     NAME, SOURCE, "riccati", "BCR_RICCATI_BACKEND", "Riccati kernel",
-    "solve_dare runs the pure-torch solver", "bcr_torch", InputError)
+    "solve_dare runs the pure-torch solver", "bcr_torch", InputError, python_module=True)
 cache_dir, load, applies = KERNEL.cache_dir, KERNEL.load, KERNEL.applies

@@ -8,11 +8,13 @@
 // fixed-size stack arrays, with hand-written LU and Cholesky, so one 4x4 solve costs about a
 // microsecond. Elements never touch each other: a failure is a status, never an exception.
 //
-// Registered as the torch operator bcr_torch::dare (torch.library); built on first use by
-// bcr_torch/riccati_kernel.py with torch.utils.cpp_extension.
+// Registered as the torch operator bcr_torch::dare (torch.library), and bound once more
+// through pybind11 as the fast path of a small canonical solve (dare_canonical, below); built
+// on first use by bcr_torch/riccati_kernel.py with torch.utils.cpp_extension.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <torch/extension.h>
 #include <torch/library.h>
 
 #include <cmath>
@@ -636,6 +638,48 @@ Operand operand(const at::Tensor& t, int64_t N, const char* name) {
   return Operand{t.data_ptr<double>(), t.size(0) == 1 ? 0 : t.size(1) * t.size(2)};
 }
 
+// The batch's outputs, preallocated by the caller: X (N, n, n), K (N, m, n), status,
+// residual, iterations and (with validate) the input-check bits, each (N).
+struct Outputs {
+  double *X, *K, *residual;
+  int64_t *status, *iterations, *invalid;
+};
+
+// Solves the N elements into out; every operand is checked or solved element by element.
+void dare_into(const Operand& a, const Operand& b, const Operand& q, const Operand& r,
+               const Operand& x0, const Operand& k0, int64_t N, int64_t n, int64_t m,
+               int64_t max_iter, int64_t newton_iter, double tol, double residual_tol,
+               bool validate, double check_eps, const Outputs& out) {
+  const double eps = kEps;
+  const Options o{max_iter, newton_iter, tol, residual_tol, std::min(std::pow(eps, 0.75),
+                  residual_tol), std::pow(eps, 0.75), std::sqrt(eps)};
+  // Operands shared by the whole batch (step 0, e.g. one Q and R for all models) are checked
+  // once here, not once per element (their symmetry and Cholesky tests took ~7% of a 4x2
+  // solve). Each operand's check bits depend on that operand alone, so this is exact.
+  const unsigned shared = (a.step ? 0 : OP_A) | (b.step ? 0 : OP_B) | (q.step ? 0 : OP_Q) |
+                          (r.step ? 0 : OP_R) | (x0.step ? 0 : OP_X0) | (k0.step ? 0 : OP_K0);
+  const int64_t shared_bad = validate && N > 0 ?
+      check_inputs(Problem{a.at(0), b.at(0), q.at(0), r.at(0), n, m}, x0.data, k0.data,
+                   check_eps, shared) : 0;
+  auto solve_range = [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const Problem p{a.at(i), b.at(i), q.at(i), r.at(i), n, m};
+      const double* x0i = x0.data ? x0.at(i) : nullptr;
+      const double* k0i = k0.data ? k0.at(i) : nullptr;
+      if (validate)
+        out.invalid[i] = shared_bad | check_inputs(p, x0i, k0i, check_eps, OP_ALL & ~shared);
+      out.status[i] = solve_element(p, o, x0i, k0i, out.X + i * n * n, out.K + i * m * n,
+                                    out.residual + i, out.iterations + i);
+    }
+  };
+  if (N == 1) {
+    solve_range(0, 1);  // a single system: no parallel region to enter
+  } else {
+    // Each element is independent; at::parallel_for follows torch.set_num_threads.
+    at::parallel_for(0, N, 16, solve_range);
+  }
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> dare_cpu(
     const at::Tensor& A, const at::Tensor& B, const at::Tensor& Q, const at::Tensor& R,
     const std::optional<at::Tensor>& X0, const std::optional<at::Tensor>& K0, int64_t batch,
@@ -662,36 +706,84 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
   at::Tensor X = at::empty(shape({n, n}), f64), K = at::empty(shape({m, n}), f64);
   at::Tensor status = at::empty(lead, i64), res = at::empty(lead, f64),
              iters = at::empty(lead, i64), invalid = at::zeros(lead, i64);
-  double *Xp = X.data_ptr<double>(), *Kp = K.data_ptr<double>(), *rp = res.data_ptr<double>();
-  int64_t *sp = status.data_ptr<int64_t>(), *ip = iters.data_ptr<int64_t>(),
-          *vp = invalid.data_ptr<int64_t>();
-  const double eps = kEps;
-  const Options o{max_iter, newton_iter, tol, residual_tol, std::min(std::pow(eps, 0.75),
-                  residual_tol), std::pow(eps, 0.75), std::sqrt(eps)};
-  // Operands shared by the whole batch (step 0, e.g. one Q and R for all models) are checked
-  // once here, not once per element (their symmetry and Cholesky tests took ~7% of a 4x2
-  // solve). Each operand's check bits depend on that operand alone, so this is exact.
-  const unsigned shared = (a.step ? 0 : OP_A) | (b.step ? 0 : OP_B) | (q.step ? 0 : OP_Q) |
-                          (r.step ? 0 : OP_R) | (x0.step ? 0 : OP_X0) | (k0.step ? 0 : OP_K0);
-  const int64_t shared_bad = validate && N > 0 ?
-      check_inputs(Problem{a.at(0), b.at(0), q.at(0), r.at(0), n, m}, x0.data, k0.data,
-                   check_eps, shared) : 0;
-  // Each element is independent; at::parallel_for follows torch.set_num_threads.
-  at::parallel_for(0, N, 16, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const Problem p{a.at(i), b.at(i), q.at(i), r.at(i), n, m};
-      const double* x0i = x0.data ? x0.at(i) : nullptr;
-      const double* k0i = k0.data ? k0.at(i) : nullptr;
-      if (validate) vp[i] = shared_bad | check_inputs(p, x0i, k0i, check_eps, OP_ALL & ~shared);
-      double* Xi = Xp + i * n * n;
-      double* Ki = Kp + i * m * n;
-      sp[i] = solve_element(p, o, x0i, k0i, Xi, Ki, rp + i, ip + i);
-    }
-  });
+  dare_into(a, b, q, r, x0, k0, N, n, m, max_iter, newton_iter, tol, residual_tol, validate,
+            check_eps, Outputs{X.data_ptr<double>(), K.data_ptr<double>(),
+                               res.data_ptr<double>(), status.data_ptr<int64_t>(),
+                               iters.data_ptr<int64_t>(), invalid.data_ptr<int64_t>()});
   return {X, K, status, res, iters, invalid};
 }
 
+// Whether t is a dense contiguous float64 CPU tensor that needs no gradient here.
+bool canonical_operand(const at::Tensor& t, bool grad_mode) {
+  return t.defined() && t.layout() == at::kStrided && t.device().is_cpu() &&
+         t.scalar_type() == at::kDouble && t.is_contiguous() && !(grad_mode && t.requires_grad());
+}
+
+// The fast path of solve_dare (bcr_torch/control/riccati.py, _fast_path): the canonical-input
+// test and the solve in one call, bound through pybind11 because the dispatcher's argument
+// handling of a 13-argument operator cost more than a 4x2 solve itself. Canonical: plain
+// torch.Tensor operands (no subclass, which keeps its own dispatch), contiguous float64 on
+// the CPU without gradients, A (n, n), B (n, m), Q (n, n), R (m, m) for one system, or
+// A (N, n, n), B (N, n, m) with Q and R each (N, ., .) or shared (., .); N >= 1,
+// 1 <= n, m <= kMax. Returns (X, K, ok, status, residual, iterations) as bcr_torch::dare gives
+// them, or None where the inputs are not canonical or (with validate) fail a value check, so
+// that the general path handles them and raises its usual error.
+pybind11::object dare_canonical(pybind11::handle A_, pybind11::handle B_, pybind11::handle Q_,
+                                pybind11::handle R_, int64_t max_iter, int64_t newton_iter,
+                                double tol, double residual_tol, bool validate) {
+  for (pybind11::handle t : {A_, B_, Q_, R_})
+    if (!THPVariable_CheckExact(t.ptr())) return pybind11::none();
+  const at::Tensor &A = THPVariable_Unpack(A_.ptr()), &B = THPVariable_Unpack(B_.ptr()),
+                   &Q = THPVariable_Unpack(Q_.ptr()), &R = THPVariable_Unpack(R_.ptr());
+  const bool grad_mode = at::GradMode::is_enabled();
+  for (const at::Tensor* t : {&A, &B, &Q, &R})
+    if (!canonical_operand(*t, grad_mode)) return pybind11::none();
+  const int64_t dims = A.dim();
+  if ((dims != 2 && dims != 3) || B.dim() != dims) return pybind11::none();
+  const int64_t N = dims == 3 ? A.size(0) : 1;
+  if (N < 1 || (dims == 3 && B.size(0) != N)) return pybind11::none();
+  for (const at::Tensor* t : {&Q, &R})
+    if (!(t->dim() == 2 || (dims == 3 && t->dim() == 3 && t->size(0) == N)))
+      return pybind11::none();
+  const int64_t n = B.size(-2), m = B.size(-1);
+  if (n < 1 || m < 1 || n > kMax || m > kMax || A.size(-2) != n || A.size(-1) != n ||
+      Q.size(-2) != n || Q.size(-1) != n || R.size(-2) != m || R.size(-1) != m)
+    return pybind11::none();
+  const int64_t qstep = Q.dim() == 3 ? n * n : 0, rstep = R.dim() == 3 ? m * m : 0;
+  const auto f64 = A.options();
+  const auto i64 = f64.dtype(at::kLong);
+  const at::IntArrayRef lead = A.sizes().slice(0, dims - 2);  // () or (N)
+  auto shape = [&](int64_t rows, int64_t cols) {
+    std::vector<int64_t> out(lead.begin(), lead.end());
+    out.push_back(rows);
+    out.push_back(cols);
+    return out;
+  };
+  at::Tensor X = at::empty(shape(n, n), f64), K = at::empty(shape(m, n), f64);
+  at::Tensor status = at::empty(lead, i64), res = at::empty(lead, f64),
+             iters = at::empty(lead, i64), ok = at::empty(lead, f64.dtype(at::kBool));
+  std::vector<int64_t> invalid(validate ? N : 0, 0);
+  int64_t* sp = status.data_ptr<int64_t>();
+  dare_into(Operand{A.data_ptr<double>(), dims == 3 ? n * n : 0},
+            Operand{B.data_ptr<double>(), dims == 3 ? n * m : 0},
+            Operand{Q.data_ptr<double>(), qstep}, Operand{R.data_ptr<double>(), rstep},
+            Operand{nullptr, 0}, Operand{nullptr, 0}, N, n, m, max_iter, newton_iter, tol,
+            residual_tol, validate, kEps,
+            Outputs{X.data_ptr<double>(), K.data_ptr<double>(), res.data_ptr<double>(), sp,
+                    iters.data_ptr<int64_t>(), invalid.data()});
+  for (int64_t bad : invalid)
+    if (bad) return pybind11::none();
+  bool* okp = ok.data_ptr<bool>();
+  for (int64_t i = 0; i < N; ++i) okp[i] = sp[i] == 0;
+  return pybind11::make_tuple(X, K, ok, status, res, iters);
+}
+
 }  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
+  module.def("dare_canonical", &dare_canonical,
+             "solve_dare's fast path: None unless the inputs are canonical and valid");
+}
 
 TORCH_LIBRARY(bcr_torch, m) {
   m.def(

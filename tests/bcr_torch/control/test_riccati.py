@@ -593,3 +593,52 @@ def test_canonical_inputs_take_the_fast_path_and_others_do_not(backend, monkeypa
     assert len(calls) == (0 if backend == "cpp" else 2)
     solve_dare(A.mT.contiguous().mT, B, Q, R)
     assert len(calls) == (1 if backend == "cpp" else 3)
+
+
+class _TaggedTensor(torch.Tensor):
+    """A tensor subclass: its calls must keep their own dispatch (the general path)."""
+
+
+@pytest.mark.parametrize("variant", ["subclass", "parameter", "requires grad", "float32",
+                                     "batched B shared A"])
+def test_non_canonical_inputs_go_the_general_way_with_scipys_answer(backend, variant,
+                                                                    monkeypatch):
+    """Each way of not being canonical (the binding checks them all in C++) reaches the
+    general path's input handling, and the answer is still scipy's. A Parameter without a
+    gradient is a plain tensor to torch's own fast paths (no dispatch of its own), and so
+    to this one."""
+    import bcr_torch.control.riccati as riccati
+
+    calls = []
+    general = riccati._check_inputs
+    monkeypatch.setattr(riccati, "_check_inputs", lambda *a: calls.append(1) or general(*a))
+    A, B, Q, R = random_systems((3,), 4, 2, seed=6)
+    X_ref = scipy_dare(A, B, Q, R)
+    if variant == "subclass":
+        A = A.as_subclass(_TaggedTensor)
+    elif variant == "parameter":
+        A = torch.nn.Parameter(A, requires_grad=False)
+    elif variant == "requires grad":
+        A = A.clone().requires_grad_(True)
+    elif variant == "float32":
+        A, B, Q, R = (t.float() for t in (A, B, Q, R))
+    else:  # one A for a batch of B: broadcasting, which the general path does
+        A, X_ref = A[0], scipy_dare(A[0].expand(3, 4, 4), B, Q, R)
+    sol = solve_dare(A, B, Q, R)
+    assert len(calls) == (0 if variant == "parameter" and backend == "cpp" else 1)
+    tol = 1e-4 if variant == "float32" else 1e-9
+    torch.testing.assert_close(sol.X.detach().double(), X_ref, rtol=tol, atol=tol)
+    assert bool(sol.ok.all())
+
+
+def test_bad_shapes_and_non_tensors_raise_the_general_paths_errors(backend):
+    """The fast path never turns a bad argument into a deep error: 1-d operands and a
+    mismatched R reach the general path, which names the argument; a numpy A is the general
+    path's to convert, and gets scipy's answer."""
+    A, B, Q, R = random_systems((), 3, 1, seed=3)
+    with pytest.raises(InputError, match="A"):
+        solve_dare(A[0], B, Q, R)
+    torch.testing.assert_close(solve_dare(A.numpy(), B, Q, R).X, scipy_dare(A, B, Q, R),
+                               rtol=1e-9, atol=1e-10)
+    with pytest.raises(InputError, match="R"):
+        solve_dare(A, B, Q, torch.eye(2, dtype=torch.float64))
