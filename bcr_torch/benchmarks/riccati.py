@@ -20,6 +20,8 @@ SIZES = [(4, 2), (2, 2), (12, 4)]
 BATCHES = [1, 64, 1024, 16384]
 SCIPY_SAMPLE = 128  # the scipy loop costs the same per solve at any batch size
 TARGETS = {(4, 2, 1): 1.0, (4, 2, 64): 100.0, (4, 2, 1024): 300.0}  # speed-up over scipy
+POINT_MASS_TARGETS = {1024: 300.0}  # speed-up over scipy on point-mass models, cheap control
+POINT_MASS_SPREAD = 1e-3  # sd of the perturbation of every F, G entry: a posterior's samples
 SINGLE_SOLVE_TARGET_US = 20.0  # a single (4, 2) solve, unbatched: below raw SLICOT's ~37 us
 
 
@@ -34,13 +36,32 @@ def well_conditioned_systems(batch: int, n: int, m: int, seed: int = 0):
     return A, B, torch.eye(n, dtype=torch.float64), torch.eye(m, dtype=torch.float64)
 
 
+def point_mass_systems(batch: int, n: int = 4, m: int = 2, seed: int = 0):
+    """Models a point-mass controller solves for: the paper's point mass (dt 0.01, marginally
+    stable, unit eigenvalues) with every F and G entry perturbed by N(0, POINT_MASS_SPREAD^2),
+    as a posterior's samples are, and the experiment's cheap control (experiments/
+    pointmass.toml: Q = diag(1, 0.01, 1, 0.01), R = 1e-3 I), the hard case for doubling."""
+    from bcr_torch.systems.plants import point_mass
+
+    assert (n, m) == (4, 2), "the point mass has 4 states and 2 inputs"
+    plant = point_mass(dt=0.01)
+    g = torch.Generator().manual_seed(seed)
+    A = plant.F + POINT_MASS_SPREAD * torch.randn(batch, 4, 4, generator=g,
+                                                  dtype=torch.float64)
+    B = plant.G + POINT_MASS_SPREAD * torch.randn(batch, 4, 2, generator=g,
+                                                  dtype=torch.float64)
+    Q = torch.diag(torch.tensor([1.0, 0.01, 1.0, 0.01], dtype=torch.float64))
+    return A, B, Q, 1e-3 * torch.eye(2, dtype=torch.float64)
+
+
 def torch_path_time(A, B, Q, R, min_seconds: float) -> float:
     """Seconds per call of the pure-torch path (``kernel="torch"``)."""
     return best_time(lambda: solve_dare(A, B, Q, R, kernel="torch"), min_seconds)
 
 
-def measure(n: int, m: int, batch: int, min_seconds: float) -> dict[str, float]:
-    A, B, Q, R = well_conditioned_systems(batch, n, m)
+def measure(n: int, m: int, batch: int, min_seconds: float,
+            systems=well_conditioned_systems) -> dict[str, float]:
+    A, B, Q, R = systems(batch, n, m)
     if batch == 1:  # a user's single solve: unbatched matrices
         A, B = A[0], B[0]
     sol = solve_dare(A, B, Q, R)
@@ -122,6 +143,17 @@ def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
     return {name: 1e6 * value for name, value in best.items()}
 
 
+def _print_row(n: int, m: int, batch: int, r: dict[str, float], target: float | None) -> None:
+    if target is None:
+        mark = ""
+    else:
+        mark = f">={target:.0f}x " + ("met" if r["speedup"] >= target else "NOT met")
+    print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>8.2f} {r['torch_us']:>9.2f} "
+          f"{r['scipy_us']:>9.1f} {r['speedup']:>7.1f}x {mark:>14} "
+          f"{r['rel_err']:>12.2e} {r['warm_us']:>8.2f} {r['bwd_over_fwd']:>8.2f} "
+          f"{r['iters']:>6.1f} {r['ok_frac']:>5.2f}", flush=True)
+
+
 def main(quick: bool = False) -> None:
     sizes = SIZES[:1] if quick else SIZES
     batches = [1, 64, 1024] if quick else BATCHES
@@ -135,19 +167,20 @@ def main(quick: bool = False) -> None:
         print("systems: random A with spectral radius in [0.5, 1.2], random B, Q = I, R = I; "
               f"scipy timed on up to {SCIPY_SAMPLE} of them")
         header = (f"{'n':>3} {'m':>3} {'batch':>6} {'bcr us':>8} {'torch us':>9} "
-                  f"{'scipy us':>9} {'speedup':>8} {'target':>7} {'max rel err':>12} "
+                  f"{'scipy us':>9} {'speedup':>8} {'target':>14} {'max rel err':>12} "
                   f"{'warm us':>8} {'bwd/fwd':>8} {'iters':>6} {'ok':>5}")
         print(header)
         print("-" * len(header))
         for n, m in sizes:
             for batch in batches:
-                r = measure(n, m, batch, min_seconds)
-                target = TARGETS.get((n, m, batch))
-                mark = "" if target is None else f">={target:.0f}x"
-                print(f"{n:>3} {m:>3} {batch:>6} {r['fwd_us']:>8.2f} {r['torch_us']:>9.2f} "
-                      f"{r['scipy_us']:>9.1f} {r['speedup']:>7.1f}x {mark:>7} "
-                      f"{r['rel_err']:>12.2e} {r['warm_us']:>8.2f} {r['bwd_over_fwd']:>8.2f} "
-                      f"{r['iters']:>6.1f} {r['ok_frac']:>5.2f}", flush=True)
+                _print_row(n, m, batch, measure(n, m, batch, min_seconds),
+                           TARGETS.get((n, m, batch)))
+        print(f"point-mass models (the paper's point mass, entries perturbed by sd "
+              f"{POINT_MASS_SPREAD:g}) with cheap control, Q = diag(1, 0.01, 1, 0.01), "
+              "R = 1e-3 I:")
+        for batch in [b for b in batches if b > 1]:
+            _print_row(4, 2, batch, measure(4, 2, batch, min_seconds, point_mass_systems),
+                       POINT_MASS_TARGETS.get(batch))
     print("bcr us / warm us: microseconds per solve (cold doubling / warm-started Newton); "
           "bwd/fwd: backward time over forward time; speedup: scipy us / bcr us")
     with pinned_threads():
