@@ -216,6 +216,13 @@ class ObservationModel:
         return theta
 
 
+def has_quadratic_likelihood(model: ObservationModel) -> bool:
+    """Does ``model`` declare ``quadratic_log_likelihood`` (a log-likelihood quadratic in theta,
+    so exact sufficient statistics, and a Gauss-Newton step that is exact)?"""
+    own = type(model).quadratic_log_likelihood
+    return own is not ObservationModel.quadratic_log_likelihood
+
+
 class LinearObservation(ObservationModel):
     """``y = H(context) theta + xi``: the model for which exact Kalman filtering is possible.
 

@@ -29,6 +29,7 @@ from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
+from .models import has_quadratic_likelihood
 from .options import BackendOptions
 
 __all__ = ["NGVIOptions", "NaturalGradientFilter"]
@@ -39,7 +40,9 @@ class NGVIOptions(BackendOptions):
     """The natural-gradient filter's options (``posterior.options.ngvi``).
 
     Attributes:
-        num_steps: natural-gradient steps per observation (default 3).
+        num_steps: natural-gradient steps per observation (default 3); one where the model's
+            log-likelihood is quadratic in theta (it declares ``quadratic_log_likelihood``, as
+            the linear models do) and ``step_size`` is 1, since that step is already exact.
         num_samples: Monte Carlo draws of the guide per step, even (default 8, antithetic).
         step_size: rho in (0, 1] (default 1).
         expectation: ``"mean"`` (default: gradient and Gauss-Newton curvature at the guide's
@@ -87,6 +90,9 @@ class NaturalGradientFilter(GaussianFilter):
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         # These backends flatten the runs to one batch of B: the noise is flattened with them.
         self._flat_model = self.model.flat_over(self._batch_shape)
+        # On a log-likelihood quadratic in theta a full step (rho = 1) lands on the exact
+        # posterior, the later steps would only repeat it to round-off: one is taken.
+        self._one_step_exact = self.step_size == 1.0 and has_quadratic_likelihood(self.model)
 
     # ------------------------------------------------------------------ Pyro model and guide
     def step_model(self, observation, context, prior_loc, prior_scale_tril, theta_shape=None):
@@ -150,9 +156,11 @@ class NaturalGradientFilter(GaussianFilter):
         return prior_loc, prior_tril, observation.reshape(runs, -1), context.reshape(runs, -1)
 
     def _natural_gradient(self, prior_loc, prior_tril, y, z, steps):
-        """``steps`` natural-gradient (Gauss-Newton) steps from the prior: ``(loc (B, d),
-        covariance (B, d, d))``."""
+        """``steps`` natural-gradient (Gauss-Newton) steps from the prior (one where it is exact,
+        see ``_one_step_exact``): ``(loc (B, d), covariance (B, d, d))``."""
         d = self.param_dim
+        if self._one_step_exact:
+            steps = 1
         prior_precision = torch.cholesky_inverse(prior_tril)
         r_inv = torch.cholesky_inverse(self._flat_model.noise_scale_tril(self.dtype, self.device))
         if r_inv.dim() > 2:  # (B, k, k), one per flat run (flat_over): broadcast over draws

@@ -16,6 +16,7 @@ from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky
 from .base import Filter, temper
 from .errors import InferenceInputError
+from .models import has_quadratic_likelihood
 from .options import BackendOptions
 from .particle_moves import (
     MOVES,
@@ -27,14 +28,6 @@ from .particle_moves import (
 )
 
 __all__ = ["ParticleFilter", "ParticleOptions", "systematic_resample"]
-
-
-def _has_quadratic_likelihood(model) -> bool:
-    """Does ``model`` override ``quadratic_log_likelihood`` (exact sufficient statistics)?"""
-    from .models import ObservationModel
-
-    own = type(model).quadratic_log_likelihood
-    return own is not ObservationModel.quadratic_log_likelihood
 
 
 def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
@@ -189,7 +182,7 @@ class ParticleFilter(Filter):
                                                   opts.proposal)
         move, mh_steps, discount = opts.move, opts.mh_steps, opts.discount
         self.ess_floor = opts.ess_floor
-        exact = _has_quadratic_likelihood(model)
+        exact = has_quadratic_likelihood(model)
         self.move = _make_move(move, exact, mh_steps, discount)
         self.conditional_move = ConditionalRandomWalkMH(mh_steps)
         optimal = isinstance(model, LinearObservation) and drift is not None

@@ -52,7 +52,8 @@ class SVIOptions(NGVIOptions):
         lr: the Adam step size, in posterior standard deviations (default 0.01).
         elbo: ``"meanfield"`` (``TraceMeanField_ELBO``, analytic KL; default) or ``"trace"``.
         init: ``"gauss-newton"`` (default) or ``"prior"``, see the module docstring.
-        init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3).
+        init_steps: natural-gradient steps of the Gauss-Newton initialisation (default 3;
+            one on a quadratic log-likelihood, where one is exact: see ``NGVIOptions``).
         num_samples, step_size, expectation: those steps' options, as
             :class:`~inference.ngvi.NGVIOptions` (num_samples even, default 8, antithetic).
         seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
