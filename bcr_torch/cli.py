@@ -7,7 +7,8 @@
     bcr plot DIR
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
-    bcr bench riccati|inference|loop|sweep|regimes|swingup|swingup-posterior|startup [--quick]
+    bcr bench riccati|inference|svi-steps|loop|sweep|regimes|swingup|swingup-posterior|startup
+        [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
 traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
@@ -28,6 +29,7 @@ from pathlib import Path
 BENCHMARKS = {
     "riccati": "bcr_torch.benchmarks.riccati",
     "inference": "bcr_torch.benchmarks.inference",
+    "svi-steps": "bcr_torch.benchmarks.svi_steps",
     "loop": "bcr_torch.benchmarks.loop",
     "sweep": "bcr_torch.benchmarks.sweep",
     "regimes": "bcr_torch.benchmarks.regimes",

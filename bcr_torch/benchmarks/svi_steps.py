@@ -1,0 +1,99 @@
+"""``bcr bench svi-steps``: what fewer (and wider) ELBO steps per update buy and cost in SVI.
+
+The Pyro-SVI filter's time per update is mostly its ELBO steps (each a Pyro trace of model and
+guide, a backward pass and an Adam step), so fewer steps with more vectorised draws each are
+the obvious speed-up. This benchmark measures what that costs, on the three problems of
+``bcr bench inference`` with their independent references (the exact posterior in closed form
+for the point mass, without and with the Robbins-Monro drift; importance sampling for the
+direct problem): ms per update for 100 runs (best of interleaved passes) and the error in
+reference posterior sds, per setting, and on the direct problem the per-run paired difference
+from the default setting with its standard error, for three filter seeds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from bcr_torch.benchmarks import inference as problems
+from bcr_torch.inference.svi import SVIOptions
+
+DEFAULT = (SVIOptions.num_steps, SVIOptions.elbo_draws)
+SETTINGS = [DEFAULT] + [s for s in [(3, 8), (2, 8), (2, 16), (1, 16)] if s != DEFAULT]
+SEEDS = (0, 1, 2)
+TARGET_MS = 30.0
+
+
+def _error_per_run(f, reference) -> torch.Tensor:
+    """`(runs,)` mean over coordinates of |mean - reference mean| / reference sd."""
+    sd = reference.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    return ((f.mean - reference.mean).abs() / sd).mean(-1)
+
+
+def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int) -> dict:
+    """Per setting: ms per update and error on each problem, and the direct problem's
+    per-run errors for each seed (the paired comparison). ``sizes``: the updates of the point
+    mass, the RM-drift point mass and the direct problem."""
+    steps, drift_steps, direct_steps = sizes
+    gen = torch.Generator().manual_seed(0)  # the data of bench inference, drawn as it does
+    static = problems._point_mass_data(steps, gen)
+    static_ref = problems._linear_reference(*static)
+    drift = problems._point_mass_data(drift_steps, torch.Generator().manual_seed(1))
+    drift_ref = problems._linear_reference(*drift, rm_alpha=problems.RM_ALPHA,
+                                           drift_cov=problems.RM_OMEGA0)
+    direct = problems._direct_data(direct_steps, gen)
+    direct_ref, _ = problems._importance_reference(*direct, reference_draws)
+    cases = {"point mass": (static, static_ref, None),
+             "RM drift": (drift, drift_ref, problems._robbins_monro),
+             "direct": (direct, direct_ref, None)}
+    result = {s: {"ms": {}, "error": {}, "direct_runs": {}} for s in SETTINGS}
+    for _ in range(rounds):  # interleaved over the settings: a load spike hits them alike
+        for setting in SETTINGS:
+            options = {"num_steps": setting[0], "elbo_draws": setting[1]}
+            for case, (data, reference, make_drift) in cases.items():
+                f, ms = problems._run("svi", *data, drift=make_drift() if make_drift else None,
+                                      **options)
+                best = result[setting]["ms"].get(case, math.inf)
+                result[setting]["ms"][case] = min(best, ms)
+                result[setting]["error"][case] = float(_error_per_run(f, reference).mean())
+    for setting in SETTINGS:
+        for seed in SEEDS:
+            f, _ = problems._run("svi", *direct, num_steps=setting[0], elbo_draws=setting[1],
+                                 seed=seed)
+            result[setting]["direct_runs"][seed] = _error_per_run(f, direct_ref)
+    return {"sizes": (steps, drift_steps, direct_steps), "rounds": rounds, "result": result}
+
+
+def main(quick: bool = False) -> None:
+    from bcr_torch.benchmarks.timing import pinned_threads
+    from bcr_torch.running.runtime import flush_denormal
+
+    with pinned_threads() as threads, flush_denormal():
+        measured = measure((30, 30, 20) if quick else (60, 200, 40), 2000 if quick else 10000,
+                           1 if quick else 2)
+    steps, drift_steps, direct_steps = measured["sizes"]
+    result = measured["result"]
+    print(f"Pyro SVI, {problems.RUNS} runs, float64, {threads}; updates: point mass {steps}, "
+          f"RM drift {drift_steps}, direct {direct_steps}; ms/update: best of "
+          f"{measured['rounds']} interleaved passes; error: reference posterior sds")
+    print(f"{'num_steps':>9} {'elbo_draws':>10}  " + "  ".join(
+        f"{case + ' ms':>14} {'error':>6}" for case in result[DEFAULT]["ms"]))
+    for setting, row in result.items():
+        mark = "  (default)" if setting == DEFAULT else ""
+        print(f"{setting[0]:>9} {setting[1]:>10}  " + "  ".join(
+            f"{row['ms'][case]:>14.1f} {row['error'][case]:>6.3f}" for case in row["ms"])
+            + mark)
+    print(f"direct problem, per-run paired error difference from the default (seeds "
+          f"{', '.join(map(str, SEEDS))}), mean +- standard error:")
+    for setting in SETTINGS[1:]:
+        parts = []
+        for seed in SEEDS:
+            diff = result[setting]["direct_runs"][seed] - result[DEFAULT]["direct_runs"][seed]
+            parts.append(f"{float(diff.mean()):+.3f} +- "
+                         f"{float(diff.std() / math.sqrt(diff.numel())):.3f}")
+        print(f"  {setting[0]} x {setting[1]}: " + ", ".join(parts))
+    default_ms = result[DEFAULT]["ms"]["point mass"]
+    print(f"target: <= {TARGET_MS:g} ms per point-mass update at the default's accuracy; the "
+          f"default takes {default_ms:.1f} ms here "
+          f"({'met' if default_ms <= TARGET_MS else 'NOT met'})")
