@@ -4,10 +4,10 @@ which tests/bcr_torch/benchmarks/test_bench_inference.py holds to the closed for
 
 import numpy as np
 import torch
+from bcr_torch.inference.svi import SVIOptions
 
 from bcr_torch.benchmarks import inference as problems
 from bcr_torch.benchmarks import svi_steps
-from bcr_torch.inference.svi import SVIOptions
 
 
 def test_default_row_is_the_filters_default_and_its_error_is_the_distance_from_kalman(
