@@ -230,15 +230,18 @@ def _robbins_monro():
     return inf.RobbinsMonroDrift(RM_OMEGA0, RM_ALPHA)
 
 
-def _closed_loop_gain_error(backend: str, runs: int, steps: int) -> tuple[float, float]:
-    """BCR on the point mass (the paper's Robbins-Monro drift) driven by ``backend``: the gain
-    error over the config's summary window (mean over runs) and the seconds it took."""
+def _closed_loop_gain_error(backend: str, runs: int, steps: int,
+                            options: dict | None = None) -> tuple[float, float]:
+    """BCR on the point mass (the paper's Robbins-Monro drift) driven by ``backend`` (with
+    ``options``, its ``posterior.options`` values): the gain error over the config's summary
+    window (mean over runs) and the seconds it took."""
     from bcr_torch.running.config import load_config
     from bcr_torch.running.experiment import build_controller, build_task, summarise
     from bcr_torch.running.simulate import simulate
 
-    cfg = load_config("pointmass", [f"runs={runs}", f"steps={steps}",
-                                    f'posterior.backend="{backend}"'])
+    overrides = [f"runs={runs}", f"steps={steps}", f'posterior.backend="{backend}"']
+    overrides += [f"posterior.options.{backend}.{k}={v}" for k, v in (options or {}).items()]
+    cfg = load_config("pointmass", overrides)
     task = build_task(cfg)
     start = time.perf_counter()
     trace = simulate(task, build_controller("bcr", cfg), cfg.steps, cfg.seed, progress=False,

@@ -110,16 +110,9 @@ def measure(n: int, m: int, batch: int, min_seconds: float,
     }
 
 
-def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
-    """Microseconds per call for one (4, 2) system: ``solve_dare``, the kernel's binding it
-    calls (``dare_canonical``, its floor), the same solve through the torch operator
-    ``bcr_torch::dare`` (the dispatcher's cost) and scipy, interleaved over ``rounds`` rounds
-    of ``seconds``, best kept (a busy machine slows one round, not the minimum). Garbage
-    collection stays on, as a user's loop has it."""
-    import time
-
-    A, B, Q, R = well_conditioned_systems(1, 4, 2)
-    A, B = A[0], B[0]
+def single_solve_calls(A, B, Q, R) -> dict:
+    """The calls :func:`single_solve` times on one system (A `(n, n)`, B `(n, m)`, ...), by
+    name; each returns the solution X first (a tuple's first element, or ``.X``)."""
     an, bn, qn, rn = (t.numpy() for t in (A, B, Q, R))
     eps = torch.finfo(torch.float64).eps
     calls = {
@@ -132,6 +125,19 @@ def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
     }
     if not riccati_kernel.applies(None, A):
         del calls["compiled op"], calls["binding"]
+    return calls
+
+
+def single_solve(rounds: int = 15, seconds: float = 0.05) -> dict[str, float]:
+    """Microseconds per call for one (4, 2) system: ``solve_dare``, the kernel's binding it
+    calls (``dare_canonical``, its floor), the same solve through the torch operator
+    ``bcr_torch::dare`` (the dispatcher's cost) and scipy, interleaved over ``rounds`` rounds
+    of ``seconds``, best kept (a busy machine slows one round, not the minimum). Garbage
+    collection stays on, as a user's loop has it."""
+    import time
+
+    A, B, Q, R = well_conditioned_systems(1, 4, 2)
+    calls = single_solve_calls(A[0], B[0], Q, R)
     best = dict.fromkeys(calls, float("inf"))
     for _ in range(rounds):
         for name, call in calls.items():

@@ -7,7 +7,9 @@ the obvious speed-up. This benchmark measures what that costs, on the three prob
 for the point mass, without and with the Robbins-Monro drift; importance sampling for the
 direct problem): ms per update for 100 runs (best of interleaved passes) and the error in
 reference posterior sds, per setting, and on the direct problem the per-run paired difference
-from the default setting with its standard error, for three filter seeds.
+from the default setting with its standard error, for three filter seeds; then BCR's gain error
+in closed loop on the point mass with each setting, beside the Kalman filter's (as in
+``bcr bench inference``).
 """
 
 from __future__ import annotations
@@ -31,10 +33,12 @@ def _error_per_run(f, reference) -> torch.Tensor:
     return ((f.mean - reference.mean).abs() / sd).mean(-1)
 
 
-def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int) -> dict:
+def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int,
+            loop: tuple[int, int] | None = None) -> dict:
     """Per setting: ms per update and error on each problem, and the direct problem's
     per-run errors for each seed (the paired comparison). ``sizes``: the updates of the point
-    mass, the RM-drift point mass and the direct problem."""
+    mass, the RM-drift point mass and the direct problem; ``loop``: (runs, steps) of the
+    closed-loop comparison, or None for none."""
     steps, drift_steps, direct_steps = sizes
     gen = torch.Generator().manual_seed(0)  # the data of bench inference, drawn as it does
     static = problems._point_mass_data(steps, gen)
@@ -62,7 +66,14 @@ def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int) -> d
             f, _ = problems._run("svi", *direct, num_steps=setting[0], elbo_draws=setting[1],
                                  seed=seed)
             result[setting]["direct_runs"][seed] = _error_per_run(f, direct_ref)
-    return {"sizes": (steps, drift_steps, direct_steps), "rounds": rounds, "result": result}
+    gain = {}
+    if loop is not None:
+        gain["kalman"] = problems._closed_loop_gain_error("kalman", *loop)[0]
+        for setting in SETTINGS:
+            gain[setting] = problems._closed_loop_gain_error(
+                "svi", *loop, {"num_steps": setting[0], "elbo_draws": setting[1]})[0]
+    return {"sizes": (steps, drift_steps, direct_steps), "rounds": rounds, "result": result,
+            "loop": loop, "gain": gain}
 
 
 def main(quick: bool = False) -> None:
@@ -71,7 +82,7 @@ def main(quick: bool = False) -> None:
 
     with pinned_threads() as threads, flush_denormal():
         measured = measure((30, 30, 20) if quick else (60, 200, 40), 2000 if quick else 10000,
-                           1 if quick else 2)
+                           1 if quick else 2, (5, 200) if quick else (20, 1000))
     steps, drift_steps, direct_steps = measured["sizes"]
     result = measured["result"]
     print(f"Pyro SVI, {problems.RUNS} runs, float64, {threads}; updates: point mass {steps}, "
@@ -93,6 +104,13 @@ def main(quick: bool = False) -> None:
             parts.append(f"{float(diff.mean()):+.3f} +- "
                          f"{float(diff.std() / math.sqrt(diff.numel())):.3f}")
         print(f"  {setting[0]} x {setting[1]}: " + ", ".join(parts))
+    gain = measured["gain"]
+    if gain:
+        runs, steps = measured["loop"]
+        print(f"BCR on the point mass (Robbins-Monro drift), {runs} runs x {steps} steps, gain "
+              f"error: kalman {gain['kalman']:.3f}; svi " + ", ".join(
+                  f"{s[0]} x {s[1]} {gain[s]:.3f} ({gain[s] / gain['kalman']:.2f}x)"
+                  for s in SETTINGS))
     default_ms = result[DEFAULT]["ms"]["point mass"]
     print(f"target: <= {TARGET_MS:g} ms per point-mass update at the default's accuracy; the "
           f"default takes {default_ms:.1f} ms here "

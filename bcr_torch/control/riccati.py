@@ -331,20 +331,20 @@ _SQRT_EPS64 = _EPS64**0.5
 def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, validate):
     """The compiled solve called directly for canonical inputs, or None for the general path.
 
-    Canonical: four contiguous float64 CPU tensors without gradients, each `(n, n)`,
-    `(n, m)`, `(n, n)`, `(m, m)` (one system) or `(N, ., .)` with Q and R `(N, ., .)` or
-    shared, n, m <= 16, and the kernel applies (``riccati_kernel.applies``). One call into the
-    kernel's pybind11 binding (``dare_canonical`` in csrc/dare.cpp) tests all that and solves:
+    Canonical: four plain contiguous float64 CPU tensors without gradients (no subclass, no
+    dispatch keys beyond a dense tensor's, such as a negative or conjugate view; an
+    ``nn.Parameter`` counts as plain), each `(n, n)`, `(n, m)`, `(n, n)`, `(m, m)` (one
+    system) or `(N, ., .)` with Q and R `(N, ., .)` or shared, n, m <= 16, and the kernel
+    applies (``riccati_kernel.applies``). One call into the kernel's pybind11 binding
+    (``dare_canonical`` in csrc/dare.cpp) tests all that and solves, without the GIL:
     the shape work of :func:`_check_inputs`, the reshapes and the dispatcher's handling of
     the operator's arguments are what a small solve would otherwise spend its time on. The
     value checks (finiteness, symmetry, definiteness) run inside the kernel as on the general
     path; an input that fails them goes the general way, which raises the same error as always.
     """
     module = riccati_kernel.KERNEL.module
-    if module is None:  # not loaded in this process: build it only for inputs it may take
-        if not (isinstance(A, torch.Tensor) and isinstance(B, torch.Tensor)) or not A.is_cpu \
-                or A.dim() < 2 or B.dim() < 2 or A.shape[-1] > riccati_kernel.MAX_SIZE or \
-                B.shape[-1] > riccati_kernel.MAX_SIZE or not riccati_kernel.applies(kernel):
+    if module is None:  # not loaded in this process: built only for inputs it would take
+        if not _kernel_would_take(A, B, Q, R, kernel):
             return None
         module = riccati_kernel.KERNEL.module
     elif not riccati_kernel.applies(kernel):  # the choice: kernel="torch", or a default of it
@@ -353,6 +353,27 @@ def _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol, val
         A, B, Q, R, max_iter, newton_iter, _SQRT_EPS64 if tol is None else tol,
         _SQRT_EPS64 if residual_tol is None else residual_tol, validate)
     return None if solved is None else DareSolution(*solved)
+
+
+def _kernel_would_take(A, B, Q, R, kernel) -> bool:
+    """The canonical-input test in Python, for a call before the kernel is loaded: only such
+    inputs trigger its build (and its warnings, or ``kernel="cpp"``'s error where it fails);
+    once loaded, the binding tests them itself."""
+    for t in (A, B, Q, R):
+        if type(t) is not torch.Tensor or not t.is_contiguous():
+            return False
+    dims = A.dim()
+    if dims not in (2, 3) or B.dim() != dims:
+        return False
+    N = A.shape[0] if dims == 3 else 1
+    if N == 0 or (dims == 3 and B.shape[0] != N) or any(
+            not (t.dim() == 2 or (dims == 3 and t.dim() == 3 and t.shape[0] == N))
+            for t in (Q, R)):
+        return False
+    n, m = B.shape[-2], B.shape[-1]
+    fits = A.shape[-2:] == (n, n) and Q.shape[-2:] == (n, n) and R.shape[-2:] == (m, m) \
+        and 0 < min(n, m) and max(n, m) <= riccati_kernel.MAX_SIZE
+    return riccati_kernel.applies(kernel, A, B, Q, R, fits=fits)
 
 
 def _kernel_applies(kernel, A, n, m) -> bool:

@@ -76,8 +76,10 @@ def test_natural_gradient_filter_matches_kalman(d, k, drift):
     assert torch.allclose(ngvi.covariance, exact.covariance, atol=1e-8, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["ngvi", "svi"])
-def test_one_gauss_newton_step_where_it_is_exact_else_all_of_them(name, monkeypatch):
+@pytest.mark.parametrize("name,expectation", [("ngvi", "mean"), ("ngvi", "samples"),
+                                              ("svi", "mean")])
+def test_one_gauss_newton_step_where_it_is_exact_else_all_of_them(name, expectation,
+                                                                  monkeypatch):
     """On a linear model with full steps the natural-gradient filter (and SVI's start) takes
     one step of its three, and lands on the closed-form (Kalman) posterior to round-off;
     damped steps, or a model that declares no quadratic log-likelihood (the same linear
@@ -89,20 +91,21 @@ def test_one_gauss_newton_step_where_it_is_exact_else_all_of_them(name, monkeypa
     monkeypatch.setattr(NaturalGradientFilter, "_log_joint_grad",
                         lambda self, *a: calls.append(1) or grad(self, *a))
     steps = {"ngvi": "num_steps", "svi": "init_steps"}[name]
-    exact, approx = _run(name, 3, 1, 5, 0.5, **{steps: 3})
+    exact, approx = _run(name, 3, 1, 5, 0.5, **{steps: 3}, expectation=expectation)
     assert len(calls) == 5
     if name == "ngvi":
         assert torch.allclose(approx.mean, exact.mean, atol=1e-8, rtol=0)
         assert torch.allclose(approx.covariance, exact.covariance, atol=1e-8, rtol=0)
     calls.clear()
-    _run(name, 3, 1, 5, 0.5, **{steps: 3}, step_size=0.7)
+    _run(name, 3, 1, 5, 0.5, **{steps: 3}, step_size=0.7, expectation=expectation)
     assert len(calls) == 15
     calls.clear()
     model, z, y = random_linear_problem(3, 1, 5, (RUNS,), noise=0.5, seed=1)
     as_function = inf.FunctionObservation(model.predict, 0.25 * torch.eye(1, dtype=torch.float64),
                                           param_dim=3, obs_dim=1, context_dim=3)
     f = inf.make_filter(name, as_function, torch.zeros(3, dtype=torch.float64),
-                        torch.eye(3, dtype=torch.float64), batch_shape=(RUNS,), **{steps: 3})
+                        torch.eye(3, dtype=torch.float64), batch_shape=(RUNS,), **{steps: 3},
+                        expectation=expectation)
     for t in range(5):
         f.update(y[t], z[t])
     assert len(calls) == 15

@@ -713,17 +713,30 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
   return {X, K, status, res, iters, invalid};
 }
 
-// Whether t is a dense contiguous float64 CPU tensor that needs no gradient here.
+// The dispatch keys of a plain dense CPU tensor, with autograd's and without (an inference
+// tensor). Any other key (Negative, Conjugate, ZeroTensor, Functionalize, a functorch wrapper,
+// Python) means the dispatcher has work to do before the memory holds the tensor's values:
+// such an operand goes the general way, whose operator call the dispatcher handles.
+const c10::DispatchKeySet kPlainKeys =
+    c10::DispatchKeySet(c10::DispatchKey::CPU) | c10::DispatchKeySet(c10::DispatchKey::AutocastCPU);
+const c10::DispatchKeySet kPlainAutogradKeys =
+    kPlainKeys | c10::DispatchKeySet(c10::DispatchKey::ADInplaceOrView) |
+    c10::DispatchKeySet(c10::DispatchKey::AutogradCPU);
+
+// Whether t is a plain dense contiguous float64 CPU tensor that needs no gradient here.
 bool canonical_operand(const at::Tensor& t, bool grad_mode) {
-  return t.defined() && t.layout() == at::kStrided && t.device().is_cpu() &&
+  if (!t.defined()) return false;
+  const c10::DispatchKeySet keys = t.key_set();
+  return (keys == kPlainKeys || keys == kPlainAutogradKeys) && t.layout() == at::kStrided &&
          t.scalar_type() == at::kDouble && t.is_contiguous() && !(grad_mode && t.requires_grad());
 }
 
 // The fast path of solve_dare (bcr_torch/control/riccati.py, _fast_path): the canonical-input
 // test and the solve in one call, bound through pybind11 because the dispatcher's argument
 // handling of a 13-argument operator cost more than a 4x2 solve itself. Canonical: plain
-// torch.Tensor operands (no subclass, which keeps its own dispatch), contiguous float64 on
-// the CPU without gradients, A (n, n), B (n, m), Q (n, n), R (m, m) for one system, or
+// torch.Tensor operands (no subclass, which keeps its own dispatch; an nn.Parameter counts as
+// plain, as in torch's own fast paths) with no dispatch keys beyond a dense CPU tensor's
+// (kPlainKeys), contiguous float64 without gradients, A (n, n), B (n, m), Q (n, n), R (m, m) for one system, or
 // A (N, n, n), B (N, n, m) with Q and R each (N, ., .) or shared (., .); N >= 1,
 // 1 <= n, m <= kMax. Returns (X, K, ok, status, residual, iterations) as bcr_torch::dare gives
 // them, or None where the inputs are not canonical or (with validate) fail a value check, so
@@ -764,17 +777,23 @@ pybind11::object dare_canonical(pybind11::handle A_, pybind11::handle B_, pybind
              iters = at::empty(lead, i64), ok = at::empty(lead, f64.dtype(at::kBool));
   std::vector<int64_t> invalid(validate ? N : 0, 0);
   int64_t* sp = status.data_ptr<int64_t>();
-  dare_into(Operand{A.data_ptr<double>(), dims == 3 ? n * n : 0},
-            Operand{B.data_ptr<double>(), dims == 3 ? n * m : 0},
-            Operand{Q.data_ptr<double>(), qstep}, Operand{R.data_ptr<double>(), rstep},
-            Operand{nullptr, 0}, Operand{nullptr, 0}, N, n, m, max_iter, newton_iter, tol,
-            residual_tol, validate, kEps,
-            Outputs{X.data_ptr<double>(), K.data_ptr<double>(), res.data_ptr<double>(), sp,
-                    iters.data_ptr<int64_t>(), invalid.data()});
-  for (int64_t bad : invalid)
-    if (bad) return pybind11::none();
-  bool* okp = ok.data_ptr<bool>();
-  for (int64_t i = 0; i < N; ++i) okp[i] = sp[i] == 0;
+  bool any_invalid = false;
+  {
+    // The solve needs no Python: other threads run meanwhile (a large batch takes a while).
+    // The GIL is back before any Python object is made below.
+    pybind11::gil_scoped_release no_gil;
+    dare_into(Operand{A.data_ptr<double>(), dims == 3 ? n * n : 0},
+              Operand{B.data_ptr<double>(), dims == 3 ? n * m : 0},
+              Operand{Q.data_ptr<double>(), qstep}, Operand{R.data_ptr<double>(), rstep},
+              Operand{nullptr, 0}, Operand{nullptr, 0}, N, n, m, max_iter, newton_iter, tol,
+              residual_tol, validate, kEps,
+              Outputs{X.data_ptr<double>(), K.data_ptr<double>(), res.data_ptr<double>(), sp,
+                      iters.data_ptr<int64_t>(), invalid.data()});
+    for (int64_t bad : invalid) any_invalid = any_invalid || bad != 0;
+    bool* okp = ok.data_ptr<bool>();
+    for (int64_t i = 0; i < N; ++i) okp[i] = sp[i] == 0;
+  }
+  if (any_invalid) return pybind11::none();
   return pybind11::make_tuple(X, K, ok, status, res, iters);
 }
 

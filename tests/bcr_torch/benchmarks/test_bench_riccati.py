@@ -1,4 +1,5 @@
-"""The single-solve benchmark times what it names: each call it times gives scipy's X."""
+"""The single-solve benchmark times what it names: every call it times solves its system to
+scipy's X."""
 
 import numpy as np
 import scipy.linalg
@@ -8,16 +9,23 @@ from bcr_torch.benchmarks import riccati as bench
 from bcr_torch.control import riccati_kernel
 
 
-def test_single_solve_times_every_path_and_each_path_solves_the_system():
-    timed = bench.single_solve(rounds=1, seconds=0.002)
-    names = {"solve_dare", "scipy"} | ({"binding", "compiled op"}
-                                       if riccati_kernel.applies(None, torch.ones(1)
-                                                                 .double()) else set())
-    assert set(timed) == names and all(v > 0 for v in timed.values())
+def test_every_timed_call_solves_the_system_to_scipys_answer():
     A, B, Q, R = bench.well_conditioned_systems(1, 4, 2)
     A, B = A[0], B[0]
     want = scipy.linalg.solve_discrete_are(A.numpy(), B.numpy(), Q.numpy(), R.numpy())
-    if "binding" in timed:  # the binding's X is the solve the benchmark calls its floor
-        X, _, ok, *_ = riccati_kernel.KERNEL.module.dare_canonical(A, B, Q, R, 100, 8, 1.5e-8,
-                                                                   1.5e-8, True)
-        assert bool(ok) and np.allclose(X.numpy(), want, rtol=1e-9, atol=1e-10)
+    calls = bench.single_solve_calls(A, B, Q, R)
+    kernel = riccati_kernel.applies(None, torch.ones(1, dtype=torch.float64))
+    assert set(calls) == {"solve_dare", "scipy"} | ({"binding", "compiled op"} if kernel
+                                                    else set())
+    for name, call in calls.items():
+        out = call()
+        X = out.X if hasattr(out, "X") else out[0] if isinstance(out, tuple) else out
+        X = X.numpy() if isinstance(X, torch.Tensor) else X
+        assert np.allclose(X, want, rtol=1e-9, atol=1e-10), name
+
+
+def test_single_solve_reports_a_time_for_every_call():
+    timed = bench.single_solve(rounds=1, seconds=0.002)
+    A, B, Q, R = bench.well_conditioned_systems(1, 4, 2)
+    assert set(timed) == set(bench.single_solve_calls(A[0], B[0], Q, R))
+    assert all(v > 0 for v in timed.values())

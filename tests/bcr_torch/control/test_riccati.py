@@ -631,6 +631,63 @@ def test_non_canonical_inputs_go_the_general_way_with_scipys_answer(backend, var
     assert bool(sol.ok.all())
 
 
+def test_negative_views_are_read_as_their_values(backend):
+    """A negative view (``torch._neg_view``, or ``z.conj().imag``) keeps its memory unnegated:
+    the binding must not read it raw. K of a negated A is minus K of A (X is the same) and a
+    Q that is negative definite through its view is refused, both as for the materialised
+    tensor and against scipy."""
+    A, B, Q, R = random_systems((), 3, 1, seed=4)
+    sol = solve_dare(torch._neg_view(A), B, Q, R)
+    assert torch._neg_view(A).is_neg()
+    torch.testing.assert_close(sol.X, scipy_dare(-A, B, Q, R), rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(sol.K, solve_dare(-A, B, Q, R).K, rtol=1e-12, atol=1e-12)
+    one = torch.ones(1, 1, dtype=torch.float64)
+    minus_one = torch.complex(torch.zeros_like(one), one).conj().imag  # -1 through the view
+    assert minus_one.is_neg() and minus_one.is_contiguous()
+    with pytest.raises(InputError, match="Q must be positive semi-definite"):
+        solve_dare(0.9 * one, one, minus_one, one)
+
+
+def test_functorch_and_inference_tensors_get_the_plain_answer(backend):
+    """Tensors the dispatcher must unwrap first (functionalize) take the general path and get
+    scipy's gain; inference tensors are plain and get it too."""
+    A, B, Q, R = random_systems((2,), 3, 1, seed=8)
+    K_ref = solve_dare(A, B, Q, R, kernel="torch").K
+    got = torch.func.functionalize(lambda a: solve_dare(a, B, Q, R).K)(A)
+    torch.testing.assert_close(got, K_ref, rtol=1e-9, atol=1e-10)
+    with torch.inference_mode():
+        A_inf, B_inf, Q_inf, R_inf = (t.clone() for t in (A, B, Q, R))
+        got = solve_dare(A_inf, B_inf, Q_inf, R_inf)
+    torch.testing.assert_close(got.K, K_ref, rtol=1e-9, atol=1e-10)
+
+
+def test_a_large_canonical_solve_lets_other_threads_run(backend):
+    """The binding solves without the GIL: a thread that counts while a large batch solves
+    gets to count (with the GIL held through the solve it would not run at all)."""
+    import threading
+
+    if backend != "cpp":
+        pytest.skip("the binding is the compiled kernel's")
+
+    A, B, Q, R = random_systems((20000,), 6, 3, seed=9)
+    ticks, done = [0], threading.Event()
+
+    def count():
+        while not done.is_set():
+            ticks[0] += 1
+
+    thread = threading.Thread(target=count)
+    thread.start()
+    try:
+        start = ticks[0]
+        solve_dare(A, B, Q, R, validate=False)
+        during = ticks[0] - start
+    finally:
+        done.set()
+        thread.join()
+    assert during > 0
+
+
 def test_bad_shapes_and_non_tensors_raise_the_general_paths_errors(backend):
     """The fast path never turns a bad argument into a deep error: 1-d operands and a
     mismatched R reach the general path, which names the argument; a numpy A is the general
