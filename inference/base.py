@@ -441,7 +441,9 @@ class Filter(ABC):
 
     def _select(self, keep: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
         extra = old.dim() - keep.dim()
-        return torch.where(keep.view(*keep.shape, *([1] * extra)), new, old)
+        # A tuple, not unpacked sizes: an unbatched filter's keep is 0-d, and view() of no
+        # sizes is an error where view(()) is the 0-d view.
+        return torch.where(keep.view((*keep.shape, *([1] * extra))), new, old)
 
     def _check_inputs(self, observation, context, mask):
         """Canonical observation `(*batch, k)`, context `(*batch, c)`, mask `(*batch,)` or None."""
@@ -472,6 +474,11 @@ class Filter(ABC):
             mask = mask.expand(batch)
         observation = observation.to(device=self.device, dtype=self.dtype).expand(*batch, k)
         context = context.to(device=self.device, dtype=self.dtype).expand(*batch, context.shape[-1])
+        # Every entry finite, first by two sums (non-finite iff an entry is, or one overflows),
+        # read as Python floats: a third of this check's time as per-entry tests, and 0-d
+        # tensor arithmetic costs more than the sums. Only then run by run, for the message.
+        if mask is None and math.isfinite(observation.sum().item() + context.sum().item()):
+            return observation, context, mask
         for name, value in (("observation", observation), ("context", context)):
             finite = torch.isfinite(value).all(-1)
             bad = ~finite if mask is None else ~finite & mask

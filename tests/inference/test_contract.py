@@ -111,6 +111,15 @@ class TestFilterContract:
             assert torch.equal(after["state"][key], value)
         assert _same_extra(before["extra"], after["extra"])
 
+    def test_finite_inputs_whose_sum_overflows_are_not_refused(self, backend, batch, dtype):
+        """The finiteness check sums first: a sum that overflows (every entry finite) must
+        fall through to the entry-by-entry test, not raise."""
+        f, z, y = self.build(backend, batch, dtype)
+        obs = y[0].clone()
+        obs.view(-1)[:2] = torch.finfo(dtype).max  # finite, their sum is not
+        f.update(obs, z[0])  # no error; the runs it breaks are flagged in ok, not raised
+        assert f.ok.shape == tuple(batch)
+
     def test_bad_prior_raises(self, backend, batch, dtype):
         f, _, _ = self.build(backend, batch, dtype)
         not_pd = -torch.eye(D, dtype=dtype)
