@@ -14,6 +14,7 @@ import torch
 
 from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky
+from ._workspace import Workspace
 from .base import Filter, temper
 from .errors import InferenceInputError
 from .models import has_quadratic_likelihood
@@ -216,6 +217,7 @@ class ParticleFilter(Filter):
         #: tempering stages used by each run in the last update, `(*batch,)` int64.
         self.last_stages = None
         self._pending_stages = None
+        self._scratch = Workspace()  # the step's cloud-sized temporaries, kept between updates
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
 
     def _commit_step(self, observation, context, mask) -> None:
@@ -244,12 +246,23 @@ class ParticleFilter(Filter):
         noise = torch.randn(*shape, generator=self.generator, dtype=torch.float32)
         return noise.to(self.device) @ tril.to(torch.float32).transpose(-1, -2)
 
+    def _drift_noise_into_scratch(self, tril: torch.Tensor, shape) -> torch.Tensor:
+        """:meth:`_correlated_noise` `(*shape)` (the same draws and numbers) in the filter's
+        scratch buffers: only for a perturbation added at once (it is overwritten next time).
+        CPU only: elsewhere the draws are made on the CPU and moved, as before."""
+        if self.device.type != "cpu" or tril.dim() != 3 or len(shape) != 3:
+            return self._correlated_noise(tril, *shape)
+        noise = torch.randn(shape, generator=self.generator, dtype=torch.float32,
+                            out=self._scratch.take("drift normals", shape, torch.float32))
+        return torch.matmul(noise, tril.to(torch.float32).transpose(-1, -2),
+                            out=self._scratch.take("drift noise", shape, torch.float32))
+
     def _add_drift_noise(self, particles, tril, in_place: bool) -> torch.Tensor:
         """``particles + L e`` `(*b, P, d)` in the filter's dtype, e standard normal (drawn as
         :meth:`_correlated_noise`), the float32 perturbation promoted by the add; written into
         ``particles`` where ``in_place`` (one cloud-sized temporary fewer: each costs its page
         faults, more than the pass that fills it)."""
-        noise = self._correlated_noise(tril, *particles.shape)
+        noise = self._drift_noise_into_scratch(tril, particles.shape)
         return particles.add_(noise) if in_place else particles + noise
 
     def _initial_state(self, mean, cov):

@@ -21,6 +21,7 @@ import torch
 
 from ._checks import int_at_least, number_in
 from ._registry import Registry
+from ._workspace import Workspace
 from .errors import InferenceInputError
 
 __all__ = ["ConditionalRandomWalkMH", "ExactGaussianMH", "GaussianTarget", "LiuWest", "Move",
@@ -113,10 +114,20 @@ class ExactGaussianMH(Move):
         grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
         forms = torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
 
+        # The cloud-sized temporaries live in scratch buffers kept between calls (on the CPU):
+        # a fresh one costs its page faults, more than its pass (inference/_workspace.py).
+        # None of them leaves this call; the result is a fresh tensor.
+        cpu = particles.device.type == "cpu"
+        scratch = self._workspace() if cpu else None
+
+        def take(tag, shape, dtype):
+            return None if scratch is None else scratch.take(tag, shape, dtype)
+
         def log_ratio(z):  # log pi(mean + L z) - log q(mean + L z) + const, float64 (*b, P)
-            product = z @ forms
-            quad = (product[..., :d] * z).sum(-1)
-            return (product[..., d] - 0.5 * quad).to(torch.float64)
+            product = torch.matmul(z, forms, out=take("product", (*z.shape[:-1], d + 1),
+                                                      torch.float32))
+            quad = torch.mul(product[..., :d], z, out=take("quad", z.shape, torch.float32))
+            return (product[..., d] - 0.5 * quad.sum(-1)).to(torch.float64)
 
         # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
         # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
@@ -127,24 +138,44 @@ class ExactGaussianMH(Move):
         def flat(x, rows):  # (*b, rows, d) -> (prod(b), rows, d), broadcasting b
             return x.expand(*batch, rows, x.shape[-1]).reshape(-1, rows, x.shape[-1])
 
+        runs = math.prod(batch)
         shift = -(mean.unsqueeze(-2) @ inv_tril_t)  # (*b, 1, d)
-        current = torch.baddbmm(flat(shift, 1), flat(particles, num), flat(inv_tril_t, d))
-        current = current.to(torch.float32).reshape(*batch, num, d)
+        wide = take("float64 cloud", (runs, num, d), particles.dtype)
+        current = torch.baddbmm(flat(shift, 1), flat(particles, num), flat(inv_tril_t, d),
+                                out=wide)
+        narrow = take("current", (*batch, num, d), torch.float32)
+        current = current.to(torch.float32).reshape(*batch, num, d) if narrow is None else \
+            narrow.copy_(current.reshape(*batch, num, d))
         current_log_ratio = log_ratio(current)
         moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
         for _ in range(self.steps):
-            noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
-            noise = noise.to(particles.device)
+            if cpu:
+                noise = torch.randn((*batch, num, d), generator=generator, dtype=torch.float32,
+                                    out=take("normals", (*batch, num, d), torch.float32))
+            else:
+                noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
+                noise = noise.to(particles.device)
             proposal_log_ratio = log_ratio(noise)
             uniform = torch.rand(*batch, num, generator=generator, dtype=torch.float64)
             accept = uniform.to(particles.device).log() < proposal_log_ratio - current_log_ratio
             torch.where(accept[..., None], noise, current, out=current)
             current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
             moved = moved | accept
-        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1),
-                                 flat(current.to(particles.dtype), num), flat(tril_t, d))
+        if wide is not None:  # the whitened float64 cloud is dead: its buffer takes L z's input
+            wide = wide.view(*batch, num, d).copy_(current)
+        else:
+            wide = current.to(particles.dtype)
+        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1), flat(wide, num), flat(tril_t, d))
         proposal = proposal.reshape(*batch, num, d)
         return torch.where(moved[..., None], proposal, particles, out=proposal)
+
+    def _workspace(self) -> Workspace:
+        """This move's scratch buffers (made on first use: a move built by an earlier version
+        and unpickled has none)."""
+        scratch = getattr(self, "_scratch", None)
+        if scratch is None:
+            scratch = self._scratch = Workspace()
+        return scratch
 
 
 class LiuWest(Move):

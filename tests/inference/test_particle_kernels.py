@@ -245,3 +245,53 @@ def test_an_update_never_writes_into_a_cloud_the_caller_holds(drift):
     for tensors in held:
         for key, (value, copy) in tensors.items():
             assert torch.equal(value, copy), key
+
+
+@pytest.mark.parametrize("drift", ["robbins-monro", "random-walk"])
+def test_scratch_buffers_kept_between_updates_change_no_number(drift):
+    """The step's temporaries live in buffers kept from one update to the next: a filter that
+    keeps them and one whose buffers are dropped before every update (each temporary fresh,
+    as before they were kept) give bit-identical clouds, weights and statistics. Seeded,
+    4 runs x 400 particles, 15 updates (resample-move steps among them)."""
+    d, k, runs = 3, 2, 4
+    model, contexts, observations = _linear_model_k(d, k)
+
+    def make():
+        omega = inf.RobbinsMonroDrift(1e-3 * torch.eye(d, dtype=torch.float64)) \
+            if drift == "robbins-monro" else inf.RandomWalkDrift(
+                1e-3 * torch.eye(d, dtype=torch.float64))
+        return inf.ParticleFilter(model, torch.zeros(d, dtype=torch.float64),
+                                  torch.eye(d, dtype=torch.float64), omega, (runs,),
+                                  num_particles=400, seed=3)
+
+    kept, fresh = make(), make()
+    for step in range(15):
+        y, z = observations[0].expand(runs, k) + 0.1 * step, contexts[0].expand(runs, -1)
+        fresh._scratch.clear()
+        fresh.move._workspace().clear()
+        kept.update(y, z)
+        fresh.update(y, z)
+    assert int(kept.resample_count.sum()) > 0
+    assert kept._scratch._buffers and kept.move._workspace()._buffers  # they were used
+    for key, value in kept._state.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, fresh._state[key]), key
+
+
+def test_a_workspace_reuses_its_buffer_grows_it_and_is_never_saved():
+    import copy
+    import pickle
+
+    from bcr_torch.inference._workspace import Workspace
+
+    w = Workspace()
+    a = w.take("x", (2, 3), torch.float32)
+    b = w.take("x", (3,), torch.float32)  # smaller: the same memory
+    assert a.shape == (2, 3) and b.shape == (3,) and b.data_ptr() == a.data_ptr()
+    c = w.take("x", (4, 4), torch.float32)  # larger: a new buffer
+    assert c.shape == (4, 4) and c.is_contiguous()
+    assert w.take("x", (2,), torch.float64).dtype == torch.float64  # another dtype: new
+    assert w.take("y", (2,), torch.float64).data_ptr() != w.take("x", (2,), torch.float64) \
+        .data_ptr()
+    assert not pickle.loads(pickle.dumps(w))._buffers
+    assert not copy.deepcopy(w)._buffers
