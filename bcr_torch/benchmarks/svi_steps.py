@@ -60,9 +60,14 @@ def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int,
                                       **options)
                 best = result[setting]["ms"].get(case, math.inf)
                 result[setting]["ms"][case] = min(best, ms)
-                result[setting]["error"][case] = float(_error_per_run(f, reference).mean())
+                per_run = _error_per_run(f, reference)
+                result[setting]["error"][case] = float(per_run.mean())
+                if case == "direct":  # the options' own seed: one of the paired seeds
+                    result[setting]["direct_runs"][SVIOptions.seed] = per_run
     for setting in SETTINGS:
         for seed in SEEDS:
+            if seed in result[setting]["direct_runs"]:
+                continue  # measured above, with the same seed and data
             f, _ = problems._run("svi", *direct, num_steps=setting[0], elbo_draws=setting[1],
                                  seed=seed)
             result[setting]["direct_runs"][seed] = _error_per_run(f, direct_ref)
