@@ -381,34 +381,41 @@ class ParticleFilter(Filter):
         else:
             resampled = torch.zeros(batch, dtype=torch.int64, device=self.device)
         tempered = remaining > 0
-        if drift_cov is not None and bool(tempered.any()):
-            tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
-            drifted = self._add_drift_noise(particles, tril, in_place=False)
-            particles = torch.where(tempered[..., None, None], drifted, particles)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         resamples = resampled
-        for stage in range(self.max_stages):
-            if not bool((remaining > 0).any()):
-                break
-            log_lik = self._log_likelihood(observation, particles, context)
-            log_lik = torch.where(torch.isnan(log_lik), -math.inf, log_lik)
-            active = remaining > 0
-            if self.tempering and stage + 1 < self.max_stages:
-                power = _increment_active(log_weights, log_lik, remaining, active, threshold)
-            else:
-                power = remaining
-            step_log_w = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
-            log_weights = torch.where(active[..., None], step_log_w, log_weights)
-            remaining = torch.where(power >= remaining, 0.0, remaining - power)
-            stages = stages + active.to(torch.int64)
-            ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
-            resample = active & ((remaining > 0) | (ess < threshold))
-            if bool(resample.any()):
-                resamples = resamples + resample.to(torch.int64)
-                particles, log_weights = self._resample_move_subset(
-                    particles, log_weights, resample, target, 1.0 - remaining,
-                    owned=particles is not state["particles"],
-                )
+        if bool(tempered.all()):
+            if drift_cov is not None:
+                tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
+                particles = self._add_drift_noise(particles, tril, in_place=False)
+            particles, log_weights, stages, extra = self._tempered_stages(
+                particles, log_weights, observation, context, target, threshold,
+                owned=particles is not state["particles"])
+            resamples = resamples + extra
+        elif bool(tempered.any()):
+            # Only the runs the adapted step left (often one or two late in a run) are
+            # tempered: the stages' passes over the cloud are made for them alone.
+            rows = tempered.reshape(-1).nonzero().squeeze(-1)
+
+            def pick(x):  # the tempered runs of `(*batch, ...)`, flattened: `(rows, ...)`
+                return x.reshape(-1, *x.shape[len(batch):])[rows]
+
+            sub = pick(particles)  # a fresh copy, written in place below
+            if drift_cov is not None:
+                tril = robust_cholesky(pick(drift_cov.expand(*batch, d, d)), kernel=self.kernel)
+                sub = self._add_drift_noise(sub, tril, in_place=True)
+            sub_target = None if target is None else target.rows(rows, len(batch))
+            sub, sub_log_w, sub_stages, extra = self._tempered_stages(
+                sub, pick(log_weights), pick(observation), pick(context), sub_target,
+                threshold, owned=True, rows=rows)
+            owned = particles is not state["particles"]
+            flat = particles.reshape(-1, num, d)
+            particles = (flat.index_copy_ if owned else flat.index_copy)(0, rows, sub).reshape(
+                particles.shape)
+            log_weights = log_weights.reshape(-1, num).index_copy(0, rows, sub_log_w).reshape(
+                log_weights.shape)
+            stages = stages.reshape(-1).index_copy(0, rows, sub_stages).reshape(batch)
+            resamples = resamples + torch.zeros_like(stages).reshape(-1).index_copy(
+                0, rows, extra).reshape(batch)
         self._pending_stages = stages  # reported once the update is committed
         if self.tempering and self.max_stages > 1:
             # A run that needed every stage took an observation far outside what its cloud
@@ -439,6 +446,42 @@ class ParticleFilter(Filter):
             shift = (_weighted_mean(particles, log_weights.exp())
                      - _weighted_mean(state["particles"], state["log_weights"].exp()))
         return new_state, shift
+
+    def _tempered_stages(self, particles, log_weights, observation, context, target,
+                         threshold, owned, rows=None):
+        """The tempered resample-move step from the whole likelihood still to apply, for the
+        runs given (all of them, or the flattened runs ``rows``): stages of powers chosen so
+        that ESS after each is ``threshold``, each followed by systematic resampling and
+        :attr:`move` where needed. ``owned``: ``particles`` is this step's own temporary.
+
+        Returns ``(particles (*b, P, d), log_weights (*b, P), stages (*b,), resamples (*b,))``.
+        """
+        batch = particles.shape[:-2]
+        remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
+        stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        resamples = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        for stage in range(self.max_stages):
+            if not bool((remaining > 0).any()):
+                break
+            log_lik = self._log_likelihood(observation, particles, context, rows)
+            log_lik = torch.where(torch.isnan(log_lik), -math.inf, log_lik)
+            active = remaining > 0
+            if self.tempering and stage + 1 < self.max_stages:
+                power = _increment_active(log_weights, log_lik, remaining, active, threshold)
+            else:
+                power = remaining
+            step_log_w = torch.log_softmax(log_weights + power.unsqueeze(-1) * log_lik, dim=-1)
+            log_weights = torch.where(active[..., None], step_log_w, log_weights)
+            remaining = torch.where(power >= remaining, 0.0, remaining - power)
+            stages = stages + active.to(torch.int64)
+            ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_weights, dim=-1))
+            resample = active & ((remaining > 0) | (ess < threshold))
+            if bool(resample.any()):
+                resamples = resamples + resample.to(torch.int64)
+                particles, log_weights = self._resample_move_subset(
+                    particles, log_weights, resample, target, 1.0 - remaining, owned=owned)
+                owned = True
+        return particles, log_weights, stages, resamples
 
     def _locally_optimal(self, particles, log_weights, observation, context, drift_cov, target,
                          threshold, cloud_shift=True):
@@ -479,6 +522,7 @@ class ParticleFilter(Filter):
         ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
         adapted = ess >= self.ess_floor * threshold
         resample = adapted & (ess < threshold)
+        unchanged = particles  # the input cloud, before any resampling
         if bool(resample.any()):
             flat_index = self._ancestor_rows(log_w, resample)
             particles = particles.reshape(-1, d).index_select(0, flat_index).reshape(
@@ -488,12 +532,10 @@ class ParticleFilter(Filter):
         r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
         # Each cloud-sized temporary costs a pass plus its page faults, more than the
         # arithmetic: the drift is added in place where the cloud is already a fresh copy
-        # (resampled), and the gain's correction accumulates in place (baddbmm).
+        # (resampled), and the gain's correction accumulates in place (baddbmm). The runs left
+        # to the tempered step get their particles back from ``unchanged`` at the end.
         fresh = bool(resample.any())
-        # The resampled cloud may be overwritten unless a run left to the tempered step needs
-        # its particles back unchanged.
-        perturbed = self._add_drift_noise(particles, omega_tril,
-                                          in_place=fresh and bool(adapted.all()))
+        perturbed = self._add_drift_noise(particles, omega_tril, in_place=fresh)
         v = self._correlated_noise(r_tril, *batch, num, k)
         innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
         moved = perturbed.reshape(-1, num, d).baddbmm_(
@@ -511,11 +553,14 @@ class ParticleFilter(Filter):
                             target.rows(rows, len(batch)),
                             power, self.generator)
             moved = (sub if every else flat.index_copy_(0, rows, sub)).reshape(moved.shape)
-        if bool(adapted.all()):  # the usual late update: no copies
-            return moved, log_w, adapted, resample.to(torch.int64), shift
-        particles = torch.where(adapted[..., None, None], moved, particles)
-        log_weights = torch.where(adapted[..., None], log_w, log_weights)
-        return particles, log_weights, adapted, resample.to(torch.int64), shift
+        if not bool(adapted.all()):
+            # ``moved`` is this step's own tensor: the few runs left to the tempered step are
+            # copied back into it (a where over the whole cloud cost ~10 ms a late update).
+            rows = (~adapted).reshape(-1).nonzero().squeeze(-1)
+            flat = moved.reshape(-1, num, d)
+            flat.index_copy_(0, rows, unchanged.reshape(-1, num, d).index_select(0, rows))
+            log_w = torch.where(adapted[..., None], log_w, log_weights)
+        return moved, log_w, adapted, resample.to(torch.int64), shift
 
     def _linearized(self, particles, log_weights, observation, context, drift_cov, target,
                     threshold, cloud_shift=True):

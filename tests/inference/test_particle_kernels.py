@@ -295,3 +295,37 @@ def test_a_workspace_reuses_its_buffer_grows_it_and_is_never_saved():
         .data_ptr()
     assert not pickle.loads(pickle.dumps(w))._buffers
     assert not copy.deepcopy(w)._buffers
+
+
+def test_an_update_that_tempers_one_run_and_adapts_the_others_matches_kalman():
+    """One run's observation is 100 noise sds off (its adapted step would leave too few
+    particles, so it alone is tempered, on its own sub-batch, from the cloud it had), the
+    others take the adapted step in the same update: every run's posterior mean and sds
+    match the exact (Kalman) ones, and the cloud the caller held before the update is
+    unchanged. Seeded, 4 runs x 2000 particles, 30 updates; measured errors 0.016-0.022
+    posterior sd (7.3 for the outlier's run when it is tempered from its adapted cloud
+    instead), tolerance 0.1; sd ratios 0.98-1.006."""
+    from tests.inference.helpers import random_linear_problem
+
+    d, k, runs = 4, 1, 4
+    model, z, y = random_linear_problem(d, k, 30, (runs,), seed=7, noise=0.5)
+    eye, zero = torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)
+    pf = inf.ParticleFilter(model, zero, eye, inf.RandomWalkDrift(1e-2 * eye), (runs,),
+                            num_particles=2000, seed=2)
+    exact = inf.KalmanFilter(model, zero, eye, inf.RandomWalkDrift(1e-2 * eye), (runs,))
+    for t in range(29):
+        pf.update(y[t], z[t])
+        exact.update(y[t], z[t])
+    held, copy = pf.particles, pf.particles.clone()
+    outlier = y[29].clone()
+    outlier[1] += 50.0
+    pf.update(outlier, z[29])
+    exact.update(outlier, z[29])
+    assert pf.ok.all()
+    assert int(pf.last_stages[1]) > 1 and pf.last_stages[[0, 2, 3]].tolist() == [0, 0, 0]
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    error = ((pf.mean - exact.mean).abs() / sd).mean(-1)
+    assert bool((error < 0.1).all()), error
+    ratio = (pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd).mean(-1)
+    assert bool(((ratio > 0.9) & (ratio < 1.1)).all()), ratio
+    assert torch.equal(held, copy)
