@@ -60,14 +60,18 @@ def _weighted_mean(particles: torch.Tensor, weights: torch.Tensor) -> torch.Tens
 
 
 def _weighted_moments(
-    particles: torch.Tensor, weights: torch.Tensor
+    particles: torch.Tensor, weights: torch.Tensor, scratch: Workspace | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean `(*b, d)` and covariance `(*b, d, d)` of particles `(*b, P, d)`, weights `(*b, P)`."""
+    """Mean `(*b, d)` and covariance `(*b, d, d)` of particles `(*b, P, d)`, weights `(*b, P)`;
+    ``scratch`` (CPU) holds the cloud-sized temporary."""
     w = weights.to(particles.dtype)
     mean = torch.einsum("...p,...pd->...d", w, particles)
     # One pass and one cloud-sized temporary: sqrt(w) (x - mean), then its Gram matrix
     # (a fresh 19 MB tensor per pass costs more in page faults than the pass itself).
-    scaled = (particles - mean.unsqueeze(-2)).mul_(w.sqrt().unsqueeze(-1))
+    out = None
+    if scratch is not None and particles.device.type == "cpu":
+        out = scratch.take("centred cloud", particles.shape, particles.dtype)
+    scaled = torch.sub(particles, mean.unsqueeze(-2), out=out).mul_(w.sqrt().unsqueeze(-1))
     cov = scaled.transpose(-1, -2) @ scaled
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
@@ -259,10 +263,15 @@ class ParticleFilter(Filter):
 
     def _add_drift_noise(self, particles, tril, in_place: bool) -> torch.Tensor:
         """``particles + L e`` `(*b, P, d)` in the filter's dtype, e standard normal (drawn as
-        :meth:`_correlated_noise`), the float32 perturbation promoted by the add; written into
+        :meth:`_correlated_noise`), the float32 perturbation widened exactly; written into
         ``particles`` where ``in_place`` (one cloud-sized temporary fewer: each costs its page
         faults, more than the pass that fills it)."""
         noise = self._drift_noise_into_scratch(tril, particles.shape)
+        if noise.dtype != particles.dtype and noise.device.type == "cpu":
+            # A mixed-dtype add widens its float32 operand into a fresh cloud-sized tensor
+            # (torch's type promotion); widened into a kept buffer instead, the same numbers.
+            noise = self._scratch.take("drift noise, widened", noise.shape,
+                                       particles.dtype).copy_(noise)
         return particles.add_(noise) if in_place else particles + noise
 
     def _initial_state(self, mean, cov):
@@ -545,13 +554,18 @@ class ParticleFilter(Filter):
             rows = resample.reshape(-1).nonzero().squeeze(-1)
             every = bool(resample.all())
             flat = moved.reshape(-1, num, d)
-            sub = flat if every else flat[rows]
+            if every:
+                sub = flat
+            else:  # the move's input only (its result is copied back at once): a kept buffer
+                out = None if flat.device.type != "cpu" else self._scratch.take(
+                    "resampled runs", (len(rows), num, d), flat.dtype)
+                sub = torch.index_select(flat, 0, rows, out=out)
             mean, cov = _weighted_moments(sub, torch.full(sub.shape[:-1], 1.0 / num,
-                                                          dtype=torch.float64))
+                                                          dtype=torch.float64), self._scratch)
             power = torch.ones(rows.shape, dtype=torch.float64, device=self.device)
             sub = self.move(sub, mean, robust_cholesky(cov, kernel=self.kernel),
-                            target.rows(rows, len(batch)),
-                            power, self.generator)
+                            target.rows(rows, len(batch)), power, self.generator,
+                            **self._move_out(sub))
             moved = (sub if every else flat.index_copy_(0, rows, sub)).reshape(moved.shape)
         if not bool(adapted.all()):
             # ``moved`` is this step's own tensor: the few runs left to the tempered step are
@@ -654,6 +668,11 @@ class ParticleFilter(Filter):
         offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
         return (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
 
+    def _move_out(self, particles) -> dict:
+        """``{"out": particles}`` for a move that writes its result into the step's own copy
+        (:attr:`Move.writes_out`), else no argument."""
+        return {"out": particles} if getattr(self.move, "writes_out", False) else {}
+
     def _resample_move_subset(self, particles, log_weights, resample, target, power,
                               owned=False):
         """:meth:`_resample_move` computed only on the runs that resample (often a few);
@@ -683,9 +702,9 @@ class ParticleFilter(Filter):
         offsets = torch.arange(0, ancestors.numel(), num, device=ancestors.device)
         flat_index = (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
         chosen = particles.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
-        mean, cov = _weighted_moments(particles, weights)
+        mean, cov = _weighted_moments(particles, weights, self._scratch)
         chosen = self.move(chosen, mean, robust_cholesky(cov, kernel=self.kernel), target, power,
-                           self.generator)
+                           self.generator, **self._move_out(chosen))
         return chosen, torch.full_like(log_weights, -math.log(num))
 
     def _sample(self, generator, sample_shape, temperature=1.0):

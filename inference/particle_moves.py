@@ -72,10 +72,13 @@ class Move:
         power: `(*b,)` the tempering power reached.
         generator: the filter's random stream.
 
-    Returns the moved particles `(*b, P, d)`.
+    Returns the moved particles `(*b, P, d)`. A move whose ``writes_out`` is True also takes
+    ``out=``, a tensor like ``particles`` (``particles`` itself, when the filter owns it) to
+    write its result into: the filter then allocates no fresh cloud for it.
     """
 
     needs_target = False
+    writes_out = False
     name = "move"
 
     def __call__(self, particles, mean, tril, target, power, generator):
@@ -95,6 +98,7 @@ class ExactGaussianMH(Move):
     """
 
     needs_target = True
+    writes_out = True
     name = "exact-mh"
 
     def __init__(self, steps: int = 2):
@@ -103,7 +107,7 @@ class ExactGaussianMH(Move):
     def __repr__(self):
         return f"ExactGaussianMH(steps={self.steps})"
 
-    def __call__(self, particles, mean, tril, target, power, generator):
+    def __call__(self, particles, mean, tril, target, power, generator, out=None):
         prec, lin = target.at(power)
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         tril_t = tril.transpose(-1, -2)
@@ -165,9 +169,13 @@ class ExactGaussianMH(Move):
             wide = wide.view(*batch, num, d).copy_(current)
         else:
             wide = current.to(particles.dtype)
-        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1), flat(wide, num), flat(tril_t, d))
+        # mean + L z: a kept buffer where the result goes to ``out`` (then it never leaves).
+        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1), flat(wide, num), flat(tril_t, d),
+                                 out=None if scratch is None or out is None else
+                                 take("proposal", (runs, num, d), particles.dtype))
         proposal = proposal.reshape(*batch, num, d)
-        return torch.where(moved[..., None], proposal, particles, out=proposal)
+        return torch.where(moved[..., None], proposal, particles,
+                           out=proposal if out is None else out)
 
     def _workspace(self) -> Workspace:
         """This move's scratch buffers (made on first use: a move built by an earlier version

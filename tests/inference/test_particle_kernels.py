@@ -92,6 +92,31 @@ def test_mh_move_leaves_a_gaussian_target_invariant():
     assert torch.allclose(torch.cov(flat.T), cov, rtol=0.03, atol=0.03 * float(sd.max() ** 2))
 
 
+def test_the_mh_move_writes_into_out_the_numbers_it_returns_otherwise():
+    """``out=`` (the filter passes its own resampled copy, the input itself) changes where the
+    result goes, not what it is: the same draws give bit-identical particles, written into
+    the input, and no cloud-sized tensor of the caller's is left changed without ``out``."""
+    d, runs, num = 5, 7, 300
+    gen = torch.Generator().manual_seed(9)
+    root = torch.randn(d, d, generator=gen, dtype=torch.float64)
+    prec = root @ root.T + torch.eye(d, dtype=torch.float64)
+    zeros = torch.zeros(runs, d, dtype=torch.float64)
+    target = inf.GaussianTarget(prec.expand(runs, d, d), torch.ones(runs, d, dtype=torch.float64),
+                                torch.zeros(runs, d, d, dtype=torch.float64), zeros)
+    cloud = torch.randn(runs, num, d, generator=gen, dtype=torch.float64)
+    tril = torch.eye(d, dtype=torch.float64).expand(runs, d, d)
+    power = torch.ones(runs, dtype=torch.float64)
+    move = inf.ExactGaussianMH(2)
+    assert move.writes_out and not inf.LiuWest().writes_out
+    given = cloud.clone()
+    plain = move(given, zeros, tril, target, power, torch.Generator().manual_seed(3))
+    assert torch.equal(given, cloud) and plain is not given  # without out: input untouched
+    into = cloud.clone()
+    written = move(into, zeros, tril, target, power, torch.Generator().manual_seed(3), out=into)
+    assert written is into and torch.equal(into, plain)
+    assert bool((plain != cloud).any(-1).float().mean() > 0.3)  # it did move particles
+
+
 def _linear_model(d):
     from tests.inference.helpers import random_linear_problem
 
