@@ -312,6 +312,7 @@ def _main(quick: bool, threads: str) -> None:
         ("svi", {}),
         ("ngvi", {"num_steps": 1}),
     ], drift=_robbins_monro)
+    pf_late = _pf_late_and_floor(drift_data, pf_runs, particles, rounds)
     problem_data = _direct_data(direct_steps, gen)
     reference, ess = _importance_reference(*problem_data, ref_draws)
     measure("direct (d=10)", problem_data, reference, [
@@ -347,13 +348,55 @@ def _main(quick: bool, threads: str) -> None:
     )
     for problem, name, ms, runs, error, ratio in rows:
         print(f"{problem:<21} {name:<7} {ms:>10.3f} {runs:>5} {error:>11.3g} {ratio:>9.3f}")
+    late_ms, floor, resampled, (first, last) = pf_late
+    print(f"pf, RM drift, late updates ({first}-{last}: the adapted step; the occasional "
+          f"tempered run among them): {late_ms:.1f} ms per update; its floor "
+          f"{floor['total']:.1f} ms (random numbers {floor['random numbers']:.1f}, matrix "
+          f"products {floor['matrix products']:.1f}, one pass over the cloud "
+          f"{floor['one pass']:.1f}; {resampled} of {RUNS} runs resampled on average, each "
+          "part timed alone through torch at the update's shapes, best of rounds): "
+          f"{late_ms / floor['total']:.2f}x")
     print(f"\nBCR on the point mass (Robbins-Monro drift), {loop_runs} runs x {loop_steps} "
           "steps, gain error over the summary window:")
     for name, (gain, seconds) in loop.items():
         ratio = gain / loop["kalman"][0]
         print(f"  {name:<7} {gain:8.3f}   ({seconds:.0f} s)   / kalman {ratio:.2f}x")
-    _print_targets(rows, loop)
+    _print_targets(rows, loop, late_ms / floor["total"])
     print(f"total {time.perf_counter() - start:.1f} s")
+
+
+def _pf_late_and_floor(drift_data, runs: int, particles: int, rounds: int, late_from: int = 20):
+    """The PF's late RM-drift updates (from ``late_from``, the adapted step) beside their floor
+    (:func:`~bcr_torch.benchmarks.pf_floor.late_update_floor` at the resampling rate the run
+    had), in interleaved rounds, the best of each kept; times scaled to RUNS runs.
+
+    Returns ``(late ms, floor parts in ms, runs resampled per late update, (first, last))``.
+    """
+    from bcr_torch.benchmarks.pf_floor import late_update_floor
+
+    model, prior_mean, prior_cov, (contexts, observations) = drift_data
+    late_from = min(late_from, len(contexts) // 2)
+    best_late, best_floor, resampled = math.inf, None, 0
+    for _ in range(rounds):
+        f = inf.make_filter("pf", model, prior_mean, prior_cov, drift=_robbins_monro(),
+                            batch_shape=(runs,), num_particles=particles)
+        elapsed, count, before = 0.0, 0, None
+        for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
+            if t == late_from:
+                before = f.resample_count.clone()
+            begin = time.perf_counter()
+            f.update(y[:runs], z[:runs])
+            if t >= late_from:
+                elapsed += time.perf_counter() - begin
+                count += 1
+        resampled = round(float((f.resample_count - before).sum()) / count)
+        best_late = min(best_late, 1e3 * elapsed / count * RUNS / runs)
+        d, k = prior_mean.shape[-1], observations[0].shape[-1]
+        floor = late_update_floor(runs, particles, d, k, resampled, f.move.steps)
+        floor = {part: ms * RUNS / runs for part, ms in floor.items()}
+        if best_floor is None or floor["total"] < best_floor["total"]:
+            best_floor = floor
+    return best_late, best_floor, round(resampled * RUNS / runs), (late_from, len(contexts) - 1)
 
 
 def _kalman_backend() -> str:
@@ -365,7 +408,7 @@ def _kalman_backend() -> str:
     return "pure-torch step"
 
 
-def _print_targets(rows, loop) -> None:
+def _print_targets(rows, loop, pf_over_floor: float) -> None:
     """The issue's targets beside what this run measured."""
     got = {(problem, name): (ms, error, ratio) for problem, name, ms, _, error, ratio in rows}
     drift_pf = got["point mass, RM drift", "pf"]
@@ -375,6 +418,8 @@ def _print_targets(rows, loop) -> None:
          "<= 0.3", kalman <= 0.3),
         ("PF, point mass, RM drift, ms per update", f"{drift_pf[0]:.0f}", "<= 100 (aim 50)",
          drift_pf[0] <= 100),
+        ("PF late update over its floor, RM drift", f"{pf_over_floor:.2f}x", "<= 2x",
+         pf_over_floor <= 2),
         ("PF error vs exact (sd) / sd ratio, RM drift", f"{drift_pf[1]:.3f} / {drift_pf[2]:.3f}",
          "<= 0.05 / 0.9-1.1", drift_pf[1] <= 0.05 and 0.9 <= drift_pf[2] <= 1.1),
         ("BCR gain error pf / kalman", f"{loop['pf'][0] / loop['kalman'][0]:.2f}x", "<= 1.2x",
