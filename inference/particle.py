@@ -244,7 +244,7 @@ class ParticleFilter(Filter):
     def _correlated_noise(self, tril: torch.Tensor, *shape: int) -> torch.Tensor:
         """Draws ``L e`` `(*shape, d)`, e standard normal, for the factor ``tril`` `(*b, d, d)`
         or `(d, d)`: made and returned in float32 (the normals and their product with the
-        factor); adding it to the float64 cloud promotes it exactly, without a float64 copy.
+        factor); :meth:`_add_drift_noise` widens it exactly into a kept float64 buffer.
         These perturbations need no more bits (docs/inference.md: the accuracy is unchanged),
         and the product is the largest matrix product of a step, a full pass over the cloud."""
         noise = torch.randn(*shape, generator=self.generator, dtype=torch.float32)
@@ -330,12 +330,17 @@ class ParticleFilter(Filter):
         self.generator.set_state(extra["generator_state"])
 
     # ------------------------------------------------------------------ algorithm
+    def _closed_form_likelihood(self) -> bool:
+        """Whether :meth:`_log_likelihood` is the closed-form Gaussian one (the model keeps
+        the default ``observe``), which takes a subset of the runs by ``rows``."""
+        from .models import ObservationModel
+
+        return type(self.model).observe is ObservationModel.observe
+
     def _log_likelihood(self, observation, particles, context, rows=None):
         """log p(y | theta) up to a constant, `(*b, P)` float64, closed form if Gaussian;
         ``rows`` picks the flattened runs whose noise factors apply (a subset of the runs)."""
-        from .models import ObservationModel
-
-        if type(self.model).observe is not ObservationModel.observe:
+        if not self._closed_form_likelihood():
             return self.model.log_likelihood(observation, particles, context).to(torch.float64)
         residual = observation.unsqueeze(-2) - self.model.predict(particles, context)
         inv_tril = self._noise_inverse_tril()
@@ -400,9 +405,21 @@ class ParticleFilter(Filter):
                 particles, log_weights, observation, context, target, threshold,
                 owned=particles is not state["particles"])
             resamples = resamples + extra
+        elif bool(tempered.any()) and not self._closed_form_likelihood():
+            # A model with its own likelihood may hold per-run parameters that a sub-batch of
+            # runs would not match: its stages run over the whole batch, the adapted runs idle.
+            if drift_cov is not None:
+                tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
+                drifted = self._add_drift_noise(particles, tril, in_place=False)
+                particles = torch.where(tempered[..., None, None], drifted, particles)
+            particles, log_weights, stages, extra = self._tempered_stages(
+                particles, log_weights, observation, context, target, threshold,
+                owned=particles is not state["particles"], remaining=remaining)
+            resamples = resamples + extra
         elif bool(tempered.any()):
             # Only the runs the adapted step left (often one or two late in a run) are
-            # tempered: the stages' passes over the cloud are made for them alone.
+            # tempered: the stages' passes over the cloud are made for them alone (the
+            # closed-form likelihood picks their noise factors by ``rows``).
             rows = tempered.reshape(-1).nonzero().squeeze(-1)
 
             def pick(x):  # the tempered runs of `(*batch, ...)`, flattened: `(rows, ...)`
@@ -457,16 +474,18 @@ class ParticleFilter(Filter):
         return new_state, shift
 
     def _tempered_stages(self, particles, log_weights, observation, context, target,
-                         threshold, owned, rows=None):
-        """The tempered resample-move step from the whole likelihood still to apply, for the
-        runs given (all of them, or the flattened runs ``rows``): stages of powers chosen so
-        that ESS after each is ``threshold``, each followed by systematic resampling and
-        :attr:`move` where needed. ``owned``: ``particles`` is this step's own temporary.
+                         threshold, owned, rows=None, remaining=None):
+        """The tempered resample-move step for the runs given (all of them, or the flattened
+        runs ``rows``) from the power of the likelihood still to apply, ``remaining`` `(*b,)`
+        (1 where None; a run at 0 is left as it is): stages of powers chosen so that ESS after
+        each is ``threshold``, each followed by systematic resampling and :attr:`move` where
+        needed. ``owned``: ``particles`` is this step's own temporary.
 
         Returns ``(particles (*b, P, d), log_weights (*b, P), stages (*b,), resamples (*b,))``.
         """
         batch = particles.shape[:-2]
-        remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
+        if remaining is None:
+            remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         resamples = torch.zeros(batch, dtype=torch.int64, device=self.device)
         for stage in range(self.max_stages):
@@ -669,9 +688,12 @@ class ParticleFilter(Filter):
         return (ancestors.reshape(-1, num) + offsets.unsqueeze(-1)).reshape(-1)
 
     def _move_out(self, particles) -> dict:
-        """``{"out": particles}`` for a move that writes its result into the step's own copy
-        (:attr:`Move.writes_out`), else no argument."""
-        return {"out": particles} if getattr(self.move, "writes_out", False) else {}
+        """``{"out": particles}`` for a move that writes its result into the step's own copy,
+        else no argument: :attr:`Move.writes_out` as declared by the class that defines the
+        move's ``__call__`` (a subclass that overrides it without declaring gets none)."""
+        owner = next((cls for cls in type(self.move).__mro__ if "__call__" in vars(cls)), None)
+        writes = owner is not None and vars(owner).get("writes_out", False)
+        return {"out": particles} if writes else {}
 
     def _resample_move_subset(self, particles, log_weights, resample, target, power,
                               owned=False):

@@ -74,7 +74,9 @@ class Move:
 
     Returns the moved particles `(*b, P, d)`. A move whose ``writes_out`` is True also takes
     ``out=``, a tensor like ``particles`` (``particles`` itself, when the filter owns it) to
-    write its result into: the filter then allocates no fresh cloud for it.
+    write its result into: the filter then allocates no fresh cloud for it. The filter reads
+    ``writes_out`` from the class that defines ``__call__``, so a subclass that overrides
+    ``__call__`` is passed ``out=`` only if it declares ``writes_out = True`` itself.
     """
 
     needs_target = False
@@ -120,7 +122,7 @@ class ExactGaussianMH(Move):
 
         # The cloud-sized temporaries live in scratch buffers kept between calls (on the CPU):
         # a fresh one costs its page faults, more than its pass (inference/_workspace.py).
-        # None of them leaves this call; the result is a fresh tensor.
+        # None of them leaves this call; the result is a fresh tensor, or ``out``.
         cpu = particles.device.type == "cpu"
         scratch = self._workspace() if cpu else None
 

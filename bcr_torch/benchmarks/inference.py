@@ -380,16 +380,17 @@ def _pf_late_and_floor(drift_data, runs: int, particles: int, rounds: int, late_
     for _ in range(rounds):
         f = inf.make_filter("pf", model, prior_mean, prior_cov, drift=_robbins_monro(),
                             batch_shape=(runs,), num_particles=particles)
-        elapsed, count, before = 0.0, 0, None
+        elapsed, count, moved = 0.0, 0, 0
         for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
-            if t == late_from:
-                before = f.resample_count.clone()
+            before = f.resample_count.clone()
             begin = time.perf_counter()
             f.update(y[:runs], z[:runs])
             if t >= late_from:
                 elapsed += time.perf_counter() - begin
                 count += 1
-        resampled = round(float((f.resample_count - before).sum()) / count)
+                # Runs that resampled (a tempered run may resample at several stages: once).
+                moved += int((f.resample_count > before).sum())
+        resampled = round(moved / count)
         best_late = min(best_late, 1e3 * elapsed / count * RUNS / runs)
         d, k = prior_mean.shape[-1], observations[0].shape[-1]
         floor = late_update_floor(runs, particles, d, k, resampled, f.move.steps)

@@ -35,13 +35,15 @@ def late_update_floor(runs: int, num: int, d: int, k: int, resampled: int, mh_st
     un-whitening (float64) and the quadratic forms of the current and proposed points
     (float32, ``mh_steps + 1`` of them). One pass: the float64 cloud copied once.
     """
+    if not 0 <= resampled <= runs:
+        raise ValueError(f"resampled: expected a count of runs in 0..{runs}, got {resampled}")
     gen = torch.Generator().manual_seed(seed)
     f32, f64 = torch.float32, torch.float64
 
     def normal(*shape, dtype=f32):
         return torch.randn(*shape, generator=gen, dtype=dtype)
 
-    cloud, res = normal(runs, num, d, dtype=f64), max(int(resampled), 0)
+    cloud, res = normal(runs, num, d, dtype=f64), int(resampled)
     h_t, gain_t = normal(runs, d, k, dtype=f64), normal(runs, k, d, dtype=f64)
     drift_t, noise_t = normal(runs, d, d), normal(k, k)
     predictions, innovation = torch.empty(runs, num, k, dtype=f64), normal(runs, num, k,

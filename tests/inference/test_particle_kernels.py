@@ -327,9 +327,9 @@ def test_an_update_that_tempers_one_run_and_adapts_the_others_matches_kalman():
     particles, so it alone is tempered, on its own sub-batch, from the cloud it had), the
     others take the adapted step in the same update: every run's posterior mean and sds
     match the exact (Kalman) ones, and the cloud the caller held before the update is
-    unchanged. Seeded, 4 runs x 2000 particles, 30 updates; measured errors 0.016-0.022
-    posterior sd (7.3 for the outlier's run when it is tempered from its adapted cloud
-    instead), tolerance 0.1; sd ratios 0.98-1.006."""
+    unchanged. Seeded, 4 runs x 2000 particles, 30 updates; measured errors 0.021-0.044
+    posterior sd (7.2 for the outlier's run when it is tempered from its adapted cloud
+    instead), tolerance 0.1; sd ratios 0.996-1.013."""
     from tests.inference.helpers import random_linear_problem
 
     d, k, runs = 4, 1, 4
@@ -354,3 +354,73 @@ def test_an_update_that_tempers_one_run_and_adapts_the_others_matches_kalman():
     ratio = (pf.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / sd).mean(-1)
     assert bool(((ratio > 0.9) & (ratio < 1.1)).all()), ratio
     assert torch.equal(held, copy)
+
+
+def test_a_model_with_its_own_likelihood_and_per_run_noise_tempers_over_the_whole_batch():
+    """A model that overrides ``observe`` (its likelihood goes through its Pyro trace) and holds
+    a per-run noise covariance: a mixed update (one run tempered, the others adapted) cannot
+    hand its likelihood a sub-batch of runs, so its stages run over the whole batch; every run
+    is updated and matches the exact (Kalman) posterior of the default model. Seeded, 4 runs
+    x 2000 particles, 20 updates, the last with one run 40 noise sds off; tolerance 0.15
+    posterior sd."""
+    from tests.inference.helpers import random_linear_problem
+
+    d, k, runs = 3, 2, 4
+    base, z, y = random_linear_problem(d, k, 20, (runs,), seed=3, noise=0.5)
+    noise = (0.25 * torch.linspace(0.5, 2.0, runs, dtype=torch.float64))[:, None, None] \
+        * torch.eye(k, dtype=torch.float64)
+
+    class OwnLikelihood(inf.LinearObservation):
+        def observe(self, theta, context, observation=None):
+            return super().observe(theta, context, observation)
+
+    model = OwnLikelihood(base.matrix_fn, noise, d, k, k * d)
+    eye, zero = torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)
+    drift = inf.RandomWalkDrift(1e-2 * eye)
+    pf = inf.ParticleFilter(model, zero, 4 * eye, drift, (runs,), num_particles=2000, seed=1)
+    exact = inf.KalmanFilter(inf.LinearObservation(base.matrix_fn, noise, d, k, k * d), zero,
+                             4 * eye, drift, (runs,))
+    for t in range(19):
+        pf.update(y[t], z[t])
+        exact.update(y[t], z[t])
+    outlier = y[19].clone()
+    outlier[1] += 20.0
+    pf.update(outlier, z[19])
+    exact.update(outlier, z[19])
+    assert pf.ok.all()
+    assert int(pf.last_stages[1]) > 0 and pf.last_stages[[0, 2, 3]].tolist() == [0, 0, 0]
+    sd = exact.covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+    error = ((pf.mean - exact.mean).abs() / sd).mean(-1)
+    assert bool((error < 0.15).all()), error
+
+
+def test_a_subclass_that_overrides_the_moves_call_is_not_passed_out():
+    """``writes_out`` is read from the class that defines ``__call__``: a subclass of the exact
+    MH move with its own ``__call__`` (the old signature) keeps working, and one that declares
+    ``writes_out`` itself is passed the filter's copy."""
+    from tests.inference.helpers import random_linear_problem
+
+    d, k, runs = 3, 2, 4
+    model, z, y = random_linear_problem(d, k, 6, (runs,), seed=3, noise=0.5)
+    eye, zero = torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)
+    seen = []
+
+    class Counting(inf.ExactGaussianMH):
+        def __call__(self, particles, mean, tril, target, power, generator):
+            seen.append("plain")
+            return super().__call__(particles, mean, tril, target, power, generator)
+
+    class CountingInto(inf.ExactGaussianMH):
+        writes_out = True
+
+        def __call__(self, particles, mean, tril, target, power, generator, out=None):
+            seen.append("out" if out is particles else "other")
+            return super().__call__(particles, mean, tril, target, power, generator, out=out)
+
+    for move in (Counting(2), CountingInto(2)):
+        f = inf.ParticleFilter(model, zero, 4 * eye, inf.RandomWalkDrift(1e-2 * eye), (runs,),
+                               num_particles=300, move=move)
+        for t in range(6):
+            f.update(y[t], z[t])
+        assert f.ok.all()
+    assert "plain" in seen and "out" in seen and "other" not in seen

@@ -3,6 +3,7 @@ timing beside it (no timing is asserted, only what the figures are made of)."""
 
 import math
 
+import pytest
 import torch
 
 from bcr_torch.benchmarks import inference as bench
@@ -24,3 +25,8 @@ def test_late_updates_and_their_floor_come_from_one_pf_run_per_round():
     assert (first, last) == (12, 23)  # the second half of a short run
     assert late_ms > 0 and floor["total"] > 0
     assert 0 <= resampled <= bench.RUNS
+
+
+def test_more_moved_runs_than_runs_is_refused_naming_the_argument():
+    with pytest.raises(ValueError, match="resampled"):
+        late_update_floor(runs=4, num=50, d=3, k=2, resampled=6, mh_steps=2)
