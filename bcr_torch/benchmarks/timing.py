@@ -28,10 +28,31 @@ def best_time(fn: Callable[[], object], min_seconds: float = 0.2, repeats: int =
     return best
 
 
+def cpu_description() -> str:
+    """The CPU's model name and the cores the process sees, e.g. ``"AMD EPYC, 2 cores"``:
+    benchmarks print it, since the ratios they report differ from one CPU to another
+    (``/proc/cpuinfo`` where there is one, else :func:`platform.processor`)."""
+    import os
+    import platform
+
+    name = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    name = line.partition(":")[2].strip()
+                    break
+    except OSError:
+        pass
+    name = name or platform.processor() or platform.machine() or "unknown CPU"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{name}, {cores} cores"
+
+
 @contextlib.contextmanager
 def pinned_threads():
     """Pin numpy/scipy BLAS threads to torch's intra-op thread count for a benchmark, restore
-    them afterwards; yields a line naming both counts.
+    them afterwards; yields a line naming both counts and the CPU.
 
     An unpinned BLAS on a loaded machine is many times slower than a pinned one and distorts
     any comparison; threadpoolctl is the maintained way to set it from Python.
@@ -42,4 +63,4 @@ def pinned_threads():
     with threadpool_limits(limits=torch_threads):
         blas = sorted({pool["num_threads"] for pool in threadpool_info()}) or [torch_threads]
         yield (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
-               f"{','.join(map(str, blas))}")
+               f"{','.join(map(str, blas))}, CPU: {cpu_description()}")
