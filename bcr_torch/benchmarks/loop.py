@@ -104,8 +104,10 @@ def _main(quick: bool, threads: str) -> None:
     print(f"compiled work alone (each part timed by itself), ms per step: {1e3 * total:.3f} "
           f"({parts})")
     print("targets")
+    floor_speedup = runs / total / base_rate  # a step costing its floor and nothing more
     print(f"  compiled step vs the numpy loop: {speedup:.1f}x (>= {TARGET:.0f}x): "
-          f"{'met' if speedup >= TARGET else 'NOT met'}")
+          f"{'met' if speedup >= TARGET else 'NOT met'} (a step at its floor would give "
+          f"{floor_speedup:.0f}x)")
     print(f"  compiled step over its floor: {over_floor:.2f}x (<= {FLOOR_TARGET:.0f}x): "
           f"{'met' if over_floor <= FLOOR_TARGET else 'NOT met'}")
     if not quick:
@@ -131,11 +133,16 @@ def _end_to_end(base_rate: float) -> None:
         start = time.perf_counter()
         subprocess.run(command, check=True, capture_output=True)
         seconds = time.perf_counter() - start
+    start = time.perf_counter()  # what no run can avoid: the interpreter and torch
+    subprocess.run([sys.executable, "-c", "import torch"], check=True, capture_output=True)
+    import_seconds = time.perf_counter() - start
     numpy_seconds = runs * steps / base_rate
     ratio = numpy_seconds / seconds
     print(f"  end to end, `bcr run {name} --runs {runs} --steps {steps} --controllers bcr`: "
           f"{seconds:.2f} s against {numpy_seconds:.0f} s of the numpy loop: {ratio:.0f}x "
-          f"(>= {TARGET:.0f}x): {'met' if ratio >= TARGET else 'NOT met'}")
+          f"(>= {TARGET:.0f}x): {'met' if ratio >= TARGET else 'NOT met'} (`python -c "
+          f"\"import torch\"` alone: {import_seconds:.2f} s, "
+          f"{numpy_seconds / import_seconds:.0f}x)")
 
 
 def compute_floor(controller, task) -> dict[str, float]:

@@ -13,8 +13,13 @@ def test_quick_bench_prints_every_side_the_targets_and_a_floor_below_the_loop(ca
     compiled = re.search(r"compiled closed-loop step, 100 runs" + row, out)
     python = re.search(r"Python path \(kernel='torch'\), 100 runs" + row, out)
     assert compiled and python and re.search(r"numpy/scipy loop, one run at a time" + row, out)
-    assert re.search(r"compiled step vs the numpy loop: [\d.]+x \(>= 100x\): (met|NOT met)", out)
-    assert re.search(r"compiled step over its floor: [\d.]+x \(<= 2x\): (met|NOT met)", out)
+    speed = re.search(r"compiled step vs the numpy loop: ([\d.]+)x \(>= 100x\): (met|NOT met) "
+                      r"\(a step at its floor would give (\d+)x\)", out)
+    over = re.search(r"compiled step over its floor: ([\d.]+)x \(<= 2x\): (met|NOT met)", out)
+    assert speed and over
+    # The bound printed is the speed-up times the step's excess over its floor.
+    bound = float(speed.group(1)) * float(over.group(1))
+    assert abs(int(speed.group(3)) - bound) <= 0.02 * bound + 1
     floor = re.search(r"compiled work alone \(each part timed by itself\), ms per step: "
                       r"([\d.]+) \(posterior draw [\d.]+, Riccati [\d.]+, Kalman [\d.]+, "
                       r"random numbers [\d.]+\)", out)
