@@ -397,21 +397,16 @@ class ParticleFilter(Filter):
         tempered = remaining > 0
         stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
         resamples = resampled
-        if bool(tempered.all()):
-            if drift_cov is not None:
-                tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
-                particles = self._add_drift_noise(particles, tril, in_place=False)
-            particles, log_weights, stages, extra = self._tempered_stages(
-                particles, log_weights, observation, context, target, threshold,
-                owned=particles is not state["particles"])
-            resamples = resamples + extra
-        elif bool(tempered.any()) and not self._closed_form_likelihood():
-            # A model with its own likelihood may hold per-run parameters that a sub-batch of
-            # runs would not match: its stages run over the whole batch, the adapted runs idle.
+        whole_batch = bool(tempered.all()) or not self._closed_form_likelihood()
+        if bool(tempered.any()) and whole_batch:
+            # Every run tempers, or the model has its own likelihood, which may hold per-run
+            # parameters that a sub-batch of runs would not match: the stages run over the
+            # whole batch, any adapted runs idle.
             if drift_cov is not None:
                 tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
                 drifted = self._add_drift_noise(particles, tril, in_place=False)
-                particles = torch.where(tempered[..., None, None], drifted, particles)
+                particles = drifted if bool(tempered.all()) else torch.where(
+                    tempered[..., None, None], drifted, particles)
             particles, log_weights, stages, extra = self._tempered_stages(
                 particles, log_weights, observation, context, target, threshold,
                 owned=particles is not state["particles"], remaining=remaining)
