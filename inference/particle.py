@@ -76,6 +76,17 @@ def _weighted_moments(
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
+def own_generator(generator: torch.Generator | None, seed: int | None) -> torch.Generator:
+    """A stochastic filter's own stream: ``generator`` itself if given, else a new generator
+    seeded with ``seed``, else (both None) with a seed drawn from torch's global generator
+    (so ``torch.manual_seed`` makes it repeatable)."""
+    if generator is not None:
+        return generator
+    if seed is None:
+        seed = int(torch.randint(0, 2**63 - 1, ()))
+    return torch.Generator().manual_seed(seed)
+
+
 @dataclass(frozen=True)
 class ParticleOptions(BackendOptions):
     """The particle filter's options (``posterior.options.pf``).
@@ -96,7 +107,13 @@ class ParticleOptions(BackendOptions):
         tempering: split an informative likelihood into stages (default True).
         max_stages: cap on the tempering stages per update (default 100); a run that needs
             all of them (a gross outlier) has its update rejected and ``ok`` set False.
-        seed / generator: the filter's own random stream; saved in ``state_dict``.
+        seed / generator: the filter's own random stream (``generator`` wins over ``seed``);
+            saved in ``state_dict``. With neither (``seed=None``, the default) the seed is
+            drawn from torch's global generator when the filter is made, so
+            ``torch.manual_seed`` makes a script or notebook repeatable. In an experiment
+            :meth:`~bcr_torch.controllers.posterior.PosteriorSpec.build` passes a seed drawn
+            from the controller's own stream (a different one for every experiment seed and
+            controller) unless ``posterior.options.pf.seed`` is set, which then wins.
     """
 
     num_particles: int = 1000
@@ -108,7 +125,7 @@ class ParticleOptions(BackendOptions):
     tempering: bool = True
     max_stages: int = 100
     ess_floor: float = 0.1
-    seed: int = 0
+    seed: int | None = None
     generator: torch.Generator | None = None
 
     def check(self) -> None:
@@ -121,6 +138,8 @@ class ParticleOptions(BackendOptions):
         self._set("discount", number_in(self.discount, "discount", 1.0 / 3.0, 1.0,
                                         low_text="1/3"))
         generator_or_none(self.generator)
+        if self.seed is not None:
+            int_at_least(self.seed, "seed", 0)
         one_of(self.proposal, "proposal", _PROPOSALS)
         self._set("tempering", bool(self.tempering))
 
@@ -216,8 +235,7 @@ class ParticleFilter(Filter):
         self.ess_threshold = float(ess_threshold)
         self.tempering = opts.tempering
         self.max_stages = opts.max_stages
-        self.generator = (opts.generator if opts.generator is not None
-                          else torch.Generator().manual_seed(opts.seed))
+        self.generator = own_generator(opts.generator, opts.seed)
         #: tempering stages used by each run in the last update, `(*batch,)` int64.
         self.last_stages = None
         self._pending_stages = None

@@ -22,18 +22,26 @@ from bcr_torch.errors import InputError
 if TYPE_CHECKING:
     from bcr_torch.storage.trace import Trace
 
-__all__ = ["RUN_COLUMNS", "load_runs", "runs_table"]
+__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "run_scores", "runs_table"]
 
 RUN_COLUMNS = ("controller", "run", "regret", "regret_vs_oracle", "expected_regret",
-               "gain_error", "cost", "max_state_norm", "diverged")
+               "gain_error", "cost", "max_state_norm", "diverged", "excluded")
+# The per-run numbers (empty where undefined); the last two columns are 0/1 flags.
+METRIC_COLUMNS = RUN_COLUMNS[2:-2]
+FLAG_COLUMNS = ("diverged", "excluded")
 
 
 def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
                reference_ok: torch.Tensor) -> str:
     """``runs.csv``: one row per controller and run (the numbers ``results.json`` summarises,
     before any run is left out); empty where a metric is undefined (no J*, no oracle, a
-    diverged run's regret)."""
+    diverged run's regret). ``diverged`` flags a run the controller lost; ``excluded`` a run
+    no controller can be compared on (the reference gain L* failed, or the oracle diverged),
+    the same for every controller: the scoring leaves it out of every pairing."""
     oracle = traces.get("oracle")
+    excluded = ~reference_ok
+    if oracle is not None:
+        excluded = excluded | oracle.diverged
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(RUN_COLUMNS)
@@ -54,12 +62,12 @@ def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor
                 oracle.diverged, torch.nan, (trace.cost - oracle.cost).sum(0))
         for run in range(trace.cost.shape[1]):
             row = [key, run]
-            for name in RUN_COLUMNS[2:-1]:
+            for name in METRIC_COLUMNS:
                 value = columns.get(name)
                 value = None if value is None else float(value[run])
                 row.append("" if value is None or not math.isfinite(value) or bool(lost[run])
                            else repr(value))
-            row.append(int(trace.diverged[run]))
+            row += [int(trace.diverged[run]), int(excluded[run])]
             writer.writerow(row)
     return buffer.getvalue()
 
@@ -111,8 +119,40 @@ def load_runs(folder: str | Path):
 
 
 def _typed(key: str, values: list) -> np.ndarray:
-    if key in ("run", "diverged", "seed"):
+    if key in ("run", "seed", *FLAG_COLUMNS):
         return np.asarray([int(v) for v in values])
-    if key in RUN_COLUMNS[2:-1]:
+    if key in METRIC_COLUMNS:
         return np.asarray([float(v) if v != "" else math.nan for v in values])
     return np.asarray([str(v) for v in values])
+
+
+def read_runs_csv(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """One ``runs.csv`` as ``{controller: {column: (R,) array}}`` (NaN where empty). A file
+    written before the ``excluded`` column existed gets it from the oracle's rows (a run the
+    oracle lost cannot be compared), or all zeros without an oracle."""
+    table: dict[str, dict[str, list]] = {}
+    with open(path, newline="") as handle:
+        for row in csv.DictReader(handle):
+            entry = table.setdefault(row["controller"], {})
+            for key, value in row.items():
+                if key != "controller":
+                    entry.setdefault(key, []).append(float(value) if value not in ("", None)
+                                                     else math.nan)
+    runs = {k: {c: np.asarray(v) for c, v in cols.items()} for k, cols in table.items()}
+    if runs and not all("excluded" in cols for cols in runs.values()):
+        oracle = runs.get("oracle")
+        for cols in runs.values():
+            size = len(cols["run"])
+            cols["excluded"] = (oracle["diverged"].copy() if oracle is not None
+                                and len(oracle["run"]) == size else np.zeros(size))
+    return runs
+
+
+def run_scores(columns: dict[str, np.ndarray], metric: str = "regret_vs_oracle") -> np.ndarray:
+    """``metric`` of one controller's runs.csv columns as scores (+inf where it diverged, NaN
+    where the run is excluded): see :func:`bcr_torch.analysis.scoring.as_scores`."""
+    from bcr_torch.analysis.scoring import as_scores
+
+    excluded = columns.get("excluded")
+    return as_scores(columns[metric], columns["diverged"] > 0,
+                     None if excluded is None else excluded > 0)

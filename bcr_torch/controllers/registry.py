@@ -3,11 +3,18 @@
 An entry builds its controller from an experiment config (plain data), so a sweep can ship the
 config to another process and build the same controller there. A new controller is one
 :func:`register_controller` call.
+
+A config names a controller by its key, or by its key with settings of its config table in
+parentheses, a *label*: ``ce-explore(sigma0=0.3)`` is ``ce-explore`` with ``explore.sigma0 =
+0.3``, so one experiment can run several levels of one controller side by side, on the same
+noise, each an ordinary controller of the run (its results, trace and stream under its label).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -36,11 +43,14 @@ KINDS = ("indirect", "direct", "nonlinear", "swingup")
 
 @dataclass(frozen=True)
 class ControllerEntry:
-    """``build(config) -> Controller``; ``description`` is one line for ``bcr list``."""
+    """``build(config) -> Controller``; ``description`` is one line for ``bcr list``;
+    ``table``: the config table whose settings a label's parameters set (None: it takes
+    none)."""
 
     key: str
     description: str
     build: Callable[[ExperimentConfig], Controller]
+    table: str | None = None
 
 
 # One registry of controllers per experiment kind (the keys a config's `controllers` takes).
@@ -49,18 +59,97 @@ CONTROLLERS: dict[str, Registry[ControllerEntry]] = {
 
 
 def register_controller(kind: str, key: str, description: str,
-                        build: Callable[[ExperimentConfig], Controller]) -> None:
+                        build: Callable[[ExperimentConfig], Controller],
+                        table: str | None = None) -> None:
     if kind not in CONTROLLERS:
         raise ConfigError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
-    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build))
+    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build, table))
 
 
 def controller_keys(kind: str) -> tuple[str, ...]:
     return CONTROLLERS[kind].names()
 
 
-def build_controller(key: str, cfg: ExperimentConfig) -> Controller:
-    """The controller ``key`` of ``cfg.kind``, configured from ``cfg``."""
+_LABEL = re.compile(r"^\s*(?P<key>[A-Za-z0-9_.-]+)\s*(?:\((?P<params>[^()]*)\))?\s*$")
+_PARAM = re.compile(r"^\s*(?P<name>[A-Za-z_][A-Za-z0-9_]*)\s*=\s*(?P<value>[^=]+?)\s*$")
+
+
+def parse_controller_label(label: str) -> tuple[str, dict[str, float | str]]:
+    """``"ce-explore(sigma0=0.3)"`` -> ``("ce-explore", {"sigma0": 0.3})``; a plain key has no
+    parameters. Values are numbers, or words (``temperature=information``)."""
+    match = _LABEL.match(label) if isinstance(label, str) else None
+    if match is None:
+        raise ConfigError(f"controllers: {label!r} is not a controller key or KEY(name=value, "
+                          "...), e.g. ce-explore(sigma0=0.3)")
+    params: dict[str, float | str] = {}
+    text = match["params"]
+    for part in ([] if text is None else text.split(",")):
+        item = _PARAM.match(part)
+        if item is None:
+            raise ConfigError(f"controllers: {label!r}: {part.strip()!r} is not name=value")
+        value: float | str = item["value"].strip("\"'")
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+        if item["name"] in params:
+            raise ConfigError(f"controllers: {label!r} sets {item['name']!r} twice")
+        params[item["name"]] = value
+    if text is not None and not params:
+        raise ConfigError(f"controllers: {label!r}: empty parentheses; give name=value")
+    return match["key"], params
+
+
+def controller_label(key: str, **params: float) -> str:
+    """The canonical label of ``key`` with ``params``: ``controller_label("ce-explore",
+    sigma0=0.3) == "ce-explore(sigma0=0.3)"``; no parameters: the key itself."""
+    if not params:
+        return key
+    text = ",".join(f"{name}={value:g}" if isinstance(value, float) else f"{name}={value}"
+                    for name, value in params.items())
+    return f"{key}({text})"
+
+
+def split_controller_list(text: str) -> list[str]:
+    """A comma-separated list of labels, split at the commas outside parentheses:
+    ``"ce,ce-explore(sigma0=0.3,tau=2)"`` -> ``["ce", "ce-explore(sigma0=0.3,tau=2)"]``."""
+    labels, depth, current = [], 0, []
+    for char in text:
+        depth += (char == "(") - (char == ")")
+        if char == "," and depth == 0:
+            labels.append("".join(current).strip())
+            current = []
+        else:
+            current.append(char)
+    labels.append("".join(current).strip())
+    return [label for label in labels if label]
+
+
+def configured_for(label: str, cfg: ExperimentConfig) -> tuple[str, ExperimentConfig]:
+    """``(key, config)``: the key of ``label`` and ``cfg`` with the label's parameters set in
+    the controller's table (a copy; ``cfg`` itself unchanged). Raises ConfigError for an
+    unknown key, a controller that takes no parameters or a setting its table lacks."""
+    key, params = parse_controller_label(label)
+    entry = CONTROLLERS[cfg.kind].lookup(key)
+    if not params:
+        return key, cfg
+    if entry.table is None:
+        raise ConfigError(f"controllers: {key!r} takes no parameters, got {label!r}")
+    cfg = copy.deepcopy(cfg)
+    table = getattr(cfg, entry.table)
+    names = [f.name for f in dataclasses.fields(table)]
+    for name, value in params.items():
+        if name not in names:
+            raise ConfigError(f"controllers: {label!r}: [{entry.table}] has no setting "
+                              f"{name!r}; valid: {', '.join(names)}")
+        setattr(table, name, value)
+    return key, cfg
+
+
+def build_controller(label: str, cfg: ExperimentConfig) -> Controller:
+    """The controller ``label`` (a key, or a key with parameters) of ``cfg.kind``, configured
+    from ``cfg`` (and the label's parameters)."""
+    key, cfg = configured_for(label, cfg)
     return CONTROLLERS[cfg.kind].lookup(key).build(cfg)
 
 
@@ -78,20 +167,25 @@ register_controller(
     "indirect", "ce-explore", "CE plus input exploration, std sigma0 (1 + t/tau)^(-1/4)",
     lambda cfg: ExploringCertaintyEquivalent(cfg.posterior, cfg.explore.sigma0,
                                              cfg.explore.tau, cfg.bcr.noise_floor,
-                                             cfg.ce.lazy, cfg.ts.max_period))
+                                             cfg.ce.lazy, cfg.ts.max_period,
+                                             cfg.explore.scale),
+    table="explore")
 register_controller(
     "indirect", "ts", "lazy Thompson sampling: a new sample when det(precision) doubles",
     lambda cfg: ThompsonSampling(cfg.posterior, cfg.ts.max_period, cfg.bcr.noise_floor,
-                                 cfg.bcr.max_resamples, cfg.ts.temperature))
+                                 cfg.bcr.max_resamples, cfg.ts.temperature),
+    table="ts")
 register_controller(
     "indirect", "bcr", "the Bayesian control rule: a new posterior sample every step",
     lambda cfg: BayesianControlRule(cfg.posterior, cfg.bcr.noise_floor, cfg.bcr.max_resamples,
-                                    cfg.bcr.temperature))
+                                    cfg.bcr.temperature),
+    table="bcr")
 register_controller(
     "indirect", "ofu", "optimism by sampling: the cheapest model in the credible ellipsoid",
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
                                    cfg.ts.max_period, cfg.bcr.noise_floor,
-                                   cfg.ofu.temperature))
+                                   cfg.ofu.temperature),
+    table="ofu")
 register_controller(
     "indirect", "ofu-anneal", "recommended: ofu at a temperature that decays with the "
     "information gathered",
@@ -101,7 +195,8 @@ register_controller(
     "indirect", "bayes-lqr", "the gain minimising the posterior expected cost over N draws",
     lambda cfg: BayesLQR(cfg.posterior, cfg.bayes_lqr.num_samples, cfg.bayes_lqr.cap,
                          cfg.bayes_lqr.max_iter, cfg.bayes_lqr.lazy, cfg.ts.max_period,
-                         cfg.bcr.noise_floor))
+                         cfg.bcr.noise_floor),
+    table="bayes_lqr")
 
 register_controller("direct", "pi", "Bradtke's Q-learning policy iteration (the paper's "
                     "baseline)",

@@ -376,7 +376,7 @@ def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet:
     try:
         trace = simulate(task, built.controllers[key], cfg.steps, cfg.seed,
                          checkpoint and str(checkpoint), cfg.checkpoint_every,
-                         bar.update if bar else False, threads=threads)
+                         bar.update if bar else False, threads=threads, stream=key)
     finally:
         if bar:
             bar.close()

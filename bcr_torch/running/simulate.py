@@ -3,7 +3,8 @@
 Common random numbers: the plant's noise, the cost noise and the trial starts come from one
 generator seeded by the experiment seed and are drawn in the same order whatever the
 controller does, so every controller in a comparison meets identical ("frozen") noise. The
-controller's own sampling has its own generator.
+controller's own sampling has its own generator, a different stream for every controller
+(:mod:`bcr_torch.running.streams`).
 """
 
 from __future__ import annotations
@@ -22,13 +23,16 @@ from bcr_torch.running import loop_kernel
 from bcr_torch.running.compiled_step import CompiledStep
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.runtime import flush_denormal, intra_op_threads
+from bcr_torch.running.streams import stream_generator
 from bcr_torch.storage.checkpoint import CheckpointStore
 from bcr_torch.storage.trace import Trace
 from bcr_torch.systems.tasks import LQTask
 
-# Offsets that separate the random streams of one experiment seed (the task's plants and
-# costs are drawn from TASK_STREAM, the same for every controller).
-PLANT_STREAM, CONTROLLER_STREAM, PRIMING_STREAM = 0, 7919, 15485863
+# Offsets that separate the common random streams of one experiment seed, the same for every
+# controller: the plant noise and starts (PLANT_STREAM), the priming data (PRIMING_STREAM) and
+# the task's plants and costs (TASK_STREAM). Each controller's own stream is a hash of (seed,
+# its name, "controller") instead: see bcr_torch.running.streams.
+PLANT_STREAM, PRIMING_STREAM = 0, 15485863
 TASK_STREAM = 104729
 
 
@@ -62,7 +66,7 @@ def _signals(flag):
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
              checkpoint_path: str | None = None, checkpoint_every: int = 500,
              progress=None, expected_cost: bool = True, threads: int | None = 1,
-             kernel: str | None = None) -> Trace:
+             kernel: str | None = None, *, stream: str | None = None) -> Trace:
     """Run ``controller`` on ``task`` for ``steps`` steps (after ``task.prime_steps`` steps of
     priming, see :func:`prime`).
 
@@ -70,8 +74,10 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         task: the plant, cost and trial structure for B runs.
         controller: any :class:`Controller`.
         steps: number of time steps T after priming.
-        seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM``, the
-            controller ``seed + CONTROLLER_STREAM``.
+        seed: the experiment seed; plant noise and starts use ``seed + PLANT_STREAM`` (the
+            same for every controller), the controller ``stream_generator(seed, stream,
+            "controller")`` (:mod:`bcr_torch.running.streams`), and a stochastic filter a
+            seed drawn from that generator when the controller starts.
         checkpoint_path: a folder (:class:`~bcr_torch.storage.checkpoint.CheckpointStore`); if
             given, the state is saved there every ``checkpoint_every`` steps and on Ctrl-C (only
             the records since the last save are added, so a save does not grow with the run);
@@ -90,6 +96,12 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
             ``"cpp"`` (the same, raising if it applies but cannot be built) or ``"torch"``
             (the controller's Python path every step); None takes the process default
             (``BCR_LOOP_BACKEND``). The two agree to round-off.
+        stream: the name the controller's own random stream is derived from; None (default)
+            is ``controller.key``. Two controllers of one comparison that share a key (two
+            parameterised variants, e.g. ``ce-explore(sigma0=0.3)`` beside
+            ``ce-explore(sigma0=1)``) are told apart by passing their labels here;
+            :func:`~bcr_torch.running.experiment.run_experiment` passes the config's name of
+            the controller (its entry in ``controllers``).
 
     Returns:
         The :class:`Trace`. A run whose state diverges (non-finite or beyond
@@ -100,13 +112,13 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
     loop_kernel.KERNEL.choice(kernel)  # a bad choice raises here, whatever the controller
     with intra_op_threads(threads), _progress_bar(progress, steps) as report:
         return _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every,
-                         report, expected_cost, kernel)
+                         report, expected_cost, kernel, stream)
 
 
 def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, progress,
-              expected_cost, kernel) -> Trace:
+              expected_cost, kernel, stream) -> Trace:
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
-    ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
+    ctrl_gen = controller_generator(seed, controller, stream)
     controller.start(task, ctrl_gen)
     trace = Trace.empty(steps, task)
     optimal = _reference_gain(task)
@@ -253,6 +265,15 @@ def _progress_bar(progress, steps: int):
         yield bar.update
     finally:
         bar.close()
+
+
+def controller_generator(seed: int, controller: Controller,
+                         stream: str | None = None) -> torch.Generator:
+    """The controller's own generator for experiment seed ``seed``:
+    ``stream_generator(seed, stream or controller.key, "controller")``."""
+    if stream is not None and not isinstance(stream, str):
+        raise InputError(f"stream must be a string or None, got {stream!r}")
+    return stream_generator(seed, controller.key if stream is None else stream, "controller")
 
 
 def _check_steps(steps, checkpoint_every) -> int:

@@ -5,7 +5,7 @@ An episode is its own loop (not :func:`~bcr_torch.running.simulate.simulate`, wh
 quadratic costs and J(L) records belong to the LQ tasks): every run starts hanging, the plant
 noise comes from one generator seeded by the experiment seed and is drawn in the same order
 whatever the controller does (common random numbers), and the controller's own sampling has
-its own stream, as there.
+its own stream, one per controller (:mod:`bcr_torch.running.streams`), as there.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from bcr_torch.controllers.base import Controller
-from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, TASK_STREAM
+from bcr_torch.running.simulate import PLANT_STREAM, TASK_STREAM, controller_generator
 from bcr_torch.systems.swingup import SwingUpTask, success_steps
 
 __all__ = ["SwingUpResult", "simulate_swingup", "summarise_swingup"]
@@ -56,13 +56,18 @@ class SwingUpResult:
 
 
 def simulate_swingup(task: SwingUpTask, controller: Controller, seed: int,
-                     stop: list | None = None) -> SwingUpResult | None:
+                     stop: list | None = None, *, stream: str | None = None
+                     ) -> SwingUpResult | None:
     """Run ``controller`` for one episode of every run of ``task``; streams as
-    :func:`~bcr_torch.running.simulate.simulate` takes them from ``seed``. ``stop``: a
-    one-element list checked between steps (a deferred Ctrl-C): once true, None is returned."""
+    :func:`~bcr_torch.running.simulate.simulate` takes them from ``seed``: the plant noise
+    from ``seed + PLANT_STREAM`` (the same for every controller), the controller's own from
+    ``stream_generator(seed, stream, "controller")``, ``stream`` (default ``controller.key``)
+    the name that tells this controller's stream apart (the comparison passes the config's
+    name of the controller). ``stop``: a one-element list checked between steps (a deferred
+    Ctrl-C): once true, None is returned."""
     plant = task.plant
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
-    controller.start(task, torch.Generator().manual_seed(seed + CONTROLLER_STREAM))
+    controller.start(task, controller_generator(seed, controller, stream))
     B, n, m, T = task.num_runs, task.state_dim, task.control_dim, task.steps
     x = task.start.expand(B, n).clone()
     states = torch.empty(T, B, n, dtype=task.dtype)
@@ -176,7 +181,7 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
         with intra_op_threads(threads), _deferred_interrupt() as stop:
             begin = time.perf_counter()
             results[key] = simulate_swingup(task, built.controllers[key], cfg.seed,
-                                            stop=stop)
+                                            stop=stop, stream=key)
             seconds[key] = time.perf_counter() - begin
         if results[key] is None:
             raise Interrupted(f"{cfg.name}: stopped during {key}; the finished controllers' "
