@@ -134,22 +134,27 @@ def is_baseline(label: str, baselines=BASELINES) -> bool:
     return bool(match) and match["key"] in baselines
 
 
-def best_baseline(scores: dict[str, np.ndarray], baselines=BASELINES) -> str | None:
+def best_baseline(scores: dict[str, np.ndarray], baselines=BASELINES,
+                  statistic: str = "mean") -> str | None:
     """The strongest baseline in hindsight: among the labels of ``scores`` that name one of
-    ``baselines`` (with any parameters), the one with the lowest mean score over the runs every
-    controller can be compared on (a baseline that lost any of them has mean inf). None if
-    there is none; ties go to the first in ``scores``' order."""
+    ``baselines`` (with any parameters), the one with the lowest ``statistic`` (mean or median)
+    of its scores over the runs every controller can be compared on; a baseline that lost any
+    of them counts as infinitely bad under either statistic. None if there is none; ties go
+    to the first in ``scores``' order."""
+    stat = _statistic(statistic)
     candidates = [k for k in scores if is_baseline(k, baselines)]
     if not candidates:
         return None
     comparable = np.logical_and.reduce([~np.isnan(np.asarray(v, dtype=float))
                                         for v in scores.values()])
 
-    def mean(key):
+    def value(key):
         values = np.asarray(scores[key], dtype=float)[comparable]
-        return float(values.mean()) if len(values) else math.inf
+        if not len(values) or np.isinf(values).any():
+            return math.inf
+        return float(stat(values))
 
-    return min(candidates, key=mean)
+    return min(candidates, key=value)
 
 
 def mean_ci(values, seed: int = 0) -> tuple[float, float]:

@@ -236,35 +236,61 @@ class CertaintyEquivalent(IndirectController):
         return 0.0, False
 
 
+# How ce-explore's sigma0 is read: "noise" in units of the process noise's scale (the root of
+# the mean eigenvalue of its covariance, sqrt(tr W / n)), so one level means the same on every
+# system and at every noise level; "absolute" in the input's own units.
+EXPLORE_SCALES = ("noise", "absolute")
+
+
+def noise_scale(noise_cov: torch.Tensor) -> torch.Tensor:
+    """``sqrt(tr W / n)`` of a noise covariance `(..., n, n)`: shape `(...)`."""
+    return noise_cov.diagonal(dim1=-2, dim2=-1).mean(-1).sqrt()
+
+
 class ExploringCertaintyEquivalent(CertaintyEquivalent):
     """CE plus input exploration: ``u = -L x + e``, ``e ~ N(0, sigma_t^2 I)`` with
-    ``sigma_t = sigma0 * (1 + t / tau)^(-1/4)``, t the steps after priming (Mania et al. 2019;
-    Simchowitz & Foster 2020: a variance decaying like 1/sqrt(t) gives sqrt(T) regret).
+    ``sigma_t = sigma0 * s * (1 + t / tau)^(-1/4)``, t the steps after priming (Mania et al.
+    2019; Simchowitz & Foster 2020: a variance decaying like 1/sqrt(t) gives sqrt(T) regret).
 
     Args:
-        sigma0: exploration std at t = 0; tau: time scale of the decay (steps).
+        sigma0: exploration std at t = 0, in units of ``s``; tau: time scale of the decay
+            (steps); scale: ``"noise"``: ``s = sqrt(tr W / n)`` of the plant's process noise
+            covariance W (per run where W is batched), ``"absolute"``: ``s = 1``.
     """
 
     key = "ce-explore"
 
     def __init__(self, posterior: PosteriorSpec, sigma0: float = 0.1, tau: float = 1.0,
-                 noise_floor: float = 1e-6, lazy: bool = False, max_period: int = 100):
+                 noise_floor: float = 1e-6, lazy: bool = False, max_period: int = 100,
+                 scale: str = "noise"):
         super().__init__(posterior, noise_floor, lazy, max_period)
         if not (sigma0 >= 0 and math.isfinite(sigma0)):
             raise InputError(f"sigma0 must be a finite number >= 0, got {sigma0!r}")
         if not (tau > 0 and math.isfinite(tau)):
             raise InputError(f"tau must be a finite number > 0, got {tau!r}")
-        self.sigma0, self.tau = sigma0, tau
+        if scale not in EXPLORE_SCALES:
+            raise InputError(f"scale must be one of {', '.join(EXPLORE_SCALES)}, got {scale!r}")
+        self.sigma0, self.tau, self.scale = sigma0, tau, scale
+        self.input_scale: torch.Tensor | None = None  # s per run, (B, 1), set at start
+
+    def _start(self):
+        super()._start()
+        task = self.task
+        if self.scale == "absolute":
+            scale = torch.ones((), dtype=task.dtype)
+        else:
+            scale = noise_scale(task.plant.noise_cov.to(task.dtype))
+        self.input_scale = scale.reshape(-1, 1).expand(task.num_runs, 1)
 
     def exploration_std(self, t: int) -> float:
-        """sigma_t of step t (0-based, after priming)."""
+        """sigma_t / s of step t (0-based, after priming): the std in units of the scale."""
         return self.sigma0 * (1.0 + t / self.tau) ** -0.25
 
     def act(self, x):
         std = self.exploration_std(self.steps)
         u, gain = super().act(x)
         noise = torch.randn(u.shape, generator=self.generator, dtype=u.dtype)
-        return u + std * noise, gain
+        return u + std * self.input_scale * noise, gain
 
 
 class BayesianControlRule(IndirectController):

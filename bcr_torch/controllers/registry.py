@@ -142,6 +142,12 @@ def configured_for(label: str, cfg: ExperimentConfig) -> tuple[str, ExperimentCo
         if name not in names:
             raise ConfigError(f"controllers: {label!r}: [{entry.table}] has no setting "
                               f"{name!r}; valid: {', '.join(names)}")
+        current = getattr(table, name)
+        if isinstance(current, bool):
+            raise ConfigError(f"controllers: {label!r}: [{entry.table}] {name} is true/false; "
+                              "set it in the config table, not in a label")
+        if isinstance(current, int) and isinstance(value, float) and value.is_integer():
+            value = int(value)  # a count (num_samples=64) stays an integer
         setattr(table, name, value)
     return key, cfg
 

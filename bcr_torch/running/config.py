@@ -17,8 +17,15 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bcr_torch.controllers.indirect import EXPLORE_SCALES
 from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
-from bcr_torch.controllers.registry import KINDS, controller_keys
+from bcr_torch.controllers.registry import (
+    KINDS,
+    configured_for,
+    controller_keys,
+    controller_label,
+    parse_controller_label,
+)
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.systems.plant_types import NONLINEAR, PLANT_TYPES, get_plant_type
 from bcr_torch.systems.tasks import START_KINDS
@@ -106,11 +113,14 @@ class CEConfig:
 
 @dataclass
 class ExploreConfig:
-    """``ce-explore``: exploration std ``sigma0 * (1 + t / tau)^(-1/4)``; sigma0 = 0.1 is the
-    level of the literature's code (docs/regret.md)."""
+    """``ce-explore``: exploration std ``sigma0 * (1 + t / tau)^(-1/4)``, times the process
+    noise's scale when ``scale = "noise"`` (the root of the mean eigenvalue of the noise
+    covariance, sqrt(tr W / n), per run), in the input's own units when ``"absolute"``;
+    sigma0 = 0.1 is the level of the literature's code (docs/regret.md)."""
 
     sigma0: float = 0.1
     tau: float = 1.0
+    scale: str = "noise"
 
 
 @dataclass
@@ -292,10 +302,8 @@ class ExperimentConfig:
             raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
         if self.kind == "swingup":
             self._check_swingup()
-        for key in self.controllers:
-            _one_of("controllers", key, controller_keys(self.kind))
-        if len(set(self.controllers)) != len(self.controllers):
-            raise ConfigError(f"controllers must not repeat a key, got {self.controllers}")
+        _one_of("explore.scale", self.explore.scale, EXPLORE_SCALES)
+        self._check_controller_labels()
         for key, value in self.paper.items():
             ok = (isinstance(value, list) and len(value) == 2
                   and all(isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -303,6 +311,26 @@ class ExperimentConfig:
             if not ok:
                 raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
         return self
+
+    def _check_controller_labels(self) -> None:
+        """Every entry of ``controllers`` is a key of the kind, or a key with parameters of
+        its config table (``ce-explore(sigma0=0.3)``) that make a valid config; no label
+        twice."""
+        labels = []
+        for label in self.controllers:
+            key, params = parse_controller_label(label)
+            _one_of("controllers", key, controller_keys(self.kind))
+            if params:
+                _, configured = configured_for(label, self)
+                configured.controllers = [key]
+                try:
+                    configured.validate()
+                except ConfigError as error:
+                    raise ConfigError(f"controllers: {label!r}: {error}") from None
+            labels.append(controller_label(key, **params))
+        if len(set(labels)) != len(labels):
+            raise ConfigError(f"controllers must not repeat a controller, got "
+                              f"{self.controllers}")
 
     def _check_swingup(self) -> None:
         from bcr_torch.systems.swingup import SWINGUP_LAYOUTS

@@ -27,6 +27,11 @@ def add_suite_parser(sub) -> None:
     p.add_argument("--systems", help="comma-separated systems (see `bcr list`)")
     p.add_argument("--regimes", help="comma-separated regimes (see `bcr list`)")
     p.add_argument("--controllers", help="comma-separated controller keys")
+    p.add_argument("--explore-levels", metavar="LEVELS",
+                   help="sigma0 levels of ce-explore, in units of the process noise's scale "
+                   "(default: the suite's explore_levels, else 0.1,0.3,1)")
+    p.add_argument("--statistic", default="mean",
+                   help="the ratio scoreboard.png draws: mean (default) or median")
     p.add_argument("--seeds", help="seeds, e.g. 0-4 or 0,3,7 (default: the suite's)")
     p.add_argument("--engine", default="local", help="local (default) or ray")
     p.add_argument("--workers", type=int, help="cells at once (default: the cores)")
@@ -42,6 +47,7 @@ def main(args) -> int:
     retries them). Bad input raises SweepError (exit 2)."""
     from pathlib import Path
 
+    from bcr_torch.analysis.scoring import STATISTICS
     from bcr_torch.suite.plan import load_suite, plan_suite
     from bcr_torch.suite.scoreboard import write_scoreboard
     from bcr_torch.sweep.driver import run_sweep
@@ -57,8 +63,11 @@ def main(args) -> int:
         raise SweepError("--address joins a Ray cluster; it needs --engine ray")
     if args.retries < 0:
         raise SweepError(f"--retries must be >= 0, got {args.retries}")
+    if args.statistic not in STATISTICS:
+        raise SweepError(f"--statistic must be one of {', '.join(STATISTICS)}; got "
+                         f"{args.statistic!r}")
     spec = load_suite(args.suite, args.quick, _names(args.systems), _names(args.regimes),
-                      _names(args.controllers), args.seeds)
+                      _names(args.controllers), args.seeds, args.explore_levels)
     plan, skipped = plan_suite(spec)
     if args.quick:
         print(f"bcr: --quick: a smoke size ({spec.runs} runs x {spec.steps} steps, seeds "
@@ -72,7 +81,7 @@ def main(args) -> int:
     engine = make_engine(flags.engine, flags.workers, flags.address)
     report = run_sweep(plan, args.out, engine, args.retries, quiet=args.quiet)
     rows = write_scoreboard(Path(args.out), plan.to_dict(), spec.description or spec.name,
-                            skipped, spec.quick)
+                            skipped, spec.quick, args.statistic)
     print((Path(args.out) / "scoreboard.md").read_text())
     done = len(report.skipped) + len(report.ran)
     print(f"{done} of {len(plan.cells)} cells finished ({len(report.ran)} now, "

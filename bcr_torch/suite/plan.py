@@ -8,6 +8,7 @@ A suite TOML (``experiments/suites/default.toml``)::
     systems = ["laplacian", "chained-integrator"]
     regimes = ["primed", "unprimed"]
     controllers = ["oracle", "ce", "ce-explore", "bcr"]
+    explore_levels = [0.1, 0.3, 1.0]  # ce-explore runs once per sigma0 level (default)
     seeds = "0-4"
     runs = 20
     steps = 1000
@@ -20,10 +21,16 @@ A suite TOML (``experiments/suites/default.toml``)::
 Each (system, regime, seed) is one sweep cell with a complete config: the base experiment's
 tables, the system's ``[plant]``, ``[cost]`` and ``[task]`` keys, the suite's sizes, then the
 regime's overrides. The sweep machinery runs them (resume, retries, local or Ray workers).
+
+``ce-explore`` in ``controllers`` stands for one controller per level of ``explore_levels``,
+``ce-explore(sigma0=0.1)``, ``ce-explore(sigma0=0.3)``, ..., each an ordinary controller of the
+cell (same noise as the rest), sigma0 in units of the process noise's scale (``explore.scale =
+"noise"``): the scoreboard's CE baseline is the best of ``ce`` and these levels in hindsight.
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +45,11 @@ from bcr_torch.systems.plant_types import get_plant_type
 __all__ = ["SuiteSpec", "load_suite", "plan_suite", "suite_path"]
 
 _KEYS = {"description": str, "base": str, "systems": list, "regimes": list,
-         "controllers": list, "seeds": (str, list), "runs": int, "steps": int, "quick": dict}
+         "controllers": list, "explore_levels": list, "seeds": (str, list), "runs": int,
+         "steps": int, "quick": dict}
+# sigma0 of ce-explore, in units of the process noise's scale: the grid of Mania et al. 2019's
+# and Dean et al. 2018's exploration levels (docs/regret.md); the baseline is the best of them.
+EXPLORE_LEVELS = (0.1, 0.3, 1.0)
 _QUICK_KEYS = ("seeds", "runs", "steps")
 
 
@@ -51,7 +62,7 @@ class SuiteSpec:
     base: str
     systems: list[str]
     regimes: list[str]
-    controllers: list[str]
+    controllers: list[str]  # labels: ce-explore expanded into one label per explore level
     seeds: list[int]
     runs: int
     steps: int
@@ -85,10 +96,46 @@ def _names(flag: str, given: list, valid: dict) -> list[str]:
     return names
 
 
+def explore_levels(given) -> tuple[float, ...]:
+    """The sigma0 grid, checked: numbers > 0 and finite, none twice."""
+    if isinstance(given, str):
+        given = [part for part in given.split(",") if part.strip()]
+    levels = []
+    for value in given:
+        try:
+            level = float(value)
+        except (TypeError, ValueError):
+            raise SweepError(f"--explore-levels: {value!r} is not a number; give sigma0 "
+                             "levels > 0, e.g. 0.1,0.3,1") from None
+        if not (level > 0 and math.isfinite(level)):
+            raise SweepError(f"--explore-levels: every sigma0 level must be a finite number "
+                             f"> 0, got {value!r}")
+        levels.append(level)
+    if not levels:
+        raise SweepError("--explore-levels: no level given; e.g. 0.1,0.3,1")
+    if len(set(levels)) != len(levels):
+        raise SweepError(f"--explore-levels: a level repeats: {given!r}")
+    return tuple(levels)
+
+
+def expand_controllers(keys: list[str], levels: tuple[float, ...]) -> list[str]:
+    """``ce-explore`` -> one label per level, ``ce-explore(sigma0=L)``; other keys as given."""
+    from bcr_torch.controllers.registry import controller_label
+
+    labels = []
+    for key in keys:
+        if key == "ce-explore":
+            labels += [controller_label(key, sigma0=level) for level in levels]
+        else:
+            labels.append(key)
+    return labels
+
+
 def load_suite(name: str, quick: bool = False, systems=None, regimes=None, controllers=None,
-               seeds: str | None = None) -> SuiteSpec:
+               seeds: str | None = None, levels=None) -> SuiteSpec:
     """The suite ``name`` (shipped name or path), with the flags' choices replacing the file's
-    lists; ``quick`` takes the file's ``[quick]`` sizes."""
+    lists; ``quick`` takes the file's ``[quick]`` sizes; ``levels``: the sigma0 grid of
+    ``ce-explore`` (default: the file's ``explore_levels``, else :data:`EXPLORE_LEVELS`)."""
     path = suite_path(name)
     try:
         data = tomllib.loads(path.read_text())
@@ -120,13 +167,16 @@ def load_suite(name: str, quick: bool = False, systems=None, regimes=None, contr
     from bcr_torch.controllers.registry import controller_keys
 
     valid_controllers = {k: None for k in controller_keys("indirect")}
+    keys = _names("--controllers", controllers if controllers is not None
+                  else data["controllers"], valid_controllers)
+    grid = explore_levels(levels if levels is not None
+                          else data.get("explore_levels", EXPLORE_LEVELS))
     return SuiteSpec(
         path.stem, data.get("description", ""), data["base"],
         _names("--systems", systems if systems is not None else data["systems"], SYSTEMS),
         _names("--regimes", regimes if regimes is not None else data["regimes"], REGIMES),
-        _names("--controllers", controllers if controllers is not None
-               else data["controllers"], valid_controllers),
-        parse_seeds(seed_text), sizes["runs"], sizes["steps"], quick)
+        expand_controllers(keys, grid), parse_seeds(seed_text), sizes["runs"], sizes["steps"],
+        quick)
 
 
 def system_info(name: str) -> SystemInfo:
