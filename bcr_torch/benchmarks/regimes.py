@@ -5,13 +5,16 @@ Regimes (``experiments/``): the Laplacian at Q = 1e-3 I and 10 I under Dean et a
 (``laplacian``, ``laplacian-q10``), and three where identification limits, all unprimed:
 ``laplacian-unprimed``, ``laplacian-one-noise`` (noise on the first state only) and
 ``stable-unprimed`` (a stable plant, G unknown). Each regime runs its experiment's controllers
-plus ``ce-explore`` at sigma0 = 0.3 and 1 (besides its default 0.1) on the same task and
-noise (common random numbers), with one torch and one BLAS thread. The measure is the paired
-``regret_vs_oracle`` per run; the best CE baseline is the one among ``ce`` and the three
-``ce-explore`` levels with the lowest mean in that regime, and every controller's ratio to it
-carries a paired bootstrap 95% interval (runs resampled together, 2000 resamples, seed 0).
-A run that diverged counts as infinitely bad in the ratio (and in the choice of the best
-baseline); the mean +- s.e. and median columns are over the runs that did not diverge.
+with ``ce-explore`` at each sigma0 of the suite's grid (0.1, 0.3, 1, in units of the process
+noise's scale, ``explore.scale = "noise"``), each an ordinary controller with its own label
+and random stream, on the same task and noise (common random numbers), with one torch and
+one BLAS thread. The measure is the paired ``regret_vs_oracle`` per run; per statistic (mean,
+median) the best CE baseline is the one among ``ce`` and the ``ce-explore`` levels with the
+lowest value in that regime, and every controller's ratio to it carries a paired bootstrap
+95% interval (:func:`~bcr_torch.analysis.scoring.paired_ratio`: runs resampled together,
+2000 resamples, seed 0). A run that diverged counts as infinitely bad (in the ratio and in the
+choice of the best baseline); a run the oracle lost is excluded from every pairing and
+counted; the mean +- s.e. and median columns are over the runs that did not diverge.
 """
 
 from __future__ import annotations
@@ -23,16 +26,15 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from bcr_torch.analysis.scoring import as_scores, best_baseline, paired_ratio
+from bcr_torch.analysis.scoring import STATISTICS, as_scores, best_baseline, paired_ratio
 from bcr_torch.controllers import build_controller
-from bcr_torch.controllers.indirect import ExploringCertaintyEquivalent
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_task
 from bcr_torch.running.simulate import simulate
+from bcr_torch.suite.plan import EXPLORE_LEVELS, expand_controllers
 
 PRIMED = ("laplacian", "laplacian-q10")
 UNPRIMED = ("laplacian-unprimed", "laplacian-one-noise", "stable-unprimed")
-EXPLORE_LEVELS = (0.1, 0.3, 1.0)
 RECOMMENDED = "ofu-anneal"
 BAYESIAN = ("ts", "bcr", "ofu", "ofu-anneal", "bayes-lqr")
 # Dean et al. 2018, CE with exploration, regret over 1000 steps (their Figure/Table): the
@@ -40,63 +42,60 @@ BAYESIAN = ("ts", "bcr", "ofu", "ofu-anneal", "bayes-lqr")
 PUBLISHED_CE_EXPLORE = {"laplacian": 29.9, "laplacian-q10": 181.0}
 
 
-def _controllers(cfg):
-    """``(label, controller)`` for the regime's controllers and the extra exploration levels."""
-    out = []
-    for key in cfg.controllers:
-        if key == "ce-explore":
-            for sigma0 in EXPLORE_LEVELS:
-                out.append((f"ce-explore {sigma0:g}", ExploringCertaintyEquivalent(
-                    cfg.posterior, sigma0, cfg.explore.tau, cfg.bcr.noise_floor)))
-        elif key != "oracle":
-            out.append((key, build_controller(key, copy.deepcopy(cfg))))
-    return out
+def regime_labels(cfg) -> list[str]:
+    """The regime's controllers but the oracle, ``ce-explore`` expanded into its levels."""
+    return [label for label in expand_controllers(list(cfg.controllers), EXPLORE_LEVELS)
+            if label != "oracle"]
 
 
 def run_regime(name: str, quick: bool) -> dict:
-    """Per-run regret vs the oracle `(B,)` (NaN where diverged) per controller label."""
+    """Per-run regret vs the oracle `(B,)` per controller label (NaN where it diverged) and
+    the runs the oracle lost, `(B,)` bool."""
     overrides = ["runs=10", "steps=200"] if quick else []
     cfg = load_config(name, overrides)
     task = build_task(cfg)
     oracle = simulate(task, build_controller("oracle", cfg), cfg.steps, cfg.seed,
-                      progress=False, expected_cost=False)
+                      progress=False, expected_cost=False, stream="oracle")
     regrets, seconds = {}, {}
-    for label, controller in _controllers(cfg):
+    for label in regime_labels(cfg):
+        controller = build_controller(label, copy.deepcopy(cfg))
         start = time.perf_counter()
         trace = simulate(task, controller, cfg.steps, cfg.seed, progress=False,
-                         expected_cost=False)
+                         expected_cost=False, stream=label)
         seconds[label] = time.perf_counter() - start
         regret = (trace.cost - oracle.cost).sum(0)
-        lost = trace.diverged | oracle.diverged
-        regrets[label] = torch.where(lost, torch.nan, regret).numpy()
-    return {"config": cfg, "regrets": regrets, "seconds": seconds}
+        regrets[label] = torch.where(trace.diverged, torch.nan, regret).numpy()
+    return {"config": cfg, "regrets": regrets, "seconds": seconds,
+            "excluded": oracle.diverged.numpy()}
 
 
 def _print_regime(name: str, result: dict) -> dict:
     regrets = result["regrets"]
-    # A diverged run is infinitely bad: a baseline that lost any run cannot be the best.
-    scored = {k: as_scores(v) for k, v in regrets.items()}
-    best = best_baseline(scored)
+    scored = {k: as_scores(v, excluded=result["excluded"]) for k, v in regrets.items()}
+    best = {stat: best_baseline(scored, statistic=stat) for stat in STATISTICS}
     cfg = result["config"]
-    print(f"\n{name}: {cfg.description} ({cfg.runs} runs x {cfg.steps} steps, seed {cfg.seed}); "
-          f"best CE baseline: {best}")
-    print(f"{'controller':<16}{'mean +- s.e.':>24}{'median':>11}{'diverged':>9}"
-          f"{'ratio to best [95% CI]':>28}{'seconds':>9}")
+    excluded = int(result["excluded"].sum())
+    print(f"\n{name}: {cfg.description} ({cfg.runs} runs x {cfg.steps} steps, seed {cfg.seed}"
+          f", {excluded} excluded); best CE baseline: {best['mean']} by mean, "
+          f"{best['median']} by median")
+    print(f"{'controller':<24}{'mean +- s.e.':>22}{'median':>10}{'div.':>5}"
+          f"{'mean ratio [95% CI]':>26}{'median ratio [95% CI]':>26}{'s':>7}")
     ratios = {}
     for label, values in regrets.items():
-        v = values[np.isfinite(values)]  # the runs that did not diverge
+        v = values[np.isfinite(values) & ~result["excluded"]]  # the runs that did not diverge
         mean = v.mean() if len(v) else np.nan
         sem = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.nan
         median = np.median(v) if len(v) else np.nan
-        ratio, low, high = paired_ratio(scored[label], scored[best])
-        ratios[label] = (ratio, low, high)
+        ratios[label] = {stat: paired_ratio(scored[label], scored[best[stat]], stat)
+                         for stat in STATISTICS}
+        texts = [f"{r.ratio:>10.3f} [{r.low:.3f}, {r.high:.3f}]" for r in ratios[label].values()]
         mark = "  <- recommended" if label == RECOMMENDED else (
-            "  <- best CE baseline" if label == best else "")
-        print(f"{label:<16}{mean:>13.4g} +- {sem:<8.3g}{median:>11.4g}"
-              f"{int((~np.isfinite(values)).sum()):>9}"
-              f"{ratio:>12.3f} [{low:.3f}, {high:.3f}]{result['seconds'][label]:>9.1f}{mark}")
+            "  <- best CE baseline" if label in best.values() else "")
+        print(f"{label:<24}{mean:>11.4g} +- {sem:<7.3g}{median:>10.4g}"
+              f"{int(np.isinf(scored[label]).sum()):>5}{texts[0]:>26}{texts[1]:>26}"
+              f"{result['seconds'][label]:>7.1f}{mark}")
     return {"best": best, "ratios": ratios,
-            "means": {k: float(v.mean()) for k, v in scored.items()}}
+            "means": {k: float(np.nanmean(v)) for k, v in scored.items()}}
 
 
 def main(quick: bool = False) -> None:
@@ -109,11 +108,11 @@ def main(quick: bool = False) -> None:
             summary[name] = _print_regime(name, run_regime(name, quick))
     print("\ntargets (recommended controller: " + RECOMMENDED + ")")
     for name in PRIMED + UNPRIMED:
-        ratio, low, high = summary[name]["ratios"][RECOMMENDED]
         limit = 1.1 if name in PRIMED else 0.5
-        verdict = "met" if ratio <= limit else "NOT met"
-        print(f"  {name:<22} {RECOMMENDED} / best CE baseline = {ratio:.3f} [{low:.3f}, "
-              f"{high:.3f}]  (target <= {limit}: {verdict})")
+        for stat, (ratio, low, high) in summary[name]["ratios"][RECOMMENDED].items():
+            verdict = "met" if ratio <= limit else "NOT met"
+            print(f"  {name:<22} {RECOMMENDED} / best CE baseline, ratio of {stat}s = "
+                  f"{ratio:.3f} [{low:.3f}, {high:.3f}]  (target <= {limit}: {verdict})")
     for name, published in PUBLISHED_CE_EXPLORE.items():
         means = summary[name]["means"]
         best = min(BAYESIAN, key=lambda k: means.get(k, np.inf))

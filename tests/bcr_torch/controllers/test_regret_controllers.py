@@ -43,7 +43,8 @@ def test_the_laplacian_optimal_costs_are_the_literatures():
 def test_exploration_std_decays_as_specified():
     """Seeded: 20000 runs, so the sample std of the exploration noise is within 3%."""
     cfg, task = _laplacian("runs=20000", "task.prime_steps=0")
-    ce = ExploringCertaintyEquivalent(PosteriorSpec(drift="none"), sigma0=2.0, tau=5.0)
+    ce = ExploringCertaintyEquivalent(PosteriorSpec(drift="none"), sigma0=2.0, tau=5.0,
+                                      scale="absolute")
     ce.start(task, torch.Generator().manual_seed(0))
     x = torch.randn(20000, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
     for t in range(41):
@@ -52,6 +53,23 @@ def test_exploration_std_decays_as_specified():
             noise = u - feedback(gain, x)
             expected = 2.0 * (1 + t / 5.0) ** -0.25
             assert float(noise.std()) == pytest.approx(expected, rel=0.03)
+
+
+def test_exploration_in_noise_units_scales_with_the_root_mean_noise_eigenvalue():
+    """sigma0 = 0.5 in units of sqrt(tr W / n): with W = diag(1, 4, 16) that is sqrt(7) (numpy),
+    and the same level at W * 100 explores 10x more. Seeded, 20000 runs: within 3%."""
+    W = np.diag([1.0, 4.0, 16.0])
+    for factor in (1.0, 100.0):
+        cov = (factor * W).tolist()
+        cfg, task = _laplacian("runs=20000", "task.prime_steps=0",
+                               f"plant.noise_cov={cov}")
+        ce = build_controller("ce-explore(sigma0=0.5)", cfg)
+        assert ce.scale == "noise" and ce.sigma0 == 0.5
+        ce.start(task, torch.Generator().manual_seed(0))
+        x = torch.zeros(20000, 3, dtype=F64)
+        u, gain = ce.act(x)
+        expected = 0.5 * np.sqrt(np.trace(factor * W) / 3)
+        assert float(u.std()) == pytest.approx(expected, rel=0.03)
 
 
 class RecordingTS(ThompsonSampling):

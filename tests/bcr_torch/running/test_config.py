@@ -42,10 +42,36 @@ def test_shorter_run_keeps_the_share_of_the_summary_window():
     (["paper.ce=5"], "paper.ce must be \\[mean, sem\\]"),
     (['controllers=["ce","ce"]'], "must not repeat"),
     (["posterior.options.ukf=3"], "posterior.options.ukf must be a table"),
+    (['explore.scale="units"'], "explore.scale must be one of noise, absolute"),
+    (['controllers=["ce(sigma0=1)"]'], "'ce' takes no parameters"),
+    (['controllers=["ce-explore(foo=1)"]'], r"\[explore\] has no setting 'foo'"),
+    (['controllers=["ce-explore(sigma0=-1)"]'],
+     r"controllers: 'ce-explore\(sigma0=-1\)': explore.sigma0 must be >= 0"),
+    (['controllers=["ce-explore(sigma0=0.3)","ce-explore(sigma0=.3)"]'], "must not repeat"),
+    (['controllers=["ce-explore(sigma0=)"]'], "is not name=value"),
 ])
 def test_bad_overrides_are_named(override, match):
     with pytest.raises(ConfigError, match=match):
         load_config("pointmass", override)
+
+
+def test_a_controller_label_sets_its_table_on_a_copy():
+    from bcr_torch.controllers.registry import (
+        build_controller,
+        configured_for,
+        split_controller_list,
+    )
+
+    cfg = load_config("laplacian", ['controllers=["ce","ce-explore(sigma0=0.3)",'
+                                    '"bayes-lqr(num_samples=8)"]'])
+    key, configured = configured_for("ce-explore(sigma0=0.3)", cfg)
+    assert key == "ce-explore" and configured.explore.sigma0 == 0.3
+    assert cfg.explore.sigma0 == 0.1  # the experiment's own config is untouched
+    _, counted = configured_for("bayes-lqr(num_samples=8)", cfg)
+    assert counted.bayes_lqr.num_samples == 8 and isinstance(counted.bayes_lqr.num_samples, int)
+    assert build_controller("ce-explore(sigma0=1, tau=4)", cfg).tau == 4.0
+    assert split_controller_list("ce, ce-explore(sigma0=0.3,tau=2),bcr") == [
+        "ce", "ce-explore(sigma0=0.3,tau=2)", "bcr"]
 
 
 def test_unknown_experiment_lists_the_valid_ones():

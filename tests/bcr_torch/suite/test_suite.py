@@ -23,6 +23,7 @@ base = "laplacian"
 systems = ["laplacian", "random"]
 regimes = ["primed", "known-F"]
 controllers = ["oracle", "ce", "ce-explore", "bcr"]
+explore_levels = [0.3, 1.0]
 seeds = "0-1"
 runs = 3
 steps = 40
@@ -31,6 +32,10 @@ seeds = "0"
 runs = 2
 steps = 20
 """
+
+
+# ce-explore runs once per explore level, each an ordinary controller of the cell.
+LABELS = ("oracle", "ce", "ce-explore(sigma0=0.3)", "ce-explore(sigma0=1)", "bcr")
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +64,7 @@ def test_the_scoreboard_is_the_pooled_paired_regret_of_the_traces(suite_run, cap
     checked = 0
     for system, regime in [("laplacian", "primed"), ("laplacian", "known-F")]:
         regrets = {}
-        for key in ("oracle", "ce", "ce-explore", "bcr"):
+        for key in LABELS:
             per_seed = []
             for seed in (0, 1):
                 folder = out / "cells" / f"system={system}__regime={regime}__seed={seed}"
@@ -74,9 +79,19 @@ def test_the_scoreboard_is_the_pooled_paired_regret_of_the_traces(suite_run, cap
                                        rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(float(row["regret_vs_oracle_median"]),
                                        np.median(values), rtol=1e-12, atol=1e-12)
-        best = min(("ce", "ce-explore"), key=lambda k: regrets[k].mean())
+        baselines = [k for k in LABELS if k.startswith("ce")]
+        best = min(baselines, key=lambda k: regrets[k].mean())
+        best_median = min(baselines, key=lambda k: np.median(regrets[k]))
         bcr = rows[(system, regime, "bcr")]
         assert bcr["best_ce_baseline"] == best
+        assert bcr["best_ce_baseline_median"] == best_median
+        assert int(bcr["excluded_runs"]) == 0
+        if np.median(regrets[best_median]) > 0:
+            np.testing.assert_allclose(float(bcr["median_ratio_to_best_ce"]),
+                                       np.median(regrets["bcr"])
+                                       / np.median(regrets[best_median]), rtol=1e-12)
+            assert (float(bcr["median_ratio_ci95_low"]) <= float(bcr["median_ratio_to_best_ce"])
+                    <= float(bcr["median_ratio_ci95_high"]))
         if regrets[best].mean() <= 0:  # a baseline that beat the oracle: no ratio to speak of
             assert bcr["ratio_to_best_ce"] == bcr["ratio_ci95_low"] == ""
             continue
@@ -90,6 +105,7 @@ def test_the_scoreboard_is_the_pooled_paired_regret_of_the_traces(suite_run, cap
     np.testing.assert_allclose(J, float(build_task(load_config("laplacian")).optimal_cost[0]),
                                rtol=1e-12)
     md = (out / "scoreboard.md").read_text()
+    assert "Ratio of mean regrets" in md and "Ratio of median regrets" in md
     assert "## primed" in md and "## known-F" in md and "random x known-F" in md
     assert (out / "scoreboard.png").stat().st_size > 1000
 
@@ -128,6 +144,26 @@ def test_quick_takes_the_smoke_size_and_says_so(tmp_path, capsys):
     assert "smoke size" in (tmp_path / "q" / "scoreboard.md").read_text()
 
 
+def test_the_cells_run_each_explore_level_in_units_of_the_noise_scale(suite_run):
+    _, out, _ = suite_run
+    folder = out / "cells" / "system=laplacian__regime=primed__seed=0"
+    cfg = json.loads((folder / "config.json").read_text())["config"]
+    assert cfg["controllers"] == list(LABELS)
+    assert cfg["explore"]["scale"] == "noise"
+    results = json.loads((folder / "results.json").read_text())
+    assert set(LABELS) <= set(results["controllers"])
+
+
+def test_the_scoreboard_figure_draws_either_statistic(suite_run, tmp_path):
+    from bcr_torch.suite.scoreboard import build_scoreboard, scoreboard_figure
+
+    _, out, _ = suite_run
+    rows = build_scoreboard(out, json.loads((out / "sweep.json").read_text()))
+    for statistic in ("mean", "median"):
+        scoreboard_figure(rows, list(LABELS), tmp_path / f"{statistic}.png", statistic)
+        assert (tmp_path / f"{statistic}.png").stat().st_size > 1000
+
+
 def test_the_default_suite_plans_every_system_and_regime():
     plan, skipped = plan_suite(load_suite("default", quick=True))
     systems = {dict(c.settings)["system"] for c in plan.cells}
@@ -143,6 +179,10 @@ def test_the_default_suite_plans_every_system_and_regime():
     (["--seeds", "3-1"], "--seeds '3-1': the range 3-1 is empty"),
     (["--engine", "spark"], "--engine must be one of local, ray"),
     (["--address", "auto"], "needs --engine ray"),
+    (["--explore-levels", "0.1,0,1"], "every sigma0 level must be a finite number > 0"),
+    (["--explore-levels", "0.1,-1"], "every sigma0 level must be a finite number > 0"),
+    (["--explore-levels", "a"], "'a' is not a number"),
+    (["--statistic", "trimmed"], "--statistic must be one of mean, median"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, match, tmp_path, capsys):
     code = main(["suite", "--out", str(tmp_path / "x"), *argv])
@@ -172,7 +212,7 @@ def test_load_runs_reads_every_cell_of_a_suite_with_its_settings(suite_run):
 
     _, out, _ = suite_run
     table = bcr_torch.load_runs(out)
-    assert len(table) == 6 * 4 * 3  # cells x controllers x runs
+    assert len(table) == 6 * len(LABELS) * 3  # cells x controllers x runs
     assert set(table["system"]) == {"laplacian", "random"}
     assert set(table["regime"]) == {"primed", "known-F"} and set(table["seed"]) == {0, 1}
     rows = _rows(out / "scoreboard.csv")
