@@ -10,23 +10,53 @@ makes the input's power positive; for a torque input that is ``sign(w)`` (their
 ``sign(theta_dot cos theta)`` is for an input that accelerates the pivot, as on the cart-pole
 below). Here, with the true damping cancelled:
 
-    u = clip(b w + u_max * sat(k_E (E_up - E) / (m g l)) * sign(w), -u_max, u_max)
+    u = clip(b w + u_max * sat(k_E (E_up - E~) / (m g l)) * sign(w), -u_max, u_max)
 
-so that ``dE/dt = u_max |w| - b w^2 >= 0`` (full torque) while the energy is more than
-``m g l / k_E`` below upright and the energy is regulated to ``E_up`` from either side
-(A&F's proportional zone). ``sign(0) = +1`` is the kick that starts a pendulum at rest
-hanging down (at rest, no energy-increasing direction exists; any torque breaks the tie).
+so that the energy rises at the largest rate the limit allows (``u_max |w| - b w^2``, full
+torque) while it is more than ``m g l / k_E`` below upright, and is regulated to ``E_up``
+from either side (A&F's proportional zone). ``sign(0) = +1`` is the kick that starts a
+pendulum at rest hanging down (at rest, no energy-increasing direction exists; any torque
+breaks the tie).
+
+``E~`` is the energy the plant's own step conserves, not ``E``: the pendulum is stepped by
+semi-implicit (symplectic) Euler at ``dt = 0.05``, along which ``E`` itself swings by about
++-0.1 m g l within one near-upright swing (it reads high at the bottom, low at the top), more
+than the margin a heavy pendulum can be caught with (``u_max / m g l`` rad from upright at
+most, an energy of ``(u_max / m g l)^2 / 2`` m g l: 0.004 m g l at m g l = 34.5). Regulating
+``E`` left such runs turning back ~0.25 rad short of upright (95 of the 100 runs of
+``pendulum-swingup`` up within 12 s, against 98 with ``E~``). The symplectic Euler step
+conserves, to ``O(dt^3)``, the modified Hamiltonian of backward error analysis (Hairer,
+Lubich & Wanner, *Geometric Numerical Integration*, 2nd ed. 2006, ch. IX), with ``p = m l^2
+w`` and ``H_q = -m g l sin a``:
+
+    E~ = E - (dt/2) H_p H_q + (dt^2/12) (H_pp H_q^2 + H_qq H_p^2)
+
+(zero upright at rest, as ``E``; along an undamped, unforced near-homoclinic swing it stays
+within 4e-4 m g l where ``E`` moves by 0.2 m g l: tests). :meth:`EnergySwingUp.energy`
+returns ``E~`` and :meth:`EnergySwingUp.physical_energy` ``E``.
 
 Cart-pole (force on the cart, the classic equations with pole half-length ``l``): the pole's
 energy is ``E = (2/3) m l^2 w^2 + m g l (cos a - 1)`` and ``dE/dt = -m l w cos(a) xdd`` for
 the cart's acceleration ``xdd``, which is A&F's setting exactly. The desired acceleration is
-their law plus a spring-damper keeping the cart near the centre of its track,
+their law (amplitude ``g``) plus a critically damped spring-damper keeping the cart near the
+centre of its track,
 
-    xdd* = g * sat(k_E (E_up - E) / (m g l)) * sign(w cos a)' - w_c^2 x - 2 w_c v
+    xdd* = g * sat(k_E (E_up - E) / (m g l)) * s - w_c^2 x - 2 w_c v,   s = -sign(w cos a)
 
-(``sign(w cos a)`` with the sign that raises the energy, ``w_c`` a fraction of the pole's
-natural frequency ``sqrt(3 g / (4 l))``), turned into the force that gives it on the true
-model (partial feedback linearisation, Spong 1995) and clipped to the force limit.
+(``s`` the sign that raises the energy), turned into the force that gives it on the true
+model (partial feedback linearisation, Spong 1995, "The swing up control problem for the
+acrobot", IEEE Control Systems 15(1)) and clipped to the force limit. ``w_c`` is half the
+pole's natural frequency ``w_p = sqrt(3 g / (4 l))`` (an octave below it, so the centring
+does not resonate with the pumping); it is sized by the track: the first half swing leaves
+the cart a mean velocity of about ``g pi / (2 w_p)`` (4 m/s for the nominal pole), which a
+critically damped spring carries at most ``v0 / (e w_c)`` away, plus the stationary swing of
+the cart under the square-wave pumping, ``16 l / (3 pi (1 + (w_c/w_p)^2))``: 1.4 m at
+``w_c = w_p / 2`` for the nominal pole, inside the 2.4 m track, where ``w_p / 5`` gives 2.7 m
+and leaves it (rough superpositions of linear responses; measured on the 100 runs of
+``cartpole-swingup``: 65 carts off the track at ``w_p / 5``, 21 at ``0.3 w_p``, none at
+``0.5 w_p`` or ``0.7 w_p``). The cart-pole's explicit Euler step
+has no conserved energy to regulate instead of ``E`` (it gains energy every step); its catch
+has force to spare (the pole's weight is ~1 N against a 10 N limit), so ``E`` serves.
 
 Catch (both): LQR on the linearisation at upright, discretised with the plant's own step
 (:meth:`~bcr_torch.systems.nonlinear.NonlinearPlant.linearization`; the Riccati equation is
@@ -35,12 +65,13 @@ angle wrapped. Q and R by Bryson's rule on the task's own scales: ``1 / toleranc
 angle and the rate (the upright tolerance), ``1 / track_limit^2`` and ``1 / (track_limit /
 1 s)^2`` on a cart's position and velocity, ``1 / u_max^2`` on the input. A run enters the
 catch when its wrapped angle is within ``CATCH_ANGLE`` and the LQR's cost-to-go ``x' P x`` is
-within ``CATCH_LEVEL`` (in units of the stage cost of one step at the tolerance) and leaves it
-(back to pumping) only when it is outside twice both: hysteresis, so it does not chatter.
+within ``CATCH_LEVEL`` in units of one step's stage cost at the scales (``x_s' Q x_s = n``
+for the state ``x_s`` of the scales), and leaves it (back to pumping) only when it is
+outside twice either: hysteresis, so it does not chatter.
 
-Every constant is one setting for both plants and every experiment, in physical units
-(fractions of ``m g l``, of ``g``, of the natural frequency, of the limits): see
-docs/nonlinear.md for how they were chosen.
+Every constant is one setting for every run and experiment, in physical units (fractions of
+``m g l``, of ``g``, of the natural frequency, of the limits); docs/nonlinear.md has the
+measurements.
 """
 
 from __future__ import annotations
@@ -60,9 +91,9 @@ __all__ = ["ENERGY_PLANTS", "EnergySwingUp"]
 ENERGY_PLANTS = ("pendulum", "cartpole")  # the plant types it has a swing-up law for
 
 PUMP_GAIN = 10.0  # k_E: full input until the energy is within m g l / 10 of upright
-CART_SPRING = 0.2  # w_c as a fraction of the pole's natural frequency sqrt(3 g / (4 l))
+CART_SPRING = 0.5  # w_c as a fraction of the pole's natural frequency sqrt(3 g / (4 l))
 CATCH_ANGLE = 0.5  # rad: the linearisation is trusted within ~30 degrees of upright
-CATCH_LEVEL = 50.0  # x' P x at entry, in units of one step's stage cost at the tolerance
+CATCH_LEVEL = 50.0  # x' P x at entry, in units of one step's stage cost at the scales
 LEAVE_FACTOR = 2.0  # hysteresis: leave the catch only beyond twice the entry region
 
 
@@ -113,6 +144,7 @@ class EnergySwingUp(Controller):
                              f"(state dim, angle, rate, position indices {layout}, expected "
                              f"{expected})")
         self.Q, self.R = self.catch_weights()
+        self.level_unit = float(task.state_dim)  # x_s' Q x_s at the scales: one per state
         A, B = plant.linearization()
         sol = solve_dare(A, B, self.Q, self.R)
         self.catch_ok = sol.ok
@@ -131,38 +163,56 @@ class EnergySwingUp(Controller):
         if task.position_index is not None:
             track = task.track_limit if math.isfinite(task.track_limit) else 1.0
             scales[task.position_index] = track
-            scales[1 - task.position_index if task.position_index < 2 else 1] = track
+            scales[task.position_index + 1] = track  # the cart's velocity follows its position
         Q = torch.diag(torch.tensor([1.0 / s**2 for s in scales], dtype=dtype))
         R = torch.tensor([[1.0 / task.plant.u_max**2]], dtype=dtype)
         return Q, R
 
     # ------------------------------------------------------------------ the two laws
-    def energy(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B,)` the pole's energy relative to upright at rest, for states x `(B, n)`."""
-        theta = self.task.plant.theta
-        mass, length = (theta[:, 0], theta[:, 1]) if self.plant_type == "pendulum" else \
-            (theta[:, 1], theta[:, 2])
-        inertia = mass * length**2 * (1.0 if self.plant_type == "pendulum" else 4.0 / 3.0)
+    def physical_energy(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B,)` the pole's energy ``E`` relative to upright at rest, for states x `(B, n)`."""
+        mass, length, inertia = self._pole()
         angle, rate = x[:, self.task.angle_index], x[:, self.task.rate_index]
         return 0.5 * inertia * rate**2 + mass * GRAVITY * length * (torch.cos(angle) - 1.0)
+
+    def energy(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B,)` the energy the law regulates, for states x `(B, n)`: for the pendulum the
+        modified energy ``E~`` its symplectic Euler step conserves (module docstring), for
+        the cart-pole ``E``."""
+        energy = self.physical_energy(x)
+        if self.plant_type != "pendulum":
+            return energy
+        mass, length, inertia = self._pole()
+        weight = mass * GRAVITY * length
+        angle, rate = x[:, self.task.angle_index], x[:, self.task.rate_index]
+        h = self.task.dt
+        h_q = -weight * torch.sin(angle)  # dH/dq; dH/dp = rate, d2H/dp2 = 1 / inertia
+        return energy - 0.5 * h * rate * h_q + h**2 / 12.0 * (
+            h_q**2 / inertia - weight * torch.cos(angle) * rate**2)
+
+    def _pole(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`(B,)` each: the pole's mass, its length to the centre of mass (the pendulum's
+        point mass; the cart-pole's half-length) and its inertia about the pivot."""
+        theta = self.task.plant.theta
+        if self.plant_type == "pendulum":
+            return theta[:, 0], theta[:, 1], theta[:, 0] * theta[:, 1]**2
+        return theta[:, 1], theta[:, 2], 4.0 / 3.0 * theta[:, 1] * theta[:, 2]**2
 
     def pump(self, x: torch.Tensor) -> torch.Tensor:
         """`(B,)` the energy-pumping input (clipped to the limit)."""
         plant, theta = self.task.plant, self.task.plant.theta
         angle, rate = x[:, self.task.angle_index], x[:, self.task.rate_index]
+        mass, length, _ = self._pole()
+        weight = mass * GRAVITY * length  # m g l
+        shortfall = (-self.energy(x) / weight * self.pump_gain).clamp(-1.0, 1.0)
         if self.plant_type == "pendulum":
-            weight = theta[:, 0] * GRAVITY * theta[:, 1]  # m g l
-            shortfall = (-self.energy(x) / weight * self.pump_gain).clamp(-1.0, 1.0)
             direction = torch.where(rate >= 0, 1.0, -1.0).to(x.dtype)  # sign(0) = +1: kick
             u = theta[:, 2] * rate + plant.u_max * shortfall * direction
             return u.clamp(-plant.u_max, plant.u_max)
-        cart, pole, half = theta[:, 0], theta[:, 1], theta[:, 2]
-        weight = pole * GRAVITY * half
-        shortfall = (-self.energy(x) / weight * self.pump_gain).clamp(-1.0, 1.0)
         power = rate * torch.cos(angle)  # dE/dt = -m l w cos(a) xdd
         direction = torch.where(power >= 0, -1.0, 1.0).to(x.dtype)
-        omega = self.cart_spring * torch.sqrt(3.0 * GRAVITY / (4.0 * half))
-        pos, vel = x[:, self.task.position_index], x[:, 1]
+        omega = self.cart_spring * torch.sqrt(3.0 * GRAVITY / (4.0 * length))  # w_c
+        pos, vel = x[:, self.task.position_index], x[:, self.task.position_index + 1]
         accel = GRAVITY * shortfall * direction - omega**2 * pos - 2.0 * omega * vel
         return self._force(x, accel).clamp(-plant.u_max, plant.u_max)
 
@@ -178,11 +228,11 @@ class EnergySwingUp(Controller):
 
     def catch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(u `(B,)` the saturated LQR input, level `(B,)` its cost-to-go ``x' P x`` in units
-        of one step's stage cost at the tolerance) for the angle-wrapped state."""
+        of one step's stage cost at the scales) for the angle-wrapped state."""
         z = x.clone()
         z[:, self.task.angle_index] = wrap_angle(x[:, self.task.angle_index])
         u = -(self.catch_gain @ z[..., None])[:, 0, 0]
-        level = (z[:, None, :] @ self.cost_to_go @ z[..., None])[:, 0, 0]
+        level = (z[:, None, :] @ self.cost_to_go @ z[..., None])[:, 0, 0] / self.level_unit
         u_max = self.task.plant.u_max
         return u.clamp(-u_max, u_max), level
 

@@ -22,6 +22,7 @@ from typing import Any
 from bcr_torch.controllers.base import Controller
 from bcr_torch.controllers.bayes_lqr import BayesLQR
 from bcr_torch.controllers.direct import DirectBayesianControlRule, Oracle, PolicyIteration
+from bcr_torch.controllers.energy import EnergySwingUp
 from bcr_torch.controllers.indirect import (
     BayesianControlRule,
     CertaintyEquivalent,
@@ -236,3 +237,7 @@ for _key, _text in (("oracle", "MPPI on the true parameters"),
                     ("bayes-mpc", "MPPI on the mean cost over mpc.draws posterior samples")):
     register_controller("swingup", _key, _text,
                         lambda cfg, key=_key: _sampled_model_mpc(key, cfg))
+register_controller(
+    "swingup", "energy-oracle", "energy pumping (Astrom & Furuta 2000) and a saturated LQR catch "
+    "on the true parameters: the swing-up reference",
+    lambda cfg: EnergySwingUp(cfg.plant.type))
