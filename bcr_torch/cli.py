@@ -113,7 +113,9 @@ def _overrides(args) -> list[str]:
             raise _UsageError(f"unknown backend {args.backend!r}; valid: {', '.join(BACKENDS)}")
         over.append(f'posterior.backend="{args.backend}"')
     if args.controllers is not None:
-        keys = [k.strip() for k in args.controllers.split(",") if k.strip()]
+        from bcr_torch.controllers.registry import split_controller_list
+
+        keys = split_controller_list(args.controllers)  # labels may hold commas: KEY(a=1,b=2)
         if not keys:  # an empty list would mean every controller of the kind
             raise _UsageError(f"--controllers names no controller (got {args.controllers!r}); "
                               "give keys such as ce,bcr (bcr list shows them)")
@@ -157,7 +159,7 @@ def _print_table(all_results: list[dict]) -> None:
         if ratio:
             ours, low, high, paper, conclusive = ratio
             note = "" if conclusive else (
-                "  <- not conclusive at this size: the 2 s.e. interval contains 1"
+                "  <- not conclusive at this size: the paired 95% interval contains 1"
                 if low == low else "  <- not conclusive: one run has no interval")
             print(f"{'':<16} {'ratio':<10} {ours:>9.2f}x [{low:.2f}, {high:.2f}] "
                   f"{paper:>7}{note}")
@@ -225,22 +227,16 @@ def _warn_undefined(res: dict) -> None:
 
 
 def _ratio(res: dict):
-    c = res["controllers"]
-    base = "ce" if "ce" in c else "pi" if "pi" in c else None
-    if base is None or "bcr" not in c:
+    """The baseline's gain error over bcr's (results.json's ``comparisons``: the paired
+    bootstrap ratio of means with its 95% interval), and the paper's ratio; None without."""
+    comparison = (res.get("comparisons") or {}).get("gain_error_ratio")
+    if not comparison:
         return None
-    denominator = c["bcr"]["gain_error"]["mean"]
-    if not denominator or denominator != denominator:  # zero or NaN: no ratio to show
+    base, mean = comparison["baseline"], comparison["mean"]
+    ours, (low, high) = mean["ratio"], mean["ci95"]
+    if ours is None or ours != ours:
         return None
-    numerator = c[base]["gain_error"]["mean"]
-    if numerator is None or numerator != numerator:
-        return None
-    ours = numerator / denominator
-    # Delta-method s.e. of the ratio of two independent means (sem NaN with one run: no CI).
-    sems = [c[k]["gain_error"]["sem"] for k in (base, "bcr")]
-    rel = math.hypot(sems[0] / numerator, sems[1] / denominator) if None not in sems \
-        and numerator else math.nan
-    low, high = ours * (1 - 2 * rel), ours * (1 + 2 * rel)
+    low, high = (math.nan if v is None else v for v in (low, high))
     paper = res.get("paper", {})
     paper_ratio = paper[base][0] / paper["bcr"][0] if base in paper and "bcr" in paper \
         and paper["bcr"][0] else None

@@ -22,7 +22,8 @@ from bcr_torch.errors import InputError
 if TYPE_CHECKING:
     from bcr_torch.storage.trace import Trace
 
-__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "run_scores", "runs_table"]
+__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "run_columns", "run_scores",
+           "runs_table", "gain_error_ratio"]
 
 RUN_COLUMNS = ("controller", "run", "regret", "regret_vs_oracle", "expected_regret",
                "gain_error", "cost", "max_state_norm", "diverged", "excluded")
@@ -31,20 +32,18 @@ METRIC_COLUMNS = RUN_COLUMNS[2:-2]
 FLAG_COLUMNS = ("diverged", "excluded")
 
 
-def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
-               reference_ok: torch.Tensor) -> str:
-    """``runs.csv``: one row per controller and run (the numbers ``results.json`` summarises,
-    before any run is left out); empty where a metric is undefined (no J*, no oracle, a
-    diverged run's regret). ``diverged`` flags a run the controller lost; ``excluded`` a run
-    no controller can be compared on (the reference gain L* failed, or the oracle diverged),
-    the same for every controller: the scoring leaves it out of every pairing."""
+def run_columns(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
+                reference_ok: torch.Tensor) -> dict[str, dict[str, np.ndarray]]:
+    """The numbers of ``runs.csv`` as ``{controller: {column: (R,) array}}``: NaN where a
+    metric is undefined (no J*, no oracle, a run the controller lost or whose L* failed);
+    ``diverged`` flags a run the controller lost; ``excluded`` a run no controller can be
+    compared on (the reference gain L* failed, or the oracle diverged), the same for every
+    controller: the scoring leaves it out of every pairing."""
     oracle = traces.get("oracle")
     excluded = ~reference_ok
     if oracle is not None:
         excluded = excluded | oracle.diverged
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(RUN_COLUMNS)
+    table = {}
     for key, trace in traces.items():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -60,14 +59,34 @@ def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor
         if oracle is not None:
             columns["regret_vs_oracle"] = torch.where(
                 oracle.diverged, torch.nan, (trace.cost - oracle.cost).sum(0))
-        for run in range(trace.cost.shape[1]):
+        runs = trace.cost.shape[1]
+        entry = {"run": np.arange(runs, dtype=float)}
+        for name in METRIC_COLUMNS:
+            value = columns.get(name)
+            value = (np.full(runs, math.nan) if value is None
+                     else value.detach().to(torch.float64).numpy().copy())
+            value[~np.isfinite(value) | lost.numpy()] = math.nan
+            entry[name] = value
+        entry["diverged"] = trace.diverged.numpy().astype(float)
+        entry["excluded"] = excluded.numpy().astype(float)
+        table[key] = entry
+    return table
+
+
+def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
+               reference_ok: torch.Tensor) -> str:
+    """``runs.csv``: one row per controller and run, the numbers of :func:`run_columns`
+    (before any run is left out), empty where undefined."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(RUN_COLUMNS)
+    for key, columns in run_columns(traces, window, optimal_cost, reference_ok).items():
+        for run in range(len(columns["run"])):
             row = [key, run]
             for name in METRIC_COLUMNS:
-                value = columns.get(name)
-                value = None if value is None else float(value[run])
-                row.append("" if value is None or not math.isfinite(value) or bool(lost[run])
-                           else repr(value))
-            row += [int(trace.diverged[run]), int(excluded[run])]
+                value = float(columns[name][run])
+                row.append("" if math.isnan(value) else repr(value))
+            row += [int(columns["diverged"][run]), int(columns["excluded"][run])]
             writer.writerow(row)
     return buffer.getvalue()
 
@@ -156,3 +175,18 @@ def run_scores(columns: dict[str, np.ndarray], metric: str = "regret_vs_oracle")
     excluded = columns.get("excluded")
     return as_scores(columns[metric], columns["diverged"] > 0,
                      None if excluded is None else excluded > 0)
+
+
+def gain_error_ratio(columns: dict[str, dict[str, np.ndarray]]) -> dict | None:
+    """The paper's comparison: the baseline's (``ce``, else ``pi``) per-run gain error over
+    ``bcr``'s, the ratio of means and of medians, each with its paired bootstrap 95% interval
+    (:func:`bcr_torch.analysis.scoring.compare`): ``{"baseline", "mean": {...}, "median":
+    {...}}``, or None without both controllers. A run a controller lost has error +inf."""
+    from bcr_torch.analysis.scoring import compare
+
+    base = "ce" if "ce" in columns else "pi" if "pi" in columns else None
+    if base is None or "bcr" not in columns:
+        return None
+    ratios = compare(run_scores(columns[base], "gain_error"),
+                     run_scores(columns["bcr"], "gain_error"))
+    return {"baseline": base, **{name: r.as_dict() for name, r in ratios.items()}}

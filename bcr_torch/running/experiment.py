@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bcr_torch.analysis.run_table import runs_table
+from bcr_torch.analysis.run_table import gain_error_ratio, run_columns, runs_table
 from bcr_torch.control.metrics import regret_slope
 from bcr_torch.control.metrics import run_stats as _run_stats
 from bcr_torch.controllers.base import Controller
@@ -326,6 +326,10 @@ def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int
             ratio = (trace.cost[-cfg.window:, keep].nanmean()
                      / traces["oracle"].cost[-cfg.window:, keep].nanmean())
             results["controllers"][key]["cost_over_oracle"] = float(ratio)
+    columns = run_columns(traces, cfg.window, optimal_cost, reference_ok)
+    # The paired bootstrap over the runs (scoring.paired_ratio), the one statistic of every
+    # ratio the library prints.
+    results["comparisons"] = {"gain_error_ratio": gain_error_ratio(columns)}
     results["wall_seconds"] = time.perf_counter() - started
     # Each controller's simulation time in this call; None where its trace was loaded.
     results["wall_seconds_by_controller"] = seconds

@@ -22,6 +22,18 @@ LABELS = {"ce": "certainty equivalent", "ce-explore": "CE + exploration",
           "ofu": "optimism by sampling", "pi": "policy iteration", "oracle": "oracle"}
 
 
+def color_of(label: str) -> str | None:
+    """The colour of a controller label's key (``ce-explore(sigma0=0.3)``: ce-explore's)."""
+    return COLORS.get(label.split("(")[0])
+
+
+def name_of(label: str) -> str:
+    """A legend name: the key's long name, with the label's parameters after it."""
+    key, _, params = label.partition("(")
+    name = name_of(key)
+    return f"{name} ({params}" if params else name
+
+
 def plot_folder(folder: str | Path) -> list[Path]:
     """Write the figures that the traces in ``folder`` support; return their paths."""
     folder = Path(folder)
@@ -123,9 +135,9 @@ def _indirect_panels(folder, cfg, traces, optimal):
     fig, axes = figure_grid(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
         t = np.arange(len(tr["gain_mean"])) * dt
-        axes[0].plot(t, tr["gain_mean"][:, 0, 0], color=COLORS.get(key), label=LABELS.get(key))
-        axes[1].semilogy(t, tr["gain_var"][:, 0, 0] + 1e-12, color=COLORS.get(key),
-                         label=LABELS.get(key))
+        axes[0].plot(t, tr["gain_mean"][:, 0, 0], color=color_of(key), label=name_of(key))
+        axes[1].semilogy(t, tr["gain_var"][:, 0, 0] + 1e-12, color=color_of(key),
+                         label=name_of(key))
     axes[0].axhline(optimal[:, 0, 0].mean(), color="black", lw=0.8, ls="--",
                     label="optimal (mean over runs)")
     axes[0].set(xlabel=unit, ylabel="L[0, 0]", title="(e) mean executed gain over runs")
@@ -165,7 +177,7 @@ def _trajectory_panels(folder, cfg, tr, key, name, tag):
                          label=label if i == 0 else None)
     axes[0].plot(0, 0, "k+", ms=12)
     axes[0].set(xlabel=xlabel, ylabel=ylabel,
-                title=f"{tag} trajectories, {LABELS.get(key, key)}, run 0")
+                title=f"{tag} trajectories, {name_of(key)}, run 0")
     axes[0].set_aspect("equal", adjustable="datalim")
     axes[1].set(xlabel="step within trial", ylabel="speed", title="speed profiles")
     for ax in axes:
@@ -194,15 +206,15 @@ def _draw_learning_curves(folder, cfg, traces):
     for key, tr in traces.items():
         err = tr["gain_error"]
         mean = np.nanmean(err, axis=1)
-        axes[0].semilogy(mean, color=COLORS.get(key), label=LABELS.get(key))
+        axes[0].semilogy(mean, color=color_of(key), label=name_of(key))
         steps = len(tr["cost"])
         # Trials, or blocks of a long episode (one trial longer than the run).
         trial = cfg.task.trial_length if cfg.task.trial_length < steps else max(1, steps // 50)
         T = (steps // trial) * trial
         per_trial = np.nanmean(tr["cost"][:T].reshape(-1, trial, tr["cost"].shape[1]),
                                axis=(1, 2))
-        axes[1].semilogy(np.arange(len(per_trial)), per_trial, color=COLORS.get(key),
-                         label=LABELS.get(key))
+        axes[1].semilogy(np.arange(len(per_trial)), per_trial, color=color_of(key),
+                         label=name_of(key))
     axes[0].axvspan(len(mean) - cfg.window, len(mean), color="0.9", label="summary window")
     axes[0].set(xlabel="time step", ylabel="mean |L - L*|",
                 title=f"{cfg.name}: gain error (mean over runs)")
@@ -240,10 +252,10 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
             t = np.arange(1, len(curves) + 1)
             lo, med, hi = np.percentile(curves, [5, 50, 95], axis=1)
             positive = med > 0
-            ax.plot(t[positive], med[positive], color=COLORS.get(key),
-                    label=LABELS.get(key, key))
+            ax.plot(t[positive], med[positive], color=color_of(key),
+                    label=name_of(key))
             ax.fill_between(t, np.where(lo > 0, lo, np.nan), np.where(hi > 0, hi, np.nan),
-                            color=COLORS.get(key), alpha=0.15)
+                            color=color_of(key), alpha=0.15)
             drawn = drawn or bool(positive.any())
         ax.set(xlabel="time step after priming", ylabel="cumulative regret",
                title=f"{cfg.name}: {what}\nmedian and 5-95% band over runs")

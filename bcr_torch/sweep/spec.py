@@ -27,6 +27,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bcr_torch.controllers.registry import split_controller_list
 from bcr_torch.sweep.grid import GridAxis, SweepError, axis_from_toml, parse_grid, parse_seeds
 
 __all__ = ["ENGINES", "SweepSpec", "is_sweep_file", "spec_from_args"]
@@ -105,7 +106,7 @@ def spec_from_args(args) -> SweepSpec:
             if value < 1:
                 raise SweepError(f"--{name} must be >= 1, got {value}")
             fixed.append(f"{name}={value}")
-    controllers = args.controllers.split(",") if args.controllers is not None \
+    controllers = split_controller_list(args.controllers) if args.controllers is not None \
         else file.get("controllers")
     if controllers is not None:
         keys = [k.strip() for k in controllers if isinstance(k, str) and k.strip()]

@@ -80,3 +80,23 @@ def test_without_pandas_it_is_a_dict_of_arrays(run_folder, monkeypatch):
 def test_a_folder_without_runs_says_so(tmp_path):
     with pytest.raises(InputError, match="holds no runs.csv"):
         bcr_torch.load_runs(tmp_path)
+
+
+def test_the_run_summary_ratio_is_the_paired_bootstrap_of_the_per_run_gain_errors(tmp_path):
+    """results.json's gain-error ratio of ce to bcr: the ratio of the per-run means from the
+    traces (numpy), with an interval that contains it and counts no excluded run."""
+    cfg = load_config("pointmass", ["runs=8", "steps=60", 'controllers=["ce", "bcr"]'])
+    results = run_experiment(cfg, tmp_path, quiet=True)
+    comparison = results["comparisons"]["gain_error_ratio"]
+    assert comparison["baseline"] == "ce"
+    window = cfg.window
+    errors = {key: load_trace(tmp_path / f"trace_{key}.npz").gain_error[-window:].numpy()
+              for key in ("ce", "bcr")}
+    per_run = {key: np.nanmean(value, axis=0) for key, value in errors.items()}
+    assert comparison["mean"]["ratio"] == pytest.approx(
+        per_run["ce"].mean() / per_run["bcr"].mean(), rel=1e-9)
+    assert comparison["median"]["ratio"] == pytest.approx(
+        np.median(per_run["ce"]) / np.median(per_run["bcr"]), rel=1e-9)
+    low, high = comparison["mean"]["ci95"]
+    assert low <= comparison["mean"]["ratio"] <= high
+    assert comparison["mean"]["excluded_runs"] == 0 and comparison["mean"]["runs"] == 8
