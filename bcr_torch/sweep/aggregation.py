@@ -5,6 +5,12 @@ time from the folder alone. ``summary.json`` groups the cells by their grid sett
 group every metric gets its mean, median and a 95% Student-t interval of the mean over seeds,
 and every pair of controllers the same statistics of their per-seed differences (the same seed
 means the same plants and plant noise, so the pairing removes most of the seed-to-seed swing).
+Those over-seed numbers show the between-seed spread. The comparison of two controllers is
+``ratios``: the paired bootstrap of :func:`~bcr_torch.analysis.scoring.paired_ratio` over
+every (seed, run) of the group's cells (``runs.csv``), the ratio of means and of medians with
+95% intervals, a run a controller lost counting as infinitely bad and a run no controller can
+be compared on (the oracle diverged, L* failed) left out and counted (``excluded_runs``): the
+one statistic behind every ratio the library prints.
 """
 
 from __future__ import annotations
@@ -17,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bcr_torch.analysis.run_table import read_runs_csv, run_scores
+from bcr_torch.analysis.scoring import compare
 from bcr_torch.storage.output import finite_or_none, write_text
 
 __all__ = ["METRICS", "aggregate", "cell_results_problem", "cell_rows", "seed_stats"]
@@ -149,6 +157,37 @@ def _group(rows: list[dict], controllers: list[str], metrics: list[str]) -> dict
     return out
 
 
+def pooled_ratios(out: Path, cell_ids: list[str], controllers: list[str]) -> dict | None:
+    """Paired bootstrap ratios of every pair of ``controllers`` (but the oracle) over the
+    pooled (seed, run) of the cells' ``runs.csv``: ``{"metric", "pairs": {"a / b": {"mean":
+    ..., "median": ...}}}`` on ``regret_vs_oracle`` where the cells have an oracle, else on
+    ``gain_error``; None where no cell has a runs.csv (a swing-up)."""
+    pooled: dict[str, dict[str, list]] = {}
+    for cid in cell_ids:
+        path = Path(out) / "cells" / cid / "runs.csv"
+        if not path.is_file():
+            continue
+        for key, columns in read_runs_csv(path).items():
+            entry = pooled.setdefault(key, {})
+            for column, values in columns.items():
+                entry.setdefault(column, []).append(values)
+    shown = [c for c in controllers if c in pooled and c != "oracle"]
+    if not shown:
+        return None
+    columns = {k: {c: np.concatenate(v) for c, v in pooled[k].items()} for k in shown}
+    sizes = {len(c["run"]) for c in columns.values()}
+    if len(sizes) != 1:
+        return None  # the controllers ran on different cells: no pairing
+    metric = "regret_vs_oracle" if "oracle" in pooled else "gain_error"
+    scores = {k: run_scores(c, metric) for k, c in columns.items()}
+    pairs = {}
+    for i, a in enumerate(shown):
+        for b in shown[i + 1:]:
+            pairs[f"{a} / {b}"] = {name: r.as_dict()
+                                   for name, r in compare(scores[a], scores[b]).items()}
+    return {"metric": metric, "pairs": pairs}
+
+
 def _nan(value) -> float:
     return math.nan if value is None else value
 
@@ -183,6 +222,8 @@ def aggregate(out: Path, plan: dict, failures: list[dict] = ()) -> dict:
         group = {"settings": dict(settings),
                  "values": {k: values[k][v] for k, v in settings}}
         group.update(_group(group_rows, controllers, metrics))
+        group["ratios"] = pooled_ratios(out, list(dict.fromkeys(r["cell"] for r in group_rows)),
+                                        controllers)
         groups.append(group)
     finished = len({r["cell"] for r in rows})
     summary = {
@@ -193,7 +234,9 @@ def aggregate(out: Path, plan: dict, failures: list[dict] = ()) -> dict:
         "metrics": metrics,
         "statistics": "over seeds: mean, median, sd and ci95 = 95% Student-t interval of the "
                       "mean (null below 2 seeds); paired: 'a - b' per seed, share_first_lower = "
-                      "share of seeds where a is below b",
+                      "share of seeds where a is below b; ratios: 'a / b' over every (seed, run), "
+                      "the paired bootstrap ratio of means and of medians with 95% intervals "
+                      "(a lost run is inf, an excluded run left out of every pairing)",
         "cells": {"planned": len(plan["cells"]), "finished": finished,
                   "failed": len(failures)},
         "failed_cells": list(failures),

@@ -75,14 +75,15 @@ def _fmt(value, spec: str = ".4g") -> str:
 
 def print_summary(summary: dict) -> None:
     """Per grid setting and controller: mean [95% CI] over seeds of the gain error (and
-    regret; a swing-up's success rate and episode cost), then the paired differences of the
-    gain error (a swing-up's: of the episode cost)."""
+    regret; a swing-up's success rate and episode cost), then per pair of controllers the
+    paired bootstrap ratio over every (seed, run) (a swing-up, which has no runs.csv: the
+    per-seed paired differences of the episode cost)."""
     metrics = [m for m in ("gain_error_mean", "regret_mean", "regret_vs_oracle_mean",
                            "cost_mean", "success_rate", "episode_cost_mean")
                if m in summary["metrics"]]
     paired = "gain_error_mean" if "gain_error_mean" in metrics else "episode_cost_mean"
-    print("mean [95% CI] over seeds of each cell's mean over runs; paired: 'a - b' on the same "
-          "seed (same plants and noise), with the share of seeds where a is lower")
+    print("mean [95% CI] over seeds of each cell's mean over runs (the between-seed spread); "
+          "ratio 'a / b': the paired bootstrap over every (seed, run), same plants and noise")
     header = f"{'setting':<34} {'controller':<11} {'seeds':>5}" + "".join(
         f" {m:>31}" for m in metrics) + f" {'diverged':>8}"
     print(header)
@@ -99,6 +100,20 @@ def print_summary(summary: dict) -> None:
             diverged = entry["diverged_runs"]["mean"]
             print(f"{setting:<34} {key:<11} {entry[metrics[0]]['n']:>5}{cells} "
                   f"{_fmt(diverged, '.1f'):>8}")
+        ratios = group.get("ratios")
+        if ratios:
+            for pair, entry in ratios["pairs"].items():
+                texts = []
+                for name in ("mean", "median"):
+                    r = entry[name]
+                    low, high = r["ci95"]
+                    texts.append(f"{name}s {_fmt(r['ratio'], '.3g')} [{_fmt(low, '.3g')}, "
+                                 f"{_fmt(high, '.3g')}]")
+                excluded = entry["mean"]["excluded_runs"]
+                note = f", {excluded} runs excluded" if excluded else ""
+                print(f"{setting:<34} {pair:<23} {ratios['metric']} ratio of "
+                      f"{'; of '.join(texts)} ({entry['mean']['runs']} paired runs{note})")
+            continue
         for pair, entry in group["paired"].items():
             if paired == "gain_error_mean" and "oracle" in pair.split(" - "):
                 continue  # the oracle's gain error is 0: the difference says nothing

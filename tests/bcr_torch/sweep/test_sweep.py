@@ -183,6 +183,36 @@ def test_summary_and_csv_recomputed_from_cells(local_sweep):
         assert int(row["diverged_runs"]) == entry["diverged_runs"]
 
 
+def test_sweep_ratios_are_the_paired_bootstrap_over_every_seed_and_run(local_sweep):
+    """'ce / bcr' of each group: the ratio of the pooled per-run regrets vs the oracle,
+    recomputed from the cells' traces with numpy (a run bcr or ce lost would be inf)."""
+    from bcr_torch.storage.trace import load_trace
+
+    out, _ = local_sweep
+    summary = json.loads((out / "summary.json").read_text())
+    for group in summary["groups"]:
+        alpha = group["settings"]["posterior.alpha"]
+        assert group["ratios"]["metric"] == "regret_vs_oracle"
+        regrets = {"ce": [], "bcr": []}
+        for cell in _plan().cells:
+            if dict(cell.settings)["posterior.alpha"] != alpha:
+                continue
+            folder = out / "cells" / cell.id
+            oracle = load_trace(folder / "trace_oracle.npz")
+            for key in regrets:
+                trace = load_trace(folder / f"trace_{key}.npz")
+                regret = (trace.cost - oracle.cost).sum(0).numpy()
+                regrets[key].append(np.where(trace.diverged.numpy(), np.inf, regret))
+        ce, bcr = (np.concatenate(regrets[k]) for k in ("ce", "bcr"))
+        entry = group["ratios"]["pairs"]["ce / bcr"]
+        assert entry["mean"]["runs"] == 4 and entry["mean"]["excluded_runs"] == 0
+        if np.isfinite(bcr).all() and bcr.mean() > 0:
+            assert entry["mean"]["ratio"] == pytest.approx(ce.mean() / bcr.mean(), rel=1e-9)
+        if np.median(bcr) > 0:
+            assert entry["median"]["ratio"] == pytest.approx(np.median(ce) / np.median(bcr),
+                                                             rel=1e-9)
+
+
 def test_failed_cells_are_recorded_and_a_rerun_completes_only_the_missing_one(tmp_path):
     # posterior.prior_mean = [1.0, 2.0] passes the config check but not the controller's
     # (random plants have 24 parameters): those cells raise. Seed 1's worker dies mid-cell,
