@@ -157,12 +157,15 @@ def _print_table(all_results: list[dict]) -> None:
                   f"{r['diverged_runs']:>8}")
         ratio = _ratio(res)
         if ratio:
-            ours, low, high, paper, conclusive = ratio
-            note = "" if conclusive else (
-                "  <- not conclusive at this size: the paired 95% interval contains 1"
-                if low == low else "  <- not conclusive: one run has no interval")
-            print(f"{'':<16} {'ratio':<10} {ours:>9.2f}x [{low:.2f}, {high:.2f}] "
-                  f"{paper:>7}{note}")
+            stats, paper = ratio
+            texts, conclusive = [], []
+            for name, (ours, low, high) in stats.items():
+                texts.append(f"{name}s {ours:.2f}x [{low:.2f}, {high:.2f}]")
+                conclusive.append(low > 1 or high < 1)
+            note = "" if all(conclusive) else (
+                "  <- not conclusive at this size: a paired 95% interval contains 1")
+            print(f"{'':<16} {'ratio':<10} {stats and '; '.join(texts)} (paper {paper})"
+                  f"{note}")
     if any("regret" in r or "regret_vs_oracle" in r
            for res in all_results for r in res["controllers"].values()):
         _print_regret_table(all_results)
@@ -227,23 +230,26 @@ def _warn_undefined(res: dict) -> None:
 
 
 def _ratio(res: dict):
-    """The baseline's gain error over bcr's (results.json's ``comparisons``: the paired
-    bootstrap ratio of means with its 95% interval), and the paper's ratio; None without."""
+    """``({"mean": (ratio, low, high), "median": ...}, paper's ratio text)``: the baseline's
+    gain error over bcr's (results.json's ``comparisons``: the paired bootstrap ratio of means
+    and of medians with their 95% intervals); None without one."""
     comparison = (res.get("comparisons") or {}).get("gain_error_ratio")
     if not comparison:
         return None
-    base, mean = comparison["baseline"], comparison["mean"]
-    ours, (low, high) = mean["ratio"], mean["ci95"]
-    if ours is None or ours != ours:
+    stats = {}
+    for name in ("mean", "median"):
+        entry = comparison[name]
+        values = [entry["ratio"], *entry["ci95"]]
+        # null in results.json: inf (a lost run) where the interval has one, else undefined.
+        stats[name] = tuple(math.inf if v is None and values[0] is not None else
+                            math.nan if v is None else v for v in values)
+    if all(v[0] != v[0] for v in stats.values()):
         return None
-    low, high = (math.nan if v is None else v for v in (low, high))
+    base = comparison["baseline"]
     paper = res.get("paper", {})
     paper_ratio = paper[base][0] / paper["bcr"][0] if base in paper and "bcr" in paper \
         and paper["bcr"][0] else None
-    ptxt = f"{paper_ratio:.2f}x" if paper_ratio else "-"
-    # Is the direction (BCR better or worse than the baseline) resolved by this run?
-    conclusive = low > 1 or high < 1
-    return ours, low, high, ptxt, conclusive
+    return stats, f"{paper_ratio:.2f}x" if paper_ratio else "-"
 
 
 QUICK_RUNS = 20
