@@ -21,7 +21,8 @@ from bcr_torch.controllers.base import Controller
 from bcr_torch.running.simulate import PLANT_STREAM, TASK_STREAM, controller_generator
 from bcr_torch.systems.swingup import SwingUpTask, success_steps
 
-__all__ = ["SwingUpResult", "simulate_swingup", "summarise_swingup"]
+__all__ = ["REFERENCES", "SwingUpResult", "simulate_swingup", "strongest_reference",
+           "summarise_swingup"]
 
 
 @dataclass
@@ -100,19 +101,53 @@ def simulate_swingup(task: SwingUpTask, controller: Controller, seed: int,
 
 
 def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (scipy's ``binomtest``)."""
+    """The Wilson score interval of a binomial proportion (scipy's ``binomtest``); ``(nan,
+    nan)`` for no trials."""
     from scipy.stats import binomtest
 
+    if trials == 0:
+        return math.nan, math.nan
     interval = binomtest(successes, trials).proportion_ci(level, method="wilson")
     return float(interval.low), float(interval.high)
 
 
+# The true-parameter references a swing-up comparison can hold, strongest first where they tie:
+# the energy-pumping swing-up with its LQR catch, then MPPI on the true parameters.
+REFERENCES = ("energy-oracle", "oracle")
+
+
+def strongest_reference(results: dict[str, SwingUpResult]) -> str | None:
+    """The key of the true-parameter reference (:data:`REFERENCES`) among ``results`` that
+    succeeds on the most runs (ties: the earlier in :data:`REFERENCES`); None if none ran."""
+    present = [key for key in REFERENCES if key in results]
+    if not present:
+        return None
+    return max(present, key=lambda key: (int(results[key].success.sum()),
+                                         -REFERENCES.index(key)))
+
+
 def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str, dict]:
-    """Per controller: success rate with its Wilson 95% interval, median time to success
-    (over the runs that succeeded), mean and median total cost, the mean total cost over the
-    oracle's on the same runs (where an ``oracle`` is among the results), the runs that
-    diverged or left the track, and the indices of the runs that did not succeed."""
-    oracle = results.get("oracle")
+    """Per controller:
+
+    - ``success_rate`` with its Wilson 95% interval ``success_ci``, over all runs;
+    - ``success_on_solved`` with ``success_on_solved_ci`` (Wilson), over the ``solved_runs``
+      runs that the strongest true-parameter reference (``solved_by``, see
+      :func:`strongest_reference`) solves, where one ran: the runs a controller could be
+      asked to solve, so that a failure the task's limits force on every controller does not
+      count against a learner;
+    - ``cost_over_oracle`` with its paired bootstrap 95% interval ``cost_over_oracle_ci``
+      (:func:`~bcr_torch.analysis.scoring.paired_ratio`, the mean statistic): the mean total
+      cost over ``cost_reference``'s (the MPPI ``oracle`` where it ran, else the
+      strongest reference) on the ``cost_compared_runs`` runs that both solve (a failed run's
+      cost says how it failed, not how well it controls);
+    - median time to success (over the runs that succeeded), mean and median total cost, the
+      runs that diverged or left the track, the indices of the runs that did not succeed.
+    """
+    from bcr_torch.analysis.scoring import paired_ratio
+
+    solved_by = strongest_reference(results)
+    solved = results[solved_by].success if solved_by is not None else None
+    cost_reference = "oracle" if "oracle" in results else solved_by
     summary = {}
     for key, result in results.items():
         total = result.cost.sum(0).numpy()
@@ -126,11 +161,22 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
                  "diverged_runs": int(result.diverged.sum()),
                  "off_track_runs": int(result.off_track.sum()),
                  "failed_runs": torch.nonzero(~result.success).flatten().tolist()}
+        if solved is not None:
+            count, hits = int(solved.sum()), int((result.success & solved).sum())
+            entry.update(solved_by=solved_by, solved_runs=count,
+                         success_on_solved=hits / count if count else math.nan,
+                         success_on_solved_ci=wilson_interval(hits, count))
+        if cost_reference is not None:
+            reference = results[cost_reference]
+            both = (result.success & reference.success).numpy()
+            ratio = paired_ratio(np.where(both, total, np.nan),
+                                 np.where(both, reference.cost.sum(0).numpy(), np.nan))
+            entry.update(cost_reference=cost_reference, cost_compared_runs=int(both.sum()),
+                         cost_over_oracle=ratio.ratio,
+                         cost_over_oracle_ci=(ratio.low, ratio.high))
         if result.diagnostics is not None:  # a particle filter: its health at the end
             entry["ess_final_mean"] = float(result.diagnostics["ess"].double().mean())
             entry["resamples_mean"] = float(result.diagnostics["resamples"].double().mean())
-        if oracle is not None:
-            entry["cost_over_oracle"] = float(np.mean(total) / oracle.cost.sum(0).mean())
         summary[key] = entry
     return summary
 
@@ -232,16 +278,39 @@ def _load_episodes(path, task: SwingUpTask) -> SwingUpResult | None:
 
 
 def format_summary(summary: dict[str, dict]) -> str:
-    """The table of :func:`summarise_swingup`'s summary, one line per controller."""
-    lines = [f"{'controller':<10} {'success':>8} {'95% CI':>15} {'t_up med':>9} "
-             f"{'cost mean':>10} {'cost med':>9} {'/oracle':>8} {'ms/step':>8}"]
+    """The table of :func:`summarise_swingup`'s summary, one line per controller, and a line
+    saying which runs ``on solved`` and ``/oracle`` are taken over."""
+    width = max([10, *map(len, summary)])
+    lines = [f"{'controller':<{width}} {'success':>7} {'95% CI':>14} {'on solved':>9} "
+             f"{'95% CI':>14} {'t_up med':>8} {'cost mean':>9} {'cost med':>8} "
+             f"{'/oracle':>7} {'ms/step':>7}"]
+
+    def interval(pair) -> str:
+        low, high = (math.nan, math.nan) if pair is None else \
+            (math.nan if v is None else v for v in pair)
+        return "-" if low != low else f"[{low:.2f}, {high:.2f}]"
+
+    def number(value, spec: str) -> str:
+        return "-" if value is None or value != value else format(value, spec)
+
     for key, s in summary.items():
-        low, high = s["success_ci"]
-        t_up = s["time_to_success_median"]
-        t_text = "-" if t_up is None or t_up != t_up else f"{t_up:.2f}s"
-        ratio = s.get("cost_over_oracle")
-        lines.append(f"{key:<10} {s['success_rate']:>8.2f} [{low:5.2f}, {high:5.2f}] "
-                     f"{t_text:>9} {s['cost_mean']:>10.1f} {s['cost_median']:>9.1f} "
-                     f"{'-' if ratio is None else format(ratio, '.3f'):>8} "
-                     f"{s['ms_per_step']:>8.1f}")
+        t_up = number(s["time_to_success_median"], ".2f")
+        t_up = t_up if t_up == "-" else t_up + "s"
+        lines.append(f"{key:<{width}} {s['success_rate']:>7.2f} "
+                     f"{interval(s['success_ci']):>14} "
+                     f"{number(s.get('success_on_solved'), '.2f'):>9} "
+                     f"{interval(s.get('success_on_solved_ci')):>14} "
+                     f"{t_up:>8} "
+                     f"{s['cost_mean']:>9.1f} {s['cost_median']:>8.1f} "
+                     f"{number(s.get('cost_over_oracle'), '.3f'):>7} {s['ms_per_step']:>7.1f}")
+    first = next(iter(summary.values()), {})
+    notes = []
+    if first.get("solved_by") is not None:
+        notes.append(f"on solved: over the {first['solved_runs']} runs {first['solved_by']} "
+                     "solves")
+    if first.get("cost_reference") is not None:
+        notes.append(f"/oracle: mean cost over {first['cost_reference']}'s on the runs both "
+                     "solve (paired)")
+    if notes:
+        lines.append("(" + "; ".join(notes) + ")")
     return "\n".join(lines)

@@ -10,10 +10,18 @@ import numpy as np
 import pytest
 import torch
 
+from bcr_torch.analysis.scoring import paired_ratio
 from bcr_torch.cli import main
 from bcr_torch.controllers.base import Controller
 from bcr_torch.running.simulate import PLANT_STREAM
-from bcr_torch.running.swingup import simulate_swingup, summarise_swingup, wilson_interval
+from bcr_torch.running.swingup import (
+    SwingUpResult,
+    format_summary,
+    simulate_swingup,
+    strongest_reference,
+    summarise_swingup,
+    wilson_interval,
+)
 from bcr_torch.systems.swingup import pendulum_swingup
 
 
@@ -77,6 +85,73 @@ def test_the_wilson_interval_is_the_closed_form():
         assert math.isclose(high, min(1.0, centre + half), abs_tol=1e-12)
 
 
+def _wilson_closed_form(wins, n, z=1.959963984540054):
+    p = wins / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _fake(success, cost, steps=4):
+    """A result of len(success) runs: success_step 2 where True, -1 where not, the total
+    cost `cost` spread over the steps."""
+    runs = len(success)
+    total = torch.tensor(cost, dtype=torch.float64)
+    return SwingUpResult(torch.zeros(steps, runs, 2, dtype=torch.float64),
+                         torch.zeros(steps, runs, 1, dtype=torch.float64),
+                         (total / steps).expand(steps, runs).clone(),
+                         torch.tensor([2 if s else -1 for s in success]),
+                         torch.zeros(runs, dtype=torch.bool), torch.zeros(runs, dtype=torch.bool),
+                         seconds_per_step=0.001)
+
+
+def test_success_on_solved_is_over_the_runs_the_strongest_reference_solves():
+    energy = _fake([1, 1, 1, 1, 1, 1, 1, 0, 1, 1], [10.0] * 10)  # solves 9 of 10
+    oracle = _fake([1, 1, 1, 1, 1, 0, 1, 0, 0, 1], [20.0] * 10)  # 7 of 10
+    learner = _fake([1, 0, 1, 1, 1, 1, 0, 1, 1, 1], [30.0, 99.0, 30.0, 30.0, 30.0, 30.0, 99.0,
+                                                    99.0, 30.0, 30.0])
+    results = {"energy-oracle": energy, "oracle": oracle, "ce": learner}
+    assert strongest_reference(results) == "energy-oracle"
+    summary = summarise_swingup(results, dt=0.05)
+    entry = summary["ce"]
+    # Solved (by energy-oracle): all but run 7; ce succeeds on 7 of those 9 (not 1, 6).
+    assert entry["solved_by"] == "energy-oracle" and entry["solved_runs"] == 9
+    assert entry["success_on_solved"] == pytest.approx(7 / 9)
+    assert entry["success_rate"] == pytest.approx(8 / 10)
+    for (wins, n), key in (((7, 9), "success_on_solved_ci"), ((8, 10), "success_ci")):
+        from scipy.stats import binomtest
+
+        scipy_ci = binomtest(wins, n).proportion_ci(0.95, method="wilson")
+        assert entry[key] == pytest.approx((scipy_ci.low, scipy_ci.high), abs=1e-12)
+        assert entry[key] == pytest.approx(_wilson_closed_form(wins, n), abs=1e-12)
+    assert summary["energy-oracle"]["success_on_solved"] == 1.0
+    assert summary["oracle"]["success_on_solved"] == pytest.approx(7 / 9)
+    # Cost: over the MPPI oracle's, on the runs both solve (0, 2, 3, 4, 9): 30 / 20 each.
+    assert entry["cost_reference"] == "oracle" and entry["cost_compared_runs"] == 5
+    assert entry["cost_over_oracle"] == pytest.approx(1.5)
+    both = np.array([1, 0, 1, 1, 1, 0, 0, 0, 0, 1], dtype=bool)
+    expected = paired_ratio(np.where(both, learner.cost.sum(0).numpy(), np.nan),
+                            np.where(both, oracle.cost.sum(0).numpy(), np.nan))
+    assert entry["cost_over_oracle_ci"] == (expected.low, expected.high)
+    table = format_summary(summary)
+    assert "over the 9 runs energy-oracle solves" in table and "0.78" in table
+    assert table.splitlines()[0].split()[:4] == ["controller", "success", "95%", "CI"]
+
+
+def test_the_strongest_reference_is_the_one_that_solves_most_and_ties_go_to_energy():
+    two, three = _fake([1, 1, 0], [1.0] * 3), _fake([1, 1, 1], [1.0] * 3)
+    assert strongest_reference({"energy-oracle": two, "oracle": three}) == "oracle"
+    assert strongest_reference({"oracle": two, "energy-oracle": two}) == "energy-oracle"
+    assert strongest_reference({"ce": three}) is None
+    summary = summarise_swingup({"ce": three, "bcr": two}, dt=0.05)
+    assert "success_on_solved" not in summary["ce"] and "cost_over_oracle" not in summary["ce"]
+    assert "on solved" not in format_summary(summary).splitlines()[-1]
+    nothing = summarise_swingup({"oracle": _fake([0, 0, 0], [1.0] * 3), "ce": two}, dt=0.05)
+    assert math.isnan(nothing["oracle"]["success_on_solved"])
+    assert nothing["oracle"]["solved_runs"] == 0
+    assert all(math.isnan(v) for v in nothing["oracle"]["success_on_solved_ci"])
+
+
 # ------------------------------------------------------------------ `bcr run` of a swing-up
 TINY = ["--runs", "3", "--steps", "40", "--quiet", "--set", "mpc.samples=16",
         "--set", "mpc.horizon_s=0.5", "--set", "mpc.draws=2"]
@@ -94,8 +169,10 @@ def test_bcr_run_writes_each_controllers_episodes_and_a_rerun_loads_them(tmp_pat
     printed = capsys.readouterr().out
     assert "success" in printed and "bayes-mpc" in printed
     first, res = _results(out)
-    assert list(first) == ["oracle", "ce", "bcr", "bayes-mpc"]
+    assert list(first) == ["energy-oracle", "oracle", "ce", "bcr", "bayes-mpc"]
     assert all(0.0 <= entry["success_rate"] <= 1.0 for entry in first.values())
+    assert all(entry["solved_by"] in ("energy-oracle", "oracle") and "success_on_solved" in entry
+               and entry["cost_reference"] == "oracle" for entry in first.values())
     assert (out / "swingup_angles.png").exists()
     assert main(["run", "pendulum-swingup", *TINY, "--out", str(out)]) == 0
     again, res = _results(out)
