@@ -30,7 +30,7 @@ def color_of(label: str) -> str | None:
 def name_of(label: str) -> str:
     """A legend name: the key's long name, with the label's parameters after it."""
     key, _, params = label.partition("(")
-    name = name_of(key)
+    name = LABELS.get(key, key)
     return f"{name} ({params}" if params else name
 
 
