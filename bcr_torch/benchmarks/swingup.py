@@ -79,6 +79,16 @@ def main(quick: bool = False) -> None:
     print("\ntargets")
     for line in target_lines(summary):
         print(line)
+    strongest = next((s.get("solved_by") for s in summary.values()), None)
+    if strongest is not None and any("cost_over_reference" in summary[key]
+                                     for key in LEARNERS if key in summary):
+        print(f"  (not a target) mean cost over {strongest}'s on the runs both solve:")
+        for key in (*LEARNERS, "oracle"):
+            s = summary.get(key, {})
+            if "cost_over_reference" in s:
+                print(f"    {key:<10} {s['cost_over_reference']:.3f} "
+                      f"{_interval(s['cost_over_reference_ci'])} on "
+                      f"{s['cost_reference_runs']} runs")
     theta = build_swingup_task(cfg).plant.theta  # (m, l, b) per run
     weight = (theta[:, 0] * GRAVITY * theta[:, 1]).numpy()  # m g l: torque to hold it level
     print(f"  m g l over the runs: {weight.min():.1f} to {weight.max():.1f} (torque limit "

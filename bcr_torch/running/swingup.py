@@ -139,12 +139,12 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
       (:func:`~bcr_torch.analysis.scoring.paired_ratio`, the mean statistic): the mean total
       cost over ``cost_reference``'s (the MPPI ``oracle`` where it ran, else the
       strongest reference) on the ``cost_compared_runs`` runs that both solve (a failed run's
-      cost says how it failed, not how well it controls);
+      cost says how it failed, not how well it controls); where the strongest reference is
+      not the cost reference, ``cost_over_reference`` with ``cost_over_reference_ci``, the
+      same over the strongest reference's, on the ``cost_reference_runs`` runs both solve;
     - median time to success (over the runs that succeeded), mean and median total cost, the
       runs that diverged or left the track, the indices of the runs that did not succeed.
     """
-    from bcr_torch.analysis.scoring import paired_ratio
-
     solved_by = strongest_reference(results)
     solved = results[solved_by].success if solved_by is not None else None
     cost_reference = "oracle" if "oracle" in results else solved_by
@@ -167,18 +167,31 @@ def summarise_swingup(results: dict[str, SwingUpResult], dt: float) -> dict[str,
                          success_on_solved=hits / count if count else math.nan,
                          success_on_solved_ci=wilson_interval(hits, count))
         if cost_reference is not None:
-            reference = results[cost_reference]
-            both = (result.success & reference.success).numpy()
-            ratio = paired_ratio(np.where(both, total, np.nan),
-                                 np.where(both, reference.cost.sum(0).numpy(), np.nan))
-            entry.update(cost_reference=cost_reference, cost_compared_runs=int(both.sum()),
+            count, ratio = _cost_ratio(result, results[cost_reference])
+            entry.update(cost_reference=cost_reference, cost_compared_runs=count,
                          cost_over_oracle=ratio.ratio,
                          cost_over_oracle_ci=(ratio.low, ratio.high))
+        if solved_by is not None and solved_by != cost_reference:
+            count, ratio = _cost_ratio(result, results[solved_by])
+            entry.update(cost_over_reference=ratio.ratio,
+                         cost_over_reference_ci=(ratio.low, ratio.high),
+                         cost_reference_runs=count)
         if result.diagnostics is not None:  # a particle filter: its health at the end
             entry["ess_final_mean"] = float(result.diagnostics["ess"].double().mean())
             entry["resamples_mean"] = float(result.diagnostics["resamples"].double().mean())
         summary[key] = entry
     return summary
+
+
+def _cost_ratio(result: SwingUpResult, reference: SwingUpResult):
+    """(the runs both solve, the paired bootstrap ratio of the mean total cost over
+    ``reference``'s on them)."""
+    from bcr_torch.analysis.scoring import paired_ratio
+
+    both = (result.success & reference.success).numpy()
+    ratio = paired_ratio(np.where(both, result.cost.sum(0).numpy(), np.nan),
+                         np.where(both, reference.cost.sum(0).numpy(), np.nan))
+    return int(both.sum()), ratio
 
 
 # ------------------------------------------------------------------ experiments (kind "swingup")

@@ -133,6 +133,11 @@ def test_success_on_solved_is_over_the_runs_the_strongest_reference_solves():
     expected = paired_ratio(np.where(both, learner.cost.sum(0).numpy(), np.nan),
                             np.where(both, oracle.cost.sum(0).numpy(), np.nan))
     assert entry["cost_over_oracle_ci"] == (expected.low, expected.high)
+    # And over energy-oracle's (the strongest), on the runs both solve: 30 / 10 on 7 runs.
+    assert entry["cost_over_reference"] == pytest.approx(3.0)
+    assert entry["cost_reference_runs"] == 7
+    assert "cost_over_reference" not in summarise_swingup(
+        {"oracle": oracle, "ce": learner}, dt=0.05)["ce"]  # the oracle is both references
     table = format_summary(summary)
     assert "over the 9 runs energy-oracle solves" in table and "0.78" in table
     assert table.splitlines()[0].split()[:4] == ["controller", "success", "95%", "CI"]
