@@ -30,7 +30,7 @@ from ._linalg import robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
 from .models import has_quadratic_likelihood
-from .options import BackendOptions
+from .options import BackendOptions, own_generator
 
 __all__ = ["NGVIOptions", "NaturalGradientFilter"]
 
@@ -50,14 +50,18 @@ class NGVIOptions(BackendOptions):
             broad prior drive the first steps of a strongly nonlinear model; docs/inference.md
             compares the two) or ``"samples"`` (the expectations over guide draws: the
             Bayesian learning rule). The two agree on linear models.
-        seed / generator: the filter's own random stream; saved in ``state_dict``.
+        seed / generator: the filter's own random stream (``generator`` wins over ``seed``);
+            saved in ``state_dict``. ``seed=None`` (the default) is "not set", as for the
+            particle filter (:class:`~inference.particle.ParticleOptions`): seed 0 when the
+            filter is made directly, a seed drawn from the controller's own stream in an
+            experiment unless ``posterior.options.ngvi.seed`` is set.
     """
 
     num_steps: int = 3
     num_samples: int = 8
     step_size: float = 1.0
     expectation: str = "mean"
-    seed: int = 0
+    seed: int | None = None
     generator: torch.Generator | None = None
 
     def check(self) -> None:
@@ -69,6 +73,8 @@ class NGVIOptions(BackendOptions):
                 f"{self.num_samples!r}")
         self._set("step_size", number_in(self.step_size, "step_size", 0.0, 1.0))
         generator_or_none(self.generator)
+        if self.seed is not None:
+            int_at_least(self.seed, "seed", 0)
 
 
 class NaturalGradientFilter(GaussianFilter):
@@ -85,8 +91,7 @@ class NaturalGradientFilter(GaussianFilter):
         opts = self._take_options(options, values, kernel)
         self.expectation, self.num_steps = opts.expectation, opts.num_steps
         self.num_samples, self.step_size = opts.num_samples, opts.step_size
-        self.generator = (opts.generator if opts.generator is not None
-                          else torch.Generator().manual_seed(opts.seed))
+        self.generator = own_generator(opts.generator, opts.seed)
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         # These backends flatten the runs to one batch of B: the noise is flattened with them.
         self._flat_model = self.model.flat_over(self._batch_shape)

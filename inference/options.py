@@ -13,9 +13,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import torch
+
 from .errors import InferenceInputError
 
-__all__ = ["BackendOptions", "resolve_options"]
+__all__ = ["DEFAULT_SEED", "BackendOptions", "own_generator", "resolve_options"]
+
+#: The seed of a stochastic filter (pf, svi, ngvi) given neither ``seed`` nor ``generator``.
+DEFAULT_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -55,3 +60,16 @@ def resolve_options(backend: str, kind: type[BackendOptions], options, values: d
                 f"{name}: backend {backend!r} has no such option; its options: "
                 f"{', '.join(names) or 'none'}")
     return kind(**values)
+
+
+def own_generator(generator: torch.Generator | None, seed: int | None) -> torch.Generator:
+    """A stochastic filter's own stream: ``generator`` itself if given, else a new CPU
+    generator seeded with ``seed``, else (both None) with :data:`DEFAULT_SEED`.
+
+    ``seed=None`` means "not set": a filter made directly is as repeatable as with seed 0,
+    and never touches torch's global generator; a caller that owns a stream of its own
+    (:meth:`bcr_torch.controllers.posterior.PosteriorSpec.build`, in an experiment) replaces
+    an unset seed with one drawn from that stream."""
+    if generator is not None:
+        return generator
+    return torch.Generator().manual_seed(DEFAULT_SEED if seed is None else seed)

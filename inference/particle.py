@@ -18,7 +18,7 @@ from ._workspace import Workspace
 from .base import Filter, temper
 from .errors import InferenceInputError
 from .models import has_quadratic_likelihood
-from .options import BackendOptions
+from .options import BackendOptions, own_generator
 from .particle_moves import (
     MOVES,
     ConditionalRandomWalkMH,
@@ -76,17 +76,6 @@ def _weighted_moments(
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
-def own_generator(generator: torch.Generator | None, seed: int | None) -> torch.Generator:
-    """A stochastic filter's own stream: ``generator`` itself if given, else a new generator
-    seeded with ``seed``, else (both None) with a seed drawn from torch's global generator
-    (so ``torch.manual_seed`` makes it repeatable)."""
-    if generator is not None:
-        return generator
-    if seed is None:
-        seed = int(torch.randint(0, 2**63 - 1, ()))
-    return torch.Generator().manual_seed(seed)
-
-
 @dataclass(frozen=True)
 class ParticleOptions(BackendOptions):
     """The particle filter's options (``posterior.options.pf``).
@@ -108,9 +97,9 @@ class ParticleOptions(BackendOptions):
         max_stages: cap on the tempering stages per update (default 100); a run that needs
             all of them (a gross outlier) has its update rejected and ``ok`` set False.
         seed / generator: the filter's own random stream (``generator`` wins over ``seed``);
-            saved in ``state_dict``. With neither (``seed=None``, the default) the seed is
-            drawn from torch's global generator when the filter is made, so
-            ``torch.manual_seed`` makes a script or notebook repeatable. In an experiment
+            saved in ``state_dict``. ``seed=None`` (the default) is "not set": a filter made
+            directly uses :data:`~inference.options.DEFAULT_SEED` (0) and never torch's
+            global generator; in an experiment
             :meth:`~bcr_torch.controllers.posterior.PosteriorSpec.build` passes a seed drawn
             from the controller's own stream (a different one for every experiment seed and
             controller) unless ``posterior.options.pf.seed`` is set, which then wins.

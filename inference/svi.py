@@ -56,10 +56,13 @@ class SVIOptions(NGVIOptions):
             one on a quadratic log-likelihood, where one is exact: see ``NGVIOptions``).
         num_samples, step_size, expectation: those steps' options, as
             :class:`~inference.ngvi.NGVIOptions` (num_samples even, default 8, antithetic).
-        seed / generator: the filter's own random stream; saved in ``state_dict``. Pyro's
-            draws inside SVI use torch's global generator, which is saved and restored
-            around each update and seeded from the filter's stream, so runs are repeatable
-            and the caller's global random state is not consumed.
+        seed / generator: the filter's own random stream; saved in ``state_dict``
+            (``seed=None``, the default, as for :class:`~inference.ngvi.NGVIOptions`: seed 0
+            made directly, drawn from the controller's stream in an experiment unless
+            ``posterior.options.svi.seed`` is set). Pyro's draws inside SVI use torch's global
+            generator, which is saved and restored around each update and seeded from the
+            filter's stream, so runs are repeatable and the caller's global random state is
+            not consumed.
     """
 
     num_steps: int = 5

@@ -23,7 +23,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, PRIMING_STREAM
+from bcr_torch.running.simulate import PLANT_STREAM, PRIMING_STREAM
+from bcr_torch.running.streams import stream_generator
 
 __all__ = ["numpy_loop"]
 
@@ -81,7 +82,7 @@ def numpy_loop(cfg, controller: str, steps: int, seed: int = 0,
     omega = np.stack([post.drift_std**2 * np.eye(d)] * B)
 
     plant_gen = torch.Generator().manual_seed(seed + PLANT_STREAM)
-    ctrl_gen = torch.Generator().manual_seed(seed + CONTROLLER_STREAM)
+    ctrl_gen = stream_generator(seed, controller, "controller")  # simulate's, for this key
 
     def randn(gen, *shape):
         return torch.randn(*shape, generator=gen, dtype=torch.float64).numpy()

@@ -38,7 +38,8 @@ class DirectBayesianControlRule(PosteriorController):
     def _start(self):
         n, m = self.task.state_dim, self.task.control_dim
         self.model = direct_cost_observation_model(n, m, self.cost_noise_std)
-        self.filter = self.posterior.build(self.model, self.task.num_runs, self.task.dtype)
+        self.filter = self.posterior.build(self.model, self.task.num_runs, self.task.dtype,
+                                           self.generator)
 
     def act(self, x):
         theta = self.filter.sample(self.generator)

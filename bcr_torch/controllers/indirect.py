@@ -77,7 +77,8 @@ class IndirectController(PosteriorController):
         # are known (the filter alone would accept any matrix with n(n+m) entries).
         self.posterior.prior_mean_vector(n * (n + m), task.dtype, (n, n + m))
         self.posterior.prior_std_vector(n * (n + m), task.dtype, (n, n + m))
-        self.filter = self.posterior.build(self.model, task.num_runs, task.dtype)
+        self.filter = self.posterior.build(self.model, task.num_runs, task.dtype,
+                                           self.generator)
         self.steps = 0  # act calls after priming: the clock of exploration and schedules
         if self.schedule is not None:
             self.schedule.start(task.num_runs, task.dtype)

@@ -116,7 +116,7 @@ class SampledModelMPC(PosteriorController):
         self.filter = None
         if self.mode != "oracle":
             self.filter = self.posterior.build(parameter_model(plant), task.num_runs,
-                                               task.dtype)
+                                               task.dtype, self.generator)
         self._plan_theta = None  # (B * K, S, p): the models of the current plan
         self._kept = None  # ts: each run's current draw (B, 1, p)
         if self.schedule is not None:

@@ -43,7 +43,7 @@ class LinearizedLQR(PosteriorController):
         self.filter = None
         if self.mode != "oracle":
             self.filter = self.posterior.build(parameter_model(plant), self.task.num_runs,
-                                               self.task.dtype)
+                                               self.task.dtype, self.generator)
 
     def _theta(self) -> torch.Tensor:
         if self.mode == "oracle":

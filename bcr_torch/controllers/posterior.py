@@ -80,8 +80,17 @@ class PosteriorSpec:
                              f"{float(std.min()):g}")
         return std
 
-    def build(self, model, batch: int, dtype: torch.dtype) -> Filter:
-        """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``)."""
+    def build(self, model, batch: int, dtype: torch.dtype,
+              generator: torch.Generator | None = None) -> Filter:
+        """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``).
+
+        ``generator``: the controller's own stream. A stochastic backend (one with a ``seed``
+        option: pf, svi, ngvi) draws its filter's seed from it, one draw whether or not
+        ``posterior.options.<backend>.seed`` is set (so the controller's later draws do not
+        depend on that option); an explicit seed wins over the drawn one. Without
+        ``generator`` an unset seed stays unset (the backend's default, seed 0). A
+        deterministic backend (kalman, ukf) draws nothing.
+        """
         d = model.param_dim
         mean = self.prior_mean_vector(d, dtype)
         cov = torch.diag(self.prior_std_vector(d, dtype).square())
@@ -89,8 +98,24 @@ class PosteriorSpec:
         drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),
                  "random_walk": lambda: RandomWalkDrift(omega),
                  "none": lambda: None}[self.drift]()
-        return make_filter(self.backend, model, mean, cov, drift, (batch,),
-                           **self.backend_options())
+        options = self.backend_options()
+        seed = filter_seed(self.backend, generator)
+        if seed is not None and options.get("seed") is None:
+            options["seed"] = seed
+        return make_filter(self.backend, model, mean, cov, drift, (batch,), **options)
+
+
+def is_stochastic(backend: str) -> bool:
+    """Whether ``backend`` has a random stream of its own (a ``seed`` option): pf, svi, ngvi."""
+    return "seed" in BACKENDS[backend].Options.names()
+
+
+def filter_seed(backend: str, generator: torch.Generator | None) -> int | None:
+    """The seed a stochastic ``backend``'s filter draws from its controller's ``generator``
+    (one draw, in ``[0, 2**63 - 1)``); None for a deterministic backend or no generator."""
+    if generator is None or not is_stochastic(backend):
+        return None
+    return int(torch.randint(0, 2**63 - 1, (), generator=generator))
 
 
 def _parameter_vector(name: str, value, d: int, dtype: torch.dtype,

@@ -290,8 +290,14 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         if kernels["loop"] == "cpp" and not _takes_compiled_loop(built):
             kernels["loop"] = UNUSED  # its path cannot change this experiment's numbers
         _check_same_kernels(out, kernels)
+        # random_streams: how the seed seeds every stream (a record; a folder written before
+        # it was recorded resumes as any other, its checkpoints hold the generators' states).
+        from bcr_torch.running.streams import random_streams
+
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
-                                         "versions": versions(), "kernels": kernels})
+                                         "versions": versions(), "kernels": kernels,
+                                         "random_streams": random_streams(cfg.seed,
+                                                                          built.controllers)})
         return run_all(built, out, quiet, threads)
 
 

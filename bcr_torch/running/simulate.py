@@ -23,17 +23,22 @@ from bcr_torch.running import loop_kernel
 from bcr_torch.running.compiled_step import CompiledStep
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.runtime import flush_denormal, intra_op_threads
-from bcr_torch.running.streams import stream_generator
+from bcr_torch.running.streams import (  # noqa: F401 - the offsets' old home re-exports them
+    CONTROLLER_ROLE,
+    PLANT_STREAM,
+    PRIMING_STREAM,
+    TASK_STREAM,
+    stream_generator,
+)
 from bcr_torch.storage.checkpoint import CheckpointStore
 from bcr_torch.storage.trace import Trace
 from bcr_torch.systems.tasks import LQTask
 
-# Offsets that separate the common random streams of one experiment seed, the same for every
-# controller: the plant noise and starts (PLANT_STREAM), the priming data (PRIMING_STREAM) and
-# the task's plants and costs (TASK_STREAM). Each controller's own stream is a hash of (seed,
-# its name, "controller") instead: see bcr_torch.running.streams.
-PLANT_STREAM, PRIMING_STREAM = 0, 15485863
-TASK_STREAM = 104729
+# The offsets of the common random streams (PLANT_STREAM: plant noise and starts,
+# PRIMING_STREAM: the priming data, TASK_STREAM: the task's plants and costs) live in
+# bcr_torch.running.streams with the controllers' own streams (a hash of the seed, the
+# controller's label and "controller"); they are imported here for the modules that take
+# them from this one.
 
 
 @contextlib.contextmanager
@@ -273,7 +278,7 @@ def controller_generator(seed: int, controller: Controller,
     ``stream_generator(seed, stream or controller.key, "controller")``."""
     if stream is not None and not isinstance(stream, str):
         raise InputError(f"stream must be a string or None, got {stream!r}")
-    return stream_generator(seed, controller.key if stream is None else stream, "controller")
+    return stream_generator(seed, controller.key if stream is None else stream, CONTROLLER_ROLE)
 
 
 def _check_steps(steps, checkpoint_every) -> int:

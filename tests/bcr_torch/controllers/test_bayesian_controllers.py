@@ -26,7 +26,10 @@ def _cost(cfg, task, key):
 
 @pytest.mark.parametrize("backend", ["kalman", "ukf", "pf"])
 def test_bcr_at_temperature_zero_is_ce_exactly(backend):
-    over = [f"posterior.backend={backend}", "posterior.options.pf.num_particles=200"]
+    # Each controller's particle filter has its own stream (bcr_torch.running.streams): one
+    # explicit pf seed gives ce and bcr the same particle clouds, as the claim needs.
+    over = [f"posterior.backend={backend}", "posterior.options.pf.num_particles=200",
+            "posterior.options.pf.seed=0"]
     cfg, task = _laplacian(*over)
     ce = _cost(cfg, task, "ce")
     cold, _ = _laplacian(*over, "bcr.temperature=0.0")

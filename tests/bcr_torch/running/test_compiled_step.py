@@ -21,7 +21,7 @@ from bcr_torch.running import loop_kernel
 from bcr_torch.running.compiled_step import CompiledStep, StepStatus
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_controller, build_task
-from bcr_torch.running.simulate import CONTROLLER_STREAM, PLANT_STREAM, simulate
+from bcr_torch.running.simulate import PLANT_STREAM, controller_generator, simulate
 from bcr_torch.storage.trace import Trace
 from bcr_torch.systems.tasks import LQTask
 
@@ -129,7 +129,7 @@ def _started(key="bcr", runs=6):
     cfg = load_config("pointmass", [f"runs={runs}", "steps=10"])
     task = build_task(cfg)
     controller = build_controller(key, cfg)
-    controller.start(task, torch.Generator().manual_seed(CONTROLLER_STREAM))
+    controller.start(task, controller_generator(0, controller))
     step = CompiledStep.build(task, controller, task.optimal.K, "cpp")
     return task, controller, step
 
