@@ -22,7 +22,7 @@ from bcr_torch.errors import InputError
 if TYPE_CHECKING:
     from bcr_torch.storage.trace import Trace
 
-__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "run_columns", "run_scores",
+__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "pool_runs", "run_columns", "run_scores",
            "runs_table", "gain_error_ratio"]
 
 RUN_COLUMNS = ("controller", "run", "regret", "regret_vs_oracle", "expected_regret",
@@ -165,6 +165,19 @@ def read_runs_csv(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
             cols["excluded"] = (oracle["diverged"].copy() if oracle is not None
                                 and len(oracle["run"]) == size else np.zeros(size))
     return runs
+
+
+def pool_runs(paths) -> dict[str, dict[str, np.ndarray]]:
+    """Several ``runs.csv`` files (one per seed of a setting) pooled: ``{controller: {column:
+    (sum R,) array}}``, the files' runs one after another, so run i of every controller is the
+    same (seed, run): the pairing survives."""
+    pooled: dict[str, dict[str, list]] = {}
+    for path in paths:
+        for key, columns in read_runs_csv(path).items():
+            entry = pooled.setdefault(key, {})
+            for column, values in columns.items():
+                entry.setdefault(column, []).append(values)
+    return {k: {c: np.concatenate(v) for c, v in cols.items()} for k, cols in pooled.items()}
 
 
 def run_scores(columns: dict[str, np.ndarray], metric: str = "regret_vs_oracle") -> np.ndarray:

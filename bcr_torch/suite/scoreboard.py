@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bcr_torch.analysis.run_table import read_runs_csv, run_scores
+from bcr_torch.analysis.run_table import pool_runs, run_scores
 from bcr_torch.analysis.scoring import STATISTICS, best_baseline, mean_ci, paired_ratio
 from bcr_torch.storage.output import write_text
 
@@ -43,26 +43,21 @@ def _pooled_runs(out: Path, cells: list[dict]):
     """The finished cells' runs.csv columns pooled over seeds, ``{controller: {column: (R,)}}``
     (runs paired by (seed, run): every controller of a cell saw the same plants and noise),
     with J* of every run and each controller's unstable steps and wall seconds."""
-    pooled: dict[str, dict[str, list]] = {}
-    J, unstable, seconds = [], {}, {}
+    J, unstable, seconds, paths = [], {}, {}, []
     for cell in cells:
         folder = Path(out) / "cells" / cell["id"]
         if not ((folder / "runs.csv").is_file() and (folder / "results.json").is_file()):
             continue
-        runs = read_runs_csv(folder / "runs.csv")
+        paths.append(folder / "runs.csv")
         results = json.loads((folder / "results.json").read_text())
         reference = results.get("reference") or {}
         J.extend(np.atleast_1d(np.asarray(reference.get("J_star"), dtype=float)).tolist())
-        for key, columns in runs.items():
-            entry = pooled.setdefault(key, {})
-            for column, values in columns.items():
-                entry.setdefault(column, []).append(values)
-            summary = results["controllers"].get(key, {})
+        for key in results["controllers"]:
+            summary = results["controllers"][key]
             unstable[key] = unstable.get(key, 0) + (summary.get("unstable_steps") or 0)
             spent = (results.get("wall_seconds_by_controller") or {}).get(key)
             seconds[key] = seconds.get(key, 0.0) + (spent or 0.0)
-    columns = {k: {c: np.concatenate(v) for c, v in cols.items()} for k, cols in pooled.items()}
-    return columns, J, unstable, seconds
+    return pool_runs(paths), J, unstable, seconds
 
 
 def build_scoreboard(out: Path, plan: dict) -> list[dict]:

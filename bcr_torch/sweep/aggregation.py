@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bcr_torch.analysis.run_table import read_runs_csv, run_scores
+from bcr_torch.analysis.run_table import pool_runs, run_scores
 from bcr_torch.analysis.scoring import compare
 from bcr_torch.storage.output import finite_or_none, write_text
 
@@ -162,19 +162,12 @@ def pooled_ratios(out: Path, cell_ids: list[str], controllers: list[str]) -> dic
     pooled (seed, run) of the cells' ``runs.csv``: ``{"metric", "pairs": {"a / b": {"mean":
     ..., "median": ...}}}`` on ``regret_vs_oracle`` where the cells have an oracle, else on
     ``gain_error``; None where no cell has a runs.csv (a swing-up)."""
-    pooled: dict[str, dict[str, list]] = {}
-    for cid in cell_ids:
-        path = Path(out) / "cells" / cid / "runs.csv"
-        if not path.is_file():
-            continue
-        for key, columns in read_runs_csv(path).items():
-            entry = pooled.setdefault(key, {})
-            for column, values in columns.items():
-                entry.setdefault(column, []).append(values)
+    paths = [Path(out) / "cells" / cid / "runs.csv" for cid in cell_ids]
+    pooled = pool_runs([path for path in paths if path.is_file()])
     shown = [c for c in controllers if c in pooled and c != "oracle"]
     if not shown:
         return None
-    columns = {k: {c: np.concatenate(v) for c, v in pooled[k].items()} for k in shown}
+    columns = {k: pooled[k] for k in shown}
     sizes = {len(c["run"]) for c in columns.values()}
     if len(sizes) != 1:
         return None  # the controllers ran on different cells: no pairing
