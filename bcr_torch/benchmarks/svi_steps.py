@@ -19,6 +19,7 @@ import math
 import torch
 
 from bcr_torch.benchmarks import inference as problems
+from bcr_torch.inference.options import DEFAULT_SEED
 from bcr_torch.inference.svi import SVIOptions
 
 DEFAULT = (SVIOptions.num_steps, SVIOptions.elbo_draws)
@@ -62,8 +63,8 @@ def measure(sizes: tuple[int, int, int], reference_draws: int, rounds: int,
                 result[setting]["ms"][case] = min(best, ms)
                 per_run = _error_per_run(f, reference)
                 result[setting]["error"][case] = float(per_run.mean())
-                if case == "direct":  # the options' own seed: one of the paired seeds
-                    result[setting]["direct_runs"][SVIOptions.seed] = per_run
+                if case == "direct":  # the filter's default seed: one of the paired seeds
+                    result[setting]["direct_runs"][DEFAULT_SEED] = per_run
     for setting in SETTINGS:
         for seed in SEEDS:
             if seed in result[setting]["direct_runs"]:
