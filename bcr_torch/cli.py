@@ -133,14 +133,21 @@ def _fmt(value, width: int = 0, spec: str = ".3f") -> str:
     return f"{text:<{-width}}" if width < 0 else f"{text:>{width}}"
 
 
+def _label_width(all_results: list[dict]) -> int:
+    """The controller column's width: the longest label (``ce-explore(sigma0=0.3)``), at
+    least 10."""
+    return max([10, *(len(key) for res in all_results for key in res["controllers"])])
+
+
 def _print_table(all_results: list[dict]) -> None:
     """Gain error (the paper's metric) per controller, then regret where the experiment has
     it. Means and s.e. are over the runs that did not diverge; "median all" counts a diverged
     run as infinitely bad."""
+    w = _label_width(all_results)
     print("gain error |L - L*| over the summary window; mean +- s.e. and median [its 95% "
           "bootstrap CI] over the runs that did not diverge (diverged runs are left out); "
           "median all: over all runs, a diverged run counted as inf")
-    print(f"{'experiment':<16} {'controller':<10} {'mean +- s.e.':>18} {'paper':>16} "
+    print(f"{'experiment':<16} {'controller':<{w}} {'mean +- s.e.':>18} {'paper':>16} "
           f"{'median':>8} {'median 95% CI':>19} {'median all':>10} {'cost':>10} "
           f"{'cost/oracle':>11} {'failed':>7} {'diverged':>8}")
     for res in all_results:
@@ -149,7 +156,7 @@ def _print_table(all_results: list[dict]) -> None:
             paper = res.get("paper", {}).get(key)
             ptxt = f"{paper[0]:.3f} +- {paper[1]:.3f}" if paper else "-"
             ci = f"[{_fmt(g['median_ci95'][0])}, {_fmt(g['median_ci95'][1])}]"
-            print(f"{res['experiment']:<16} {key:<10} "
+            print(f"{res['experiment']:<16} {key:<{w}} "
                   f"{_fmt(g['mean'], 9)} +- {_fmt(g['sem'], -6)} {ptxt:>16} "
                   f"{_fmt(g['median'], 8)} {ci:>19} {_fmt(g['median_all'], 10)} "
                   f"{_fmt(r['cost']['mean'], 10, '.4g')} "
@@ -172,10 +179,11 @@ def _print_table(all_results: list[dict]) -> None:
 
 
 def _print_regret_table(all_results: list[dict]) -> None:
+    w = _label_width(all_results)
     print("\nregret after priming: sum_t (c_t - J*); vs oracle: sum_t (c_t - c_t of the oracle), "
           "same noise; expected: sum_t (J(L_t) - J*); slope: d log(mean regret) / d log t over "
           "the second half (sqrt(T) regret: 0.5)")
-    print(f"{'experiment':<16} {'controller':<10} {'regret mean +- s.e.':>24} {'median':>10} "
+    print(f"{'experiment':<16} {'controller':<{w}} {'regret mean +- s.e.':>24} {'median':>10} "
           f"{'median all':>10} {'vs oracle mean +- s.e.':>24} {'expected':>10} {'slope':>6} "
           f"{'unstable':>8} {'models':>7}")
     for res in all_results:
@@ -191,7 +199,7 @@ def _print_regret_table(all_results: list[dict]) -> None:
             expected = _fmt(r["expected_regret"]["mean"], 10, ".4g") \
                 if "expected_regret" in r else "-"
             slope = _fmt(r["regret_slope"]["mean"], 6, ".2f") if "regret_slope" in r else "-"
-            print(f"{res['experiment']:<16} {key:<10} {regret:>24} {median:>10} "
+            print(f"{res['experiment']:<16} {key:<{w}} {regret:>24} {median:>10} "
                   f"{median_all:>10} {versus:>24} {expected:>10} {slope:>6} "
                   f"{r.get('unstable_steps', '-'):>8} {r['new_models']:>7.0f}")
     for res in all_results:
