@@ -186,8 +186,10 @@ def system_info(name: str) -> SystemInfo:
     system = SYSTEMS[name]
     plant_cfg = from_dict(PlantConfig, dict(system.plant), "plant.")
     plant = get_plant_type(plant_cfg.type).build(plant_cfg, 1, torch.Generator().manual_seed(0))
-    F = plant.F if plant.F.dim() == 2 and plant_cfg.type != "random" else None
-    return SystemInfo(plant.state_dim, plant.control_dim, F, system.matrices is not None)
+    single = plant.F.dim() == 2 and plant_cfg.type != "random"  # one plant for every run
+    return SystemInfo(plant.state_dim, plant.control_dim, plant.F if single else None,
+                      system.matrices is not None, plant.G if single else None,
+                      plant.noise_cov if system.matrices is not None else None)
 
 
 def _base_data(base: str) -> dict:

@@ -5,7 +5,9 @@ noise that excites every state (``primed``: CE is efficient, Mania et al. 2019),
 (``unprimed``), noise that excites one state only (``one-state-noise``: identification limits),
 only G unknown (``known-F``), a horizon too short for the transient to wash out (``short``),
 and a plant whose input matrix changes mid-run (``switch``: what the paper's drift model is
-for).
+for). The stress regimes change one thing a controller must not depend on, each primed and
+unprimed: the prior's scale (std x0.1, x10), the process noise's scale (x0.01, x100), and a
+prior mean that is the true plant with the input's sign wrong.
 A regime that does not apply to a system (no single F to pin, a plant type without a noise
 matrix) says so, and the suite leaves that cell out.
 """
@@ -38,12 +40,16 @@ class SystemInfo:
         state_dim, control_dim: n and m.
         F: `(n, n)` the true F when one plant serves every run (None for random plants).
         noise_matrix: whether ``plant.noise_cov`` sets the plant's noise.
+        G: `(n, m)` the true G when one plant serves every run (None otherwise).
+        noise_cov: `(n, n)` the plant's noise covariance where ``noise_matrix``.
     """
 
     state_dim: int
     control_dim: int
     F: torch.Tensor | None
     noise_matrix: bool
+    G: torch.Tensor | None = None
+    noise_cov: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,50 @@ def _switch(info: SystemInfo, steps: int) -> list[str] | str:
     return [*PRIMED, f"task.switch_step={steps // 2}", 'posterior.drift="robbins_monro"']
 
 
+# The stress regimes' factors: the prior std around the default N(0, I), the noise covariance.
+PRIOR_SCALES = {"narrow": 0.1, "broad": 10.0}
+NOISE_SCALES = {"low": 0.01, "high": 100.0}
+_START = {"primed": PRIMED, "unprimed": UNPRIMED}
+
+
+def _prior_scale(factor: float, start: list[str]):
+    return lambda info, steps: [*start, f"posterior.prior_std={factor!r}"]
+
+
+def _noise_scale(factor: float, start: list[str]):
+    def overrides(info: SystemInfo, steps: int) -> list[str] | str:
+        if not info.noise_matrix or info.noise_cov is None:
+            return "its plant type has no plant.noise_cov"
+        return [*start, f"plant.noise_cov={_toml((factor * info.noise_cov).tolist())}"]
+    return overrides
+
+
+def _wrong_sign(start: list[str]):
+    def overrides(info: SystemInfo, steps: int) -> list[str] | str:
+        if info.F is None or info.G is None:
+            return "its runs have different plants (no single [F G] to start from)"
+        mean = torch.cat([info.F, -info.G], dim=1).tolist()
+        return [*start, f"posterior.prior_mean={_toml(mean)}"]
+    return overrides
+
+
+def _stress_regimes() -> list[Regime]:
+    out = []
+    for start, start_overrides in _START.items():
+        for name, factor in PRIOR_SCALES.items():
+            out.append(Regime(f"prior-{name}-{start}", f"{start}, prior std {factor:g} instead "
+                              "of 1: a controller's exploration must not hang on the prior's "
+                              "scale", _prior_scale(factor, start_overrides)))
+        for name, factor in NOISE_SCALES.items():
+            out.append(Regime(f"noise-{name}-{start}", f"{start}, process noise x{factor:g}: "
+                              "the same plant in other units of noise",
+                              _noise_scale(factor, start_overrides)))
+        out.append(Regime(f"wrong-sign-{start}", f"{start}, prior mean [F, -G]: the true "
+                          "plant with every input's sign wrong (std 1)",
+                          _wrong_sign(start_overrides)))
+    return out
+
+
 REGIMES: dict[str, Regime] = {r.name: r for r in [
     Regime("primed", "Dean et al.'s protocol: 100 steps under a known stabilizing gain with "
            "input noise, then x = 0; noise excites every state",
@@ -105,6 +155,7 @@ REGIMES: dict[str, Regime] = {r.name: r for r in [
     Regime("switch", "the primed protocol, then the first input's sign flips at mid-run (the "
            "oracle follows, the learners are not told); every learner gets the paper's "
            "Robbins-Monro drift, the model for a plant that changes", _switch),
+    *_stress_regimes(),
 ]}
 
 

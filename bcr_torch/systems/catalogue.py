@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 
 from bcr_torch.errors import InputError
 
-__all__ = ["MATRIX_SYSTEMS", "SYSTEMS", "MatrixSystem", "System", "get_system"]
+__all__ = ["MATRIX_SYSTEMS", "SEEDED_SYSTEMS", "SYSTEMS", "MatrixSystem", "System", "get_system",
+           "seeded_system"]
 
 DEAN = ("Dean, Mania, Matni, Recht & Tu 2018, 'Regret bounds for robust adaptive control of "
         "the LQR', code: robust-adaptive-lqr, python/examples.py")
@@ -89,6 +90,23 @@ def _inverted_pendulum() -> MatrixSystem:
     return MatrixSystem([[float(v) for v in row] for row in F], [[0.0], [0.0], [h / mc], [h / mc]])
 
 
+def seeded_system(n: int, m: int, seed: int) -> MatrixSystem:
+    """A random marginally unstable system, as the stress suite's larger plants: with numpy's
+    ``default_rng(seed)``, ``A`` and then ``B`` standard normal `(n, n)` and `(n, m)`, ``F = 1.01
+    A / rho(A)`` (spectral radius 1.01, as the Laplacian's 1.024 in Dean et al. 2018), ``G = B /
+    sqrt(n)``, both rounded to 4 decimals (the system is its printed matrices); noise I."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    F = 1.01 * A / np.abs(np.linalg.eigvals(A)).max()
+    G = rng.standard_normal((n, m)) / np.sqrt(n)
+    return MatrixSystem(np.round(F, 4).tolist(), np.round(G, 4).tolist())
+
+
+# The stress suite's larger systems: (n, m, seed), m < n; seed n.
+SEEDED_SYSTEMS = {"random-6x2": (6, 2, 6), "random-8x3": (8, 3, 8), "random-10x4": (10, 4, 10)}
+
 MATRIX_SYSTEMS: dict[str, MatrixSystem] = {
     # I + 0.01 L + diag(0.02, 0.03, 0.02), L the line graph's Laplacian (examples.py).
     "laplacian": MatrixSystem([[1.01, 0.01, 0.0], [0.01, 1.01, 0.01], [0.0, 0.01, 1.01]], _eye(3)),
@@ -109,6 +127,7 @@ MATRIX_SYSTEMS: dict[str, MatrixSystem] = {
     "not-controllable": MatrixSystem(
         [[1.01, 0.01, 0.0], [0.01, 1.01, 0.0], [0.0, 0.0, 0.5]],
         [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]),
+    **{name: seeded_system(*spec) for name, spec in SEEDED_SYSTEMS.items()},
 }
 
 
@@ -135,6 +154,10 @@ SYSTEMS: dict[str, System] = {s.name: s for s in [
     _matrix_system("not-controllable", "stabilizable but not controllable: a stable mode no "
                    "input reaches", "constructed here from the Laplacian's coupling; Q = R = I",
                    1.0, 1.0),
+    *(_matrix_system(name, f"random marginally unstable system, {n} states, {m} inputs (seed "
+                     f"{seed})", "constructed here: seeded_system(n, m, seed), Gaussian F at "
+                     "spectral radius 1.01, Gaussian G / sqrt(n); Q = R = I", 1.0, 1.0)
+      for name, (n, m, seed) in SEEDED_SYSTEMS.items()),
     System("point-mass", "the paper's planar point mass (4 states, 2 inputs, dt 0.01)",
            "Braun & Ortega 2010, section 3.1 (experiments/pointmass.toml)",
            {"type": "point_mass", "dt": 0.01, "mass": 1.0, "noise_scale": 0.25,

@@ -164,12 +164,49 @@ def test_the_scoreboard_figure_draws_either_statistic(suite_run, tmp_path):
         assert (tmp_path / f"{statistic}.png").stat().st_size > 1000
 
 
-def test_the_default_suite_plans_every_system_and_regime():
-    plan, skipped = plan_suite(load_suite("default", quick=True))
-    systems = {dict(c.settings)["system"] for c in plan.cells}
-    assert len(systems) >= 8
-    assert {dict(c.settings)["regime"] for c in plan.cells} == set(REGIMES)
-    assert all(s["reason"] for s in skipped)
+def test_the_default_and_stress_suites_plan_every_regime_between_them():
+    planned = set()
+    for name in ("default", "stress"):
+        plan, skipped = plan_suite(load_suite(name, quick=True))
+        assert len({dict(c.settings)["system"] for c in plan.cells}) >= 8
+        planned |= {dict(c.settings)["regime"] for c in plan.cells}
+        assert all(s["reason"] for s in skipped)
+    assert planned == set(REGIMES)
+
+
+def test_the_stress_regimes_change_only_what_they_name():
+    """Against the catalogue's own matrices: noise x0.01 / x100 of the system's noise, the
+    prior std 0.1 / 10, the prior mean [F, -G]; each primed and unprimed."""
+    from bcr_torch.systems.catalogue import MATRIX_SYSTEMS
+
+    def config(regime, system="uav"):
+        info = system_info(system)
+        return load_config("laplacian", [*_system_overrides(system),
+                                         *REGIMES[regime].overrides(info, 1000)])
+
+    uav = MATRIX_SYSTEMS["uav"]
+    for start, prime_steps in (("primed", 100), ("unprimed", 0)):
+        for name, factor in (("low", 0.01), ("high", 100.0)):
+            cfg = config(f"noise-{name}-{start}")
+            np.testing.assert_allclose(cfg.plant.noise_cov, factor * np.eye(4), rtol=1e-15)
+            assert cfg.task.prime_steps == prime_steps
+        for name, std in (("narrow", 0.1), ("broad", 10.0)):
+            assert config(f"prior-{name}-{start}").posterior.prior_std == std
+        mean = np.array(config(f"wrong-sign-{start}").posterior.prior_mean)
+        np.testing.assert_array_equal(mean, np.hstack([uav.F, -np.array(uav.G)]))
+    assert isinstance(REGIMES["wrong-sign-primed"].overrides(system_info("random"), 10), str)
+    assert isinstance(REGIMES["noise-low-unprimed"].overrides(system_info("point-mass"), 10),
+                      str)
+
+
+def _system_overrides(system: str) -> list[str]:
+    from bcr_torch.systems.catalogue import SYSTEMS
+
+    s = SYSTEMS[system]
+    over = [f'plant.type="{s.plant["type"]}"', "plant.F=[]", "plant.G=[]", "plant.noise_cov=[]"]
+    for key in ("Q", "R"):
+        over.append(f"cost.{key}={json.dumps(s.cost[key])}")
+    return over
 
 
 @pytest.mark.parametrize("argv, match", [

@@ -103,3 +103,22 @@ def test_a_per_parameter_prior_std_sets_the_prior_covariance():
     np.testing.assert_allclose(controller.filter.covariance[0].numpy(), expected, rtol=1e-12)
     with pytest.raises(ConfigError, match="posterior.prior_std must be a number > 0"):
         load_config("laplacian", ["posterior.prior_std=[[1.0, 0.0]]"])
+
+
+@pytest.mark.parametrize("name, n, m, seed", [("random-6x2", 6, 2, 6), ("random-8x3", 8, 3, 8),
+                                              ("random-10x4", 10, 4, 10)])
+def test_the_seeded_systems_are_their_recipe_and_controllable(name, n, m, seed):
+    """The stress suite's larger systems, regenerated here with numpy from the recipe: spectral
+    radius 1.01 before rounding (within rounding after), (F, G) controllable."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    F = 1.01 * A / np.abs(np.linalg.eigvals(A)).max()
+    G = rng.standard_normal((n, m)) / np.sqrt(n)
+    system = MATRIX_SYSTEMS[name]
+    np.testing.assert_allclose(system.F, F, atol=5e-5 + 1e-12)
+    np.testing.assert_allclose(system.G, G, atol=5e-5 + 1e-12)
+    Fs, Gs = np.array(system.F), np.array(system.G)
+    assert abs(np.abs(np.linalg.eigvals(Fs)).max() - 1.01) < 1e-3
+    ctrb = np.hstack([np.linalg.matrix_power(Fs, k) @ Gs for k in range(n)])
+    assert np.linalg.matrix_rank(ctrb) == n and m < n
+    assert SYSTEMS[name].plant["type"] == name
