@@ -387,7 +387,7 @@ def _dispatch(args) -> int:
                 print(f"  {name:<18} {system.description}\n  {'':<18} source: {system.source}")
             print("\nregimes (bcr suite --regimes):")
             for name, regime in REGIMES.items():
-                print(f"  {name:<16} {regime.description}")
+                print(f"  {name:<21} {regime.description}")
             print("\ncontrollers (--controllers, per experiment kind):")
             for kind, entries in CONTROLLERS.items():
                 for key, entry in entries.items():
