@@ -73,20 +73,19 @@ def run_columns(traces: dict[str, Trace], window: int, optimal_cost: torch.Tenso
     return table
 
 
-def runs_table(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
-               reference_ok: torch.Tensor) -> str:
+def runs_table(columns: dict[str, dict[str, np.ndarray]]) -> str:
     """``runs.csv``: one row per controller and run, the numbers of :func:`run_columns`
     (before any run is left out), empty where undefined."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(RUN_COLUMNS)
-    for key, columns in run_columns(traces, window, optimal_cost, reference_ok).items():
-        for run in range(len(columns["run"])):
+    for key, entry in columns.items():
+        for run in range(len(entry["run"])):
             row = [key, run]
             for name in METRIC_COLUMNS:
-                value = float(columns[name][run])
+                value = float(entry[name][run])
                 row.append("" if math.isnan(value) else repr(value))
-            row += [int(columns["diverged"][run]), int(columns["excluded"][run])]
+            row += [int(entry["diverged"][run]), int(entry["excluded"][run])]
             writer.writerow(row)
     return buffer.getvalue()
 

@@ -340,7 +340,7 @@ def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int
     # Each controller's simulation time in this call; None where its trace was loaded.
     results["wall_seconds_by_controller"] = seconds
     if out:
-        write_text(out / "runs.csv", runs_table(traces, cfg.window, optimal_cost, reference_ok))
+        write_text(out / "runs.csv", runs_table(columns))
         write_json(out / "results.json", finite_or_none(results))
     return results
 
