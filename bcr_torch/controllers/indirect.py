@@ -20,6 +20,7 @@ expected cost.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -319,6 +320,26 @@ class BayesianControlRule(IndirectController):
         self.new_models += ok.long()
 
 
+@functools.lru_cache(maxsize=64)  # a controller asks for the same (dof, probability) each renewal
+def chi2_quantile(dof: int, probability: float) -> float:
+    """The ``probability`` quantile of the chi-square distribution with ``dof`` degrees of
+    freedom, by bisection on its CDF (``torch.special.gammainc``), to about 1e-10 relative.
+    Written here because scipy.stats.chi2 costs about a second of import on first use, more
+    than a whole short run of the controllers that need one number from it."""
+    half = torch.tensor(dof / 2.0, dtype=torch.float64)
+
+    def cdf(x: float) -> float:
+        return float(torch.special.gammainc(half, torch.tensor(x / 2.0, dtype=torch.float64)))
+
+    low, high = 0.0, 2.0 * dof + 10.0
+    while cdf(high) < probability:
+        low, high = high, 2.0 * high
+    for _ in range(100):  # the bracket halves each time: far below double precision
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if cdf(middle) < probability else (low, middle)
+    return 0.5 * (low + high)
+
+
 def precision_logdet(cov: torch.Tensor) -> torch.Tensor:
     """``log det(cov^-1)`` `(B,)` of covariances `(B, d, d)`; NaN where cov is not positive
     definite (a degenerate particle cloud), so that such a run never looks "sharper"."""
@@ -429,9 +450,7 @@ class OptimisticSampling(_LazyController):
         mean, cov = self.filter.mean[index], self.filter.covariance[index]
         factor, info = torch.linalg.cholesky_ex(cov)
         white = torch.linalg.solve_triangular(factor, (w - mean).permute(1, 2, 0), upper=False)
-        from scipy.stats import chi2  # on first use: scipy.stats is slow to import
-
-        inside = (white.square().sum(-2).T <= chi2.ppf(1 - self.delta, d)) & (info == 0)
+        inside = (white.square().sum(-2).T <= chi2_quantile(d, 1 - self.delta)) & (info == 0)
         sol = self._gains(w, index)
         noise = self.task.plant.noise_cov
         noise = noise[index] if noise.dim() == 3 else noise

@@ -143,6 +143,18 @@ class OFUConfig:
 
 
 @dataclass
+class OFUAutoConfig:
+    """``ofu-auto``: posterior draws per renewal, the credible ellipsoid's miss probability,
+    the cap on a draw's relative cost ``J_i(K) / J*_i``, and whether the posterior-predictive
+    guard is on."""
+
+    num_samples: int = 64
+    delta: float = 0.05
+    cap: float = 10.0
+    guard: bool = True
+
+
+@dataclass
 class BayesLQRConfig:
     """``bayes-lqr``: posterior draws per renewal, the cost cap (a multiple of each draw's own
     optimal cost), Gauss-Newton steps at most, and whether it renews lazily."""
@@ -210,6 +222,7 @@ class ExperimentConfig:
     explore: ExploreConfig = field(default_factory=ExploreConfig)
     ts: TSConfig = field(default_factory=TSConfig)
     ofu: OFUConfig = field(default_factory=OFUConfig)
+    ofu_auto: OFUAutoConfig = field(default_factory=OFUAutoConfig)
     bayes_lqr: BayesLQRConfig = field(default_factory=BayesLQRConfig)
     pi: PIConfig = field(default_factory=PIConfig)
     swingup: SwingUpConfig = field(default_factory=SwingUpConfig)
@@ -270,8 +283,9 @@ class ExperimentConfig:
             if value != "information" and not (isinstance(value, float) and 0 <= value <= _LARGEST):
                 raise ConfigError(f"{name} must be a finite number >= 0 or \"information\", "
                                   f"got {value!r}")
-        if not 0 < self.ofu.delta < 1:
-            raise ConfigError(f"ofu.delta must be in (0, 1), got {self.ofu.delta}")
+        for name in ("ofu.delta", "ofu_auto.delta"):
+            if not 0 < _get(self, name) < 1:
+                raise ConfigError(f"{name} must be in (0, 1), got {_get(self, name)}")
         if not self.task.reset_bound > 0:
             raise ConfigError(f"task.reset_bound must be > 0, got {self.task.reset_bound}")
         for name, value in (("cost.Q", self.cost.Q), ("cost.R", self.cost.R)):
@@ -382,6 +396,7 @@ _RANGES = {
     "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
     "ofu.num_samples": (1, True), "bayes_lqr.num_samples": (2, True),
     "bayes_lqr.cap": (1, False), "bayes_lqr.max_iter": (0, True),
+    "ofu_auto.num_samples": (1, True), "ofu_auto.cap": (1, False),
     "swingup.hold_s": (0, False), "swingup.angle_tol": (0, False),
     "swingup.rate_tol": (0, False), "swingup.input_weight": (0, True),
     "mpc.samples": (1, True), "mpc.horizon_s": (0, False), "mpc.mppi_lambda": (0, False),

@@ -75,6 +75,8 @@ def _models(cfg) -> tuple[str, int] | None:
     sizes = []
     if any(key in ("ofu", "ofu-anneal") for key in cfg.controllers):
         sizes.append(("ofu.num_samples", int(cfg.ofu.num_samples)))
+    if "ofu-auto" in cfg.controllers:
+        sizes.append(("ofu_auto.num_samples", int(cfg.ofu_auto.num_samples)))
     if "bayes-lqr" in cfg.controllers:
         sizes.append(("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
     if cfg.kind == "swingup":  # the planner's candidates, times the draws of bayes-mpc
