@@ -36,7 +36,7 @@ from bcr_torch.suite.plan import EXPLORE_LEVELS, expand_controllers
 PRIMED = ("laplacian", "laplacian-q10")
 UNPRIMED = ("laplacian-unprimed", "laplacian-one-noise", "stable-unprimed")
 RECOMMENDED = "ofu-anneal"
-BAYESIAN = ("ts", "bcr", "ofu", "ofu-anneal", "bayes-lqr")
+BAYESIAN = ("ts", "bcr", "ofu", "ofu-anneal", "ofu-auto", "bayes-lqr")
 # Dean et al. 2018, CE with exploration, regret over 1000 steps (their Figure/Table): the
 # issue's cited numbers for the two primed Laplacian experiments.
 PUBLISHED_CE_EXPLORE = {"laplacian": 29.9, "laplacian-q10": 181.0}

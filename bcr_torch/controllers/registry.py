@@ -23,7 +23,6 @@ from bcr_torch.controllers.base import Controller
 from bcr_torch.controllers.bayes_lqr import BayesLQR
 from bcr_torch.controllers.direct import DirectBayesianControlRule, Oracle, PolicyIteration
 from bcr_torch.controllers.energy import EnergySwingUp
-from bcr_torch.controllers.excess_optimism import ExcessCostOptimism
 from bcr_torch.controllers.indirect import (
     BayesianControlRule,
     CertaintyEquivalent,
@@ -33,6 +32,7 @@ from bcr_torch.controllers.indirect import (
 )
 from bcr_torch.controllers.mpc import MPPISettings, SampledModelMPC
 from bcr_torch.controllers.nonlinear import LinearizedLQR
+from bcr_torch.controllers.risk_optimism import RiskTemperedOptimism
 from bcr_torch.errors import ConfigError
 from bcr_torch.inference._registry import Registry
 
@@ -200,19 +200,12 @@ register_controller(
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
                                    cfg.ts.max_period, cfg.bcr.noise_floor, "information"))
 register_controller(
-    "indirect", "ofu-auto", "optimism at the temperature of CE's posterior expected excess "
-    "cost, the model renewed every step",
-    lambda cfg: ExcessCostOptimism(cfg.posterior, cfg.ofu_auto.num_samples, cfg.ofu_auto.delta,
-                                   cfg.ofu_auto.cap, cfg.ts.max_period, cfg.bcr.noise_floor,
-                                   cfg.ofu_auto.guard),
+    "indirect", "ofu-auto", "optimism at the posterior probability that CE's gain is unstable, "
+    "the model renewed every step",
+    lambda cfg: RiskTemperedOptimism(cfg.posterior, cfg.ofu_auto.num_samples,
+                                     cfg.ofu_auto.delta, cfg.ts.max_period,
+                                     cfg.bcr.noise_floor),
     table="ofu_auto")
-for _rule in ("excess", "unstable", "double"):
-    for _guard in (True, False):
-        register_controller(
-            "indirect", f"auto-{_rule}-{'g' if _guard else 'n'}", "TEMP",
-            lambda cfg, r=_rule, g=_guard: ExcessCostOptimism(
-                cfg.posterior, cfg.ofu_auto.num_samples, cfg.ofu_auto.delta, cfg.ofu_auto.cap,
-                cfg.ts.max_period, cfg.bcr.noise_floor, g, r))
 register_controller(
     "indirect", "bayes-lqr", "the gain minimising the posterior expected cost over N draws",
     lambda cfg: BayesLQR(cfg.posterior, cfg.bayes_lqr.num_samples, cfg.bayes_lqr.cap,

@@ -144,14 +144,11 @@ class OFUConfig:
 
 @dataclass
 class OFUAutoConfig:
-    """``ofu-auto``: posterior draws per renewal, the credible ellipsoid's miss probability,
-    the cap on a draw's relative cost ``J_i(K) / J*_i``, and whether the posterior-predictive
-    guard is on."""
+    """``ofu-auto``: posterior draws per renewal and the credible ellipsoid's miss probability
+    (its temperature comes from the posterior: no setting)."""
 
     num_samples: int = 64
     delta: float = 0.05
-    cap: float = 10.0
-    guard: bool = True
 
 
 @dataclass
@@ -396,7 +393,7 @@ _RANGES = {
     "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
     "ofu.num_samples": (1, True), "bayes_lqr.num_samples": (2, True),
     "bayes_lqr.cap": (1, False), "bayes_lqr.max_iter": (0, True),
-    "ofu_auto.num_samples": (1, True), "ofu_auto.cap": (1, False),
+    "ofu_auto.num_samples": (1, True),
     "swingup.hold_s": (0, False), "swingup.angle_tol": (0, False),
     "swingup.rate_tol": (0, False), "swingup.input_weight": (0, True),
     "mpc.samples": (1, True), "mpc.horizon_s": (0, False), "mpc.mppi_lambda": (0, False),

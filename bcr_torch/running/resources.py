@@ -72,12 +72,15 @@ def _particles(cfg) -> int:
 def _models(cfg) -> tuple[str, int] | None:
     """The largest number of models per run a controller of ``cfg`` holds at once, with the
     option that sets it."""
+    from bcr_torch.controllers.registry import parse_controller_label
+
+    keys = {parse_controller_label(label)[0] for label in cfg.controllers}
     sizes = []
-    if any(key in ("ofu", "ofu-anneal") for key in cfg.controllers):
+    if keys & {"ofu", "ofu-anneal"}:
         sizes.append(("ofu.num_samples", int(cfg.ofu.num_samples)))
-    if "ofu-auto" in cfg.controllers:
+    if "ofu-auto" in keys:
         sizes.append(("ofu_auto.num_samples", int(cfg.ofu_auto.num_samples)))
-    if "bayes-lqr" in cfg.controllers:
+    if "bayes-lqr" in keys:
         sizes.append(("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
     if cfg.kind == "swingup":  # the planner's candidates, times the draws of bayes-mpc
         draws = int(cfg.mpc.draws) if "bayes-mpc" in cfg.controllers else 1
