@@ -16,10 +16,13 @@ from bcr_torch.storage.trace import TraceBroken, load_trace
 from bcr_torch.systems.plant_types import get_plant_type
 
 COLORS = {"ce": "tab:blue", "ce-explore": "tab:cyan", "ts": "tab:purple", "bcr": "tab:red",
-          "ofu": "tab:orange", "pi": "tab:green", "oracle": "black"}
+          "ofu": "tab:orange", "ofu-anneal": "tab:brown", "ofu-auto": "tab:olive",
+          "bayes-lqr": "tab:pink", "pi": "tab:green", "oracle": "black"}
 LABELS = {"ce": "certainty equivalent", "ce-explore": "CE + exploration",
           "ts": "lazy Thompson sampling", "bcr": "Bayesian control rule",
-          "ofu": "optimism by sampling", "pi": "policy iteration", "oracle": "oracle"}
+          "ofu": "optimism by sampling", "ofu-anneal": "optimism, information-annealed",
+          "ofu-auto": "optimism at CE's risk of instability", "bayes-lqr": "Bayes-optimal gain",
+          "pi": "policy iteration", "oracle": "oracle"}
 
 
 def color_of(label: str) -> str | None:

@@ -58,7 +58,7 @@ def _run(s, t, key):
     return trace.states.numpy(), trace.cost.numpy()
 
 
-@pytest.mark.parametrize("key", ["oracle", "ce", "ts", "bcr", "ofu", "ofu-anneal"])
+@pytest.mark.parametrize("key", ["oracle", "ce", "ts", "bcr", "ofu", "ofu-anneal", "ofu-auto"])
 def test_the_closed_loop_is_the_same_in_any_units(key):
     states, cost = _run(np.eye(3), np.eye(2), key)
     states_t, cost_t = _run(S, T, key)

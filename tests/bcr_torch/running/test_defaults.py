@@ -20,6 +20,7 @@ from bcr_torch.controllers.indirect import (
     OptimisticSampling,
     ThompsonSampling,
 )
+from bcr_torch.controllers.risk_optimism import RiskTemperedOptimism
 from bcr_torch.running import config
 from bcr_torch.systems.tasks import LQTask
 
@@ -55,6 +56,8 @@ TABLES = [
      [ThompsonSampling]),
     (config.OFUConfig, {"num_samples": "num_samples", "delta": "delta",
                         "temperature": "temperature"}, [OptimisticSampling]),
+    (config.OFUAutoConfig, {"num_samples": "num_samples", "delta": "delta"},
+     [RiskTemperedOptimism]),
     (config.BayesLQRConfig, {"num_samples": "num_samples", "cap": "cap",
                              "max_iter": "max_iter", "lazy": "lazy"}, [BayesLQR]),
     (config.PIConfig, {"improve_every": "improve_every", "exploration_std": "exploration_std",
@@ -79,7 +82,7 @@ def test_the_shared_noise_floor_and_period_are_every_controllers():
     noise_floor = _config_defaults(config.BCRConfig)["noise_floor"]
     period = _config_defaults(config.TSConfig)["max_period"]
     for controller in (CertaintyEquivalent, ExploringCertaintyEquivalent, ThompsonSampling,
-                       OptimisticSampling, BayesLQR, BayesianControlRule):
+                       OptimisticSampling, RiskTemperedOptimism, BayesLQR, BayesianControlRule):
         api = _signature_defaults(controller)
         assert api["noise_floor"] == noise_floor, controller
         if "max_period" in api:
