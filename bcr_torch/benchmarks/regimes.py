@@ -28,6 +28,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 from bcr_torch.analysis.scoring import STATISTICS, as_scores, best_baseline, paired_ratio
 from bcr_torch.controllers import build_controller
+from bcr_torch.controllers.registry import RECOMMENDED
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_task
 from bcr_torch.running.simulate import simulate
@@ -35,7 +36,6 @@ from bcr_torch.suite.plan import EXPLORE_LEVELS, expand_controllers
 
 PRIMED = ("laplacian", "laplacian-q10")
 UNPRIMED = ("laplacian-unprimed", "laplacian-one-noise", "stable-unprimed")
-RECOMMENDED = "ofu-anneal"
 BAYESIAN = ("ts", "bcr", "ofu", "ofu-anneal", "ofu-auto", "bayes-lqr")
 # Dean et al. 2018, CE with exploration, regret over 1000 steps (their Figure/Table): the
 # issue's cited numbers for the two primed Laplacian experiments.
@@ -94,7 +94,7 @@ def _print_regime(name: str, result: dict) -> dict:
         print(f"{label:<24}{mean:>11.4g} +- {sem:<7.3g}{median:>10.4g}"
               f"{int(np.isinf(scored[label]).sum()):>5}{texts[0]:>26}{texts[1]:>26}"
               f"{result['seconds'][label]:>7.1f}{mark}")
-    return {"best": best, "ratios": ratios,
+    return {"best": best, "ratios": ratios, "seconds": result["seconds"],
             "means": {k: float(np.nanmean(v)) for k, v in scored.items()}}
 
 
@@ -113,6 +113,12 @@ def main(quick: bool = False) -> None:
             verdict = "met" if ratio <= limit else "NOT met"
             print(f"  {name:<22} {RECOMMENDED} / best CE baseline, ratio of {stat}s = "
                   f"{ratio:.3f} [{low:.3f}, {high:.3f}]  (target <= {limit}: {verdict})")
+    for name in PRIMED + UNPRIMED:
+        seconds = summary[name]["seconds"]
+        ratio = seconds[RECOMMENDED] / seconds["ce"]
+        print(f"  {name:<22} {RECOMMENDED} simulation time {seconds[RECOMMENDED]:.2f} s, ce's "
+              f"{seconds['ce']:.2f} s: {ratio:.2f}x (target <= 2: "
+              f"{'met' if ratio <= 2 else 'NOT met'})")
     for name, published in PUBLISHED_CE_EXPLORE.items():
         means = summary[name]["means"]
         best = min(BAYESIAN, key=lambda k: means.get(k, np.inf))

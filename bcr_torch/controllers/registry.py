@@ -41,6 +41,11 @@ from bcr_torch.inference._registry import Registry
 ExperimentConfig = Any
 
 KINDS = ("indirect", "direct", "nonlinear", "swingup")
+# The indirect controller recommended to a researcher who does not know the regime, on the
+# evidence of the default and stress suites (docs/regret.md, "Which controller"); `bcr list`
+# marks it, and `bcr suite` and `bcr bench regimes` print its targets. None: no controller
+# has earned it.
+RECOMMENDED = "ofu-auto"
 
 
 @dataclass(frozen=True)
@@ -195,8 +200,8 @@ register_controller(
                                    cfg.ofu.temperature),
     table="ofu")
 register_controller(
-    "indirect", "ofu-anneal", "recommended: ofu at a temperature that decays with the "
-    "information gathered",
+    "indirect", "ofu-anneal", "ofu at a temperature that decays with the information gathered "
+    "(det Cov_t / det Cov_0)^(1/d)",
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
                                    cfg.ts.max_period, cfg.bcr.noise_floor, "information"))
 register_controller(

@@ -48,8 +48,10 @@ def main(args) -> int:
     from pathlib import Path
 
     from bcr_torch.analysis.scoring import STATISTICS
+    from bcr_torch.controllers.registry import RECOMMENDED
     from bcr_torch.suite.plan import load_suite, plan_suite
     from bcr_torch.suite.scoreboard import write_scoreboard
+    from bcr_torch.suite.targets import check_targets, targets_text
     from bcr_torch.sweep.driver import run_sweep
     from bcr_torch.sweep.engines import make_engine
     from bcr_torch.sweep.grid import SweepError
@@ -83,6 +85,8 @@ def main(args) -> int:
     rows = write_scoreboard(Path(args.out), plan.to_dict(), spec.description or spec.name,
                             skipped, spec.quick, args.statistic)
     print((Path(args.out) / "scoreboard.md").read_text())
+    if RECOMMENDED in plan.to_dict()["controllers"]:
+        print("\n".join(targets_text(check_targets(rows, RECOMMENDED), RECOMMENDED)))
     done = len(report.skipped) + len(report.ran)
     print(f"{done} of {len(plan.cells)} cells finished ({len(report.ran)} now, "
           f"{len(report.skipped)} before); {len(rows)} scoreboard rows in {args.out}/"

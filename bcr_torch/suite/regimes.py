@@ -61,11 +61,14 @@ class Regime:
         description: one line: what changes and why it matters.
         overrides: ``overrides(info, steps)`` -> ``key=value`` overrides (as ``--set``) for a
             run of ``steps`` steps, or a string saying why the regime does not apply.
+        primed: whether a known stabilising controller primes the learner (the targets of the
+            recommended controller differ: :mod:`bcr_torch.suite.targets`).
     """
 
     name: str
     description: str
     overrides: Callable[[SystemInfo, int], list[str] | str]
+    primed: bool = True
 
 
 def _toml(value) -> str:
@@ -128,14 +131,15 @@ def _stress_regimes() -> list[Regime]:
         for name, factor in PRIOR_SCALES.items():
             out.append(Regime(f"prior-{name}-{start}", f"{start}, prior std {factor:g} instead "
                               "of 1: a controller's exploration must not hang on the prior's "
-                              "scale", _prior_scale(factor, start_overrides)))
+                              "scale", _prior_scale(factor, start_overrides),
+                              start == "primed"))
         for name, factor in NOISE_SCALES.items():
             out.append(Regime(f"noise-{name}-{start}", f"{start}, process noise x{factor:g}: "
                               "the same plant in other units of noise",
-                              _noise_scale(factor, start_overrides)))
+                              _noise_scale(factor, start_overrides), start == "primed"))
         out.append(Regime(f"wrong-sign-{start}", f"{start}, prior mean [F, -G]: the true "
                           "plant with every input's sign wrong (std 1)",
-                          _wrong_sign(start_overrides)))
+                          _wrong_sign(start_overrides), start == "primed"))
     return out
 
 
@@ -144,12 +148,12 @@ REGIMES: dict[str, Regime] = {r.name: r for r in [
            "input noise, then x = 0; noise excites every state",
            lambda info, steps: list(PRIMED)),
     Regime("unprimed", "no stabilizing controller known: learning starts from the prior "
-           "(mean 0, std 1)", lambda info, steps: list(UNPRIMED)),
+           "(mean 0, std 1)", lambda info, steps: list(UNPRIMED), primed=False),
     Regime("one-state-noise", "unprimed, process noise on the first state only: the data "
            "identify [F G] only as far as the inputs and the coupling move the state",
-           _one_state_noise),
+           _one_state_noise, primed=False),
     Regime("known-F", "unprimed, F known (prior pinned at the truth, std 1e-6), only G "
-           "learned: the paper's case of an unknown input matrix", _known_f),
+           "learned: the paper's case of an unknown input matrix", _known_f, primed=False),
     Regime("short", "the primed protocol over 200 steps: the early transient dominates",
            lambda info, steps: [*PRIMED, "steps=200", "window=100"]),
     Regime("switch", "the primed protocol, then the first input's sign flips at mid-run (the "
