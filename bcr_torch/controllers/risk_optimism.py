@@ -34,6 +34,7 @@ import torch
 from bcr_torch.control.metrics import stationary_cost
 from bcr_torch.controllers.indirect import OptimisticSampling, chi2_quantile
 from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.inference import GaussianFilter
 from bcr_torch.systems.observation_models import unpack_dynamics
 
 
@@ -106,7 +107,7 @@ class RiskTemperedOptimism(OptimisticSampling):
         their covariances' Cholesky factors, ``info`` `(k,)` nonzero where that failed)."""
         n, m = self.task.state_dim, self.task.control_dim
         mean = self.filter.mean[index]
-        w = self.filter.sample(self.generator, (self.num_samples,))[:, index]  # (N, k, d)
+        w = self._draws(index, mean, factor, info)  # (N, k, d)
         Q, R = self._cost_matrices(index)
         noise = self.task.plant.noise_cov
         noise = noise[index] if noise.dim() == 3 else noise
@@ -134,6 +135,16 @@ class RiskTemperedOptimism(OptimisticSampling):
         runs = torch.arange(index.numel())
         self.direction[index] = torch.where(adopt[:, None], white[runs, :, best], 0.0)
         self.optimistic[index] = adopt
+
+    def _draws(self, index, mean, factor, info) -> torch.Tensor:
+        """`(N, k, d)` posterior draws for the due runs: for a Gaussian posterior from the
+        step's Cholesky factors and normals for those runs alone (a renewal of one run in a
+        batch of B does not pay for B); otherwise the filter's own draws for every run."""
+        if isinstance(self.filter, GaussianFilter) and bool((info == 0).all()):
+            noise = torch.randn(self.num_samples, *mean.shape, generator=self.generator,
+                                dtype=mean.dtype)
+            return mean + (factor @ noise[..., None])[..., 0]
+        return self.filter.sample(self.generator, (self.num_samples,))[:, index]
 
     # ------------------------------------------------------------------ checkpoints
     def _extra_state(self):
