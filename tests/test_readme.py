@@ -23,4 +23,4 @@ def test_python_quickstart_runs(capsys):
     code = block.group(1).replace("num_runs=50", "num_runs=4").replace("steps=1000", "steps=40")
     exec(compile(code, "README quick start", "exec"), {})
     out = capsys.readouterr().out
-    assert "ce " in out and "ofu-anneal" in out
+    assert "ce " in out and "ofu-auto" in out
