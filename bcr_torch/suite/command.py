@@ -33,6 +33,8 @@ def add_suite_parser(sub) -> None:
     p.add_argument("--statistic", default="mean",
                    help="the ratio scoreboard.png draws: mean (default) or median")
     p.add_argument("--seeds", help="seeds, e.g. 0-4 or 0,3,7 (default: the suite's)")
+    p.add_argument("--runs", type=int, help="runs per cell and seed (default: the suite's)")
+    p.add_argument("--steps", type=int, help="steps per run (default: the suite's)")
     p.add_argument("--engine", default="local", help="local (default) or ray")
     p.add_argument("--workers", type=int, help="cells at once (default: the cores)")
     p.add_argument("--address", help="ray: 'auto' or HOST:PORT of a running cluster")
@@ -69,7 +71,8 @@ def main(args) -> int:
         raise SweepError(f"--statistic must be one of {', '.join(STATISTICS)}; got "
                          f"{args.statistic!r}")
     spec = load_suite(args.suite, args.quick, _names(args.systems), _names(args.regimes),
-                      _names(args.controllers), args.seeds, args.explore_levels)
+                      _names(args.controllers), args.seeds, args.explore_levels, args.runs,
+                      args.steps)
     plan, skipped = plan_suite(spec)
     if args.quick:
         print(f"bcr: --quick: a smoke size ({spec.runs} runs x {spec.steps} steps, seeds "

@@ -132,10 +132,12 @@ def expand_controllers(keys: list[str], levels: tuple[float, ...]) -> list[str]:
 
 
 def load_suite(name: str, quick: bool = False, systems=None, regimes=None, controllers=None,
-               seeds: str | None = None, levels=None) -> SuiteSpec:
+               seeds: str | None = None, levels=None, runs: int | None = None,
+               steps: int | None = None) -> SuiteSpec:
     """The suite ``name`` (shipped name or path), with the flags' choices replacing the file's
-    lists; ``quick`` takes the file's ``[quick]`` sizes; ``levels``: the sigma0 grid of
-    ``ce-explore`` (default: the file's ``explore_levels``, else :data:`EXPLORE_LEVELS`)."""
+    lists; ``quick`` takes the file's ``[quick]`` sizes, ``runs`` and ``steps`` (``--runs``,
+    ``--steps``) replace either; ``levels``: the sigma0 grid of ``ce-explore`` (default: the
+    file's ``explore_levels``, else :data:`EXPLORE_LEVELS`)."""
     path = suite_path(name)
     try:
         data = tomllib.loads(path.read_text())
@@ -161,6 +163,11 @@ def load_suite(name: str, quick: bool = False, systems=None, regimes=None, contr
     for key in ("runs", "steps"):
         if not isinstance(sizes[key], int) or isinstance(sizes[key], bool) or sizes[key] < 1:
             raise SweepError(f"{key} in {path} must be an integer >= 1, got {sizes[key]!r}")
+    for key, flag in (("runs", runs), ("steps", steps)):
+        if flag is not None:
+            if not isinstance(flag, int) or isinstance(flag, bool) or flag < 1:
+                raise SweepError(f"--{key} must be an integer >= 1, got {flag!r}")
+            sizes[key] = flag
     seed_text = seeds if seeds is not None else sizes.get("seeds", "0")
     if isinstance(seed_text, list):
         seed_text = ",".join(str(s) for s in seed_text)

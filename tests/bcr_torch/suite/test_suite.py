@@ -16,6 +16,7 @@ from bcr_torch.running.experiment import build_task
 from bcr_torch.storage.trace import load_trace
 from bcr_torch.suite.plan import load_suite, plan_suite, system_info
 from bcr_torch.suite.regimes import PIN_STD, REGIMES
+from bcr_torch.sweep.grid import SweepError
 
 SUITE = """
 description = "two systems, two regimes"
@@ -142,6 +143,17 @@ def test_quick_takes_the_smoke_size_and_says_so(tmp_path, capsys):
     assert code == 0
     assert "smoke size" in capsys.readouterr().err
     assert "smoke size" in (tmp_path / "q" / "scoreboard.md").read_text()
+
+
+def test_runs_and_steps_flags_replace_the_files_sizes(tmp_path):
+    (tmp_path / "small.toml").write_text(SUITE)
+    spec = load_suite(str(tmp_path / "small.toml"), quick=True, runs=3, steps=7)
+    assert (spec.runs, spec.steps) == (3, 7)
+    plan, _ = plan_suite(spec)
+    assert {(c.config["runs"], c.config["steps"]) for c in plan.cells} == {(3, 7)}
+    for bad in (0, -1, True):
+        with pytest.raises(SweepError, match="--runs"):
+            load_suite(str(tmp_path / "small.toml"), runs=bad)
 
 
 def test_the_cells_run_each_explore_level_in_units_of_the_noise_scale(suite_run):
