@@ -320,23 +320,28 @@ class BayesianControlRule(IndirectController):
         self.new_models += ok.long()
 
 
-@functools.lru_cache(maxsize=64)  # a controller asks for the same (dof, probability) each renewal
-def chi2_quantile(dof: int, probability: float) -> float:
-    """The ``probability`` quantile of the chi-square distribution with ``dof`` degrees of
-    freedom, by bisection on its CDF (``torch.special.gammainc``), to about 1e-10 relative.
-    Written here because scipy.stats.chi2 costs about a second of import on first use, more
-    than a whole short run of the controllers that need one number from it."""
+@functools.lru_cache(maxsize=64)  # a controller asks for the same (dof, tail) each renewal
+def chi2_upper_quantile(dof: int, tail: float) -> float:
+    """x with ``P(X > x) = tail`` for X chi-square with ``dof`` degrees of freedom: the
+    squared radius of the ``1 - tail`` credible ellipsoid. Bisection on the survival function
+    (``torch.special.gammaincc``), so a small tail keeps its relative precision (no ``1 -
+    tail`` rounding). Written here because scipy.stats.chi2 costs about a second of import on
+    first use, more than a whole short run of the controllers that need one number from it."""
+    if not 0 < tail < 1:
+        raise InputError(f"tail must be in (0, 1), got {tail!r}")
     half = torch.tensor(dof / 2.0, dtype=torch.float64)
 
-    def cdf(x: float) -> float:
-        return float(torch.special.gammainc(half, torch.tensor(x / 2.0, dtype=torch.float64)))
+    def survival(x: float) -> float:
+        return float(torch.special.gammaincc(half, torch.tensor(x / 2.0, dtype=torch.float64)))
 
     low, high = 0.0, 2.0 * dof + 10.0
-    while cdf(high) < probability:
+    while survival(high) > tail:
         low, high = high, 2.0 * high
-    for _ in range(100):  # the bracket halves each time: far below double precision
+    for _ in range(200):  # halving to the last bit; gammaincc itself is good to about 1e-10
         middle = 0.5 * (low + high)
-        low, high = (middle, high) if cdf(middle) < probability else (low, middle)
+        if middle in (low, high):
+            break
+        low, high = (middle, high) if survival(middle) > tail else (low, middle)
     return 0.5 * (low + high)
 
 
@@ -450,7 +455,7 @@ class OptimisticSampling(_LazyController):
         mean, cov = self.filter.mean[index], self.filter.covariance[index]
         factor, info = torch.linalg.cholesky_ex(cov)
         white = torch.linalg.solve_triangular(factor, (w - mean).permute(1, 2, 0), upper=False)
-        inside = (white.square().sum(-2).T <= chi2_quantile(d, 1 - self.delta)) & (info == 0)
+        inside = (white.square().sum(-2).T <= chi2_upper_quantile(d, self.delta)) & (info == 0)
         sol = self._gains(w, index)
         noise = self.task.plant.noise_cov
         noise = noise[index] if noise.dim() == 3 else noise

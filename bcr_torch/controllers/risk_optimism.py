@@ -32,7 +32,7 @@ import math
 import torch
 
 from bcr_torch.control.metrics import stationary_cost
-from bcr_torch.controllers.indirect import OptimisticSampling, chi2_quantile
+from bcr_torch.controllers.indirect import OptimisticSampling, chi2_upper_quantile
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.inference import GaussianFilter
 from bcr_torch.systems.observation_models import unpack_dynamics
@@ -66,7 +66,7 @@ class RiskTemperedOptimism(OptimisticSampling):
         self.direction = torch.zeros(B, d, dtype=self.task.dtype)
         self.risk = torch.full((B,), math.nan, dtype=self.task.dtype)
         self.optimistic = torch.zeros(B, dtype=torch.bool)
-        self.radius = chi2_quantile(d, 1 - self.delta)  # the credible ellipsoid's squared radius
+        self.radius = chi2_upper_quantile(d, self.delta)  # the credible ellipsoid's squared radius
 
     def draw_temperature(self):
         """`(B,)`: T of each run's last renewal (1 before the first: nothing is known)."""
@@ -82,8 +82,9 @@ class RiskTemperedOptimism(OptimisticSampling):
         due = schedule.due(logdet)
         if bool(due.any()):
             index = due.nonzero()[:, 0]
-            self._renew(index, factor[index], info[index])
-            schedule.renewed(due, logdet)
+            settled = torch.zeros_like(due)
+            settled[index] = self._renew(index, factor[index], info[index])
+            schedule.renewed(settled, logdet)  # a run still without its model: due again
         schedule.tick()
         mean = self.filter.mean
         model = mean
@@ -102,9 +103,12 @@ class RiskTemperedOptimism(OptimisticSampling):
         self.new_models += ok.long()
 
     # ------------------------------------------------------------------ renewals
-    def _renew(self, index: torch.Tensor, factor: torch.Tensor, info: torch.Tensor) -> None:
+    def _renew(self, index: torch.Tensor, factor: torch.Tensor,
+               info: torch.Tensor) -> torch.Tensor:
         """T and the optimistic direction of the runs ``index`` `(k,)` (``factor`` `(k, d, d)`
-        their covariances' Cholesky factors, ``info`` `(k,)` nonzero where that failed)."""
+        their covariances' Cholesky factors, ``info`` `(k,)` nonzero where that failed).
+        Returns `(k,)` bool: settled (T = 0, or an optimistic model found); a run at T > 0
+        without one acts as CE this step and renews again at the next."""
         n, m = self.task.state_dim, self.task.control_dim
         mean = self.filter.mean[index]
         w = self._draws(index, mean, factor, info)  # (N, k, d)
@@ -120,7 +124,7 @@ class RiskTemperedOptimism(OptimisticSampling):
         self.direction[index] = 0.0
         self.optimistic[index] = False
         if not bool((risk > 0).any()):
-            return  # every due run acts as CE until its next renewal: no DARE of the draws
+            return torch.ones_like(risk, dtype=torch.bool)  # CE until the next renewal
 
         # The optimistic model among the draws at temperature T (the same random numbers):
         # inside the posterior's credible ellipsoid, the smallest optimal cost trace(X W).
@@ -135,6 +139,7 @@ class RiskTemperedOptimism(OptimisticSampling):
         runs = torch.arange(index.numel())
         self.direction[index] = torch.where(adopt[:, None], white[runs, :, best], 0.0)
         self.optimistic[index] = adopt
+        return adopt | (risk == 0) | (info != 0)  # no factor: nothing to retry with
 
     def _draws(self, index, mean, factor, info) -> torch.Tensor:
         """`(N, k, d)` posterior draws for the due runs: for a Gaussian posterior from the

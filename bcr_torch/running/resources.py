@@ -72,16 +72,17 @@ def _particles(cfg) -> int:
 def _models(cfg) -> tuple[str, int] | None:
     """The largest number of models per run a controller of ``cfg`` holds at once, with the
     option that sets it."""
-    from bcr_torch.controllers.registry import parse_controller_label
+    from bcr_torch.controllers.registry import configured_for
 
-    keys = {parse_controller_label(label)[0] for label in cfg.controllers}
     sizes = []
-    if keys & {"ofu", "ofu-anneal"}:
-        sizes.append(("ofu.num_samples", int(cfg.ofu.num_samples)))
-    if "ofu-auto" in keys:
-        sizes.append(("ofu_auto.num_samples", int(cfg.ofu_auto.num_samples)))
-    if "bayes-lqr" in keys:
-        sizes.append(("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
+    for label in cfg.controllers:  # a label's own settings (ofu(num_samples=8)) count
+        key, own = configured_for(label, cfg)
+        if key in ("ofu", "ofu-anneal"):
+            sizes.append(("ofu.num_samples", int(own.ofu.num_samples)))
+        elif key == "ofu-auto":
+            sizes.append(("ofu_auto.num_samples", int(own.ofu_auto.num_samples)))
+        elif key == "bayes-lqr":
+            sizes.append(("bayes_lqr.num_samples", int(own.bayes_lqr.num_samples)))
     if cfg.kind == "swingup":  # the planner's candidates, times the draws of bayes-mpc
         draws = int(cfg.mpc.draws) if "bayes-mpc" in cfg.controllers else 1
         sizes.append(("mpc.samples x mpc.draws", int(cfg.mpc.samples) * draws))

@@ -8,7 +8,9 @@ hindsight under that statistic:
   reaches it (where none does, the cell sets no target);
 * every regime: no diverged run where the best baseline has none.
 
-Whether a regime is primed is its own declaration (:attr:`~bcr_torch.suite.regimes.Regime.primed`).
+Whether a regime is primed is its own declaration (:attr:`~bcr_torch.suite.regimes.Regime.primed`);
+a cell of a regime the library does not know (an old scoreboard) sets no target. A controller
+is named by its key: its labels (``ofu-auto(num_samples=8)``) are checked each on its own.
 """
 
 from __future__ import annotations
@@ -60,32 +62,32 @@ def _number(value) -> float:
 
 
 def check_targets(rows: list[dict], controller: str) -> list[TargetCheck]:
-    """The checks of ``controller`` over scoreboard ``rows`` (as
+    """The checks of ``controller`` (a label as in the rows) over scoreboard ``rows`` (as
     :func:`~bcr_torch.suite.scoreboard.build_scoreboard` gives them); cells without the
-    controller or without a ratio (the regime did not apply) are left out."""
+    controller, and cells without a ratio and without a lone diverged run, are left out."""
     cells: dict[tuple[str, str], dict[str, dict]] = {}
     for row in rows:
         cells.setdefault((row["system"], row["regime"]), {})[row["controller"]] = row
     checks = []
     for (system, regime), by_controller in cells.items():
         row = by_controller.get(controller)
-        if row is None:
+        if row is None or regime not in REGIMES:
             continue
-        primed = REGIMES[regime].primed if regime in REGIMES else True
+        primed = REGIMES[regime].primed
         for statistic in STATISTICS:
             base_col, ratio_col, low_col, high_col = _COLUMNS[statistic]
             ratio = _number(row[ratio_col])
-            if math.isnan(ratio):
-                continue
+            base = by_controller.get(row[base_col])
+            diverged_alone = (int(row["diverged_runs"]) > 0 and base is not None
+                              and int(base["diverged_runs"]) == 0)
+            if math.isnan(ratio) and not diverged_alone:
+                continue  # no ratio (the baseline's regret <= 0): nothing to hold it to
             if primed:
                 limit = PRIMED_LIMIT
             else:
                 reached = [_number(r[ratio_col]) for k, r in by_controller.items()
                            if k != "oracle"]
                 limit = UNPRIMED_LIMIT if any(r <= UNPRIMED_LIMIT for r in reached) else None
-            base = by_controller.get(row[base_col])
-            diverged_alone = (int(row["diverged_runs"]) > 0 and base is not None
-                              and int(base["diverged_runs"]) == 0)
             checks.append(TargetCheck(system, regime, statistic, primed, ratio,
                                       _number(row[low_col]), _number(row[high_col]), limit,
                                       diverged_alone))

@@ -13,6 +13,7 @@ import scipy.linalg
 import torch
 
 from bcr_torch.controllers import build_controller
+from bcr_torch.controllers.indirect import chi2_upper_quantile
 from bcr_torch.controllers.risk_optimism import RiskTemperedOptimism
 from bcr_torch.errors import InputError
 from bcr_torch.running.config import ConfigError, load_config
@@ -72,24 +73,87 @@ def test_the_temperature_is_the_share_of_draws_the_ce_gain_leaves_unstable():
     assert 0 < max(expected) < 1  # the test case is one where the rule decides something
 
 
-def test_the_optimistic_model_follows_the_posterior_every_step():
+def _dare_or_none(F, G, Q, R):
+    try:
+        X = scipy.linalg.solve_discrete_are(F, G, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    K = np.linalg.solve(R + G.T @ X @ G, G.T @ X @ F)
+    return X if np.abs(np.linalg.eigvals(F - G @ K)).max() < 1 else None
+
+
+def test_the_optimistic_draw_is_the_cheapest_tempered_draw_in_the_credible_ellipsoid():
+    """An independent replay of a renewal: the same normals, numpy's Cholesky factor, the
+    draws tempered by T, scipy's chi-square quantile and DARE, the argmin of trace(X W)."""
+    from scipy.stats import chi2
+
     cfg, task, controller = _setup()
     _feed(controller, task, 25)
+    state = controller.generator.get_state()
+    mean = controller.filter.mean.numpy()
+    cov = controller.filter.covariance.numpy()
+    controller.act(torch.ones(task.num_runs, task.state_dim, dtype=torch.float64))
+    replay = torch.Generator()
+    replay.set_state(state)
+    B, n, m = task.num_runs, task.state_dim, task.control_dim
+    d = n * (n + m)
+    N = controller.num_samples
+    noise = torch.randn(N, B, d, generator=replay, dtype=torch.float64).numpy()
+    Q, R, W = task.Q.numpy(), task.R.numpy(), task.plant.noise_cov.numpy()
+    radius = chi2.ppf(1 - controller.delta, d)
+    adopted = 0
+    for b in range(B):
+        L = np.linalg.cholesky(cov[b])
+        T = controller.risk[b].item()
+        white = np.sqrt(T) * noise[:, b]  # L^-1 (tempered - mean) of each draw
+        tempered = mean[b] + white @ L.T
+        costs = np.full(N, np.inf)
+        for i in range(N):
+            if white[i] @ white[i] <= radius:
+                model = tempered[i].reshape(n, n + m)
+                X = _dare_or_none(model[:, :n], model[:, n:], Q, R)
+                costs[i] = np.inf if X is None else np.trace(X @ W)
+        if T > 0 and np.isfinite(costs).any():
+            adopted += 1
+            assert controller.optimistic[b]
+            np.testing.assert_allclose(controller.direction[b].numpy(),
+                                       white[np.argmin(costs)], rtol=1e-9, atol=1e-12)
+        else:
+            assert not controller.optimistic[b]
+            assert not controller.direction[b].any()
+    assert adopted >= 2  # the case is one where the choice is made
+
+
+def test_the_optimistic_model_follows_the_posterior_between_renewals():
+    # Small inputs keep the posterior wide (so that runs explore) and one more transition
+    # does not double the precision's determinant (so that no run renews): the gain must be
+    # the LQR gain of mean_t + L_t z at the new posterior, not the model of the renewal.
+    cfg, task, controller = _setup()
+    _feed(controller, task, 100, scale=0.05)
     x = torch.ones(task.num_runs, task.state_dim, dtype=torch.float64)
     controller.act(x)
-    assert bool(controller.optimistic.any())
-    _feed(controller, task, 3, seed=1)  # the posterior moves; no renewal is due yet
-    due = controller.schedule.due(torch.full((task.num_runs,), -1e300, dtype=torch.float64))
-    assert not bool(due.any())
-    controller.act(x)
+    runs = np.flatnonzero(controller.optimistic.numpy())
+    assert len(runs) >= 2
     n, m = task.state_dim, task.control_dim
-    L = np.linalg.cholesky(controller.filter.covariance.numpy())
-    models = controller.filter.mean.numpy() + np.einsum("bij,bj->bi", L,
-                                                        controller.direction.numpy())
-    for b in np.flatnonzero(controller.optimistic.numpy()):
-        model = models[b].reshape(n, n + m)
-        K = _lqr(model[:, :n], model[:, n:], task.Q.numpy(), task.R.numpy())
+    Q, R = task.Q.numpy(), task.R.numpy()
+
+    def model_gains():
+        L = np.linalg.cholesky(controller.filter.covariance.numpy())
+        models = controller.filter.mean.numpy() + np.einsum(
+            "bij,bj->bi", L, controller.direction.numpy())
+        return {b: _lqr(models[b].reshape(n, n + m)[:, :n], models[b].reshape(n, n + m)[:, n:],
+                        Q, R) for b in runs}
+
+    frozen = model_gains()
+    direction = controller.direction.clone()
+    _feed(controller, task, 1, seed=1, scale=0.05)
+    logdet = torch.linalg.slogdet(controller.filter.covariance)[1].neg()
+    assert not bool(controller.schedule.due(logdet).any())
+    controller.act(x)
+    assert torch.equal(controller.direction, direction)  # no renewal happened
+    for b, K in model_gains().items():
         np.testing.assert_allclose(controller.gain[b].numpy(), K, rtol=1e-7, atol=1e-9)
+        assert np.abs(K - frozen[b]).max() > 1e-6  # the posterior moved the model
 
 
 def test_unprimed_from_a_mean_without_a_solution_it_is_optimistic_at_the_prior_risk():
@@ -132,6 +196,20 @@ def test_checkpoint_resume_is_exact(tmp_path):
     resumed = simulate(task, build_controller("ofu-auto", cfg), cfg.steps, cfg.seed,
                        str(folder), checkpoint_every=17, progress=False)
     assert torch.equal(full.cost, resumed.cost)
+
+
+@pytest.mark.parametrize("dof", [1, 2, 18, 88, 140, 1000])
+@pytest.mark.parametrize("tail", [0.5, 0.05, 1e-6, 1e-12])
+def test_the_ellipsoid_radius_is_scipys_chi_square_quantile(dof, tail):
+    from scipy.stats import chi2
+
+    assert chi2_upper_quantile(dof, tail) == pytest.approx(chi2.isf(tail, dof), rel=1e-9)
+
+
+@pytest.mark.parametrize("tail", [0.0, 1.0, -0.1])
+def test_the_ellipsoid_tail_must_be_a_probability(tail):
+    with pytest.raises(InputError, match="tail"):
+        chi2_upper_quantile(3, tail)
 
 
 @pytest.mark.parametrize("kwargs, name", [({"num_samples": 0}, "num_samples"),

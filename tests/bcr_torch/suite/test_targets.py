@@ -64,3 +64,16 @@ def test_a_regime_is_primed_exactly_when_its_overrides_prime(name):
     primes = any(o.startswith("task.prime_steps=") and o != "task.prime_steps=0"
                  for o in overrides)
     assert REGIMES[name].primed == primes
+
+
+def test_a_lone_diverged_run_is_a_miss_even_without_a_ratio():
+    rows = [_row("a", "primed", "ce", math.nan, diverged=0),
+            _row("a", "primed", "auto", math.nan, diverged=3)]
+    assert _verdicts(rows) == {("a", "primed"): (False, 1.1)}
+    rows[1]["diverged_runs"] = 0
+    assert _verdicts(rows) == {}  # no ratio and nothing lost: nothing to check
+
+
+def test_a_regime_the_library_does_not_know_sets_no_target():
+    rows = [_row("a", "old-regime", "ce", 1.0), _row("a", "old-regime", "auto", 9.0)]
+    assert _verdicts(rows) == {}
