@@ -370,7 +370,7 @@ def _dispatch(args) -> int:
     try:
         if args.command == "list":
             from bcr_torch.controllers import CONTROLLERS
-            from bcr_torch.controllers.registry import RECOMMENDED
+            from bcr_torch.controllers.registry import RECOMMENDED, REGIME_FREE
             from bcr_torch.running.config import list_experiments, load_config
             from bcr_torch.systems.plant_types import PLANT_TYPES
 
@@ -392,7 +392,12 @@ def _dispatch(args) -> int:
             print("\ncontrollers (--controllers, per experiment kind):")
             for kind, entries in CONTROLLERS.items():
                 for key, entry in entries.items():
-                    mark = "recommended: " if kind == "indirect" and key == RECOMMENDED else ""
+                    mark = ""
+                    if kind == "indirect" and key == RECOMMENDED:
+                        mark = "recommended: "
+                    elif kind == "indirect" and key == REGIME_FREE:
+                        mark = "built to need no knowledge of the regime (its targets: "\
+                               "docs/regret.md): "
                     print(f"  {kind:<10} {key:<11} {mark}{entry.description}")
             return 0
         if args.command == "run":

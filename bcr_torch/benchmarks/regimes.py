@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 from bcr_torch.analysis.scoring import STATISTICS, as_scores, best_baseline, paired_ratio
 from bcr_torch.controllers import build_controller
-from bcr_torch.controllers.registry import RECOMMENDED
+from bcr_torch.controllers.registry import REGIME_FREE
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_task
 from bcr_torch.running.simulate import simulate
@@ -89,7 +89,7 @@ def _print_regime(name: str, result: dict) -> dict:
         ratios[label] = {stat: paired_ratio(scored[label], scored[best[stat]], stat)
                          for stat in STATISTICS}
         texts = [f"{r.ratio:>10.3f} [{r.low:.3f}, {r.high:.3f}]" for r in ratios[label].values()]
-        mark = "  <- recommended" if label == RECOMMENDED else (
+        mark = "  <- regime-free" if label == REGIME_FREE else (
             "  <- best CE baseline" if label in best.values() else "")
         print(f"{label:<24}{mean:>11.4g} +- {sem:<7.3g}{median:>10.4g}"
               f"{int(np.isinf(scored[label]).sum()):>5}{texts[0]:>26}{texts[1]:>26}"
@@ -106,17 +106,18 @@ def main(quick: bool = False) -> None:
         summary = {}
         for name in PRIMED + UNPRIMED:
             summary[name] = _print_regime(name, run_regime(name, quick))
-    print("\ntargets (recommended controller: " + RECOMMENDED + ")")
+    print("\ntargets (the controller built to need no knowledge of the regime: "
+          + REGIME_FREE + ")")
     for name in PRIMED + UNPRIMED:
         limit = 1.1 if name in PRIMED else 0.5
-        for stat, (ratio, low, high) in summary[name]["ratios"][RECOMMENDED].items():
+        for stat, (ratio, low, high) in summary[name]["ratios"][REGIME_FREE].items():
             verdict = "met" if ratio <= limit else "NOT met"
-            print(f"  {name:<22} {RECOMMENDED} / best CE baseline, ratio of {stat}s = "
+            print(f"  {name:<22} {REGIME_FREE} / best CE baseline, ratio of {stat}s = "
                   f"{ratio:.3f} [{low:.3f}, {high:.3f}]  (target <= {limit}: {verdict})")
     for name in PRIMED + UNPRIMED:
         seconds = summary[name]["seconds"]
-        ratio = seconds[RECOMMENDED] / seconds["ce"]
-        print(f"  {name:<22} {RECOMMENDED} simulation time {seconds[RECOMMENDED]:.2f} s, ce's "
+        ratio = seconds[REGIME_FREE] / seconds["ce"]
+        print(f"  {name:<22} {REGIME_FREE} simulation time {seconds[REGIME_FREE]:.2f} s, ce's "
               f"{seconds['ce']:.2f} s: {ratio:.2f}x (target <= 2: "
               f"{'met' if ratio <= 2 else 'NOT met'})")
     for name, published in PUBLISHED_CE_EXPLORE.items():

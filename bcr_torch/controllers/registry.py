@@ -41,11 +41,12 @@ from bcr_torch.inference._registry import Registry
 ExperimentConfig = Any
 
 KINDS = ("indirect", "direct", "nonlinear", "swingup")
-# The indirect controller recommended to a researcher who does not know the regime, on the
-# evidence of the default and stress suites (docs/regret.md, "Which controller"); `bcr list`
-# marks it, and `bcr suite` and `bcr bench regimes` print its targets. None: no controller
-# has earned it.
-RECOMMENDED = "ofu-auto"
+# The indirect controller built to be picked without knowing the regime (its exploration is a
+# function of the posterior and the task alone): `bcr suite` and `bcr bench regimes` print its
+# targets. It misses some of them (docs/regret.md, "Which controller"), so no controller is
+# marked recommended: RECOMMENDED names one only once it has earned it on the suites.
+REGIME_FREE = "ofu-auto"
+RECOMMENDED: str | None = None
 
 
 @dataclass(frozen=True)

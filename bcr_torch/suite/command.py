@@ -50,7 +50,7 @@ def main(args) -> int:
     from pathlib import Path
 
     from bcr_torch.analysis.scoring import STATISTICS
-    from bcr_torch.controllers.registry import RECOMMENDED, parse_controller_label
+    from bcr_torch.controllers.registry import REGIME_FREE, parse_controller_label
     from bcr_torch.suite.plan import load_suite, plan_suite
     from bcr_torch.suite.scoreboard import write_scoreboard
     from bcr_torch.suite.targets import check_targets, targets_text
@@ -88,8 +88,8 @@ def main(args) -> int:
     rows = write_scoreboard(Path(args.out), plan.to_dict(), spec.description or spec.name,
                             skipped, spec.quick, args.statistic)
     print((Path(args.out) / "scoreboard.md").read_text())
-    for label in plan.to_dict()["controllers"]:  # the recommended key and each of its labels
-        if parse_controller_label(label)[0] == RECOMMENDED:
+    for label in plan.to_dict()["controllers"]:  # the regime-free key and each of its labels
+        if parse_controller_label(label)[0] == REGIME_FREE:
             print("\n".join(targets_text(check_targets(rows, label), label)))
     done = len(report.skipped) + len(report.ran)
     print(f"{done} of {len(plan.cells)} cells finished ({len(report.ran)} now, "

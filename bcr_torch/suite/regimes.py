@@ -62,7 +62,7 @@ class Regime:
         overrides: ``overrides(info, steps)`` -> ``key=value`` overrides (as ``--set``) for a
             run of ``steps`` steps, or a string saying why the regime does not apply.
         primed: whether a known stabilising controller primes the learner (the targets of the
-            recommended controller differ: :mod:`bcr_torch.suite.targets`).
+            regime-free controller differ: :mod:`bcr_torch.suite.targets`).
     """
 
     name: str

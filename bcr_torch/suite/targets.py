@@ -1,4 +1,5 @@
-"""The recommended controller's targets, read off a scoreboard (printed by ``bcr suite``).
+"""The targets of a controller that claims to need no knowledge of the regime (``bcr suite``
+prints them for :data:`~bcr_torch.controllers.registry.REGIME_FREE`), read off a scoreboard.
 
 Per cell (system x regime) and statistic (mean, median), against the best CE baseline in
 hindsight under that statistic:
