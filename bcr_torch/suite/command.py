@@ -53,7 +53,7 @@ def main(args) -> int:
     from bcr_torch.controllers.registry import REGIME_FREE, parse_controller_label
     from bcr_torch.suite.plan import load_suite, plan_suite
     from bcr_torch.suite.scoreboard import write_scoreboard
-    from bcr_torch.suite.targets import check_targets, targets_text
+    from bcr_torch.suite.targets import check_targets, overall_text, targets_text
     from bcr_torch.sweep.driver import run_sweep
     from bcr_torch.sweep.engines import make_engine
     from bcr_torch.sweep.grid import SweepError
@@ -88,9 +88,11 @@ def main(args) -> int:
     rows = write_scoreboard(Path(args.out), plan.to_dict(), spec.description or spec.name,
                             skipped, spec.quick, args.statistic)
     print((Path(args.out) / "scoreboard.md").read_text())
-    for label in plan.to_dict()["controllers"]:  # the regime-free key and each of its labels
+    labels = plan.to_dict()["controllers"]
+    for label in labels:  # the regime-free key and each of its labels
         if parse_controller_label(label)[0] == REGIME_FREE:
             print("\n".join(targets_text(check_targets(rows, label), label)))
+    print("\n".join(overall_text(rows, [label for label in labels if label != "oracle"])))
     done = len(report.skipped) + len(report.ran)
     print(f"{done} of {len(plan.cells)} cells finished ({len(report.ran)} now, "
           f"{len(report.skipped)} before); {len(rows)} scoreboard rows in {args.out}/"

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from bcr_torch.analysis.scoring import STATISTICS
 from bcr_torch.suite.regimes import REGIMES
 
-__all__ = ["PRIMED_LIMIT", "UNPRIMED_LIMIT", "TargetCheck", "check_targets", "targets_text"]
+__all__ = ["PRIMED_LIMIT", "UNPRIMED_LIMIT", "TargetCheck", "check_targets", "overall_text",
+           "targets_text"]
 
 PRIMED_LIMIT = 1.1
 UNPRIMED_LIMIT = 0.5
@@ -117,4 +118,27 @@ def targets_text(checks: list[TargetCheck], controller: str) -> list[str]:
                 why = "; a diverged run the baseline did not have" if c.diverged_alone else ""
                 lines.append(f"    missed: {c.system} x {c.regime}: {c.ratio:.3g} "
                              f"[{c.low:.3g}, {c.high:.3g}] ({limit}{why})")
+    return lines
+
+
+UNBOUNDED = 1e9  # the value an infinite ratio (a diverged entry) takes in the geometric mean
+
+
+def overall_text(rows: list[dict], controllers: list[str]) -> list[str]:
+    """Lines, one per controller and statistic, over every cell with a ratio (targets or
+    not): the geometric mean of the ratio to the best CE baseline (an infinite ratio counted
+    as :data:`UNBOUNDED`), and how many cells are at most 1x, above 2x and above 10x."""
+    lines = ["all cells (geometric mean of the ratio, an infinite one counted as "
+             f"{UNBOUNDED:g}; cells <= 1x / > 2x / > 10x):"]
+    for controller in controllers:
+        for statistic in STATISTICS:
+            ratio_col = _COLUMNS[statistic][1]
+            ratios = [_number(r[ratio_col]) for r in rows if r["controller"] == controller]
+            ratios = [min(max(r, 1 / UNBOUNDED), UNBOUNDED) for r in ratios if not math.isnan(r)]
+            if not ratios:
+                continue
+            geomean = math.exp(sum(math.log(r) for r in ratios) / len(ratios))
+            lines.append(f"  {controller} by {statistic}: {geomean:.3g} over {len(ratios)} cells; "
+                         f"{sum(r <= 1 for r in ratios)} / {sum(r > 2 for r in ratios)} / "
+                         f"{sum(r > 10 for r in ratios)}")
     return lines

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bcr_torch.suite.regimes import REGIMES, SystemInfo
-from bcr_torch.suite.targets import check_targets, targets_text
+from bcr_torch.suite.targets import check_targets, overall_text, targets_text
 
 
 def _row(system, regime, controller, ratio, median=None, diverged=0, base="ce"):
@@ -77,3 +77,12 @@ def test_a_lone_diverged_run_is_a_miss_even_without_a_ratio():
 def test_a_regime_the_library_does_not_know_sets_no_target():
     rows = [_row("a", "old-regime", "ce", 1.0), _row("a", "old-regime", "auto", 9.0)]
     assert _verdicts(rows) == {}
+
+
+def test_the_overall_line_is_the_geometric_mean_over_every_cell():
+    rows = [_row("a", "primed", "auto", 0.5, median=4.0), _row("b", "unprimed", "auto", 8.0),
+            _row("c", "primed", "auto", math.inf), _row("d", "primed", "auto", math.nan)]
+    text = "\n".join(overall_text(rows, ["auto"]))
+    geomean = math.exp((math.log(0.5) + math.log(8.0) + math.log(1e9)) / 3)  # nan left out
+    assert f"auto by mean: {geomean:.3g} over 3 cells; 1 / 2 / 1" in text
+    assert "auto by median: " in text
