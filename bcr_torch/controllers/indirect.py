@@ -348,7 +348,12 @@ def chi2_upper_quantile(dof: int, tail: float) -> float:
 def precision_logdet(cov: torch.Tensor) -> torch.Tensor:
     """``log det(cov^-1)`` `(B,)` of covariances `(B, d, d)`; NaN where cov is not positive
     definite (a degenerate particle cloud), so that such a run never looks "sharper"."""
-    factor, info = torch.linalg.cholesky_ex(cov)
+    return factor_logdet(*torch.linalg.cholesky_ex(cov))
+
+
+def factor_logdet(factor: torch.Tensor, info: torch.Tensor) -> torch.Tensor:
+    """:func:`precision_logdet` from a Cholesky factor `(B, d, d)` already computed and its
+    ``info`` `(B,)` (nonzero: the factorisation failed, NaN there)."""
     logdet = -2.0 * factor.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     return torch.where(info == 0, logdet, torch.nan)
 

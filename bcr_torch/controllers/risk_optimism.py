@@ -32,7 +32,11 @@ import math
 import torch
 
 from bcr_torch.control.metrics import stationary_cost
-from bcr_torch.controllers.indirect import OptimisticSampling, chi2_upper_quantile
+from bcr_torch.controllers.indirect import (
+    OptimisticSampling,
+    chi2_upper_quantile,
+    factor_logdet,
+)
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.inference import GaussianFilter
 from bcr_torch.systems.observation_models import unpack_dynamics
@@ -76,9 +80,7 @@ class RiskTemperedOptimism(OptimisticSampling):
     def _update_gain(self):
         schedule = self.schedule
         factor, info = torch.linalg.cholesky_ex(self.filter.covariance)  # once per step
-        # precision_logdet from the same factor (NaN: a degenerate cloud never looks sharper)
-        logdet = torch.where(info == 0, -2.0 * factor.diagonal(dim1=-2, dim2=-1).log().sum(-1),
-                             torch.nan)
+        logdet = factor_logdet(factor, info)
         due = schedule.due(logdet)
         if bool(due.any()):
             index = due.nonzero()[:, 0]
@@ -95,9 +97,14 @@ class RiskTemperedOptimism(OptimisticSampling):
         gain, ok = sol.K, sol.ok
         retry = ~ok & self.optimistic
         if bool(retry.any()):  # an optimistic model without a solution: the mean's gain there
-            ce = self._gains(mean)
-            gain = torch.where((retry & ce.ok)[:, None, None], ce.K, gain)
-            ok = ok | (retry & ce.ok)
+            index = retry.nonzero()[:, 0]
+            ce = self._gains(mean[index], index)
+            fixed = torch.zeros_like(retry)
+            fixed[index] = ce.ok
+            ce_gain = gain.clone()
+            ce_gain[index] = ce.K
+            gain = torch.where(fixed[:, None, None], ce_gain, gain)
+            ok = ok | fixed
         self.gain = torch.where(ok[:, None, None], gain, self.gain)
         self.failed_solves += (~ok).long()
         self.new_models += ok.long()

@@ -7,6 +7,8 @@ the controller's generator state), not the controller's own solver.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -225,3 +227,21 @@ def test_a_bad_config_value_names_its_field():
         load_config("laplacian", ["ofu_auto.delta=0"])
     with pytest.raises(ConfigError, match="ofu_auto.num_samples"):
         load_config("laplacian", ["ofu_auto.num_samples=0"])
+
+
+def test_an_optimistic_model_without_a_solution_falls_back_to_the_mean_gain():
+    # Run 0's offset is made non-finite, so its model has no solution: that run must act with
+    # the LQR gain of the posterior mean (scipy), the other runs with their own models.
+    cfg, task, controller = _setup()
+    _feed(controller, task, 100, scale=0.05)
+    x = torch.ones(task.num_runs, task.state_dim, dtype=torch.float64)
+    controller.act(x)
+    controller.direction[0] = math.inf
+    controller.optimistic[0] = True
+    failed = controller.failed_solves.clone()
+    controller.act(x)
+    n, m = task.state_dim, task.control_dim
+    model = controller.filter.mean.numpy()[0].reshape(n, n + m)
+    K = _lqr(model[:, :n], model[:, n:], task.Q.numpy(), task.R.numpy())
+    np.testing.assert_allclose(controller.gain[0].numpy(), K, rtol=1e-7, atol=1e-9)
+    assert torch.equal(controller.failed_solves, failed)
