@@ -127,9 +127,10 @@ UNBOUNDED = 1e9  # the value an infinite ratio (a diverged entry) takes in the g
 def overall_text(rows: list[dict], controllers: list[str]) -> list[str]:
     """Lines, one per controller and statistic, over every cell with a ratio (targets or
     not): the geometric mean of the ratio to the best CE baseline (an infinite ratio counted
-    as :data:`UNBOUNDED`), and how many cells are at most 1x, above 2x and above 10x."""
+    as :data:`UNBOUNDED`), how many cells are at most 1x, above 2x and above 10x, and (where
+    the rows have ``wall_seconds``) the controller's simulation seconds summed over the cells."""
     lines = ["all cells (geometric mean of the ratio, an infinite one counted as "
-             f"{UNBOUNDED:g}; cells <= 1x / > 2x / > 10x):"]
+             f"{UNBOUNDED:g}; cells <= 1x / > 2x / > 10x; simulation seconds):"]
     for controller in controllers:
         for statistic in STATISTICS:
             ratio_col = _COLUMNS[statistic][1]
@@ -138,7 +139,11 @@ def overall_text(rows: list[dict], controllers: list[str]) -> list[str]:
             if not ratios:
                 continue
             geomean = math.exp(sum(math.log(r) for r in ratios) / len(ratios))
+            seconds = [_number(r.get("wall_seconds")) for r in rows
+                        if r["controller"] == controller]
+            timing = (f"; {sum(seconds):.0f} s" if seconds and not any(map(math.isnan, seconds))
+                      else "")
             lines.append(f"  {controller} by {statistic}: {geomean:.3g} over {len(ratios)} cells; "
                          f"{sum(r <= 1 for r in ratios)} / {sum(r > 2 for r in ratios)} / "
-                         f"{sum(r > 10 for r in ratios)}")
+                         f"{sum(r > 10 for r in ratios)}{timing}")
     return lines

@@ -86,3 +86,9 @@ def test_the_overall_line_is_the_geometric_mean_over_every_cell():
     geomean = math.exp((math.log(0.5) + math.log(8.0) + math.log(1e9)) / 3)  # nan left out
     assert f"auto by mean: {geomean:.3g} over 3 cells; 1 / 2 / 1" in text
     assert "auto by median: " in text
+
+
+def test_the_overall_line_sums_the_simulation_seconds():
+    rows = [{**_row("a", "primed", "auto", 1.0), "wall_seconds": 2.5},
+            {**_row("b", "primed", "auto", 2.0), "wall_seconds": 4.0}]
+    assert "over 2 cells; 1 / 0 / 0; 6 s" in "\n".join(overall_text(rows, ["auto"]))
