@@ -180,6 +180,37 @@ class ObservationModel:
         """
         return None
 
+    def feature_log_likelihood(
+        self, observation: torch.Tensor, context: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(A, b)`` with ``log p(y | theta) = -phi^T A phi / 2 + b^T phi + const`` for the
+        features ``phi = self.features(theta)`` `(*, D)`, or None (the default: none).
+
+        A model whose prediction is linear in some features of theta (``h = Psi(context)
+        phi(theta)``) declares them here (A `(*batch, D, D)`, b `(*batch, D)`, summed over
+        observations as they come): the whole history's log-likelihood of a static theta is
+        then the same quadratic form in the summed statistics, O(D^2) per evaluation whatever
+        the history's length (:mod:`inference.history`), and the particle filter, ngvi and
+        svi work on the exact full-history posterior instead of a one-step approximation.
+        """
+        return None
+
+    def features(self, theta: torch.Tensor) -> torch.Tensor:
+        """phi(theta) `(*, D)` for theta `(*, d)`: see :meth:`feature_log_likelihood`."""
+        raise NotImplementedError(f"{type(self).__name__} declares no features")
+
+    def feature_jacobian(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """phi `(B, D)` and d phi / d theta `(B, D, d)` at theta `(B, d)`. Default: D reverse
+        passes (each feature depends only on its own run's theta); a model with a closed
+        form overrides it."""
+        with torch.enable_grad():
+            theta = theta.detach().requires_grad_(True)
+            phi = self.features(theta)
+            rows = [torch.autograd.grad(phi[:, i].sum(), theta,
+                                        retain_graph=i + 1 < phi.shape[-1])[0]
+                    for i in range(phi.shape[-1])]
+        return phi.detach(), torch.stack(rows, dim=-2)
+
     def pyro_model(
         self,
         observation: torch.Tensor | None,
@@ -221,6 +252,13 @@ def has_quadratic_likelihood(model: ObservationModel) -> bool:
     so exact sufficient statistics, and a Gauss-Newton step that is exact)?"""
     own = type(model).quadratic_log_likelihood
     return own is not ObservationModel.quadratic_log_likelihood
+
+
+def has_feature_likelihood(model: ObservationModel) -> bool:
+    """Does ``model`` declare ``feature_log_likelihood`` (a log-likelihood quadratic in
+    features of theta, so exact full-history statistics)?"""
+    own = type(model).feature_log_likelihood
+    return own is not ObservationModel.feature_log_likelihood
 
 
 class LinearObservation(ObservationModel):

@@ -21,6 +21,7 @@ Hand-written: Pyro's optimisers are first-order (Adam etc.); the Pyro-SVI backen
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +30,7 @@ from ._checks import generator_or_none, int_at_least, number_in, one_of
 from ._linalg import robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
+from .history import HistoryTarget, gauss_newton_map, initial_history, uses_history
 from .models import has_quadratic_likelihood
 from .options import BackendOptions, own_generator
 
@@ -50,6 +52,14 @@ class NGVIOptions(BackendOptions):
             broad prior drive the first steps of a strongly nonlinear model; docs/inference.md
             compares the two) or ``"samples"`` (the expectations over guide draws: the
             Bayesian learning rule). The two agree on linear models.
+        full_history: on a model that declares feature statistics
+            (``feature_log_likelihood``) and a static parameter (no drift), fit the Gaussian to
+            the exact full-history posterior (:mod:`inference.history`): damped Gauss-Newton
+            to its MAP from the last mean, the Gauss-Newton precision there, then with
+            ``expectation="samples"`` ``num_steps`` natural-gradient steps on it (default
+            True; False: the one-step updates, each from the last Gaussian).
+        history_steps: the cap on those Gauss-Newton steps (default 50; a run stops when its
+            step is below 1e-6 in the precision's metric, usually in 1-3 steps).
         seed / generator: the filter's own random stream (``generator`` wins over ``seed``);
             saved in ``state_dict``. ``seed=None`` (the default) is "not set", as for the
             particle filter (:class:`~inference.particle.ParticleOptions`): seed 0 when the
@@ -61,6 +71,8 @@ class NGVIOptions(BackendOptions):
     num_samples: int = 8
     step_size: float = 1.0
     expectation: str = "mean"
+    full_history: bool = True
+    history_steps: int = 50
     seed: int | None = None
     generator: torch.Generator | None = None
 
@@ -72,6 +84,10 @@ class NGVIOptions(BackendOptions):
                 f"num_samples: expected an even int >= 2 (antithetic pairs), got "
                 f"{self.num_samples!r}")
         self._set("step_size", number_in(self.step_size, "step_size", 0.0, 1.0))
+        if not isinstance(self.full_history, bool):
+            raise InferenceInputError(
+                f"full_history: expected true or false, got {self.full_history!r}")
+        int_at_least(self.history_steps, "history_steps", 1)
         generator_or_none(self.generator)
         if self.seed is not None:
             int_at_least(self.seed, "seed", 0)
@@ -92,6 +108,8 @@ class NaturalGradientFilter(GaussianFilter):
         self.expectation, self.num_steps = opts.expectation, opts.num_steps
         self.num_samples, self.step_size = opts.num_samples, opts.step_size
         self.generator = own_generator(opts.generator, opts.seed)
+        self.history = opts.full_history and uses_history(model, drift)
+        self.history_steps = opts.history_steps
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         # These backends flatten the runs to one batch of B: the noise is flattened with them.
         self._flat_model = self.model.flat_over(self._batch_shape)
@@ -120,6 +138,50 @@ class NaturalGradientFilter(GaussianFilter):
         return theta
 
     # ------------------------------------------------------------------ algorithm
+    def _initial_state(self, mean, cov):
+        state = super()._initial_state(mean, cov)
+        if self.history:
+            state.update(initial_history(self.model, mean, cov))
+        return state
+
+    def _history_fit(self, state, observation, context):
+        """The full-history Gaussian: ``(target (flat), loc (B, d), precision (B, d, d))``,
+        the damped Gauss-Newton MAP of the exact posterior and its curvature there, and with
+        ``expectation="samples"`` ``num_steps`` natural-gradient steps on that posterior."""
+        batch, d = self._batch_shape, self.param_dim
+        target = HistoryTarget.from_state(
+            self.model, state, *self.model.feature_log_likelihood(observation, context))
+        runs = math.prod(batch)
+        flat = target.rows(torch.arange(runs, device=self.device), len(batch))
+        loc, precision = gauss_newton_map(flat, state["mean"].reshape(runs, d),
+                                          self.history_steps)
+        if self.expectation == "samples":
+            loc, precision = self._history_natural_gradient(flat, loc, precision)
+        return target, loc, precision
+
+    def _history_natural_gradient(self, target, loc, precision):
+        """``num_steps`` Bayesian-learning-rule steps on the full-history posterior (the
+        expectations over antithetic draws of the current Gaussian)."""
+        a = target.history_a + target.lik_a
+        b = target.history_b + target.lik_b
+        half, rho = self.num_samples // 2, self.step_size
+        for _ in range(self.num_steps):
+            tril = robust_cholesky(torch.cholesky_inverse(robust_cholesky(precision)))
+            eps = torch.randn(loc.shape[0], half, loc.shape[-1], generator=self.generator,
+                              dtype=self.dtype).to(self.device)
+            theta = loc.unsqueeze(-2) + torch.cat([eps, -eps], -2) @ tril.transpose(-1, -2)
+            phi, jac = target.jacobian(theta.reshape(-1, loc.shape[-1]))
+            phi, jac = phi.unflatten(0, theta.shape[:2]), jac.unflatten(0, theta.shape[:2])
+            residual = b.unsqueeze(-2) - phi @ a.transpose(-1, -2)  # (B, S, D)
+            grad = ((jac.transpose(-1, -2) @ residual.unsqueeze(-1)).squeeze(-1)
+                    + target.prior_linear.unsqueeze(-2)
+                    - theta @ target.prior_precision.transpose(-1, -2)).mean(-2)
+            ggn = (jac.transpose(-1, -2) @ a.unsqueeze(-3) @ jac).mean(-3)
+            precision = symmetrize((1.0 - rho) * precision + rho * (target.prior_precision + ggn))
+            loc = loc + rho * torch.cholesky_solve(grad.unsqueeze(-1),
+                                                   robust_cholesky(precision)).squeeze(-1)
+        return loc, precision
+
     def _extra_state(self):
         return {"generator_state": self.generator.get_state()}
 
@@ -142,6 +204,11 @@ class NaturalGradientFilter(GaussianFilter):
     def _step(self, state, observation, context, drift_cov):
         batch, d = self._batch_shape, self.param_dim
         mean = state["mean"]
+        if self.history:
+            target, loc, precision = self._history_fit(state, observation, context)
+            covariance = symmetrize(torch.cholesky_inverse(robust_cholesky(precision)))
+            return {"mean": loc.reshape(*batch, d), "cov": covariance.reshape(*batch, d, d),
+                    **target.updated()}, loc.reshape(*batch, d) - mean
         prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
         loc, covariance = self._natural_gradient(prior_loc, prior_tril, y, z, self.num_steps)
         new_mean = loc.reshape(*batch, d)

@@ -17,6 +17,7 @@ from ._linalg import robust_cholesky
 from ._workspace import Workspace
 from .base import Filter, temper
 from .errors import InferenceInputError
+from .history import HistoryTarget, initial_history, uses_history
 from .models import has_quadratic_likelihood
 from .options import BackendOptions, own_generator
 from .particle_moves import (
@@ -24,6 +25,7 @@ from .particle_moves import (
     ConditionalRandomWalkMH,
     ExactGaussianMH,
     GaussianTarget,
+    HistoryMH,
     LiuWest,
     Move,
 )
@@ -196,7 +198,10 @@ class ParticleFilter(Filter):
         move, mh_steps, discount = opts.move, opts.mh_steps, opts.discount
         self.ess_floor = opts.ess_floor
         exact = has_quadratic_likelihood(model)
-        self.move = _make_move(move, exact, mh_steps, discount)
+        # A static parameter of a model with feature statistics: the moves target the exact
+        # full-history posterior (inference/history.py).
+        self.history = uses_history(model, drift)
+        self.move = _make_move(move, exact, mh_steps, discount, self.history)
         self.conditional_move = ConditionalRandomWalkMH(mh_steps)
         optimal = isinstance(model, LinearObservation) and drift is not None
         gaussian = type(model).observe is ObservationModel.observe
@@ -295,6 +300,8 @@ class ParticleFilter(Filter):
         state = {"particles": particles, "log_weights": log_weights,
                  "resample_count": torch.zeros(mean.shape[:-1], dtype=torch.int64,
                                                device=self.device)}
+        if self.history:
+            state.update(initial_history(self.model, mean, cov))
         if self.exact:
             # The exact posterior -theta^T A theta / 2 + b^T theta, started at the prior.
             precision = torch.cholesky_inverse(tril)
@@ -390,6 +397,9 @@ class ParticleFilter(Filter):
             a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
             target = GaussianTarget(prior_a, prior_b, a_t.expand(*batch, d, d),
                                     b_t.expand(*batch, d))
+        elif self.history:
+            target = HistoryTarget.from_state(
+                self.model, state, *self.model.feature_log_likelihood(observation, context))
         remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
         innovation_shift = None
         if self.proposal in ("locally-optimal", "linearized"):
@@ -453,7 +463,9 @@ class ParticleFilter(Filter):
             log_weights = torch.where(exhausted[..., None], torch.nan, log_weights)
         new_state = {"particles": particles, "log_weights": log_weights,
                      "resample_count": state["resample_count"] + resamples}
-        if target is not None:
+        if isinstance(target, HistoryTarget):
+            new_state.update(target.updated())
+        elif target is not None:
             new_state["stat_a"] = target.prior_precision + target.lik_precision
             new_state["stat_b"] = target.prior_linear + target.lik_linear
         # The adaptive drift's "K nu". Where the exact statistics are carried (a quadratic
@@ -746,10 +758,11 @@ class ParticleFilter(Filter):
 _PROPOSALS = ("auto", "locally-optimal", "linearized", "bootstrap")
 
 
-def _make_move(move, exact: bool, mh_steps: int, discount: float) -> Move:
+def _make_move(move, exact: bool, mh_steps: int, discount: float, history: bool = False
+               ) -> Move:
     """The move object for the ``move`` option (a name or a :class:`Move`)."""
     if isinstance(move, Move):
-        if move.needs_target and not exact:
+        if move.needs_target and not (exact or history):
             raise InferenceInputError(
                 f"move: {move!r} needs a model with quadratic_log_likelihood (e.g. "
                 "LinearObservation); use LiuWest for this model"
@@ -758,7 +771,7 @@ def _make_move(move, exact: bool, mh_steps: int, discount: float) -> Move:
     aliases = {"mh": "exact-mh"}  # the name of earlier versions
     name = aliases.get(move, move)
     if name == "auto":
-        name = "exact-mh" if exact else "liu-west"
+        name = "exact-mh" if exact else "history-mh" if history else "liu-west"
     if name not in MOVES:
         raise InferenceInputError(
             f"move: expected 'auto', one of {list(MOVES)} or a Move object, got {move!r}"
@@ -768,6 +781,12 @@ def _make_move(move, exact: bool, mh_steps: int, discount: float) -> Move:
             "move: 'exact-mh' needs a model with quadratic_log_likelihood (e.g. "
             "LinearObservation); use 'liu-west' or 'auto'"
         )
+    if name == "history-mh" and not history:
+        raise InferenceInputError(
+            "move: 'history-mh' needs a model with feature_log_likelihood and no drift (a "
+            "static parameter); use 'liu-west' or 'auto'")
+    if name == "history-mh":
+        return HistoryMH(mh_steps)
     return ExactGaussianMH(mh_steps) if name == "exact-mh" else LiuWest(discount)
 
 

@@ -24,8 +24,8 @@ from ._registry import Registry
 from ._workspace import Workspace
 from .errors import InferenceInputError
 
-__all__ = ["ConditionalRandomWalkMH", "ExactGaussianMH", "GaussianTarget", "LiuWest", "Move",
-           "MOVES"]
+__all__ = ["ConditionalRandomWalkMH", "ExactGaussianMH", "GaussianTarget", "HistoryMH", "LiuWest",
+           "Move", "MOVES"]
 
 
 @dataclass(frozen=True)
@@ -222,9 +222,63 @@ class LiuWest(Move):
         ).reshape(*batch, num, d)
 
 
+class HistoryMH(Move):
+    """``steps`` sweeps of exact Metropolis-Hastings on the full-history posterior
+    (:class:`~inference.history.HistoryTarget`), each an independence proposal from
+    ``N(mean, tril tril^T)`` (the weighted cloud's fit before resampling) and then a random
+    walk ``theta + (2.38 / sqrt(d)) L eps`` (Roberts & Rosenthal's scale), in theta itself.
+
+    The prior is a density on the unconstrained theta, so the Cholesky transform's Jacobian
+    never enters the ratio (it would, were the moves made in m). Both proposals leave the
+    tempered target invariant exactly: the independence step moves the cloud as a whole onto
+    the posterior where the fit is good, the random walk keeps mixing where it is not.
+    """
+
+    needs_target = True
+    name = "history-mh"
+
+    def __init__(self, steps: int = 2):
+        self.steps = int_at_least(steps, "mh_steps", 1)
+
+    def __repr__(self):
+        return f"HistoryMH(steps={self.steps})"
+
+    def __call__(self, particles, mean, tril, target, power, generator):
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
+        inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
+        tril_t, centre = tril.transpose(-1, -2), mean.unsqueeze(-2)
+        step = 2.38 / math.sqrt(d)
+
+        def log_q(theta):  # the independence proposal's log density, up to a constant
+            return -0.5 * ((theta - centre) @ inv_tril_t).square().sum(-1).to(torch.float64)
+
+        def correlated_normals():  # L eps `(*b, P, d)`, drawn in float32 as the other moves
+            noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
+            return noise.to(device=particles.device, dtype=particles.dtype) @ tril_t
+
+        current, current_log_pi = particles, target.log_density(particles, power)
+
+        def metropolis(proposal, log_correction):
+            proposal_log_pi = target.log_density(proposal, power)
+            log_ratio = torch.nan_to_num(proposal_log_pi - current_log_pi + log_correction,
+                                         nan=-math.inf)  # a far-out proposal that overflows
+            uniform = torch.rand(*batch, num, generator=generator, dtype=torch.float64)
+            accept = uniform.to(log_ratio.device).log() < log_ratio
+            return (torch.where(accept[..., None], proposal, current),
+                    torch.where(accept, proposal_log_pi, current_log_pi))
+
+        for _ in range(self.steps):
+            proposal = centre + correlated_normals()
+            current, current_log_pi = metropolis(proposal, log_q(current) - log_q(proposal))
+            current, current_log_pi = metropolis(current + step * correlated_normals(), 0.0)
+        return current
+
+
 #: Moves by name, for configs (``move = "liu-west"``).
 MOVES: Registry[type[Move]] = Registry("move", InferenceInputError,
-                                      {"exact-mh": ExactGaussianMH, "liu-west": LiuWest})
+                                      {"exact-mh": ExactGaussianMH, "history-mh": HistoryMH,
+                                       "liu-west": LiuWest})
 
 
 class ConditionalRandomWalkMH:

@@ -121,10 +121,31 @@ class SVIFilter(NaturalGradientFilter):
                                observation.expand(*lead, observation.shape[-1]))
         return theta
 
+    def history_model(self, target, context, prior_loc, prior_scale_tril, init_loc=None,
+                      init_tril=None):
+        """The exact full-history posterior as a Pyro model over a flat batch of B runs:
+        ``theta ~ N(prior)`` (site "theta", the filter's first prior) and the whole history's
+        log-likelihood as ``pyro.factor("history", ...)`` from the summed statistics of
+        ``target`` (a flat :class:`~inference.history.HistoryTarget`; ``context`` is unused,
+        the place :meth:`svi_model`'s context has, so that both share the guide)."""
+        import pyro  # on first use (see inference/models.py)
+        import pyro.distributions as dist
+
+        with pyro.plate("runs", prior_loc.shape[0], dim=-1):
+            theta = pyro.sample("theta", dist.MultivariateNormal(prior_loc,
+                                                                 scale_tril=prior_scale_tril))
+            phi = self.model.features(theta)
+            a = target.history_a + target.lik_a
+            b = target.history_b + target.lik_b
+            quad = ((phi.unsqueeze(-2) @ a).squeeze(-2) * phi).sum(-1)
+            pyro.factor("history", (b * phi).sum(-1) - 0.5 * quad)
+        return theta
+
     def guide(self, observation, context, prior_loc, prior_scale_tril, init_loc, init_tril):
         """One full-rank Gaussian per run: ``loc = init_loc + init_tril delta``, ``scale_tril =
         init_tril T``, with ``pyro.param`` sites ``delta`` `(B, d)` and ``T`` `(B, d, d)`
-        (``constraints.lower_cholesky``)."""
+        (``constraints.lower_cholesky``). Shared by both models (the history model passes its
+        target and None in the first two places)."""
         import pyro  # on first use (see inference/models.py)
         import pyro.distributions as dist
 
@@ -142,6 +163,8 @@ class SVIFilter(NaturalGradientFilter):
     def _step(self, state, observation, context, drift_cov):
         batch, d = self._batch_shape, self.param_dim
         mean = state["mean"]
+        if self.history:
+            return self._history_step(state, observation, context)
         prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
         if self.init == "gauss-newton":
             init_loc, init_cov = self._natural_gradient(prior_loc, prior_tril, y, z,
@@ -162,8 +185,30 @@ class SVIFilter(NaturalGradientFilter):
         return {"mean": new_mean, "cov": 0.5 * (new_cov + new_cov.transpose(-1, -2))}, \
             new_mean - mean
 
-    def _svi(self, y, z, prior_loc, prior_tril, init_loc, init_tril):
-        """Pyro SVI from the initialisation: ``(loc (B, d), scale_tril (B, d, d))``."""
+    def _history_step(self, state, observation, context):
+        """SVI on the exact full-history posterior, the guide started at its Gauss-Newton fit
+        (:meth:`~inference.ngvi.NaturalGradientFilter._history_fit`) and whitened by it."""
+        batch, d = self._batch_shape, self.param_dim
+        target, init_loc, precision = self._history_fit(state, observation, context)
+        runs = init_loc.shape[0]
+        flat = target.rows(torch.arange(runs, device=self.device), len(batch))
+        prior_cov = torch.cholesky_inverse(robust_cholesky(flat.prior_precision))
+        prior_loc = (prior_cov @ flat.prior_linear.unsqueeze(-1)).squeeze(-1)
+        init_tril = robust_cholesky(torch.cholesky_inverse(robust_cholesky(precision)))
+        bad = ~(torch.isfinite(init_loc).all(-1) & torch.isfinite(init_tril).all(-1).all(-1))
+        init_loc = torch.where(bad[:, None], prior_loc, init_loc)
+        init_tril = torch.where(bad[:, None, None], robust_cholesky(prior_cov), init_tril)
+        loc, tril = self._svi(flat, None, prior_loc, robust_cholesky(prior_cov), init_loc,
+                              init_tril, model=self.history_model)
+        loc = torch.where(bad[:, None], torch.nan, loc)
+        new_mean = loc.reshape(*batch, d)
+        new_cov = (tril @ tril.transpose(-1, -2)).reshape(*batch, d, d)
+        return {"mean": new_mean, "cov": 0.5 * (new_cov + new_cov.transpose(-1, -2)),
+                **target.updated()}, new_mean - state["mean"]
+
+    def _svi(self, y, z, prior_loc, prior_tril, init_loc, init_tril, model=None):
+        """Pyro SVI from the initialisation: ``(loc (B, d), scale_tril (B, d, d))``; ``model``
+        defaults to :meth:`svi_model`."""
         import pyro.infer  # Pyro on first use (see inference/models.py)
         import pyro.optim
 
@@ -171,7 +216,7 @@ class SVIFilter(NaturalGradientFilter):
                                      vectorize_particles=self.elbo_draws > 1,
                                      max_plate_nesting=1)
         optimiser = pyro.optim.Adam({"lr": self.lr})
-        svi = pyro.infer.SVI(self.svi_model, self.guide, optimiser, loss)
+        svi = pyro.infer.SVI(model or self.svi_model, self.guide, optimiser, loss)
         seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
         store = pyro.get_param_store()
         with torch.random.fork_rng(devices=[]), store.scope(), torch.enable_grad(), \

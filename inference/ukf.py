@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import number_in
+from ._checks import int_at_least, number_in
 from ._linalg import batched_mv, robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError
@@ -52,12 +52,19 @@ class UKFOptions(BackendOptions):
             "standard"; see :data:`SIGMA_POINT_PRESETS`.
         alpha, beta, kappa: finite numbers overriding the preset's values (None: the
             preset's).
+        iterations: sigma-point linearisations per update (default 1, the UKF). More is the
+            iterated posterior linearisation filter (Garcia-Fernandez, Svensson, Morelande &
+            Sarkka 2015): each iteration fits the model by statistical linear regression on
+            sigma points of the latest posterior, not of the prior, and updates the prior
+            with that fit; an informative observation far out in the prior's tails is then
+            linearised where the posterior is.
     """
 
     preset: str = "unweighted"
     alpha: float | None = None
     beta: float | None = None
     kappa: float | None = None
+    iterations: int = 1
 
     def check(self) -> None:
         if self.preset not in SIGMA_POINT_PRESETS:
@@ -69,6 +76,7 @@ class UKFOptions(BackendOptions):
             given = getattr(self, name)
             self._set(name, value if given is None else
                       number_in(given, name, -math.inf, math.inf, high_open=True))
+        int_at_least(self.iterations, "iterations", 1)
 
 
 class UnscentedKalmanFilter(GaussianFilter):
@@ -86,6 +94,7 @@ class UnscentedKalmanFilter(GaussianFilter):
         opts = self._take_options(options, values, kernel)
         self.preset, self.alpha, self.beta, self.kappa = (opts.preset, opts.alpha, opts.beta,
                                                           opts.kappa)
+        self.iterations = opts.iterations
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         spread, wm, wc = sigma_point_weights(self.param_dim, self.alpha, self.beta, self.kappa)
         self._spread = spread
@@ -103,6 +112,8 @@ class UnscentedKalmanFilter(GaussianFilter):
         mean, cov = state["mean"], state["cov"]
         if drift_cov is not None:
             cov = cov + drift_cov
+        if self.iterations > 1:
+            return self._iterated_step(mean, cov, observation, context)
         points = self.sigma_points(mean, cov)  # (*b, S, d)
         predicted = self.model.predict(points, context)  # (*b, S, k)
         y_mean = torch.einsum("s,...sk->...k", self._wm, predicted)
@@ -120,3 +131,31 @@ class UnscentedKalmanFilter(GaussianFilter):
         shift = batched_mv(gain, observation - y_mean)
         new_cov = cov - gain @ p_yy @ gain.transpose(-1, -2)
         return {"mean": mean + shift, "cov": symmetrize(new_cov)}, shift
+
+    def _iterated_step(self, mean, cov, observation, context):
+        """The iterated posterior linearisation update of the predicted N(mean, cov):
+        ``iterations`` statistical linear regressions ``y ~ A theta + c + e``, ``e ~ N(0,
+        Lambda)``, on sigma points of the latest posterior, each followed by the Kalman update
+        of the predicted prior with that fit (the first iteration is the UKF's update)."""
+        r = self.model.noise_covariance(self.dtype, self.device)
+        post_mean, post_cov = mean, cov
+        for _ in range(self.iterations):
+            points = self.sigma_points(post_mean, post_cov)
+            predicted = self.model.predict(points, context)
+            y_mean = torch.einsum("s,...sk->...k", self._wm, predicted)
+            dy = (predicted - y_mean.unsqueeze(-2)) * self._wc[:, None]
+            dx = points - post_mean.unsqueeze(-2)
+            p_xy = dx.transpose(-1, -2) @ dy  # (*b, d, k)
+            p_yy = (predicted - y_mean.unsqueeze(-2)).transpose(-1, -2) @ dy
+            # A = P_xy^T P_xx^-1 with P_xx = post_cov (the sigma points reproduce it).
+            slope = torch.linalg.solve(post_cov, p_xy).transpose(-1, -2)  # (*b, k, d)
+            spread = symmetrize(p_yy - slope @ p_xy)  # Lambda, the fit's residual covariance
+            a_cov = slope @ cov  # (*b, k, d)
+            s_cov = symmetrize(a_cov @ slope.transpose(-1, -2) + spread + r)
+            chol, info = torch.linalg.cholesky_ex(s_cov)
+            chol = torch.where((info == 0)[..., None, None], chol, torch.nan)
+            gain = torch.cholesky_solve(a_cov, chol).transpose(-1, -2)  # (*b, d, k)
+            innovation = observation - y_mean - batched_mv(slope, mean - post_mean)
+            post_mean = mean + batched_mv(gain, innovation)
+            post_cov = symmetrize(cov - gain @ s_cov @ gain.transpose(-1, -2))
+        return {"mean": post_mean, "cov": post_cov}, post_mean - mean

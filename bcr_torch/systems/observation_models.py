@@ -139,6 +139,68 @@ class DirectCostObservation(FunctionObservation):
         return (now - later)[..., 0]
 
 
+    # ------------------------------------------------------------------ exact statistics
+    # The prediction is linear in the features phi = (M's upper triangle, S's upper triangle)
+    # with S = M11 - M12 M22^-1 M21 the value matrix of M's own greedy policy (z'^T M z' =
+    # x'^T S x' for z' = (x', -L x')): c_hat = psi(context)^T phi(theta). Not linear in M
+    # alone (S is M's Schur complement), but D = k(k+1)/2 + n(n+1)/2 features suffice.
+    def features(self, theta: torch.Tensor) -> torch.Tensor:
+        """phi(theta) `(*, D)`: M's and S's upper triangles (row-major), D = 13 for n = m = 2."""
+        n = self.n
+        q = self.transform.to_matrix(theta)
+        schur = q[..., :n, :n] - q[..., :n, n:] @ torch.linalg.solve(
+            q[..., n:, n:], q[..., n:, :n])
+        rows_k, cols_k = torch.triu_indices(n + self.m, n + self.m)
+        rows_n, cols_n = torch.triu_indices(n, n)
+        return torch.cat([q[..., rows_k, cols_k], schur[..., rows_n, cols_n]], dim=-1)
+
+    def feature_jacobian(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """phi `(B, D)` and d phi / d theta `(B, D, d)` in closed form: with m's entry j moved,
+        dM_j = E_j^T m + m^T E_j and dS_j = dM11 - dM12 L - L^T dM21 + L^T dM22 L
+        (L = M22^-1 M21), one batched product instead of D reverse passes."""
+        n, k, tr = self.n, self.n + self.m, self.transform
+        factor = tr.to_factor(theta)
+        q = factor.mT @ factor
+        rows, cols = tr._rows.to(theta.device), tr._cols.to(theta.device)
+        if tr.positive == "exp":
+            slope = torch.exp(theta)
+        else:
+            slope = torch.sigmoid(theta)
+        slope = torch.where(tr._is_diag.to(theta.device), slope, torch.ones_like(slope))
+        picked = factor[..., rows, :] * slope.unsqueeze(-1)  # (B, d, k): m's row r_j, scaled
+        onehot = torch.eye(k, dtype=theta.dtype, device=theta.device)[cols]  # (d, k)
+        d_q = onehot[:, :, None] * picked[..., None, :] + picked[..., :, None] * onehot[:, None, :]
+        gain = torch.linalg.solve(q[..., n:, n:], q[..., n:, :n])  # (B, m, n)
+        gain_j, gain_t = gain.unsqueeze(-3), gain.mT.unsqueeze(-3)
+        d_schur = (d_q[..., :n, :n] - d_q[..., :n, n:] @ gain_j - gain_t @ d_q[..., n:, :n]
+                   + gain_t @ d_q[..., n:, n:] @ gain_j)
+        schur = q[..., :n, :n] - q[..., :n, n:] @ gain
+        rows_k, cols_k = torch.triu_indices(k, k)
+        rows_n, cols_n = torch.triu_indices(n, n)
+        phi = torch.cat([q[..., rows_k, cols_k], schur[..., rows_n, cols_n]], dim=-1)
+        jac = torch.cat([d_q[..., rows_k, cols_k], d_schur[..., rows_n, cols_n]], dim=-1)
+        return phi, jac.mT
+
+    def feature_regressor(self, context: torch.Tensor) -> torch.Tensor:
+        """psi(context) `(*batch, D)` with c_hat = psi^T phi (off-diagonal entries doubled)."""
+        n, k = self.n, self.n + self.m
+        z, x_next = context[..., :k], context[..., k:]
+
+        def upper(v, size):  # v_i v_j for i <= j, doubled off the diagonal
+            rows, cols = torch.triu_indices(size, size)
+            weight = torch.where(rows == cols, 1.0, 2.0).to(v.dtype)
+            return v[..., rows] * v[..., cols] * weight
+
+        return torch.cat([upper(z, k), -upper(x_next, n)], dim=-1)
+
+    def feature_log_likelihood(self, observation, context):
+        """``A = psi psi^T / sigma^2`` `(*batch, D, D)`, ``b = psi c / sigma^2`` `(*batch, D)`."""
+        psi = self.feature_regressor(context)
+        precision = 1.0 / self.noise_cov[..., 0, 0].to(psi.dtype)
+        return (precision * psi.unsqueeze(-1) * psi.unsqueeze(-2),
+                precision * psi * observation[..., :1])
+
+
 def direct_cost_observation_model(
     n: int, m: int, sigma: float, positive: str = "exp"
 ) -> DirectCostObservation:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 
 import bcr_torch.inference as inf
+import numpy as np
 import pytest
 import scipy.linalg
 import torch
@@ -99,7 +100,6 @@ def importance_reference(log_posterior, start, draws=20000, df=4, seed=0):
     return mean, sd, float(1.0 / w.pow(2).sum()), mode, float(log_posterior(mode))
 
 
-BACKENDS = ["ukf", "pf", "ngvi", "svi"]
 PF_PARTICLES, IS_DRAWS = 4000, 20000
 
 
@@ -142,35 +142,101 @@ def test_importance_sampling_reference_is_reliable():
     assert float(((ref_mean - mode).abs() / ref_sd).max()) < 0.2
 
 
-# Measured (seed 0, this data set, against importance sampling with ESS 10632 of 20000):
-# max (and mean) over the 10 coordinates of |mean - reference| / reference sd, and the range
-# of the sd ratio. The 4-s.e. bounds are 0.039 sd for the mean and 0.027 for the sd ratio
-# (the PF: 0.082 and 0.058 with its ESS of 3095). Before, the bounds were set just above these
-# numbers (ukf 1.0, pf 0.75, ngvi 2.5, svi 2.0 sd on the mean over coordinates).
-_MEASURED = {
-    "ukf": "measured: mean 1.25 sd off at worst (0.74 on average), sd ratio 1.18-1.50 "
-           "(bounds 0.039 sd / 0.027): the unweighted UKF is a Gaussian approximation and "
-           "about 1.3x too wide",
-    "pf": "measured: mean 1.37 sd off at worst (0.51 on average), sd ratio 0.99-1.24 with "
-          "4000 particles, ESS 3095 (bounds 0.082 sd / 0.058): a bias, not Monte Carlo error",
-    "ngvi": "measured: mean 2.99 sd off at worst (1.76 on average), sd ratio 0.77-0.99 "
-            "(bounds 0.039 sd / 0.027): one Gauss-Newton step per update does not converge "
-            "on the early updates, ~20 posterior sd from the prior",
-    "svi": "measured: mean 3.32 sd off at worst (1.79 on average), sd ratio 0.70-1.06 "
-           "(bounds 0.039 sd / 0.027); the issue's own target, 1.0 sd, is not met either",
+GAUSSIAN_BACKENDS = ["ngvi", "svi"]
+# The issue's target for a Gaussian backend: its mean within 0.25 reference sd, its sd within
+# 10%. A Gaussian cannot do better than the exact posterior's own departure from one, which the
+# importance-sampling test above bounds (its mean 0.2 sd from its mode at most).
+GAUSSIAN_MEAN_SD, GAUSSIAN_SD_RATIO = 0.25, 0.10
+
+
+def test_pf_matches_importance_sampling():
+    """The particle filter's moves target the exact full-history posterior (feature
+    statistics, inference/history.py): its mean and sd within 4 Monte Carlo s.e. of the
+    reference's."""
+    ref_mean, ref_sd, ess, _, _ = _importance_sampling_reference()
+    f = _run_reference_backend("pf")
+    _assert_matches_to_monte_carlo_error("pf", f, ref_mean, ref_sd, ess)
+
+
+def _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode):
+    z = ((f.mean - ref_mean) / ref_sd).abs()
+    sd_ratio = f.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / ref_sd
+    assert float(z.max()) < GAUSSIAN_MEAN_SD, (name, z)
+    assert float((sd_ratio - 1).abs().max()) < GAUSSIAN_SD_RATIO, (name, sd_ratio)
+    # What the error is: the backend sits at the exact posterior's mode (L-BFGS on the exact
+    # log posterior, in the reference), 0.05 sd at most, not somewhere the updates stopped.
+    assert float(((f.mean - mode) / ref_sd).abs().max()) < 0.05, (name, f.mean - mode)
+
+
+@pytest.mark.parametrize("name", GAUSSIAN_BACKENDS)
+def test_gaussian_backend_fits_the_exact_posterior(name):
+    ref_mean, ref_sd, _, mode, _ = _importance_sampling_reference()
+    f = _run_reference_backend(name)
+    assert f.history  # the full-history fit is what this test is about
+    _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode)
+
+
+def test_one_step_updates_are_what_the_full_history_fixes():
+    """Without the statistics (``full_history=False``) ngvi chains one-step Gauss-Newton
+    fits and misses by ~3 sd (the early updates start ~20 posterior sd from the prior and do
+    not converge): the full-history fit is not a retuning of the same thing."""
+    ref_mean, ref_sd, _, _, _ = _importance_sampling_reference()
+    model, theta_true, contexts, costs = direct_data()
+    prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
+    f = run_backend("ngvi", model, prior_mean, prior_cov, contexts, costs, full_history=False)
+    assert not f.history
+    assert float(((f.mean - ref_mean) / ref_sd).abs().max()) > 1.0
+
+
+# The UKF is a one-pass filter: every update fits the model by statistical linear regression
+# on sigma points of the prediction and counts the fit's residual Lambda_t as extra
+# observation noise. Measured (seed 0, against importance sampling): the paper's unweighted
+# preset 1.25 sd at worst (0.74 on average), sd ratio 1.18-1.50; cubature 1.20 / 0.71,
+# 1.17-1.49; with ``iterations=2`` (posterior linearisation) 1.08 / 0.45, 1.09-1.31.
+UKF_BOUNDS = {  # (worst mean error in sd, worst sd ratio): the measurements, rounded up
+    (("preset", "unweighted"),): (1.3, 1.55),
+    (("preset", "cubature"),): (1.25, 1.55),
+    (("preset", "unweighted"), ("iterations", 2)): (1.15, 1.35),
 }
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=_MEASURED[name]))
-    for name in BACKENDS
-])
-def test_direct_backend_matches_importance_sampling(name):
-    """Fast exact-posterior reference: d = 10 is small enough for importance sampling
-    (20000 draws, seed 0)."""
-    ref_mean, ref_sd, ess, _, _ = _importance_sampling_reference()
-    f = _run_reference_backend(name)
-    _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, ess)
+@pytest.mark.parametrize("options", list(UKF_BOUNDS), ids=lambda o: "-".join(
+    f"{k}={v}" for k, v in o))
+def test_ukf_error_is_bounded_and_explained(options):
+    """The UKF misses the Gaussian target; this asserts its measured bound and computes the
+    reason: the linearisation residual it adds as noise, summed over the updates, is of the
+    order of the cost noise itself early on, so the posterior is too wide and its mean lags,
+    while the exact posterior's best Gaussian (its Laplace fit, in ngvi above) is within
+    0.25 sd. A UKF whose residuals vanished would be the Kalman filter's update (exact)."""
+    ref_mean, ref_sd, _, _, _ = _importance_sampling_reference()
+    model, theta_true, contexts, costs = direct_data()
+    prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
+    f = inf.make_filter("ukf", model, prior_mean, prior_cov, **dict(options))
+    inflation = []
+    for t in range(STEPS):
+        # The residual of the first linearisation of update t: sigma points of the prediction
+        # through the model, Var(h) - Cov(h, theta) P^-1 Cov(theta, h), in units of sigma^2.
+        points = f.sigma_points(f.mean, f.covariance)
+        pred = model.predict(points, contexts[t])[:, 0].numpy()
+        wm, wc = f._wm.numpy(), f._wc.numpy()
+        dx = points.numpy() - f.mean.numpy()
+        dy = pred - wm @ pred
+        p_xy = dx.T @ (wc * dy)
+        var_h = float((wc * dy) @ dy)
+        explained = float(p_xy @ np.linalg.solve(f.covariance.numpy(), p_xy))
+        inflation.append((var_h - explained) / SIGMA**2)
+        f.update(costs[t], contexts[t])
+    worst_mean, worst_sd = UKF_BOUNDS[options]
+    z = ((f.mean - ref_mean) / ref_sd).abs()
+    sd_ratio = f.covariance.diagonal().sqrt() / ref_sd
+    assert float(z.max()) < worst_mean and float(sd_ratio.max()) < worst_sd
+    assert float(z.max()) > GAUSSIAN_MEAN_SD or float((sd_ratio - 1).abs().max()) > \
+        GAUSSIAN_SD_RATIO  # still a miss: when this fails the UKF has met the target
+    # The reason: the early updates' residual is hundreds of times the cost noise (measured,
+    # unweighted: ~3200 sigma^2 on the first update from the broad prior, ~410 on average
+    # over the first 10, ~0.002 over the last 20), so the UKF keeps a small part of what
+    # those observations say, and the later, well-linearised updates cannot make it up.
+    assert np.mean(inflation[:10]) > 100.0 and np.mean(inflation[-20:]) < 0.01
 
 
 def nuts_reference(model, prior_mean, prior_cov, contexts, costs, samples=300, warmup=300,
@@ -231,13 +297,12 @@ def test_nuts_and_importance_sampling_agree():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [
-    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=(
-        "fails as against importance sampling, which NUTS agrees with to Monte Carlo error "
-        "(numbers there, not re-measured against NUTS): " + _MEASURED[name])))
-    for name in BACKENDS
-])
+@pytest.mark.parametrize("name", ["pf", *GAUSSIAN_BACKENDS])
 def test_direct_backend_matches_nuts(name):
     ref_mean, ref_sd, nuts_ess = _nuts_reference()
     f = _run_reference_backend(name)
-    _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, nuts_ess)
+    if name == "pf":
+        _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, nuts_ess)
+    else:
+        _, _, _, mode, _ = _importance_sampling_reference()
+        _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode)

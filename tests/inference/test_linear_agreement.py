@@ -55,8 +55,11 @@ def test_the_kalman_reference_is_the_closed_form_posterior(d, k, drift):
 @pytest.mark.parametrize("d,k", [(3, 1), (24, 4)])
 @pytest.mark.parametrize("preset", ["unweighted", "cubature"])
 @pytest.mark.parametrize("drift", [False, True])
-def test_ukf_equals_kalman(d, k, preset, drift):
-    exact, ukf = _run("ukf", d, k, 300, 0.5, drift=drift, preset=preset)
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_ukf_equals_kalman(d, k, preset, drift, iterations):
+    # The iterated (posterior-linearisation) update too: on a linear model every statistical
+    # linear regression recovers H exactly with zero residual, whatever the sigma points.
+    exact, ukf = _run("ukf", d, k, 300, 0.5, drift=drift, preset=preset, iterations=iterations)
     assert torch.allclose(ukf.mean, exact.mean, atol=1e-8, rtol=0)
     assert torch.allclose(ukf.covariance, exact.covariance, atol=1e-8, rtol=0)
 
