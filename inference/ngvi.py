@@ -110,6 +110,10 @@ class NaturalGradientFilter(GaussianFilter):
         self.generator = own_generator(opts.generator, opts.seed)
         self.history = opts.full_history and uses_history(model, drift)
         self.history_steps = opts.history_steps
+        # A drifting parameter of a model with feature statistics: one-step updates, each
+        # by the damped Gauss-Newton fit of the full-history case (``_one_step_fit``).
+        self._feature_steps = opts.full_history and not self.history and \
+            uses_history(model, None)
         super().__init__(model, prior_mean, prior_cov, drift, batch_shape)
         # These backends flatten the runs to one batch of B: the noise is flattened with them.
         self._flat_model = self.model.flat_over(self._batch_shape)
@@ -153,11 +157,29 @@ class NaturalGradientFilter(GaussianFilter):
             self.model, state, *self.model.feature_log_likelihood(observation, context))
         runs = math.prod(batch)
         flat = target.rows(torch.arange(runs, device=self.device), len(batch))
-        loc, precision = gauss_newton_map(flat, state["mean"].reshape(runs, d),
-                                          self.history_steps)
-        if self.expectation == "samples":
-            loc, precision = self._history_natural_gradient(flat, loc, precision)
+        loc, precision = self._fit(flat, state["mean"].reshape(runs, d))
         return target, loc, precision
+
+    def _one_step_fit(self, prior_loc, prior_tril, observation, context):
+        """With a drift, on a model with feature statistics: the same damped Gauss-Newton fit
+        on the one-step posterior ``N(prior_loc (B, d), prior_tril prior_tril^T) p(y_t |
+        theta)`` (an empty history), whose ascent is guaranteed where the plain steps of
+        :meth:`_natural_gradient` can overshoot far from the prior. ``(loc, covariance)``."""
+        precision = torch.cholesky_inverse(prior_tril)
+        lik_a, lik_b = self._flat_model.feature_log_likelihood(observation, context)
+        target = HistoryTarget(self._flat_model, precision,
+                               (precision @ prior_loc.unsqueeze(-1)).squeeze(-1),
+                               torch.zeros_like(lik_a), torch.zeros_like(lik_b), lik_a, lik_b)
+        loc, precision = self._fit(target, prior_loc)
+        return loc, symmetrize(torch.cholesky_inverse(robust_cholesky(precision)))
+
+    def _fit(self, target, start):
+        """The damped Gauss-Newton MAP of ``target`` (flat) and its curvature, then with
+        ``expectation="samples"`` ``num_steps`` natural-gradient steps: ``(loc, precision)``."""
+        loc, precision = gauss_newton_map(target, start, self.history_steps)
+        if self.expectation == "samples":
+            loc, precision = self._history_natural_gradient(target, loc, precision)
+        return loc, precision
 
     def _history_natural_gradient(self, target, loc, precision):
         """``num_steps`` Bayesian-learning-rule steps on the full-history posterior (the
@@ -210,7 +232,10 @@ class NaturalGradientFilter(GaussianFilter):
             return {"mean": loc.reshape(*batch, d), "cov": covariance.reshape(*batch, d, d),
                     **target.updated()}, loc.reshape(*batch, d) - mean
         prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
-        loc, covariance = self._natural_gradient(prior_loc, prior_tril, y, z, self.num_steps)
+        if self._feature_steps:
+            loc, covariance = self._one_step_fit(prior_loc, prior_tril, y, z)
+        else:
+            loc, covariance = self._natural_gradient(prior_loc, prior_tril, y, z, self.num_steps)
         new_mean = loc.reshape(*batch, d)
         new_cov = covariance.reshape(*batch, d, d)
         return {"mean": new_mean, "cov": new_cov}, new_mean - mean

@@ -166,7 +166,10 @@ class SVIFilter(NaturalGradientFilter):
         if self.history:
             return self._history_step(state, observation, context)
         prior_loc, prior_tril, y, z = self._flat_prior(state, drift_cov, observation, context)
-        if self.init == "gauss-newton":
+        if self.init == "gauss-newton" and self._feature_steps:
+            init_loc, init_cov = self._one_step_fit(prior_loc, prior_tril, y, z)
+            init_tril = robust_cholesky(init_cov, kernel=self.kernel)
+        elif self.init == "gauss-newton":
             init_loc, init_cov = self._natural_gradient(prior_loc, prior_tril, y, z,
                                                         self.init_steps)
             init_tril = robust_cholesky(init_cov, kernel=self.kernel)

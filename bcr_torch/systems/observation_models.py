@@ -196,9 +196,9 @@ class DirectCostObservation(FunctionObservation):
     def feature_log_likelihood(self, observation, context):
         """``A = psi psi^T / sigma^2`` `(*batch, D, D)`, ``b = psi c / sigma^2`` `(*batch, D)`."""
         psi = self.feature_regressor(context)
-        precision = 1.0 / self.noise_cov[..., 0, 0].to(psi.dtype)
-        return (precision * psi.unsqueeze(-1) * psi.unsqueeze(-2),
-                precision * psi * observation[..., :1])
+        precision = 1.0 / self.noise_cov[..., 0, 0].to(psi.dtype)  # () or (*batch,)
+        return (precision[..., None, None] * psi.unsqueeze(-1) * psi.unsqueeze(-2),
+                precision[..., None] * psi * observation[..., :1])
 
 
 def direct_cost_observation_model(

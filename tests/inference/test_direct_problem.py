@@ -158,11 +158,15 @@ def test_pf_matches_importance_sampling():
     _assert_matches_to_monte_carlo_error("pf", f, ref_mean, ref_sd, ess)
 
 
-def _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode):
+def _assert_gaussian_fit(name, f, ref_mean, ref_sd, ref_ess, mode):
+    """The Gaussian target, widened by the reference's own Monte Carlo error (4 s.e. at its
+    effective sample size: 0.04 sd and 2.7% for importance sampling, ~0.19 sd and ~13% for
+    NUTS's ~450)."""
     z = ((f.mean - ref_mean) / ref_sd).abs()
     sd_ratio = f.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / ref_sd
-    assert float(z.max()) < GAUSSIAN_MEAN_SD, (name, z)
-    assert float((sd_ratio - 1).abs().max()) < GAUSSIAN_SD_RATIO, (name, sd_ratio)
+    assert float(z.max()) < GAUSSIAN_MEAN_SD + 4 / ref_ess**0.5, (name, z)
+    assert float((sd_ratio - 1).abs().max()) < GAUSSIAN_SD_RATIO + 4 / (2 * ref_ess)**0.5, \
+        (name, sd_ratio)
     # What the error is: the backend sits at the exact posterior's mode (L-BFGS on the exact
     # log posterior, in the reference), 0.05 sd at most, not somewhere the updates stopped.
     assert float(((f.mean - mode) / ref_sd).abs().max()) < 0.05, (name, f.mean - mode)
@@ -170,10 +174,10 @@ def _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode):
 
 @pytest.mark.parametrize("name", GAUSSIAN_BACKENDS)
 def test_gaussian_backend_fits_the_exact_posterior(name):
-    ref_mean, ref_sd, _, mode, _ = _importance_sampling_reference()
+    ref_mean, ref_sd, ess, mode, _ = _importance_sampling_reference()
     f = _run_reference_backend(name)
     assert f.history  # the full-history fit is what this test is about
-    _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode)
+    _assert_gaussian_fit(name, f, ref_mean, ref_sd, ess, mode)
 
 
 def test_one_step_updates_are_what_the_full_history_fixes():
@@ -305,4 +309,4 @@ def test_direct_backend_matches_nuts(name):
         _assert_matches_to_monte_carlo_error(name, f, ref_mean, ref_sd, nuts_ess)
     else:
         _, _, _, mode, _ = _importance_sampling_reference()
-        _assert_gaussian_fit(name, f, ref_mean, ref_sd, mode)
+        _assert_gaussian_fit(name, f, ref_mean, ref_sd, nuts_ess, mode)
