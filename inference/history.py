@@ -110,19 +110,20 @@ class HistoryTarget:
         power = torch.as_tensor(power, dtype=theta.dtype, device=theta.device)
         a = self.history_a + power[..., None, None] * self.lik_a
         b = self.history_b + power[..., None] * self.lik_b
-        prec, lin = self.prior_precision, self.prior_linear
-        if particles:
-            a, b, prec, lin = a.unsqueeze(-3), b.unsqueeze(-2), prec.unsqueeze(-3), \
-                lin.unsqueeze(-2)
-        phi = self.model.features(theta)
-        quad = ((phi.unsqueeze(-2) @ a).squeeze(-2) * phi).sum(-1)
-        prior_quad = ((theta.unsqueeze(-2) @ prec).squeeze(-2) * theta).sum(-1)
-        out = -0.5 * (quad + prior_quad) + (b * phi).sum(-1) + (lin * theta).sum(-1)
+        # Rows `(*b, P, .)` times the run's matrix `(*b, ., .)`: one batched product per run
+        # (a broadcast `(*b, P, 1, D) @ (*b, 1, D, D)` is P tiny products, 10x slower).
+        rows = theta if particles else theta.unsqueeze(-2)
+        phi = self.model.features(rows)
+        lin = self.prior_linear.unsqueeze(-2)
+        quad = ((phi @ a) * phi).sum(-1) + ((rows @ self.prior_precision) * rows).sum(-1)
+        out = -0.5 * quad + (phi * b.unsqueeze(-2)).sum(-1) + (rows * lin).sum(-1)
+        if not particles:
+            out = out.squeeze(-1)
         return out.to(torch.float64)
 
 
 def gauss_newton_map(target: HistoryTarget, start: torch.Tensor, max_steps: int,
-                     tolerance: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+                     tolerance: float = 1e-2) -> tuple[torch.Tensor, torch.Tensor]:
     """The MAP of ``target`` (power 1) by damped Gauss-Newton from ``start`` `(B, d)`, and the
     Gauss-Newton precision there, ``P0^-1 + J^T A J`` `(B, d, d)` (J = d phi / d theta).
 

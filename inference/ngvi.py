@@ -59,7 +59,7 @@ class NGVIOptions(BackendOptions):
             ``expectation="samples"`` ``num_steps`` natural-gradient steps on it (default
             True; False: the one-step updates, each from the last Gaussian).
         history_steps: the cap on those Gauss-Newton steps (default 50; a run stops when its
-            step is below 1e-6 in the precision's metric, usually in 1-3 steps).
+            Newton decrement is below 0.01, a step of 1% of a posterior sd; 5-50 early, 1-3 late).
         seed / generator: the filter's own random stream (``generator`` wins over ``seed``);
             saved in ``state_dict``. ``seed=None`` (the default) is "not set", as for the
             particle filter (:class:`~inference.particle.ParticleOptions`): seed 0 when the
