@@ -321,6 +321,7 @@ def _main(quick: bool, threads: str) -> None:
         ("svi", {}),
         ("ngvi", {"num_steps": 3}),
     ])
+    pf_direct = _pf_direct_late_and_floor(problem_data, pf_runs, particles, rounds)
     loop = {name: _closed_loop_gain_error(name, loop_runs, loop_steps)
             for name in ("kalman", "pf", "svi", "ngvi")}
     print(f"inference backends, {RUNS} runs, float64, {threads}")
@@ -356,12 +357,19 @@ def _main(quick: bool, threads: str) -> None:
           f"{floor['one pass']:.1f}; {resampled} of {RUNS} runs resampled on average, each "
           "part timed alone through torch at the update's shapes, best of rounds): "
           f"{late_ms / floor['total']:.2f}x")
+    direct_ms, direct_floor, evaluations, (first, last) = pf_direct
+    print(f"pf, direct (static: tempered resample-move, the history move), late updates "
+          f"({first}-{last}): {direct_ms:.1f} ms per update; its floor "
+          f"{direct_floor['total']:.1f} ms (the cloud's cost evaluations "
+          f"{direct_floor['evaluations']:.1f} for {evaluations:.1f} per update, random numbers "
+          f"{direct_floor['random numbers']:.1f}; each timed alone through torch at the "
+          f"update's shapes, best of rounds): {direct_ms / direct_floor['total']:.2f}x")
     print(f"\nBCR on the point mass (Robbins-Monro drift), {loop_runs} runs x {loop_steps} "
           "steps, gain error over the summary window:")
     for name, (gain, seconds) in loop.items():
         ratio = gain / loop["kalman"][0]
         print(f"  {name:<7} {gain:8.3f}   ({seconds:.0f} s)   / kalman {ratio:.2f}x")
-    _print_targets(rows, loop, late_ms / floor["total"])
+    _print_targets(rows, loop, late_ms / floor["total"], direct_ms / direct_floor["total"])
     print(f"total {time.perf_counter() - start:.1f} s")
 
 
@@ -400,6 +408,43 @@ def _pf_late_and_floor(drift_data, runs: int, particles: int, rounds: int, late_
     return best_late, best_floor, round(resampled * RUNS / runs), (late_from, len(contexts) - 1)
 
 
+def _pf_direct_late_and_floor(direct_data, runs: int, particles: int, rounds: int):
+    """The PF's late direct-problem updates (the second half; static, so tempered
+    resample-move with the history move) beside their floor
+    (:func:`~bcr_torch.benchmarks.pf_floor.direct_update_floor` at the stages and moves the run
+    had), the best of ``rounds`` kept; times scaled to RUNS runs.
+
+    Returns ``(late ms, floor parts in ms, cloud evaluations per update, (first, last))``.
+    """
+    from bcr_torch.benchmarks.pf_floor import direct_update_floor
+
+    model, prior_mean, prior_cov, (contexts, observations) = direct_data
+    late_from = len(contexts) // 2
+    best_late, best_floor, evaluations = math.inf, None, 0.0
+    for _ in range(rounds):
+        f = inf.make_filter("pf", model, prior_mean, prior_cov, batch_shape=(runs,),
+                            num_particles=particles)
+        elapsed, count, stages, moved = 0.0, 0, 0, 0
+        for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
+            before = f.resample_count.clone()
+            begin = time.perf_counter()
+            f.update(y[:runs], z[:runs])
+            if t >= late_from:
+                elapsed += time.perf_counter() - begin
+                count += 1
+                stages += int(f.last_stages.max())  # each stage evaluates the whole batch
+                moved += int((f.resample_count - before).sum())
+        sweeps = f.move.steps
+        evaluations = (stages + moved / runs * (1 + 2 * sweeps)) / count
+        proposals = moved / runs * 2 * sweeps / count
+        best_late = min(best_late, 1e3 * elapsed / count * RUNS / runs)
+        floor = direct_update_floor(runs, particles, model.n, model.m, evaluations, proposals)
+        floor = {part: ms * RUNS / runs for part, ms in floor.items()}
+        if best_floor is None or floor["total"] < best_floor["total"]:
+            best_floor = floor
+    return best_late, best_floor, evaluations, (late_from, len(contexts) - 1)
+
+
 def _kalman_backend() -> str:
     """Which step the float64 KroneckerObservation Kalman rows above ran."""
     with warnings.catch_warnings():
@@ -409,7 +454,7 @@ def _kalman_backend() -> str:
     return "pure-torch step"
 
 
-def _print_targets(rows, loop, pf_over_floor: float) -> None:
+def _print_targets(rows, loop, pf_over_floor: float, direct_over_floor: float) -> None:
     """The issue's targets beside what this run measured."""
     got = {(problem, name): (ms, error, ratio) for problem, name, ms, _, error, ratio in rows}
     drift_pf = got["point mass, RM drift", "pf"]
@@ -427,6 +472,11 @@ def _print_targets(rows, loop, pf_over_floor: float) -> None:
          loop["pf"][0] <= 1.2 * loop["kalman"][0]),
         ("PF, direct, error vs IS (sd)", f"{got['direct (d=10)', 'pf'][1]:.2f}", "<= 0.5",
          got["direct (d=10)", "pf"][1] <= 0.5),
+        ("PF late update over its floor, direct", f"{direct_over_floor:.2f}x", "<= 2x",
+         direct_over_floor <= 2),
+        ("ngvi, svi, direct, error (sd)", f"{got['direct (d=10)', 'ngvi'][1]:.2f}, "
+         f"{got['direct (d=10)', 'svi'][1]:.2f}", "<= 0.25",
+         max(got["direct (d=10)", "ngvi"][1], got["direct (d=10)", "svi"][1]) <= 0.25),
         ("SVI, point mass, error vs exact (sd), RM drift",
          f"{got['point mass, RM drift', 'svi'][1]:.3f}", "<= 0.1",
          got["point mass, RM drift", "svi"][1] <= 0.1),

@@ -14,7 +14,7 @@ import torch
 
 from bcr_torch.benchmarks.timing import best_time
 
-__all__ = ["late_update_floor"]
+__all__ = ["direct_update_floor", "late_update_floor"]
 
 
 def late_update_floor(runs: int, num: int, d: int, k: int, resampled: int, mh_steps: int,
@@ -82,5 +82,56 @@ def late_update_floor(runs: int, num: int, d: int, k: int, resampled: int, mh_st
         "matrix products": 1e3 * best_time(products_of_the_step),
         "one pass": 1e3 * best_time(lambda: copy.copy_(cloud)),
     }
+    parts["total"] = sum(parts.values())
+    return parts
+
+
+def direct_update_floor(runs: int, num: int, n: int, m: int, cloud_evaluations: float,
+                        proposals: float, seed: int = 0) -> dict[str, float]:
+    """Milliseconds of the irreducible work of a static direct-problem update (tempered
+    resample-move with the history move), at its own shapes.
+
+    Args:
+        runs, num: runs and particles; n, m: state and control sizes (k = n + m, the
+            Q-function's size; d = k(k+1)/2 parameters, D = d + n(n+1)/2 features).
+        cloud_evaluations: the update's evaluations of a whole cloud's likelihood or target
+            (tempering stages plus, for the runs that moved, the move's log densities), in
+            units of one `(runs, num)` cloud.
+        proposals: the move's proposals, in the same units (each needs d normals per
+            particle and a uniform).
+
+    Returns ``{"evaluations", "random numbers", "total"}``. One evaluation's primitives: M =
+    m^T m for every particle (a batched k x k product), M22^-1 M21 (a batched m x m solve)
+    and the Schur complement's product, and the quadratic form of the D features with the
+    run's matrix (one batched product per run); the elementwise passes around them are what
+    the filter spends above the floor.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+    k = n + m
+    d, features = k * (k + 1) // 2, k * (k + 1) // 2 + n * (n + 1) // 2
+    flat = runs * num
+    upper = torch.randn(flat, k, k, generator=gen, dtype=f64).triu_()
+    upper.diagonal(dim1=-2, dim2=-1).abs_().add_(1.0)
+    q = torch.empty(flat, k, k, dtype=f64)
+    phi = torch.randn(runs, num, features, generator=gen, dtype=f64)
+    quad = torch.randn(runs, features, features, generator=gen, dtype=f64)
+    quad_out = torch.empty(runs, num, features, dtype=f64)
+    schur = torch.empty(flat, n, n, dtype=f64)
+    normals = torch.empty(max(1, round(proposals * flat)) * d, dtype=torch.float32)
+    uniforms = torch.empty(max(1, round(proposals * flat)), dtype=f64)
+
+    def one_evaluation():
+        torch.bmm(upper.transpose(-1, -2), upper, out=q)
+        gain = torch.linalg.solve(q[:, n:, n:], q[:, n:, :n])
+        torch.bmm(q[:, :n, n:], gain, out=schur)
+        torch.bmm(phi, quad, out=quad_out)
+
+    def draws():
+        torch.randn(normals.shape, generator=gen, dtype=torch.float32, out=normals)
+        torch.rand(uniforms.shape, generator=gen, dtype=f64, out=uniforms)
+
+    parts = {"evaluations": 1e3 * best_time(one_evaluation) * cloud_evaluations,
+             "random numbers": 1e3 * best_time(draws)}
     parts["total"] = sum(parts.values())
     return parts

@@ -102,6 +102,12 @@ def q_matrix(
     return torch.cat([top, bottom], dim=-2)
 
 
+def _upper_positions(size: int, device) -> torch.Tensor:
+    """Row-major positions of a `(size, size)` matrix's upper triangle, `(size(size+1)/2,)`."""
+    rows, cols = torch.triu_indices(size, size, device=device)
+    return rows * size + cols
+
+
 class DirectCostObservation(FunctionObservation):
     """c_t ~ N(z^T M z - z'^T M z', sigma^2) with M = m^T m from ``transform``.
 
@@ -146,13 +152,15 @@ class DirectCostObservation(FunctionObservation):
     # alone (S is M's Schur complement), but D = k(k+1)/2 + n(n+1)/2 features suffice.
     def features(self, theta: torch.Tensor) -> torch.Tensor:
         """phi(theta) `(*, D)`: M's and S's upper triangles (row-major), D = 13 for n = m = 2."""
-        n = self.n
+        n, k = self.n, self.n + self.m
         q = self.transform.to_matrix(theta)
-        schur = q[..., :n, :n] - q[..., :n, n:] @ torch.linalg.solve(
-            q[..., n:, n:], q[..., n:, :n])
-        rows_k, cols_k = torch.triu_indices(n + self.m, n + self.m)
-        rows_n, cols_n = torch.triu_indices(n, n)
-        return torch.cat([q[..., rows_k, cols_k], schur[..., rows_n, cols_n]], dim=-1)
+        # Contiguous blocks for the batched solve (half its time on strided views), and the
+        # upper triangles by one index_select of the flattened matrices (faster than a gather).
+        gain = torch.linalg.solve(q[..., n:, n:].contiguous(), q[..., n:, :n].contiguous())
+        schur = q[..., :n, :n] - q[..., :n, n:] @ gain
+        upper_k, upper_n = _upper_positions(k, q.device), _upper_positions(n, q.device)
+        return torch.cat([q.flatten(-2).index_select(-1, upper_k),
+                          schur.flatten(-2).index_select(-1, upper_n)], dim=-1)
 
     def feature_jacobian(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """phi `(B, D)` and d phi / d theta `(B, D, d)` in closed form: with m's entry j moved,
