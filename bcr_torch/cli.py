@@ -17,6 +17,7 @@ traceback; Ctrl-C during a run saves a checkpoint and exits with code 130.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import importlib
 import json
@@ -348,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(str(error))
 
     torch.set_num_threads(threads)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _terminate_as_interrupt():
         warnings.simplefilter("always", UserWarning)
         warnings.showwarning = _one_line_warning  # restored when the block ends
         try:
@@ -358,14 +359,47 @@ def main(argv: list[str] | None = None) -> int:
             return 0
 
 
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM handled as Ctrl-C in every command (:class:`~bcr_torch.errors.Terminated`, a
+    KeyboardInterrupt): the step loop checkpoints at the next step, a sweep's driver stops
+    its workers the same way; the previous handler comes back afterwards."""
+    import signal
+    import threading
+
+    from bcr_torch.errors import Terminated
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Print a warning at once, one line, as every other message of the CLI."""
     print(f"bcr: warning: {message}", file=sys.stderr)
 
 
 def _dispatch(args) -> int:
-    from bcr_torch.errors import ExperimentFailed, InputError, Interrupted, OutputError, WorkerDied
+
+    from bcr_torch.errors import (
+        ExperimentFailed,
+        InputError,
+        Interrupted,
+        OutputError,
+        Terminated,
+        WorkerDied,
+    )
     from bcr_torch.inference import InferenceInputError
+    from bcr_torch.inference.errors import KernelUnavailable
 
     try:
         if args.command == "list":
@@ -424,19 +458,20 @@ def _dispatch(args) -> int:
         module.main(quick=args.quick)
         return 0
     except (InputError, InferenceInputError, _UsageError, FileNotFoundError,
-            OutputError) as error:
+            OutputError, KernelUnavailable) as error:
         print(f"bcr: error: {error}", file=sys.stderr)
         return 2
     except Interrupted as stop:
         print(f"bcr: {stop}; run the same command again to resume", file=sys.stderr)
-        return 130
+        return 128 + stop.signum
     except (WorkerDied, ExperimentFailed) as error:
         print(f"bcr: error: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:  # Ctrl-C outside the step loop (set-up, saving, figures)
-        print("bcr: interrupted; every file written is whole, run the same command again to "
+    except KeyboardInterrupt as stop:  # Ctrl-C or SIGTERM outside the step loop
+        what = "stopped by SIGTERM" if isinstance(stop, Terminated) else "interrupted"
+        print(f"bcr: {what}; every file written is whole, run the same command again to "
               "resume", file=sys.stderr)
-        return 130
+        return 143 if isinstance(stop, Terminated) else 130
 
 
 if __name__ == "__main__":

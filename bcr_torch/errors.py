@@ -5,6 +5,8 @@ They subclass builtins so ``except ValueError`` keeps working for users who do n
 
 from __future__ import annotations
 
+import signal
+
 
 class InputError(ValueError):
     """An argument has the wrong shape, value or property; the message names the argument."""
@@ -23,7 +25,17 @@ class OutputError(OSError):
 
 
 class Interrupted(Exception):
-    """Raised after Ctrl-C once the checkpoint is safely written."""
+    """Raised after Ctrl-C (SIGINT) or SIGTERM once the checkpoint is safely written;
+    ``signum`` is the signal (the command line exits with 128 + it: 130 or 143)."""
+
+    def __init__(self, message: str, signum: int = signal.SIGINT):
+        super().__init__(message)
+        self.signum = int(signum)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM where no step loop catches it (set-up, saving, a sweep's driver): handled as a
+    Ctrl-C is, by every ``except KeyboardInterrupt``, and exits with 143 instead of 130."""
 
 
 class WorkerDied(Exception):

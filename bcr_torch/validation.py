@@ -6,6 +6,40 @@ import numpy as np
 import torch
 
 from bcr_torch.errors import InputError
+from bcr_torch.inference import _checks
+from bcr_torch.inference.errors import InferenceInputError
+
+# The dtypes the solves take (Cholesky, eigh and the Riccati kernels have no half precision).
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def int_at_least(value, name: str, low: int) -> int:
+    """``value`` if it is an int (not a bool) >= ``low``: the inference options' check and
+    wording, raising :class:`InputError`."""
+    return _as_input_error(_checks.int_at_least, value, name, low)
+
+
+def number_in(value, name: str, low: float, high: float, **brackets) -> float:
+    """``float(value)`` if it is a real number in the interval from ``low`` to ``high``
+    (``brackets`` as :func:`inference._checks.number_in` takes them; NaN is in none),
+    raising :class:`InputError`."""
+    return _as_input_error(_checks.number_in, value, name, low, high, **brackets)
+
+
+def _as_input_error(check, *args, **kwargs):
+    """``check(*args, **kwargs)`` with its error as this package's root error (one wording
+    for both packages, one ``except InputError`` for the caller)."""
+    try:
+        return check(*args, **kwargs)
+    except InferenceInputError as error:
+        raise InputError(str(error)) from None
+
+
+def check_float_dtype(dtype: torch.dtype, name: str) -> None:
+    """Refuse a dtype other than float32 and float64, naming ``name``."""
+    if dtype not in FLOAT_DTYPES:
+        raise InputError(f"{name}: expected dtype torch.float32 or torch.float64, got {dtype} "
+                         "(the Cholesky and Riccati solves have no half precision)")
 
 
 def as_tensor(value, name: str) -> torch.Tensor:
@@ -64,6 +98,17 @@ def check_all_finite(tensors: dict[str, torch.Tensor | None]) -> None:
         return
     for name, t in present.items():
         check_finite(t, name)
+
+
+def check_step_shapes(x, u, noise, n: int, m: int) -> None:
+    """x `(*batch, n)`, u `(*batch, m)` and noise `(*batch, n)`, or an error naming the first
+    that is not (a torch error would name neither the argument nor the plant's sizes)."""
+    for name, value, size in (("x", x, n), ("u", u, m), ("noise", noise, n)):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+        if value.dim() == 0 or value.shape[-1] != size:
+            raise InputError(f"{name}: expected shape (*batch, {size}) for this plant (n = {n}, "
+                             f"m = {m}), got {tuple(value.shape)}")
 
 
 def broadcast_batch(names_and_tensors: dict[str, torch.Tensor], core_dims: int = 2) -> torch.Size:

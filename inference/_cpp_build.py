@@ -25,6 +25,8 @@ from pathlib import Path
 
 import torch
 
+from .errors import KernelUnavailable
+
 __all__ = ["CHOICES", "CompiledKernel", "build_and_load", "cache_dir", "warn_once"]
 
 
@@ -47,7 +49,8 @@ def cache_dir(source: Path, prefix: str, headers: tuple[Path, ...] = ()) -> Path
     """The build folder of ``source`` for this torch and Python, ``<cache>/<prefix>-...``;
     its hash covers the source and the ``headers`` it includes, the flags, the compiler and
     torch's exact build, so a library built another way is never loaded."""
-    root = os.environ.get("BCR_TORCH_CACHE")
+    # An empty value is "not set" (as for XDG_CACHE_HOME): never the working directory.
+    root = os.environ.get("BCR_TORCH_CACHE") or None
     if root is None:
         xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
         root = os.path.join(xdg, "bcr-torch")
@@ -230,8 +233,9 @@ class CompiledKernel:
         if error is not None:
             if choice == "cpp":
                 asked = f"{self.env_var}=cpp" if kernel is None else "kernel='cpp'"
-                raise RuntimeError(f"{asked} but the {self.label} could not be built: "
-                                   f"{error}") from error
+                first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+                raise KernelUnavailable(f"{asked} but the {self.label} could not be built: "
+                                        f"{first[:300]}; use auto or torch") from None
             first = str(error).strip().splitlines() or [type(error).__name__]
             self._warn_once("build", f"{self.owner}: compiled {self.label} unavailable "
                                      f"({first[0][:200]}); {self.fallback}")

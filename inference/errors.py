@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["InferenceInputError"]
+__all__ = ["InferenceInputError", "KernelUnavailable"]
 
 
 class InferenceInputError(ValueError):
@@ -11,3 +11,8 @@ class InferenceInputError(ValueError):
     The message names the argument, the expected shape or property, and what was received.
     A filter that raises this leaves its state exactly as it was before the call.
     """
+
+
+class KernelUnavailable(RuntimeError):
+    """A compiled kernel was asked for (``BCR_*_BACKEND=cpp`` or ``kernel="cpp"``) and cannot be
+    built or loaded here; the message names the setting and why (one line)."""

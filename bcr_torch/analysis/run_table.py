@@ -124,16 +124,55 @@ def load_runs(folder: str | Path):
                          "folder has one per run folder)")
     columns: dict[str, list] = {}
     for path, extra in sources:
-        with open(path, newline="") as handle:
-            for row in csv.DictReader(handle):
-                for key, value in {**row, **extra}.items():
-                    columns.setdefault(key, []).append(value)
-    table = {key: _typed(key, values) for key, values in columns.items()}
+        check_run_folder(path.parent, "runs.csv")
+        rows = _read_rows(path)
+        for row in rows:
+            for key, value in {**row, **extra}.items():
+                columns.setdefault(key, []).append(value)
+    try:
+        table = {key: _typed(key, values) for key, values in columns.items()}
+    except (TypeError, ValueError) as error:  # _read_rows checked each file; a mixed table
+        raise InputError(f"{folder}: its runs.csv files do not fit together ({error})") \
+            from None
     try:
         import pandas
     except ImportError:
         return table
     return pandas.DataFrame(table)
+
+
+def check_run_folder(folder: Path, needed: str) -> None:
+    """Raise :class:`InputError` naming the file where ``folder``'s result files are not the
+    ones its run wrote (:func:`~bcr_torch.storage.manifest.manifest_problem`): a reader cannot
+    recompute the run, so it refuses the folder rather than return edited numbers."""
+    from bcr_torch.storage.manifest import manifest_problem
+
+    problem = manifest_problem(folder, required=(needed,))
+    if problem:
+        raise InputError(f"{folder} {problem}; run the same `bcr run` (or sweep, suite) again "
+                         "to recompute it")
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The rows of one ``runs.csv``, each checked: a file cut short, binary garbage or a
+    non-number in a number column is an :class:`InputError` naming the file and line."""
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            rows = list(csv.DictReader(handle))
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise InputError(f"{path} is not a readable runs.csv ({type(error).__name__})") \
+            from None
+    for line, row in enumerate(rows, start=2):
+        if None in row or None in row.values():
+            raise InputError(f"{path}, line {line}: expected {len(row) - (None in row)} "
+                             "columns (the file is cut short or malformed)")
+        for key, value in row.items():
+            try:
+                _typed(key, [value])
+            except (TypeError, ValueError):
+                raise InputError(f"{path}, line {line}: column {key!r} expected a number, "
+                                 f"got {value!r}") from None
+    return rows
 
 
 def _typed(key: str, values: list) -> np.ndarray:
@@ -149,13 +188,12 @@ def read_runs_csv(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
     written before the ``excluded`` column existed gets it from the oracle's rows (a run the
     oracle lost cannot be compared), or all zeros without an oracle."""
     table: dict[str, dict[str, list]] = {}
-    with open(path, newline="") as handle:
-        for row in csv.DictReader(handle):
-            entry = table.setdefault(row["controller"], {})
-            for key, value in row.items():
-                if key != "controller":
-                    entry.setdefault(key, []).append(float(value) if value not in ("", None)
-                                                     else math.nan)
+    for row in _read_rows(Path(path)):
+        entry = table.setdefault(row.get("controller", ""), {})
+        for key, value in row.items():
+            if key != "controller":
+                entry.setdefault(key, []).append(float(value) if value not in ("", None)
+                                                 else math.nan)
     runs = {k: {c: np.asarray(v) for c, v in cols.items()} for k, cols in table.items()}
     if runs and not all("excluded" in cols for cols in runs.values()):
         oracle = runs.get("oracle")

@@ -51,6 +51,8 @@ from bcr_torch.validation import (
     check_all_finite,
     check_matrix,
     check_psd,
+    int_at_least,
+    number_in,
 )
 
 
@@ -155,6 +157,7 @@ def solve_dare(
         >>> bool(sol.ok)
         True
     """
+    _check_options(max_iter, newton_iter, tol, residual_tol)
     if X0 is None and K0 is None and not throw:
         fast = _fast_path(A, B, Q, R, kernel, max_iter, newton_iter, tol, residual_tol,
                           validate)
@@ -466,6 +469,21 @@ def solve_dare_trusted(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: tor
 
 
 # --------------------------------------------------------------------------- input checks
+def _check_options(max_iter, newton_iter, tol, residual_tol) -> None:
+    """The iteration budgets and tolerances, or an error naming the one that is wrong: a
+    budget of 0 or a NaN tolerance would otherwise fail every element (or, for
+    ``residual_tol``, pass every one) without saying why."""
+    # The defaults pass one cheap test first: this runs before every (fast-path) solve.
+    if type(max_iter) is not int or max_iter < 1:
+        int_at_least(max_iter, "max_iter", 1)
+    if type(newton_iter) is not int or newton_iter < 0:
+        int_at_least(newton_iter, "newton_iter", 0)
+    if tol is not None:
+        number_in(tol, "tol", 0.0, math.inf)
+    if residual_tol is not None:
+        number_in(residual_tol, "residual_tol", 0.0, math.inf)
+
+
 def _check_inputs(A, B, Q, R, X0, K0):
     """Check types, shapes and dtypes (no tensor ops: cheap) or raise naming the culprit;
     the value checks (finiteness, definiteness) are the backends' own."""
@@ -476,6 +494,9 @@ def _check_inputs(A, B, Q, R, X0, K0):
         raise InputError(f"A must be square, shape (*batch, n, n), got {tuple(A.shape)}")
     check_matrix(B, "B", n, None, ("n", "m"))
     m = B.shape[-1]
+    if n == 0 or m == 0:
+        raise InputError(f"A, B: expected at least one state and one input (n, m >= 1), got "
+                         f"shapes {tuple(A.shape)} and {tuple(B.shape)}")
     check_matrix(Q, "Q", n, n)
     check_matrix(R, "R", m, m)
     tensors = {"A": A, "B": B, "Q": Q, "R": R}

@@ -30,6 +30,7 @@ from bcr_torch.controllers.base import PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
 from bcr_torch.errors import InputError
 from bcr_torch.systems.observation_models import indirect_observation_model, unpack_dynamics
+from bcr_torch.validation import int_at_least, number_in
 
 INFORMATION = "information"  # the annealed temperature (see IndirectController)
 # Doubling steps of the controllers' solves (the compiled closed-loop step passes the same):
@@ -64,8 +65,11 @@ class IndirectController(PosteriorController):
             raise InputError(f"temperature must be a finite number >= 0 or "
                              f"{INFORMATION!r}, got {temperature!r}")
         self.posterior = posterior
-        self.noise_floor = noise_floor
-        self.max_resamples = max_resamples
+        # Checked here: a NaN floor would surface at start as a bad noise_cov, a NaN count as
+        # a TypeError in the first sampled step.
+        self.noise_floor = number_in(noise_floor, "noise_floor", 0.0, math.inf, low_open=False,
+                                     high_open=True)
+        self.max_resamples = int_at_least(max_resamples, "max_resamples", 0)
         self.temperature = temperature if temperature == INFORMATION else float(temperature)
         self.schedule: LazySchedule | None = None  # a lazy controller's (see _renew_lazily)
 

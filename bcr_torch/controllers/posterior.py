@@ -47,11 +47,20 @@ class PosteriorSpec:
     alpha: float = 0.05
     options: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        # Checked here, not where the filter is built: a typo must fail before a run starts.
+        self._check_names()
+
+    def _check_names(self) -> None:
+        for name, value, valid in (("backend", self.backend, BACKENDS),
+                                   ("drift", self.drift, DRIFTS)):
+            if not isinstance(value, str) or value not in valid:  # a list is unhashable
+                raise InputError(f"posterior.{name} must be one of {', '.join(valid)}; "
+                                 f"got {value!r}")
+
     def backend_options(self) -> dict:
         """The options for ``backend``, checked against its constructor's parameters."""
-        if self.backend not in BACKENDS:
-            raise InputError(f"posterior.backend must be one of {', '.join(BACKENDS)}; "
-                             f"got {self.backend!r}")
+        self._check_names()  # fields may have been set after construction
         tables = self.options
         if not (tables and set(tables) <= set(BACKENDS)):
             tables = {self.backend: tables}  # a flat table is the active backend's
@@ -91,6 +100,7 @@ class PosteriorSpec:
         ``generator`` an unset seed stays unset (the backend's default, seed 0). A
         deterministic backend (kalman, ukf) draws nothing.
         """
+        options = self.backend_options()  # checks backend and drift first
         d = model.param_dim
         mean = self.prior_mean_vector(d, dtype)
         cov = torch.diag(self.prior_std_vector(d, dtype).square())
@@ -98,7 +108,6 @@ class PosteriorSpec:
         drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),
                  "random_walk": lambda: RandomWalkDrift(omega),
                  "none": lambda: None}[self.drift]()
-        options = self.backend_options()
         seed = filter_seed(self.backend, generator)
         if seed is not None and options.get("seed") is None:
             options["seed"] = seed

@@ -27,6 +27,7 @@ from bcr_torch.controllers.registry import (
     parse_controller_label,
 )
 from bcr_torch.errors import ConfigError, InputError
+from bcr_torch.running.streams import LARGEST_SEED
 from bcr_torch.systems.plant_types import NONLINEAR, PLANT_TYPES, get_plant_type
 from bcr_torch.systems.tasks import START_KINDS
 
@@ -289,8 +290,8 @@ class ExperimentConfig:
             if isinstance(value, float) and not 0 <= value <= _LARGEST:
                 raise ConfigError(f"{name} must be a finite number >= 0 (meaning {name} * I) or "
                                   f"a matrix, got {value}")
-        if not 0 <= self.seed <= _LARGEST_SEED:
-            raise ConfigError(f"seed must be an integer in [0, {_LARGEST_SEED}] (the random "
+        if not 0 <= self.seed <= LARGEST_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {LARGEST_SEED}] (the random "
                               f"streams add offsets to it), got {self.seed}")
         if self.posterior.alpha > 1:
             raise ConfigError(f"posterior.alpha must be <= 1, got {self.posterior.alpha}")
@@ -372,8 +373,6 @@ class ExperimentConfig:
 # Numeric fields must be below this (their squares and products must stay finite in float64);
 # the bounds that may be infinite (task.reset_bound, task.divergence_bound) are not in _RANGES.
 _LARGEST = 1e100
-# torch seeds are 64-bit; the streams of one experiment seed add offsets below 2^24.
-_LARGEST_SEED = 2**63 - 2**24
 
 # Lower bounds of numeric fields: name -> (bound, whether the bound itself is allowed).
 _RANGES = {
@@ -507,7 +506,12 @@ def from_dict(cls, data: dict, prefix: str = ""):
             kwargs[key] = from_dict(hint, value, f"{prefix}{key}.")
         else:
             kwargs[key] = _check_type(f"{prefix}{key}", value, hint)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except InputError as error:  # a table that checks itself (PosteriorSpec): a config error
+        if isinstance(error, ConfigError):
+            raise
+        raise ConfigError(str(error)) from None
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
@@ -537,7 +541,8 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     elif not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist or is not a file")
     try:
-        text = path.read_text()
+        # TOML is UTF-8; "-sig" drops the byte-order mark some editors write at the start.
+        text = path.read_text(encoding="utf-8-sig")
         data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"malformed TOML in {path}: {error}") from None
@@ -553,6 +558,7 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
 def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
     """An experiment config from its TOML tables as a dict (left unchanged), with ``key=value``
     overrides applied as ``--set`` applies them, validated."""
+    _check_overrides(overrides)
     base = copy.deepcopy(data)
     data = copy.deepcopy(data)
     overridden = set()
@@ -571,7 +577,35 @@ def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
         full = from_dict(ExperimentConfig, base)
         if full.window > 0:
             cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
-    return cfg.validate()
+    cfg.validate()
+    _check_default_cost(cfg, data.get("cost"))
+    return cfg
+
+
+def _check_overrides(overrides) -> None:
+    """A list (or tuple) of ``key=value`` strings; one string would be read a character at a
+    time, and its first character blamed."""
+    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+        raise ConfigError(f"overrides must be a list of \"key=value\" strings, got "
+                          f"{overrides!r}")
+
+
+def _check_default_cost(cfg: ExperimentConfig, written) -> None:
+    """A cost the config leaves out is the point mass's (4x4 Q, 2x2 R): for a plant of other
+    sizes say so, instead of blaming a shape on a key the file never wrote."""
+    if cfg.kind == "swingup" or cfg.cost.random:  # no Q and R matrices are used
+        return
+    defaults = CostConfig()
+    n, m = get_plant_type(cfg.plant.type).dimensions(cfg.plant)
+    for key, size in (("Q", n), ("R", m)):
+        default = len(getattr(defaults, key))
+        if (isinstance(written, dict) and key in written) or default == size:
+            continue
+        where = "the config has no [cost] table" if written is None else f"cost.{key} is not set"
+        raise ConfigError(f"{where}, and the default cost.{key} (the point mass's {default}x"
+                          f"{default} matrix) does not fit this plant ({size}x{size}): give "
+                          f"cost.Q ({n}x{n}) and cost.R ({m}x{m}), as matrices or numbers q "
+                          "(meaning q * I)")
 
 
 def list_experiments() -> list[str]:

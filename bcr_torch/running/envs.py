@@ -15,8 +15,9 @@ import math
 import numpy as np
 import torch
 
-from bcr_torch.errors import InputError
+from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.running.simulate import PLANT_STREAM
+from bcr_torch.running.streams import LARGEST_SEED
 from bcr_torch.systems.tasks import LQTask
 
 try:
@@ -66,6 +67,7 @@ class LQEnv(gymnasium.Env):
         self._generator: torch.Generator | None = None
         self._x_all: torch.Tensor | None = None
         self._t = 0
+        self._ended = False  # terminated or truncated: the next step needs a reset
 
     @property
     def optimal_gain(self) -> np.ndarray:
@@ -79,13 +81,23 @@ class LQEnv(gymnasium.Env):
     def from_config(cls, name_or_path: str, overrides=(), run: int = 0) -> LQEnv:
         """The environment of an experiment config (a name of ``bcr list`` or a .toml path)
         with ``key=value`` overrides as ``--set`` takes them; episodes of the config's steps."""
+        from bcr_torch.controllers.registry import KINDS
         from bcr_torch.running.config import load_config
         from bcr_torch.running.experiment import build_task
 
-        cfg = load_config(name_or_path, list(overrides))
+        cfg = load_config(name_or_path, overrides)
+        if cfg.kind == "swingup":  # its task is a SwingUpTask: no LQ cost, no LQTask
+            kinds = ", ".join(kind for kind in KINDS if kind != "swingup")
+            raise ConfigError(f"{name_or_path!r} is an experiment of kind 'swingup' (episodes "
+                              "from hanging, scored by success): not an LQ task, so not an "
+                              f"LQEnv; LQEnv takes the kinds {kinds}")
         return cls(build_task(cfg), cfg.steps, run)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)
+                                 or not 0 <= seed <= LARGEST_SEED):
+            raise InputError(f"seed: expected None or an int in [0, {LARGEST_SEED}] (the "
+                             f"simulator's seeds), got {seed!r}")
         super().reset(seed=seed)
         if seed is not None:
             # The simulator's stream for this seed: the same starts and noise as its run.
@@ -95,17 +107,17 @@ class LQEnv(gymnasium.Env):
                 int(self.np_random.integers(2**31)) + PLANT_STREAM)
         self._x_all = self.task.initial_states(self._generator)
         self._t = 0
+        self._ended = False
         return self._observation(), {"t": 0, "J_star": self.J_star}
 
     def step(self, action):
         if self._x_all is None:
             raise InputError("call reset() before step()")
+        if self._ended:  # as Gymnasium's order enforcing: an ended episode has no next state
+            raise InputError("the episode has ended (terminated or truncated): call reset() "
+                             "before step()")
         task, gen, r = self.task, self._generator, self.run
-        u = torch.as_tensor(np.asarray(action, dtype=np.float64)).reshape(-1)
-        if u.shape != (task.control_dim,) or not bool(torch.isfinite(u).all()):
-            text = repr(action)
-            raise InputError(f"action must be {task.control_dim} finite numbers, got "
-                             f"{text[:80] + ('...' if len(text) > 80 else '')}")
+        u = self._action(action)
         B = task.num_runs
         U = torch.zeros(B, task.control_dim, dtype=task.dtype)
         U[r] = u
@@ -123,9 +135,25 @@ class LQEnv(gymnasium.Env):
             x_next = torch.where(torch.arange(B)[:, None] == r, task.starts_from(fresh), x_next)
         self._x_all = x_next
         truncated = self._t >= self.max_steps and not terminated
+        self._ended = terminated or truncated
         info = {"cost": cost, "t": self._t, "J_star": self.J_star}
         reward = -cost if math.isfinite(cost) else -math.inf
         return self._observation(), reward, terminated, truncated, info
+
+    def _action(self, action) -> torch.Tensor:
+        """``action`` as the input u `(m,)`, or an error showing what came."""
+        m = self.task.control_dim
+        u = None
+        if not isinstance(action, (str, bytes)):  # numpy would read "1.5" as a number
+            try:
+                u = torch.as_tensor(np.asarray(action, dtype=np.float64)).reshape(-1)
+            except (TypeError, ValueError):  # not numbers, or ragged rows
+                pass
+        if u is None or u.shape != (m,) or not bool(torch.isfinite(u).all()):
+            text = repr(action)
+            raise InputError(f"action must be {m} finite numbers, got "
+                             f"{text[:80] + ('...' if len(text) > 80 else '')}")
+        return u
 
     def _observation(self) -> np.ndarray:
         return self._x_all[self.run].numpy().astype(np.float64, copy=True)

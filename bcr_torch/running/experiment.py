@@ -29,6 +29,7 @@ from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.resources import check_memory
 from bcr_torch.running.simulate import TASK_STREAM, simulate
 from bcr_torch.storage.checkpoint import CheckpointStore
+from bcr_torch.storage.manifest import MANIFEST_NAME, write_manifest
 from bcr_torch.storage.output import (
     FolderLock,
     clean_temporaries,
@@ -294,11 +295,16 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         # it was recorded resumes as any other, its checkpoints hold the generators' states).
         from bcr_torch.running.streams import random_streams
 
+        # The manifest goes first and comes back last: while it is absent the folder's
+        # results are being (re)written and nobody trusts them (bcr_torch/storage/manifest.py).
+        (out / MANIFEST_NAME).unlink(missing_ok=True)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
                                          "versions": versions(), "kernels": kernels,
                                          "random_streams": random_streams(cfg.seed,
                                                                           built.controllers)})
-        return run_all(built, out, quiet, threads)
+        results = run_all(built, out, quiet, threads)
+        write_manifest(out)
+        return results
 
 
 def _run_all(built: BuiltExperiment, out: Path | None, quiet: bool, threads: int | None) -> dict:

@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from bcr_torch.analysis.run_table import check_run_folder
 from bcr_torch.errors import InputError
 from bcr_torch.running.config import ExperimentConfig, config_from_json, from_dict
+from bcr_torch.storage.manifest import MANIFEST_NAME
 from bcr_torch.storage.output import atomic_path
 from bcr_torch.storage.trace import TraceBroken, load_trace
 from bcr_torch.systems.plant_types import get_plant_type
@@ -48,6 +50,10 @@ def plot_folder(folder: str | Path) -> list[Path]:
                         config_from_json(json.loads(config_file.read_text())["config"]))
     except (ValueError, KeyError, TypeError) as error:
         raise InputError(f"{config_file} is not a bcr config.json ({error})") from None
+    if (folder / "results.json").exists() or (folder / MANIFEST_NAME).exists():
+        # A finished run: its files must be the ones it wrote (an unfinished one plots the
+        # traces it has so far, claiming nothing).
+        check_run_folder(folder, "results.json")
     if cfg.kind == "swingup":
         return [_swingup_figure(folder, cfg)]
     traces = {}

@@ -1,36 +1,15 @@
-"""How much memory an experiment will need, checked before it allocates anything.
-
-The estimate is calibrated on measured peaks (``/usr/bin/time -f %M`` of ``bcr run``, float64,
-one thread): the point mass (d = 24) with Kalman/UKF/CE takes about 80 d^2 numbers per run
-(posterior covariance, its temporaries, the per-run Riccati batch), a particle filter about
-11 P d more, each controller's trace 7 numbers per run and step (all are kept until the
-summary, which adds about 4 more), plus about 350 MB for the interpreter, torch
-and Pyro. It is an estimate, within a factor of about 2: it refuses only what clearly cannot
-fit.
+"""How much memory an experiment will need, checked before it allocates anything: the sizes a
+config implies (runs, steps, plant, posterior and controller options) through the one estimate
+of :mod:`bcr_torch.memory`, which has the calibration.
 """
 
 from __future__ import annotations
 
 import warnings
 
-from bcr_torch.errors import InputError
+from bcr_torch.memory import MemoryRefused, available_memory, estimate_bytes, refuse_beyond
 
-__all__ = ["available_memory", "check_memory", "estimate_memory"]
-
-_BASE_BYTES = 350 * 2**20
-_PER_RUN_COV = 80  # numbers per run per d^2 (Gaussian posteriors and their temporaries)
-_PER_RUN_PARTICLE = 11  # numbers per run per P d (particles, weights, proposals)
-_PER_RUN_STEP = 7  # trace records per run and step, per controller
-_SUMMARY_COPIES = 4  # (T, B) temporaries of the summary (excess, cumulative sums, masks)
-# Controllers and backends that hold several models or draws per run at once: per model a
-# sampled (F, G) and its Riccati solve's temporaries (about 20 n^2), per draw a parameter,
-# its prediction and its Jacobian (about (k + 2) d). Not calibrated like the terms above: an
-# upper estimate, so that a size option of millions is refused before it allocates.
-_PER_MODEL_SQUARES = 20
-
-
-class MemoryRefused(InputError):
-    """The experiment clearly needs more memory than the machine has."""
+__all__ = ["MemoryRefused", "available_memory", "check_memory", "estimate_memory"]
 
 
 def estimate_memory(cfg) -> int:
@@ -43,19 +22,24 @@ def estimate_memory(cfg) -> int:
     n, m = get_plant_type(cfg.plant.type).dimensions(cfg.plant)
     d = {"indirect": n * (n + m), "direct": (n + m) * (n + m + 1) // 2}.get(cfg.kind,
                                                                            (n + m) ** 2)
-    # Every controller's trace stays in memory until the summary, which adds a few (T, B)
-    # temporaries of its own.
-    traces = _PER_RUN_STEP * cfg.steps * len(cfg.controllers) + _SUMMARY_COPIES * cfg.steps
-    numbers = _PER_RUN_COV * d * d + traces
-    if cfg.posterior.backend == "pf":
-        numbers += _PER_RUN_PARTICLE * _particles(cfg) * d
-    models = _models(cfg)
-    if models:
-        numbers += models[1] * (d + _PER_MODEL_SQUARES * n * n)
-    draws = _draws(cfg)
-    if draws:
-        numbers += draws[1] * (n + 2) * d
-    return _BASE_BYTES + 8 * cfg.runs * numbers
+    models, draws, rollout = _models(cfg), _draws(cfg), _rollout(cfg)
+    return estimate_bytes(cfg.runs, n, d=d, steps=cfg.steps, controllers=len(cfg.controllers),
+                          particles=_particles(cfg) if cfg.posterior.backend == "pf" else 0,
+                          models=models[1] if models else 0, draws=draws[1] if draws else 0,
+                          rollout_steps=rollout[1] if rollout else 0)
+
+
+def _rollout(cfg) -> tuple[str, int] | None:
+    """The swing-up planner's simulated steps per run at once (candidates x draws x horizon
+    steps), with the options that set them."""
+    if cfg.kind != "swingup":
+        return None
+    draws = int(cfg.mpc.draws) if "bayes-mpc" in cfg.controllers else 1
+    # the horizon in steps, as the planner rounds it (MPPIController.horizon_steps), computed
+    # in floats so that a horizon of 1e300 s is refused, not an OverflowError
+    horizon = max(1.0, float(cfg.mpc.horizon_s) / float(cfg.plant.dt))
+    total = float(cfg.mpc.samples) * draws * horizon
+    return "mpc.samples x mpc.draws x mpc.horizon_s / plant.dt", int(min(total, 2.0**62))
 
 
 def _options(cfg):
@@ -109,22 +93,10 @@ def _sizes(cfg) -> str:
     text = f"runs = {cfg.runs} x steps = {cfg.steps} with n = {n} states and m = {m} inputs"
     if cfg.posterior.backend == "pf":
         text += f" and {_particles(cfg)} particles"
-    for size in (_models(cfg), _draws(cfg)):
+    for size in (_models(cfg), _draws(cfg), _rollout(cfg)):
         if size and size[1] > 1000:  # an option that matters: name it
             text += f" and {size[0]} = {size[1]}"
     return text
-
-
-def available_memory() -> int | None:
-    """Bytes the system can still give (MemAvailable plus free swap), None if unknown."""
-    try:
-        with open("/proc/meminfo") as handle:
-            info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in handle}
-    except (OSError, ValueError, IndexError):
-        return None
-    if "MemAvailable" not in info:
-        return None
-    return info["MemAvailable"] + info.get("SwapFree", 0)
 
 
 def check_memory(cfg) -> int:
@@ -135,11 +107,8 @@ def check_memory(cfg) -> int:
     if have is None:
         return need
     gib = 2**30
-    if need > have:
-        raise MemoryRefused(f"{_sizes(cfg)} needs about {need / gib:.1f} GiB of memory, "
-                            f"{have / gib:.1f} GiB are available; use fewer --runs (or split "
-                            "them over seeds with `bcr sweep`), a smaller plant or smaller "
-                            "size options")
+    refuse_beyond(need, have, _sizes(cfg), "use fewer --runs (or split them over seeds with "
+                   "`bcr sweep`), a smaller plant or smaller size options")
     if need > have / 2:
         warnings.warn(f"{cfg.name}: this run needs about {need / gib:.1f} GiB of the "
                       f"{have / gib:.1f} GiB available", stacklevel=2)

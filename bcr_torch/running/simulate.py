@@ -43,10 +43,12 @@ from bcr_torch.systems.tasks import LQTask
 
 @contextlib.contextmanager
 def _deferred_interrupt():
-    """Turn Ctrl-C into a flag checked between steps, so a checkpoint never holds half a step.
+    """Turn Ctrl-C (SIGINT) and SIGTERM into a flag checked between steps, so a checkpoint
+    never holds half a step.
 
-    Yields a one-element list that becomes ``[True]`` once Ctrl-C was pressed. Outside the main
-    thread (where signals cannot be caught) it yields a flag that never flips.
+    Yields a one-element list that becomes ``[signum]`` once a signal came. A SIGINT that the
+    process inherited as ignored (a shell's background job) stays ignored, as in every other
+    command. Outside the main thread (where signals cannot be caught) the flag never flips.
     """
     flag = [False]
     with flush_denormal():  # subnormal arithmetic is slow; the caller's setting comes back
@@ -59,13 +61,22 @@ def _signals(flag):
         return
 
     def handler(signum, frame):
-        flag[0] = True
+        flag[0] = signum
 
-    previous = signal.signal(signal.SIGINT, handler)
+    watched = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        watched.append(signal.SIGINT)
+    previous = {signum: signal.signal(signum, handler) for signum in watched}
     try:
         yield flag
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, old in previous.items():
+            signal.signal(signum, old)
+
+
+def _interrupted_by(signum: int) -> str:
+    return "interrupted" if signum == signal.SIGINT else \
+        f"stopped by {signal.Signals(signum).name}"
 
 
 def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
@@ -162,8 +173,9 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
             x = torch.where(lost[:, None], 0.0, x)
             if interrupted[0]:  # Ctrl-C while priming: keep what priming taught
                 save(0)
-                raise Interrupted("interrupted after priming" + (
-                    f"; state saved to {checkpoint_path}" if checkpoint_path else ""))
+                raise Interrupted(f"{_interrupted_by(interrupted[0])} after priming" + (
+                    f"; state saved to {checkpoint_path}" if checkpoint_path else ""),
+                    interrupted[0])
         # Whether some run has diverged: until one does (the usual case) the masks below are
         # all True and their ops are skipped; the numbers are the same either way.
         lost_any = bool(trace.diverged.any())
@@ -207,9 +219,9 @@ def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, 
                 progress(1)
             if interrupted[0]:
                 save(t + 1)
-                raise Interrupted(f"interrupted after step {t + 1} of {steps}"
-                                  + (f"; state saved to {checkpoint_path}"
-                                     if checkpoint_path else ""))
+                raise Interrupted(f"{_interrupted_by(interrupted[0])} after step {t + 1} of "
+                                  f"{steps}" + (f"; state saved to {checkpoint_path}"
+                                                if checkpoint_path else ""), interrupted[0])
             if checkpoint_path and (t + 1) % checkpoint_every == 0 and t + 1 < steps:
                 save(t + 1)
     trace.new_models = controller.new_models.clone()

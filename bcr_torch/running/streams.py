@@ -36,6 +36,7 @@ from collections.abc import Mapping
 import torch
 
 __all__ = [
+    "LARGEST_SEED",
     "PLANT_STREAM",
     "PRIMING_STREAM",
     "TASK_STREAM",
@@ -48,6 +49,8 @@ __all__ = [
 # release, so old folders keep their plants, noise and priming data).
 PLANT_STREAM, PRIMING_STREAM = 0, 15485863
 TASK_STREAM = 104729
+# The largest experiment seed: torch seeds are 64-bit and the offsets above are below 2^24.
+LARGEST_SEED = 2**63 - 2**24
 CONTROLLER_ROLE = "controller"  # the role name of a controller's own stream
 
 DERIVATION = (

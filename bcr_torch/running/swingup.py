@@ -234,14 +234,15 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
         if path is not None and path.exists() and loaded is None:
             warnings.warn(f"{path.name} did not read back whole; running {key} again",
                           stacklevel=2)
-        if loaded is not None:
-            results[key], seconds[key] = loaded, None
+        if loaded is not None:  # its simulation time as recorded when it ran, in the file
+            results[key] = loaded
+            seconds[key] = loaded.seconds_per_step * loaded.cost.shape[0]
             continue
         with intra_op_threads(threads), _deferred_interrupt() as stop:
-            begin = time.perf_counter()
             results[key] = simulate_swingup(task, built.controllers[key], cfg.seed,
                                             stop=stop, stream=key)
-            seconds[key] = time.perf_counter() - begin
+        if results[key] is not None:  # the episodes' own loop time, the number a rerun reads
+            seconds[key] = results[key].seconds_per_step * results[key].cost.shape[0]
         if results[key] is None:
             raise Interrupted(f"{cfg.name}: stopped during {key}; the finished controllers' "
                               f"episodes are kept" + (f" in {out}" if out else ""))

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from bcr_torch.errors import OutputError
-from bcr_torch.storage.output import atomic_path
+from bcr_torch.storage.output import TMP_MARK, atomic_path, no_link
 
 __all__ = ["CheckpointStore"]
 
@@ -45,7 +45,7 @@ class CheckpointStore:
     """
 
     def __init__(self, folder: str | Path, step_fields: tuple[str, ...]):
-        self.folder = Path(folder)
+        self.folder = no_link(folder, "checkpoint folder")
         self.step_fields = tuple(step_fields)
         self._saved_until = 0
 
@@ -61,6 +61,7 @@ class CheckpointStore:
             steps: the full per-step records `(T, ...)`; only ``[last save, t)`` is written.
         """
         try:
+            no_link(self.folder, "checkpoint folder")  # a link placed while the run ran
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise OutputError(f"cannot create checkpoint folder {self.folder}: "
@@ -109,10 +110,11 @@ class CheckpointStore:
 
     def clear(self) -> None:
         """Remove the checkpoint's files and folder (after the run's trace is saved)."""
-        if not self.folder.is_dir():
+        if no_link(self.folder, "checkpoint folder") and not self.folder.is_dir():
             return
         for path in self.folder.iterdir():  # only our own files; anything else stays
-            if _STATE.match(path.name) or _CHUNK.match(path.name) or path.name.startswith(".tmp-"):
+            ours = _STATE.match(path.name) or _CHUNK.match(path.name)
+            if ours or path.name.startswith(TMP_MARK):
                 with contextlib.suppress(OSError):
                     path.unlink()
         with contextlib.suppress(OSError):

@@ -26,7 +26,12 @@ __all__ = ["FolderBusy", "FolderLock", "atomic_path", "clean_temporaries", "make
            "write_bytes", "write_json", "write_text"]
 
 LOCK_NAME = ".bcr.lock"
-_TMP_MARK = ".tmp-"  # temporary files are ".tmp-<pid>-<name>"; leftovers are removed on start
+# Temporary files are ".bcr-tmp-<pid>-<name>": a prefix of the library's own, so the clean-up
+# of a killed writer's leftovers never takes a user's ".tmp-notes" with it.
+TMP_MARK = ".bcr-tmp-"
+# What marks a folder as the library's: its lock file (kept for good once made) or, for one
+# written before the lock existed, a run's or a sweep's own files.
+_OURS = (LOCK_NAME, "bcr-manifest.json", "sweep.json")
 
 
 class FolderBusy(InputError):
@@ -34,11 +39,20 @@ class FolderBusy(InputError):
 
 
 def make_folder(folder: str | Path) -> Path:
-    """Create ``folder`` (and parents) or raise :class:`OutputError` in one line."""
+    """Create ``folder`` (and parents) or raise :class:`OutputError` in one line. An existing
+    ``folder`` must be empty or the library's own (:func:`is_bcr_folder`): a run writes,
+    renames and removes files there, never among someone else's (``--out /``, a home
+    folder). Neither it nor any folder above it up to an existing one may be a link."""
     folder = Path(folder)
     try:
+        if folder.is_symlink():
+            raise OutputError(f"--out {str(folder)!r} is a symbolic link; give the folder it "
+                              "points to, or another one")
         if folder.exists() and not folder.is_dir():
             raise OutputError(f"--out {str(folder)!r} is a file, not a folder")
+        if folder.is_dir() and not is_bcr_folder(folder) and any(folder.iterdir()):
+            raise OutputError(f"--out {str(folder)!r} holds files that are not a bcr run's; "
+                              "give an empty or new folder (or one a bcr command wrote)")
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise OutputError(f"cannot create --out folder {str(folder)!r}: "
@@ -46,6 +60,24 @@ def make_folder(folder: str | Path) -> Path:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"--out folder {str(folder)!r} is not writable")
     return folder
+
+
+def is_bcr_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` is one a bcr command wrote (its lock file, a run's manifest or a
+    sweep's plan is there)."""
+    return any(os.path.lexists(Path(folder) / name) for name in _OURS)
+
+
+def no_link(path: str | Path, what: str) -> Path:
+    """``path`` itself, after checking that it is not a symbolic link (lstat: the link, not
+    its target); :class:`OutputError` naming ``what`` otherwise. For the folders a run
+    creates under its ``--out`` (checkpoints, cells): one placed there as a link would have
+    the run write into, and delete files of, the place it points to."""
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputError(f"{what} {str(path)!r} is a symbolic link, not a folder of this run; "
+                          "remove the link and run the same command again")
+    return path
 
 
 class FolderLock:
@@ -116,7 +148,7 @@ def atomic_path(path: str | Path):
     (full disk, permissions) becomes an :class:`OutputError` naming the file.
     """
     path = Path(path)
-    tmp = path.with_name(f"{_TMP_MARK}{os.getpid()}-{path.name}")
+    tmp = path.with_name(f"{TMP_MARK}{os.getpid()}-{path.name}")
     try:
         if tmp.is_symlink():  # writing through it would write outside the folder
             tmp.unlink()
@@ -170,6 +202,6 @@ def write_json(path: str | Path, data, strict: bool = True) -> None:
 
 def clean_temporaries(folder: str | Path) -> None:
     """Remove temporary files a killed writer left (call while holding the folder's lock)."""
-    for leftover in Path(folder).glob(f"{_TMP_MARK}*"):
+    for leftover in Path(folder).glob(f"{TMP_MARK}*"):
         with contextlib.suppress(OSError):
             leftover.unlink()

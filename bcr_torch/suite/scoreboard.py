@@ -20,6 +20,7 @@ import numpy as np
 
 from bcr_torch.analysis.run_table import pool_runs, run_scores
 from bcr_torch.analysis.scoring import STATISTICS, best_baseline, mean_ci, paired_ratio
+from bcr_torch.storage.manifest import manifest_problem
 from bcr_torch.storage.output import write_text
 
 __all__ = ["COLUMNS", "build_scoreboard", "write_scoreboard"]
@@ -48,6 +49,8 @@ def _pooled_runs(out: Path, cells: list[dict]):
         folder = Path(out) / "cells" / cell["id"]
         if not ((folder / "runs.csv").is_file() and (folder / "results.json").is_file()):
             continue
+        if manifest_problem(folder, required=("runs.csv", "results.json")):
+            continue  # the driver recomputes such a cell before it scores (sweep/driver.py)
         paths.append(folder / "runs.csv")
         results = json.loads((folder / "results.json").read_text())
         reference = results.get("reference") or {}

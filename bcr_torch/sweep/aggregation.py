@@ -25,6 +25,7 @@ import numpy as np
 
 from bcr_torch.analysis.run_table import pool_runs, run_scores
 from bcr_torch.analysis.scoring import compare
+from bcr_torch.storage.manifest import manifest_problem
 from bcr_torch.storage.output import finite_or_none, write_text
 
 __all__ = ["METRICS", "aggregate", "cell_results_problem", "cell_rows", "seed_stats"]
@@ -85,7 +86,7 @@ def cell_rows(out: Path, cells: list[dict]) -> list[dict]:
     rows = []
     for cell in cells:
         path = Path(out) / "cells" / cell["id"] / "results.json"
-        if not path.exists() or cell_results_problem(path, []):
+        if not path.exists() or cell_results_problem(path, []) or manifest_problem(path.parent):
             continue  # not finished (a bad file is rerun by the driver)
         results = json.loads(path.read_text())
         for key, entry in results["controllers"].items():

@@ -15,6 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bcr_torch.storage.output import TMP_MARK
+
 __all__ = ["CellOutcome", "CellTask", "execute", "read_tree", "run_cell", "write_tree"]
 
 DONE, FAILED, INTERRUPTED = "done", "failed", "interrupted"
@@ -121,7 +123,7 @@ def _threads(threads: int):
 # Files that belong to whoever holds the folder at the moment, not to the cell's results.
 # Lock files and the temporary files of atomic writes (bcr_torch.storage.output) never travel.
 _TRANSIENT = (".tmp", ".lock")
-_TRANSIENT_PREFIX = ".tmp-"
+_TRANSIENT_PREFIX = TMP_MARK
 
 
 def read_tree(folder: Path) -> dict[str, bytes]:

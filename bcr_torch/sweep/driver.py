@@ -17,7 +17,8 @@ from pathlib import Path
 from bcr_torch.errors import Interrupted
 from bcr_torch.running.config import config_from_json
 from bcr_torch.running.progress import progress_bar
-from bcr_torch.storage.output import FolderLock, make_folder, write_text
+from bcr_torch.storage.manifest import manifest_problem
+from bcr_torch.storage.output import FolderLock, make_folder, no_link, write_text
 from bcr_torch.sweep.aggregation import aggregate, cell_results_problem
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
 from bcr_torch.sweep.engines import LocalEngine, drive
@@ -76,8 +77,9 @@ def run_sweep(plan: SweepPlan, out: str | Path, engine=None, retries: int = 1,
 def _run_sweep(plan, out: Path, engine, retries: int, quiet: bool, runner) -> SweepReport:
     report = SweepReport()
     todo = []
+    no_link(out / "cells", "the sweep's cells folder")
     for cell in plan.cells:
-        folder = out / "cells" / cell.id
+        folder = no_link(out / "cells" / cell.id, "cell folder")
         if _finished(folder, cell.config):
             report.skipped.append(cell.id)
         else:
@@ -112,11 +114,12 @@ def _run_sweep(plan, out: Path, engine, retries: int, quiet: bool, runner) -> Sw
             bar.update(1)
             bar.set_postfix(failed=len(report.failed), refresh=False)
 
-    interrupted = False
+    interrupted, ending = False, None
     try:
         if todo:
             with engine:
-                interrupted = drive(engine, deque(todo), runner, settle) == "interrupted"
+                ending = drive(engine, deque(todo), runner, settle)
+                interrupted = ending in ("interrupted", "terminated")
     finally:
         if bar is not None:
             bar.close()
@@ -126,8 +129,12 @@ def _run_sweep(plan, out: Path, engine, retries: int, quiet: bool, runner) -> Sw
     report.summary = aggregate(out, plan_dict, report.failed)
     if interrupted:
         done = len(report.skipped) + len(report.ran)
-        raise Interrupted(f"sweep interrupted with {done} of {len(plan.cells)} cells finished "
-                          f"(sweep.csv and summary.json cover those)")
+        import signal
+
+        what = "stopped by SIGTERM" if ending == "terminated" else "interrupted"
+        raise Interrupted(f"sweep {what} with {done} of {len(plan.cells)} cells finished "
+                          f"(sweep.csv and summary.json cover those)",
+                          signal.SIGTERM if ending == "terminated" else signal.SIGINT)
     return report
 
 
@@ -147,12 +154,29 @@ def _finished(folder: Path, config: dict) -> bool:
                          "it; use another --out or delete that cell folder")
     if not (same and (folder / "results.json").exists()):
         return False
-    problem = cell_results_problem(folder / "results.json", config.get("controllers", []))
+    problem = (cell_results_problem(folder / "results.json", config.get("controllers", []))
+               or manifest_problem(folder, required=("config.json", "results.json")))
     if problem:  # rerun: its traces and checkpoints are reused, its results rewritten
+        if "changed" in problem or "lacks" in problem:
+            # A result file is not what the run wrote: nothing derived from the folder's
+            # files is reused, the traces included (each verifies itself only against
+            # damage, not against an edit).
+            _forget_results(folder)
         warnings.warn(f"{folder / 'results.json'} {problem}; the cell is run again",
                       stacklevel=3)
         return False
     return True
+
+
+def _forget_results(folder: Path) -> None:
+    """Delete a cell's result files (its own, listed by name; never anything else) so that
+    the cell is recomputed from its config; the driver holds the sweep's lock and the cell is
+    not running."""
+    from bcr_torch.storage.manifest import MANIFEST_NAME, result_files
+
+    for name in [*result_files(folder), MANIFEST_NAME]:
+        if name != "config.json":
+            (folder / name).unlink(missing_ok=True)
 
 
 def _progress(total: int, initial: int, quiet: bool):

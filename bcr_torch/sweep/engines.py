@@ -74,8 +74,9 @@ def drive(engine, pending, runner, settle) -> str | None:
     stopping are settled with ``pending`` None.
 
     Returns:
-        ``"interrupted"`` after Ctrl-C, ``"stopped"`` after ``settle`` asked, None once every
-        task has ended.
+        ``"interrupted"`` after Ctrl-C, ``"terminated"`` after SIGTERM (the command line's
+        :class:`~bcr_torch.errors.Terminated`), ``"stopped"`` after ``settle`` asked, None once
+        every task has ended.
     """
     running, ending = 0, None
     try:
@@ -88,8 +89,10 @@ def drive(engine, pending, runner, settle) -> str | None:
             if settle(task, outcome, pending):
                 ending = "stopped"
                 break
-    except KeyboardInterrupt:
-        ending = "interrupted"
+    except KeyboardInterrupt as stop:
+        from bcr_torch.errors import Terminated
+
+        ending = "terminated" if isinstance(stop, Terminated) else "interrupted"
     if ending is not None:
         for task, outcome in engine.interrupt():
             settle(task, outcome, None)

@@ -19,6 +19,7 @@ import torch
 from torch.func import jacrev, vmap
 
 from bcr_torch.errors import InputError
+from bcr_torch.validation import check_step_shapes
 
 GRAVITY = 9.81
 
@@ -64,6 +65,9 @@ class NonlinearPlant:
         return (torch.linalg.cholesky(self.noise_cov) @ z[..., None])[..., 0]
 
     def step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        if x.shape[-1:] != (self.state_dim,) or u.shape[-1:] != (self.control_dim,):
+            # the dynamics read u[..., 0]: a wrong u would be taken silently
+            check_step_shapes(x, u, noise, self.state_dim, self.control_dim)
         return self.dynamics(x, self.clip(u), self.theta) + noise
 
     def linearization(self, theta: torch.Tensor | None = None):

@@ -19,8 +19,10 @@ from bcr_torch.validation import (
     as_tensor,
     broadcast_batch,
     check_finite,
+    check_float_dtype,
     check_matrix,
     check_psd,
+    check_step_shapes,
 )
 
 
@@ -37,6 +39,15 @@ def zero_order_hold(A, B, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
     n, m = B.shape
     F, G, *_ = scipy.signal.cont2discrete((A, B, np.eye(n), np.zeros((n, m))), dt, method="zoh")
     return torch.from_numpy(np.ascontiguousarray(F)), torch.from_numpy(np.ascontiguousarray(G))
+
+
+def _check_sizes(F: torch.Tensor, G: torch.Tensor, names: tuple[str, str] = ("F", "G")) -> None:
+    """At least one state and one input: an empty F or G makes no control problem (its
+    Riccati equation and posterior have nothing to solve)."""
+    for name, size, what, shape in ((names[0], F.shape[-1], "state (n >= 1)", F.shape),
+                                    (names[1], G.shape[-1], "input (m >= 1)", G.shape)):
+        if size == 0:
+            raise InputError(f"{name}: expected at least one {what}, got shape {tuple(shape)}")
 
 
 @runtime_checkable
@@ -92,14 +103,16 @@ class LinearGaussianPlant:
         if self.F.shape[-2] != n:
             raise InputError(f"F must be square, shape (*batch, n, n), got {tuple(self.F.shape)}")
         check_matrix(self.G, "G", n, None, ("n", "m"))
+        _check_sizes(self.F, self.G)
         check_matrix(self.noise_cov, "noise_cov", n, n)
         broadcast_batch({"F": self.F, "G": self.G, "noise_cov": self.noise_cov})
-        for name in ("F", "G", "noise_cov"):
-            check_finite(getattr(self, name), name)
-        check_psd(self.noise_cov, "noise_cov", strict=False)
         if len({self.F.dtype, self.G.dtype, self.noise_cov.dtype}) > 1:
             raise InputError("F, G and noise_cov must share one dtype, got "
                              f"{self.F.dtype}, {self.G.dtype}, {self.noise_cov.dtype}")
+        check_float_dtype(self.F.dtype, "F, G and noise_cov")  # before check_psd's Cholesky
+        for name in ("F", "G", "noise_cov"):
+            check_finite(getattr(self, name), name)
+        check_psd(self.noise_cov, "noise_cov", strict=False)
 
     @classmethod
     def from_statespace(cls, sys, noise_cov, dt: float | None = None) -> LinearGaussianPlant:
@@ -117,6 +130,7 @@ class LinearGaussianPlant:
                 raise InputError(f"sys must be a control.StateSpace (with A, B and dt), got "
                                  f"{type(sys).__name__}")
         A, B = as_tensor(np.asarray(sys.A), "sys.A"), as_tensor(np.asarray(sys.B), "sys.B")
+        _check_sizes(A, B, ("sys.A", "sys.B"))  # before the discretisation, naming sys
         if sys.dt is None or sys.dt == 0:  # python-control: 0 continuous, None unspecified
             if dt is None:
                 raise InputError("sys is continuous-time (sys.dt = 0): pass dt, the sampling "
@@ -190,10 +204,12 @@ class LinearGaussianPlant:
         """``F x + G u + noise``: all `(*batch, .)`; noise comes from :meth:`sample_noise`."""
         if (self.F.dim() == 2 and self.G.dim() == 2 and x.dim() == 2 and x.shape == noise.shape
                 and u.dim() == 2 and u.shape[0] == x.shape[0]
+                and x.shape[1] == self.F.shape[1] and u.shape[1] == self.G.shape[1]
                 and x.dtype == u.dtype == noise.dtype == self.F.dtype == self.G.dtype):
             # One plant for every run, one batch (the simulator's call, every step): two fused
             # multiply-adds instead of eight ops. Other shapes and dtypes broadcast below.
             return torch.addmm(torch.addmm(noise, x, self.F.mT), u, self.G.mT)
+        check_step_shapes(x, u, noise, self.state_dim, self.control_dim)
         return self.mean_next(x, u) + noise
 
 

@@ -14,8 +14,9 @@ import torch
 
 from bcr_torch.control.riccati import DareSolution, solve_dare
 from bcr_torch.errors import InputError
+from bcr_torch.memory import check_task_memory
 from bcr_torch.systems.plants import LinearGaussianPlant, Plant
-from bcr_torch.validation import as_tensor, check_matrix
+from bcr_torch.validation import as_tensor, check_float_dtype, check_matrix
 
 START_KINDS = ("periphery", "sphere", "zero", "fixed")
 NO_RESETS = 2**62  # trial_length 0: longer than any run, so no trial ever ends
@@ -28,7 +29,9 @@ class LQTask:
     Attributes:
         plant: the true plant, batch `(B,)` or shared.
         Q: `(n, n)` or `(B, n, n)` state cost; R: `(m, m)` or `(B, m, m)` input cost.
-        num_runs: B, the number of independent runs.
+        num_runs: B, the number of independent runs; a batch whose plants and Riccati solves
+            cannot fit in the available memory is refused (``MemoryRefused``, the estimate of
+            :mod:`bcr_torch.running.resources` that the command line uses).
         trial_length: steps per trial; the state is reset to a fresh start after each trial.
             0, as in a config, means one episode without resets.
         start: how trials start: ``"periphery"`` (planar point mass: positions on a circle of
@@ -83,6 +86,7 @@ class LQTask:
                 raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
         if self.trial_length == 0:  # one episode: a trial longer than any run
             self.trial_length = NO_RESETS
+        self._check_plant()
         n, m = self.plant.state_dim, self.plant.control_dim
         for name, size in (("Q", n), ("R", m)):
             value = getattr(self, name)
@@ -123,6 +127,15 @@ class LQTask:
         if not isinstance(self.prime_reset, bool):
             raise InputError(f"prime_reset must be True or False, got {self.prime_reset!r}")
         self._check_switch()
+
+    def _check_plant(self) -> None:
+        """A plant (what the simulator calls), of a dtype the solves take, and a batch of
+        runs that fits in memory (the CLI's estimate: refused before anything is allocated)."""
+        if not isinstance(self.plant, Plant):
+            raise InputError(f"plant: expected a plant (a LinearGaussianPlant, a NonlinearPlant "
+                             f"or another Plant), got {type(self.plant).__name__}")
+        check_float_dtype(self.plant.dtype, "plant")
+        check_task_memory(self.num_runs, self.plant.state_dim, self.plant.control_dim)
 
     def _check_switch(self) -> None:
         step, after = self.switch_step, self.switch_plant

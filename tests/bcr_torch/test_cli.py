@@ -76,7 +76,18 @@ def test_plot_without_results_is_a_clean_error(tmp_path, capsys):
     assert "no config.json" in capsys.readouterr().err
 
 
-def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
+def _takes_ctrl_c():
+    """SIGINT's default action in the child, as under a terminal (a test run started as a
+    background job passes SIGINT on ignored, which bcr then respects)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize("how,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path, how, code):
+    """Ctrl-C and SIGTERM alike: a checkpoint at the next step, one line, 128 + the signal,
+    and the same command resumes to the numbers of an uninterrupted run."""
     import signal
     import subprocess
     import sys
@@ -90,14 +101,16 @@ def test_ctrl_c_saves_and_the_same_command_resumes_exactly(tmp_path):
     subprocess.run([sys.executable, *common, "--out", str(ref_dir)], check=True,
                    capture_output=True)
     proc = subprocess.Popen([sys.executable, *common, "--out", str(run_dir)],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_takes_ctrl_c)
     deadline = time.time() + 60
     while not (run_dir / "checkpoint_bcr").exists() and time.time() < deadline:
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, how))
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "run the same command again to resume" in err
+    assert proc.returncode == code, err
+    assert "run the same command again to resume" in err and len(err.splitlines()) == 1
+    assert (how == "SIGTERM") == ("stopped by SIGTERM" in err)
+    assert any((run_dir / "checkpoint_bcr").glob("state_*.pt"))  # saved at that moment
     subprocess.run([sys.executable, *common, "--out", str(run_dir)], check=True,
                    capture_output=True)
     ref = json.loads((ref_dir / "results.json").read_text())["controllers"]
@@ -252,3 +265,39 @@ def test_a_ray_address_without_a_cluster_is_one_line(address, tmp_path, capsys):
                                    "--out", str(tmp_path / "s"), "--quiet"])
     assert f"--address {address}:" in err
     assert time.perf_counter() - start < 60  # not ray.init's minutes of waiting
+
+
+def test_an_inherited_ignored_sigint_stays_ignored_and_sigterm_is_caught():
+    """A shell's background job inherits SIGINT ignored: the step loop keeps it so (as the
+    suite's driver always did), while SIGTERM still stops it at a step boundary."""
+    import signal
+
+    from bcr_torch.running.simulate import _deferred_interrupt
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _deferred_interrupt() as flag:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGTERM)
+            assert flag[0] == signal.SIGTERM
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_an_unusable_kernel_cache_with_cpp_asked_is_one_line(tmp_path):
+    """BCR_RICCATI_BACKEND=cpp where the kernel cannot be built (the cache is not a folder
+    that can exist): one line naming the setting, exit 2, no chained traceback."""
+    import os
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "a file"
+    blocker.write_text("")
+    env = {**os.environ, "BCR_RICCATI_BACKEND": "cpp", "BCR_TORCH_CACHE": str(blocker / "x")}
+    done = subprocess.run([sys.executable, "-m", "bcr_torch.cli", "run", "random-plants",
+                           "--runs", "2", "--steps", "5", "--quiet"], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith("bcr: error: BCR_RICCATI_BACKEND=cpp but the Riccati kernel")
+    assert "Traceback" not in done.stderr and len(done.stderr.splitlines()) == 1

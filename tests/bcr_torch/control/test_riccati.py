@@ -699,3 +699,32 @@ def test_bad_shapes_and_non_tensors_raise_the_general_paths_errors(backend):
                                rtol=1e-9, atol=1e-10)
     with pytest.raises(InputError, match="R"):
         solve_dare(A, B, Q, torch.eye(2, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("option, value, match", [
+    ("max_iter", 0, r"max_iter: expected an int >= 1, got 0"),
+    ("max_iter", -1, r"max_iter: expected an int >= 1, got -1"),
+    ("max_iter", 2.5, r"max_iter: expected an int >= 1, got 2.5"),
+    ("newton_iter", -1, r"newton_iter: expected an int >= 0, got -1"),
+    ("tol", float("nan"), r"tol: expected a positive number, got nan"),
+    ("tol", -1.0, r"tol: expected a positive number, got -1.0"),
+    ("residual_tol", float("nan"), r"residual_tol: expected a positive number, got nan"),
+    ("residual_tol", 0.0, r"residual_tol: expected a positive number, got 0.0"),
+])
+def test_bad_budgets_and_tolerances_name_the_option(backend, option, value, match):
+    """They used to come back as ok=False for every element (max_iter, tol) or, for a NaN
+    residual_tol, as ok=True with the residual check off."""
+    A, B, Q, R = random_systems((3,), 3, 1, seed=4)
+    assert bool(solve_dare(A, B, Q, R).ok.all())  # the kernel (when chosen) is loaded
+    with pytest.raises(InputError, match=match):
+        solve_dare(A, B, Q, R, **{option: value})
+
+
+def test_a_system_without_states_or_inputs_is_refused(backend):
+    solve_dare(*random_systems((), 2, 1, seed=4))  # the fast path is warm
+    eye = torch.eye(1, dtype=F64)
+    with pytest.raises(InputError, match=r"A, B: expected at least one state and one input"):
+        solve_dare(torch.zeros(0, 0, dtype=F64), torch.zeros(0, 1, dtype=F64),
+                   torch.zeros(0, 0, dtype=F64), eye)
+    with pytest.raises(InputError, match=r"A, B: expected at least one state and one input"):
+        solve_dare(eye, torch.zeros(1, 0, dtype=F64), eye, torch.zeros(0, 0, dtype=F64))

@@ -97,3 +97,35 @@ def test_direct_bcr_learns_the_q_function_gain():
     # Seeded, 6 runs x 400 steps (8 trials): measured 0.44 -> 0.35 (0.80x) on seed 0's
     # controller stream; 0.70-0.85x on seeds 0-7 but for seed 6 (1.96x).
     assert last < 0.9 * first
+
+
+def test_posterior_spec_names_a_bad_drift_or_backend_at_construction():
+    """Not at simulate time, where the drift used to be a KeyError."""
+    import pytest
+
+    from bcr_torch.errors import InputError
+
+    with pytest.raises(InputError, match="posterior.drift must be one of robbins_monro.*'bogus'"):
+        PosteriorSpec(drift="bogus")
+    with pytest.raises(InputError, match="posterior.backend must be one of kalman.*'bogus'"):
+        PosteriorSpec(backend="bogus")
+    with pytest.raises(InputError, match="posterior.drift must be one of"):
+        PosteriorSpec(drift=["none"])
+
+
+def test_bcr_names_a_bad_max_resamples_or_noise_floor_at_construction():
+    """A NaN or negative noise floor used to be blamed on noise_cov at start; a NaN, negative
+    or string max_resamples was accepted."""
+    import pytest
+
+    from bcr_torch.errors import InputError
+
+    for bad in (float("nan"), -1, "x", 1.5, True):
+        with pytest.raises(InputError, match=f"max_resamples: expected an int >= 0, got "
+                                             f"{bad!r}"):
+            BayesianControlRule(PosteriorSpec(), max_resamples=bad)
+    for bad in (float("nan"), -1, float("inf"), "x"):
+        with pytest.raises(InputError, match=r"noise_floor: expected a number in \[0, inf\)"):
+            BayesianControlRule(PosteriorSpec(), noise_floor=bad)
+    controller = BayesianControlRule(PosteriorSpec(), noise_floor=0, max_resamples=0)
+    assert controller.noise_floor == 0.0 and controller.max_resamples == 0

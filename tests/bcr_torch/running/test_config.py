@@ -86,6 +86,40 @@ def test_malformed_toml(tmp_path):
         load_config(str(bad))
 
 
+def test_a_byte_order_mark_at_the_start_is_accepted(tmp_path):
+    """Some editors write one; TOML is UTF-8 and the mark is not part of the text."""
+    path = tmp_path / "bom.toml"
+    path.write_bytes("\ufeffruns = 3\n".encode())
+    assert load_config(str(path)).runs == 3
+
+
+def test_overrides_must_be_a_list_of_key_value_strings():
+    """One string used to be read a character at a time ("--set expects key=value, got 'r'")."""
+    for bad in ("runs=3", "t", [3]):
+        with pytest.raises(ConfigError, match='overrides must be a list of "key=value" strings'):
+            load_config("pointmass", bad)
+    assert load_config("pointmass", ("runs=3",)).runs == 3
+
+
+_LINEAR_2X1 = ('[plant]\ntype = "linear"\nF = [[1.0, 0.1], [0.0, 1.0]]\nG = [[0.0], [0.1]]\n'
+               'noise_std = 0.1\n')
+
+
+@pytest.mark.parametrize("cost, match", [
+    ("", r"the config has no \[cost\] table, and the default cost.Q .* 4x4 .* \(2x2\)"),
+    ("[cost]\nR = [[1.0]]\n", r"cost.Q is not set, and the default cost.Q"),
+    ("[cost]\nQ = 1.0\n", r"cost.R is not set, and the default cost.R .* 2x2 .* \(1x1\)"),
+])
+def test_a_cost_the_config_leaves_out_is_named_as_missing(tmp_path, cost, match):
+    """Not "cost.Q ... got shape (4, 4)", a key the file never wrote, at build time."""
+    path = tmp_path / "mine.toml"
+    path.write_text(_LINEAR_2X1 + cost)
+    with pytest.raises(ConfigError, match=match):
+        load_config(str(path))
+    path.write_text(_LINEAR_2X1 + "[cost]\nQ = 1.0\nR = [[1.0]]\n")
+    assert load_config(str(path)).cost.Q == 1.0
+
+
 def test_backend_options_are_per_backend_and_checked():
     cfg = load_config("direct-massless", ['posterior.backend="pf"'])
     assert cfg.posterior.backend_options() == {"num_particles": 1000}

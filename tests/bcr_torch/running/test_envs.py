@@ -85,3 +85,39 @@ def test_the_docs_example_runs(capsys):
                                                                            "steps=50")
     exec(compile(code, "docs/benchmarks.md", "exec"), {})
     assert "over 50 steps" in capsys.readouterr().out
+
+
+def test_seeds_and_actions_outside_what_the_env_takes_are_named():
+    env = LQEnv.from_config("laplacian", OVER)
+    for seed in (2**64, -1, 1.5, True):
+        with pytest.raises(InputError, match=r"seed: expected None or an int in \[0, "):
+            env.reset(seed=seed)
+    env.reset(seed=0)
+    for action in ("go", "1.5", [[0.0, 1.0], [2.0]], None):
+        with pytest.raises(InputError, match="action must be 3 finite numbers"):
+            env.step(action)
+
+
+def test_a_step_after_the_episode_ended_asks_for_a_reset():
+    """As Gymnasium's order enforcing does; the env used to step on past ``truncated``."""
+    env = LQEnv.from_config("laplacian", OVER)
+    env.reset(seed=0)
+    truncated = False
+    for _ in range(env.max_steps):
+        *_, terminated, truncated, _ = env.step(np.zeros(3))
+    assert truncated and not terminated
+    with pytest.raises(InputError, match=r"episode has ended .* call reset\(\)"):
+        env.step(np.zeros(3))
+    env.reset(seed=0)
+    env.step(np.zeros(3))  # a fresh episode steps again
+
+
+def test_a_swingup_experiment_is_named_as_not_an_lq_env():
+    """Not the shipped config's cost.Q (it has none: swing-up scores success)."""
+    from bcr_torch.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="'pendulum-swingup' is an experiment of kind "
+                                          "'swingup'.*not an LQEnv"):
+        LQEnv.from_config("pendulum-swingup")
+    with pytest.raises(ConfigError, match='overrides must be a list of "key=value" strings'):
+        LQEnv.from_config("laplacian", overrides="t")

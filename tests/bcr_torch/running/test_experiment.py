@@ -149,3 +149,16 @@ def test_build_experiment_refuses_a_run_that_cannot_fit_before_allocating():
     cfg = load_config("random-plants", ["plant.state_dim=30000", "runs=100"])
     with pytest.raises(MemoryRefused, match="n = 30000 states"):
         build_experiment(cfg)
+
+
+@pytest.mark.parametrize("horizon", ["1e5", "1e9"])
+def test_a_swingup_horizon_that_cannot_fit_is_refused_before_the_planner_allocates(horizon):
+    """The planner's rollouts count: mpc.horizon_s = 1e9 used to ask pytorch-mppi for 320 GB
+    and 1e5 grew past 6.5 GB; both are refused naming the horizon, before anything is built."""
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import build_experiment
+    from bcr_torch.running.resources import MemoryRefused
+
+    cfg = load_config("cartpole-swingup", [f"mpc.horizon_s={horizon}"])
+    with pytest.raises(MemoryRefused, match="mpc.horizon_s"):
+        build_experiment(cfg)

@@ -180,9 +180,12 @@ def test_bcr_run_writes_each_controllers_episodes_and_a_rerun_loads_them(tmp_pat
                and entry["cost_reference"] == "oracle" for entry in first.values())
     assert (out / "swingup_angles.png").exists()
     assert main(["run", "pendulum-swingup", *TINY, "--out", str(out)]) == 0
-    again, res = _results(out)
+    again, resumed = _results(out)
     assert again == first
-    assert all(seconds is None for seconds in res["wall_seconds_by_controller"].values())
+    # each controller's simulation time survives the resume (it was null for every one)
+    seconds = res["wall_seconds_by_controller"]
+    assert all(s is not None and s > 0 for s in seconds.values())
+    assert resumed["wall_seconds_by_controller"] == pytest.approx(seconds, rel=1e-12)
 
 
 def test_a_damaged_episodes_file_is_run_again_to_the_same_numbers(tmp_path, capsys):

@@ -103,8 +103,9 @@ def test_two_runs_into_one_folder_the_second_is_refused(tmp_path):
 def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_path, capsys):
     out = tmp_path / "r"
     out.mkdir()
+    (out / ".bcr.lock").write_text("")  # a folder a bcr run wrote, for another config
     write_json(out / "config.json", {"config": {"seed": 99}})
-    before = sorted(p.name for p in out.iterdir())
+    before = sorted(p.name for p in out.iterdir() if p.name != ".bcr.lock")
     assert main([*TINY, "--out", str(out)]) == 2
     assert "different (or unknown) config" in capsys.readouterr().err
     # Nothing but the (released, empty) lock file: no config, checkpoint or trace written.

@@ -68,3 +68,19 @@ def test_nonlinear_ce_acts_on_the_posterior_median_as_documented():
     torch.testing.assert_close(theta, draws.median(0).values, rtol=0.02, atol=0)
     assert bool((theta < draws.mean(0)).all())
     assert "median" in CONTROLLERS["nonlinear"].lookup("ce").description
+
+
+def test_step_names_an_input_of_the_wrong_shape():
+    """The dynamics read u[..., 0]: a wrong u used to be taken silently."""
+    import pytest
+
+    from bcr_torch.errors import InputError
+    from bcr_torch.systems.nonlinear import log_normal_plant
+
+    plant = log_normal_plant(pendulum_dynamics(0.05), (1.0, 1.0, 0.1), ("m", "l", "b"), 2, 3,
+                             torch.Generator().manual_seed(0), 5.0, 0.01, 0.3)
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    with pytest.raises(InputError, match=r"u: expected shape \(\*batch, 1\) for this plant "
+                                         r"\(n = 2, m = 1\), got \(3, 2\)"):
+        plant.step(x, torch.zeros(3, 2, dtype=torch.float64), x)
+    assert plant.step(x, torch.zeros(3, 1, dtype=torch.float64), x).shape == (3, 2)

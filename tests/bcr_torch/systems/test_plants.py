@@ -1,5 +1,7 @@
 """Plants: shapes, the paper's constructors, frozen noise, singular noise, bad input."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -162,3 +164,73 @@ def test_trial_length_zero_is_one_episode_as_in_a_config():
     assert task.trial_length > 10**15
     with pytest.raises(InputError, match="trial_length must be an integer >= 0"):
         LQTask(plant, [[1.0]], [[1.0]], num_runs=2, trial_length=-1)
+
+
+def test_a_plant_without_states_or_inputs_is_refused():
+    eye = torch.eye(2, dtype=torch.float64)
+    empty = torch.zeros(0, 0, dtype=torch.float64)
+    with pytest.raises(InputError, match=r"F: expected at least one state \(n >= 1\)"):
+        LinearGaussianPlant(empty, torch.zeros(0, 1, dtype=torch.float64), empty)
+    with pytest.raises(InputError, match=r"G: expected at least one input \(m >= 1\), got "
+                                         r"shape \(2, 0\)"):
+        LinearGaussianPlant(eye, torch.zeros(2, 0, dtype=torch.float64), eye)
+
+
+def test_a_statespace_without_inputs_is_refused_naming_sys_b():
+    control = pytest.importorskip("control")
+    sys = control.ss(np.eye(2), np.zeros((2, 0)), np.eye(2), np.zeros((2, 0)), True)
+    with pytest.raises(InputError, match=r"sys.B: expected at least one input"):
+        LinearGaussianPlant.from_statespace(sys, np.eye(2))
+
+
+def test_half_precision_is_refused_before_the_cholesky():
+    """float16 used to end in cholesky's NotImplementedError."""
+    for dtype in (torch.float16, torch.bfloat16):
+        eye = torch.eye(2, dtype=dtype)
+        with pytest.raises(InputError, match=f"F, G and noise_cov: expected dtype torch.float32 "
+                                             f"or torch.float64, got {dtype}"):
+            LinearGaussianPlant(eye, eye, eye)
+    eye = torch.eye(2, dtype=torch.float32)
+    assert LinearGaussianPlant(eye, eye, eye).dtype == torch.float32
+
+
+def test_step_names_an_argument_of_the_wrong_shape():
+    plant, gen = point_mass(), torch.Generator().manual_seed(0)
+    x, noise = torch.zeros(3, 4, dtype=torch.float64), plant.sample_noise((3,), gen)
+    for u in (torch.zeros(3, 3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)):
+        with pytest.raises(InputError, match=r"u: expected shape \(\*batch, 2\) for this plant "
+                                             r"\(n = 4, m = 2\), got " + re.escape(
+                                                 str(tuple(u.shape)))):
+            plant.step(x, u, noise)
+    with pytest.raises(InputError, match=r"x: expected shape \(\*batch, 4\)"):
+        plant.step(x[:, :3], torch.zeros(3, 2, dtype=torch.float64), noise)
+    assert plant.step(x, torch.zeros(3, 2, dtype=torch.float64), noise).shape == (3, 4)
+
+
+def test_a_task_refuses_what_is_not_a_plant_or_not_float():
+    from bcr_torch.systems.nonlinear import log_normal_plant, pendulum_dynamics
+    from bcr_torch.systems.tasks import LQTask
+
+    with pytest.raises(InputError, match="plant: expected a plant .* got str"):
+        LQTask("plant", np.eye(4), np.eye(2), num_runs=2)
+    half = log_normal_plant(pendulum_dynamics(0.05), (1.0, 1.0, 0.1), ("m", "l", "b"), 2, 2,
+                            torch.Generator().manual_seed(0), 5.0, 0.01, 0.3, torch.float16)
+    with pytest.raises(InputError, match="plant: expected dtype torch.float32 or torch.float64"):
+        LQTask(half, np.eye(2), np.eye(1), num_runs=2)
+
+
+def test_a_task_too_large_for_memory_is_refused_by_the_clis_estimate(monkeypatch):
+    """num_runs = 10^9 used to allocate 32 GB at simulate time, 10^30 to be a TypeError."""
+    from bcr_torch import memory as resources
+    from bcr_torch.systems.tasks import LQTask
+
+    monkeypatch.setattr(resources, "available_memory", lambda: 16 * 2**30)
+    eye4, eye2 = np.eye(4), np.eye(2)
+    for runs in (10**9, 10**30):
+        with pytest.raises(resources.MemoryRefused, match=rf"num_runs = {runs} runs with n = 4 "
+                                                          r"states .* GiB are available"):
+            LQTask(point_mass(), eye4, eye2, num_runs=runs)
+    # The task's share of the CLI's estimate: one model and its Riccati solve per run.
+    need = resources.estimate_bytes(10**6, 4, models=1)
+    assert resources.check_task_memory(10**6, 4, 2) == need < 16 * 2**30
+    LQTask(point_mass(), eye4, eye2, num_runs=10**6)  # refused only where it cannot fit
