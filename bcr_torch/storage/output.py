@@ -54,6 +54,8 @@ def make_folder(folder: str | Path) -> Path:
             raise OutputError(f"--out {str(folder)!r} holds files that are not a bcr run's; "
                               "give an empty or new folder (or one a bcr command wrote)")
         folder.mkdir(parents=True, exist_ok=True)
+    except OutputError:  # already one line naming the folder (an OSError itself)
+        raise
     except OSError as error:
         raise OutputError(f"cannot create --out folder {str(folder)!r}: "
                           f"{error.strerror or error}") from None
