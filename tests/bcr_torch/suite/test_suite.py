@@ -247,12 +247,28 @@ def test_an_unknown_suite_names_the_shipped_ones(tmp_path, capsys):
 
 
 def test_regime_overrides_are_valid_for_every_system():
-    """Each regime either applies (its overrides load) or says why not."""
-    for system in ("laplacian", "point-mass", "random", "uav"):
-        info = system_info(system)
-        for regime in REGIMES.values():
-            over = regime.overrides(info, 1000)
-            assert isinstance(over, (list, str)) and over
+    """Each regime either applies to a system, and then its cell's config loads and validates
+    with its overrides (plan_suite builds every cell's config), or says why not in words."""
+    from bcr_torch.suite.plan import SuiteSpec, plan_suite
+    from bcr_torch.systems.catalogue import SYSTEMS
+
+    spec = SuiteSpec("all", "every system x every regime", "laplacian", list(SYSTEMS),
+                     list(REGIMES), ["ce", "bcr", "oracle"], [0], runs=2, steps=20)
+    plan, skipped = plan_suite(spec)  # raises naming the cell whose config does not validate
+    applied = {dict(c.settings)["regime"] for c in plan.cells}
+    for row in skipped:
+        assert isinstance(row["reason"], str) and row["reason"]
+    pairs = {(dict(c.settings)["system"], dict(c.settings)["regime"]) for c in plan.cells}
+    assert len(pairs) + len(skipped) == len(SYSTEMS) * len(REGIMES)
+    assert applied == set(REGIMES)  # every regime applies to some system
+    for cell in plan.cells:  # and its overrides reached the validated config
+        info = system_info(dict(cell.settings)["system"])
+        over = REGIMES[dict(cell.settings)["regime"]].overrides(info, 20)
+        for item in over:
+            key, _, _ = item.partition("=")
+            section, _, field = key.partition(".")
+            assert section in cell.config and (not field or field in cell.config[section]), \
+                (cell.id, key)
     assert math.isfinite(PIN_STD) and PIN_STD > 0
 
 
