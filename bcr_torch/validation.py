@@ -6,33 +6,12 @@ import numpy as np
 import torch
 
 from bcr_torch.errors import InputError
-from bcr_torch.inference import _checks
-from bcr_torch.inference.errors import InferenceInputError
+
+# The one home of these checks and their wording; their error is an InputError.
+from bcr_torch.inference._checks import int_at_least, number_in  # noqa: F401 - re-exported
 
 # The dtypes the solves take (Cholesky, eigh and the Riccati kernels have no half precision).
 FLOAT_DTYPES = (torch.float32, torch.float64)
-
-
-def int_at_least(value, name: str, low: int) -> int:
-    """``value`` if it is an int (not a bool) >= ``low``: the inference options' check and
-    wording, raising :class:`InputError`."""
-    return _as_input_error(_checks.int_at_least, value, name, low)
-
-
-def number_in(value, name: str, low: float, high: float, **brackets) -> float:
-    """``float(value)`` if it is a real number in the interval from ``low`` to ``high``
-    (``brackets`` as :func:`inference._checks.number_in` takes them; NaN is in none),
-    raising :class:`InputError`."""
-    return _as_input_error(_checks.number_in, value, name, low, high, **brackets)
-
-
-def _as_input_error(check, *args, **kwargs):
-    """``check(*args, **kwargs)`` with its error as this package's root error (one wording
-    for both packages, one ``except InputError`` for the caller)."""
-    try:
-        return check(*args, **kwargs)
-    except InferenceInputError as error:
-        raise InputError(str(error)) from None
 
 
 def check_float_dtype(dtype: torch.dtype, name: str) -> None:

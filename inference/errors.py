@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+# The project's one root of bad-input errors (a ValueError): ``except InputError`` catches the
+# backends' errors too. bcr_torch.errors is a leaf module (it imports nothing of the project).
+from bcr_torch.errors import InputError
+
 __all__ = ["InferenceInputError", "KernelUnavailable"]
 
 
-class InferenceInputError(ValueError):
+class InferenceInputError(InputError):
     """Bad input to a filter, model, drift or transform.
 
     The message names the argument, the expected shape or property, and what was received.
