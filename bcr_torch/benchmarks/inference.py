@@ -388,16 +388,8 @@ def _pf_late_and_floor(drift_data, runs: int, particles: int, rounds: int, late_
     for _ in range(rounds):
         f = inf.make_filter("pf", model, prior_mean, prior_cov, drift=_robbins_monro(),
                             batch_shape=(runs,), num_particles=particles)
-        elapsed, count, moved = 0.0, 0, 0
-        for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
-            before = f.resample_count.clone()
-            begin = time.perf_counter()
-            f.update(y[:runs], z[:runs])
-            if t >= late_from:
-                elapsed += time.perf_counter() - begin
-                count += 1
-                # Runs that resampled (a tempered run may resample at several stages: once).
-                moved += int((f.resample_count > before).sum())
+        elapsed, count, _, moved, _ = _time_late_updates(f, contexts, observations, runs,
+                                                         late_from)
         resampled = round(moved / count)
         best_late = min(best_late, 1e3 * elapsed / count * RUNS / runs)
         d, k = prior_mean.shape[-1], observations[0].shape[-1]
@@ -406,6 +398,25 @@ def _pf_late_and_floor(drift_data, runs: int, particles: int, rounds: int, late_
         if best_floor is None or floor["total"] < best_floor["total"]:
             best_floor = floor
     return best_late, best_floor, round(resampled * RUNS / runs), (late_from, len(contexts) - 1)
+
+
+def _time_late_updates(f, contexts, observations, runs: int, late_from: int):
+    """Replay the data through ``f`` (its first ``runs`` runs), timing the updates from
+    ``late_from``: ``(seconds, updates, tempering stages (the slowest run's, each stage a pass
+    over the whole batch), runs that resampled (once each per update), resampling events)``
+    summed over those updates."""
+    elapsed, count, stages, runs_moved, events = 0.0, 0, 0, 0, 0
+    for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
+        before = f.resample_count.clone()
+        begin = time.perf_counter()
+        f.update(y[:runs], z[:runs])
+        if t >= late_from:
+            elapsed += time.perf_counter() - begin
+            count += 1
+            stages += int(f.last_stages.max())
+            runs_moved += int((f.resample_count > before).sum())
+            events += int((f.resample_count - before).sum())
+    return elapsed, count, stages, runs_moved, events
 
 
 def _pf_direct_late_and_floor(direct_data, runs: int, particles: int, rounds: int):
@@ -424,16 +435,8 @@ def _pf_direct_late_and_floor(direct_data, runs: int, particles: int, rounds: in
     for _ in range(rounds):
         f = inf.make_filter("pf", model, prior_mean, prior_cov, batch_shape=(runs,),
                             num_particles=particles)
-        elapsed, count, stages, moved = 0.0, 0, 0, 0
-        for t, (z, y) in enumerate(zip(contexts, observations, strict=True)):
-            before = f.resample_count.clone()
-            begin = time.perf_counter()
-            f.update(y[:runs], z[:runs])
-            if t >= late_from:
-                elapsed += time.perf_counter() - begin
-                count += 1
-                stages += int(f.last_stages.max())  # each stage evaluates the whole batch
-                moved += int((f.resample_count - before).sum())
+        elapsed, count, stages, _, moved = _time_late_updates(f, contexts, observations, runs,
+                                                              late_from)
         sweeps = f.move.steps
         evaluations = (stages + moved / runs * (1 + 2 * sweeps)) / count
         proposals = moved / runs * 2 * sweeps / count
