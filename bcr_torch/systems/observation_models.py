@@ -102,6 +102,14 @@ def q_matrix(
     return torch.cat([top, bottom], dim=-2)
 
 
+def _solve_or_nan(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a^-1 b, NaN for an element whose a is numerically singular (a far-out draw whose M22
+    underflowed): that particle or run gets no weight, the others are untouched, as in
+    :func:`gain_from_q_matrix`."""
+    solution, info = torch.linalg.solve_ex(a, b)
+    return torch.where((info != 0)[..., None, None], torch.nan, solution)
+
+
 def _upper_positions(size: int, device) -> torch.Tensor:
     """Row-major positions of a `(size, size)` matrix's upper triangle, `(size(size+1)/2,)`."""
     rows, cols = torch.triu_indices(size, size, device=device)
@@ -156,7 +164,7 @@ class DirectCostObservation(FunctionObservation):
         q = self.transform.to_matrix(theta)
         # Contiguous blocks for the batched solve (half its time on strided views), and the
         # upper triangles by one index_select of the flattened matrices (faster than a gather).
-        gain = torch.linalg.solve(q[..., n:, n:].contiguous(), q[..., n:, :n].contiguous())
+        gain = _solve_or_nan(q[..., n:, n:].contiguous(), q[..., n:, :n].contiguous())
         schur = q[..., :n, :n] - q[..., :n, n:] @ gain
         upper_k, upper_n = _upper_positions(k, q.device), _upper_positions(n, q.device)
         return torch.cat([q.flatten(-2).index_select(-1, upper_k),
@@ -178,7 +186,7 @@ class DirectCostObservation(FunctionObservation):
         picked = factor[..., rows, :] * slope.unsqueeze(-1)  # (B, d, k): m's row r_j, scaled
         onehot = torch.eye(k, dtype=theta.dtype, device=theta.device)[cols]  # (d, k)
         d_q = onehot[:, :, None] * picked[..., None, :] + picked[..., :, None] * onehot[:, None, :]
-        gain = torch.linalg.solve(q[..., n:, n:], q[..., n:, :n])  # (B, m, n)
+        gain = _solve_or_nan(q[..., n:, n:], q[..., n:, :n])  # (B, m, n)
         gain_j, gain_t = gain.unsqueeze(-3), gain.mT.unsqueeze(-3)
         d_schur = (d_q[..., :n, :n] - d_q[..., :n, n:] @ gain_j - gain_t @ d_q[..., n:, :n]
                    + gain_t @ d_q[..., n:, n:] @ gain_j)

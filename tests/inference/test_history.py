@@ -213,3 +213,17 @@ def test_history_backends_keep_the_protocol(name, batch):
         copy.update(cost[..., t, :], context[..., t, :])
     assert torch.equal(f.mean, copy.mean) and bool(f.ok.all())
     assert torch.isfinite(f.mean).all()
+
+
+def test_a_particle_whose_m22_is_singular_gets_nan_features_not_an_error():
+    """A far-out particle (its m's lower diagonal underflows, so M22 is singular) must not
+    stop the filter: its features and log density are NaN (no weight), the others finite."""
+    model = direct_cost_observation_model(N, M, SIGMA)
+    theta = torch.zeros(3, 10, dtype=torch.float64)
+    diag = torch.tensor([0, 4, 7, 9])  # the diagonal's positions in the upper triangle
+    theta[1, diag[2:]] = -800.0  # exp(-800) = 0: m22 = 0, M22 = m12^T m12 of rank <= n
+    theta[1, 5:7] = 0.0
+    phi = model.features(theta)
+    assert torch.isnan(phi[1]).any() and torch.isfinite(phi[[0, 2]]).all()
+    _, jac = model.feature_jacobian(theta)
+    assert torch.isfinite(jac[[0, 2]]).all()
