@@ -76,7 +76,9 @@ def check_task_memory(runs: int, n: int, m: int) -> int:
     """Refuse (:class:`MemoryRefused`) a task of ``runs`` runs whose plants and per-run
     Riccati solves (its reference gain) alone need more memory than is available: the task
     an API call builds, before it allocates anything. Returns the estimate."""
-    need = estimate_bytes(runs, n, models=1)
+    # Without the interpreter's own base: a running process has it already, outside what
+    # available_memory() reports as free.
+    need = estimate_bytes(runs, n, models=1) - _BASE_BYTES
     have = available_memory()
     if have is not None:
         refuse_beyond(need, have, f"num_runs = {runs} runs with n = {n} states and m = {m} "

@@ -767,6 +767,12 @@ def _make_move(move, exact: bool, mh_steps: int, discount: float, history: bool 
                 f"move: {move!r} needs a model with quadratic_log_likelihood (e.g. "
                 "LinearObservation); use LiuWest for this model"
             )
+        # A move's target is a GaussianTarget (quadratic likelihood) or, for a static
+        # parameter of a feature model, a HistoryTarget: only HistoryMH takes the latter.
+        if move.needs_target and history != isinstance(move, HistoryMH):
+            wanted = "HistoryMH ('history-mh')" if history else "ExactGaussianMH ('exact-mh')"
+            raise InferenceInputError(
+                f"move: {move!r} does not take this model's target; use {wanted} or LiuWest")
         return move
     aliases = {"mh": "exact-mh"}  # the name of earlier versions
     name = aliases.get(move, move)

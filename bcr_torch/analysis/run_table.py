@@ -123,8 +123,18 @@ def load_runs(folder: str | Path):
         raise InputError(f"{folder} holds no runs.csv (a finished bcr run, sweep or suite "
                          "folder has one per run folder)")
     columns: dict[str, list] = {}
+    single = not (folder / "sweep.json").is_file()
     for path, extra in sources:
-        check_run_folder(path.parent, "runs.csv")
+        if single:
+            check_run_folder(path.parent, "runs.csv")
+        else:  # a sweep's cell being rerun (or one whose files changed) is left out, as the
+            # sweep's own aggregate leaves it out; the rerun puts it back
+            from bcr_torch.storage.manifest import manifest_problem
+
+            problem = manifest_problem(path.parent, required=("runs.csv",))
+            if problem:
+                warnings.warn(f"{path.parent} {problem}; its runs are left out", stacklevel=2)
+                continue
         rows = _read_rows(path)
         for row in rows:
             for key, value in {**row, **extra}.items():

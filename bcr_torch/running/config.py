@@ -558,7 +558,7 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
 def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
     """An experiment config from its TOML tables as a dict (left unchanged), with ``key=value``
     overrides applied as ``--set`` applies them, validated."""
-    _check_overrides(overrides)
+    overrides = _check_overrides(overrides)  # a list: an iterator is read once, here
     base = copy.deepcopy(data)
     data = copy.deepcopy(data)
     overridden = set()
@@ -582,12 +582,17 @@ def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
     return cfg
 
 
-def _check_overrides(overrides) -> None:
-    """A list (or tuple) of ``key=value`` strings; one string would be read a character at a
-    time, and its first character blamed."""
-    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+def _check_overrides(overrides) -> list[str]:
+    """The overrides as a list of ``key=value`` strings; one string would be read a character
+    at a time, and its first character blamed."""
+    if isinstance(overrides, (str, bytes)):
         raise ConfigError(f"overrides must be a list of \"key=value\" strings, got "
                           f"{overrides!r}")
+    overrides = list(overrides)
+    if not all(isinstance(o, str) for o in overrides):
+        raise ConfigError(f"overrides must be a list of \"key=value\" strings, got "
+                          f"{overrides!r}")
+    return overrides
 
 
 def _check_default_cost(cfg: ExperimentConfig, written) -> None:

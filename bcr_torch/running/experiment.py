@@ -29,7 +29,12 @@ from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.resources import check_memory
 from bcr_torch.running.simulate import TASK_STREAM, simulate
 from bcr_torch.storage.checkpoint import CheckpointStore
-from bcr_torch.storage.manifest import MANIFEST_NAME, write_manifest
+from bcr_torch.storage.manifest import (
+    MANIFEST_NAME,
+    forget_results,
+    manifest_changed,
+    write_manifest,
+)
 from bcr_torch.storage.output import (
     FolderLock,
     clean_temporaries,
@@ -297,6 +302,12 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
 
         # The manifest goes first and comes back last: while it is absent the folder's
         # results are being (re)written and nobody trusts them (bcr_torch/storage/manifest.py).
+        # A folder whose files changed since their run wrote them is recomputed whole: its
+        # traces are not reused (a trace edited with numpy still passes its own CRCs).
+        changed = manifest_changed(out)
+        if changed:
+            warnings.warn(f"{out} {changed}; recomputing it from its config", stacklevel=2)
+            forget_results(out)
         (out / MANIFEST_NAME).unlink(missing_ok=True)
         write_json(out / "config.json", {"config": config_to_json(cfg.to_dict()),
                                          "versions": versions(), "kernels": kernels,

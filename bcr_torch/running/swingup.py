@@ -245,7 +245,7 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
             seconds[key] = results[key].seconds_per_step * results[key].cost.shape[0]
         if results[key] is None:
             raise Interrupted(f"{cfg.name}: stopped during {key}; the finished controllers' "
-                              f"episodes are kept" + (f" in {out}" if out else ""))
+                              f"episodes are kept" + (f" in {out}" if out else ""), stop[0])
         if path is not None:
             _save_episodes(path, results[key])
         if not quiet:

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from bcr_torch.errors import OutputError
-from bcr_torch.storage.output import TMP_MARK, atomic_path, no_link
+from bcr_torch.storage.output import atomic_path, is_temporary, no_link
 
 __all__ = ["CheckpointStore"]
 
@@ -114,7 +114,7 @@ class CheckpointStore:
             return
         for path in self.folder.iterdir():  # only our own files; anything else stays
             ours = _STATE.match(path.name) or _CHUNK.match(path.name)
-            if ours or path.name.startswith(TMP_MARK):
+            if ours or is_temporary(path.name):
                 with contextlib.suppress(OSError):
                     path.unlink()
         with contextlib.suppress(OSError):

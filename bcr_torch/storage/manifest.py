@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 from bcr_torch.storage.output import write_json
 
-__all__ = ["MANIFEST_NAME", "manifest_problem", "result_files", "write_manifest"]
+__all__ = ["MANIFEST_NAME", "forget_results", "manifest_changed", "manifest_problem",
+           "result_files", "write_manifest"]
 
 MANIFEST_NAME = "bcr-manifest.json"
 _FORMAT = 1
@@ -26,7 +28,8 @@ _FORMAT = 1
 def result_files(folder: Path) -> list[str]:
     """The names of ``folder``'s files that carry its results, in a fixed order."""
     names = [n for n in ("config.json", "results.json", "runs.csv") if (folder / n).is_file()]
-    return names + sorted(p.name for p in folder.glob("trace_*.npz") if p.is_file())
+    return names + sorted(p.name for pattern in ("trace_*.npz", "episodes_*.npz")
+                          for p in folder.glob(pattern) if p.is_file())
 
 
 def _digest(path: Path) -> str:
@@ -43,6 +46,26 @@ def write_manifest(folder: str | Path) -> None:
     files = {name: {"bytes": (folder / name).stat().st_size, "sha256": _digest(folder / name)}
              for name in result_files(folder)}
     write_json(folder / MANIFEST_NAME, {"format": _FORMAT, "files": files})
+
+
+def manifest_changed(folder: str | Path) -> str | None:
+    """The problem where ``folder`` has a manifest and a result file no longer matches it (or
+    the manifest itself is unreadable), else None: the case in which nothing of the folder
+    may be reused, its traces included (they verify themselves against damage only)."""
+    folder = Path(folder)
+    if not os.path.lexists(folder / MANIFEST_NAME):
+        return None
+    return manifest_problem(folder)
+
+
+def forget_results(folder: str | Path) -> None:
+    """Delete ``folder``'s result files that its manifest cannot vouch for (the ones
+    :func:`result_files` names, the manifest, never anything else; ``config.json`` stays), so
+    that its run is recomputed from its config. The caller holds the folder's lock."""
+    folder = Path(folder)
+    for name in [*result_files(folder), MANIFEST_NAME]:
+        if name != "config.json":
+            (folder / name).unlink(missing_ok=True)
 
 
 def manifest_problem(folder: str | Path, required: tuple[str, ...] = ()) -> str | None:

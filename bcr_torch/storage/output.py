@@ -17,18 +17,23 @@ import fcntl
 import json
 import math
 import os
+import re
 import socket
 from pathlib import Path
 
 from bcr_torch.errors import InputError, OutputError
 
-__all__ = ["FolderBusy", "FolderLock", "atomic_path", "clean_temporaries", "make_folder",
-           "write_bytes", "write_json", "write_text"]
+__all__ = ["FolderBusy", "FolderLock", "TMP_MARK", "atomic_path", "clean_temporaries",
+           "is_bcr_folder", "is_temporary", "make_folder", "no_link", "write_bytes",
+           "write_json", "write_text"]
 
 LOCK_NAME = ".bcr.lock"
 # Temporary files are ".bcr-tmp-<pid>-<name>": a prefix of the library's own, so the clean-up
 # of a killed writer's leftovers never takes a user's ".tmp-notes" with it.
 TMP_MARK = ".bcr-tmp-"
+# Earlier versions wrote ".tmp-<pid>-<name>": still recognised (pid digits and a dash), so a
+# folder they left is cleaned as before, while a user's ".tmp-notes" is not.
+_LEGACY_TMP = re.compile(r"\.tmp-\d+-")
 # What marks a folder as the library's: its lock file (kept for good once made) or, for one
 # written before the lock existed, a run's or a sweep's own files.
 _OURS = (LOCK_NAME, "bcr-manifest.json", "sweep.json")
@@ -202,8 +207,14 @@ def write_json(path: str | Path, data, strict: bool = True) -> None:
     write_text(path, json.dumps(data, indent=2, allow_nan=not strict))
 
 
+def is_temporary(name: str) -> bool:
+    """Whether a file name is one of the library's temporaries (this version's or earlier)."""
+    return name.startswith(TMP_MARK) or _LEGACY_TMP.match(name) is not None
+
+
 def clean_temporaries(folder: str | Path) -> None:
     """Remove temporary files a killed writer left (call while holding the folder's lock)."""
-    for leftover in Path(folder).glob(f"{TMP_MARK}*"):
-        with contextlib.suppress(OSError):
-            leftover.unlink()
+    for leftover in Path(folder).iterdir():
+        if is_temporary(leftover.name):
+            with contextlib.suppress(OSError):
+                leftover.unlink()

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bcr_torch.storage.output import TMP_MARK
+from bcr_torch.storage.output import is_temporary
 
 __all__ = ["CellOutcome", "CellTask", "execute", "read_tree", "run_cell", "write_tree"]
 
@@ -123,7 +123,6 @@ def _threads(threads: int):
 # Files that belong to whoever holds the folder at the moment, not to the cell's results.
 # Lock files and the temporary files of atomic writes (bcr_torch.storage.output) never travel.
 _TRANSIENT = (".tmp", ".lock")
-_TRANSIENT_PREFIX = TMP_MARK
 
 
 def read_tree(folder: Path) -> dict[str, bytes]:
@@ -134,7 +133,7 @@ def read_tree(folder: Path) -> dict[str, bytes]:
     return {path.relative_to(folder).as_posix(): path.read_bytes()
             for path in sorted(folder.rglob("*"))
             if path.is_file() and not path.name.endswith(_TRANSIENT)
-            and not path.name.startswith(_TRANSIENT_PREFIX)}
+            and not is_temporary(path.name)}
 
 
 def write_tree(folder: Path, files: dict[str, bytes], remove=()) -> None:

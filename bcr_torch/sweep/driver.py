@@ -17,7 +17,7 @@ from pathlib import Path
 from bcr_torch.errors import Interrupted
 from bcr_torch.running.config import config_from_json
 from bcr_torch.running.progress import progress_bar
-from bcr_torch.storage.manifest import manifest_problem
+from bcr_torch.storage.manifest import forget_results, manifest_changed, manifest_problem
 from bcr_torch.storage.output import FolderLock, make_folder, no_link, write_text
 from bcr_torch.sweep.aggregation import aggregate, cell_results_problem
 from bcr_torch.sweep.cell import DONE, FAILED, INTERRUPTED, CellTask, run_cell
@@ -152,31 +152,24 @@ def _finished(folder: Path, config: dict) -> bool:
     if not same and others:
         raise SweepError(f"{folder} holds a run of a different config than this sweep plans for "
                          "it; use another --out or delete that cell folder")
+    changed = manifest_changed(folder) if same else None
+    if changed:
+        # A result file is not what the run wrote: nothing of the folder is reused, its
+        # traces included (each verifies itself against damage only, not against an edit).
+        warnings.warn(f"{folder} {changed}; the cell is recomputed from its config",
+                      stacklevel=3)
+        with FolderLock(folder):  # refused (FolderBusy) while a run holds the cell
+            forget_results(folder)
+        return False
     if not (same and (folder / "results.json").exists()):
         return False
     problem = (cell_results_problem(folder / "results.json", config.get("controllers", []))
                or manifest_problem(folder, required=("config.json", "results.json")))
     if problem:  # rerun: its traces and checkpoints are reused, its results rewritten
-        if "changed" in problem or "lacks" in problem:
-            # A result file is not what the run wrote: nothing derived from the folder's
-            # files is reused, the traces included (each verifies itself only against
-            # damage, not against an edit).
-            _forget_results(folder)
         warnings.warn(f"{folder / 'results.json'} {problem}; the cell is run again",
                       stacklevel=3)
         return False
     return True
-
-
-def _forget_results(folder: Path) -> None:
-    """Delete a cell's result files (its own, listed by name; never anything else) so that
-    the cell is recomputed from its config; the driver holds the sweep's lock and the cell is
-    not running."""
-    from bcr_torch.storage.manifest import MANIFEST_NAME, result_files
-
-    for name in [*result_files(folder), MANIFEST_NAME]:
-        if name != "config.json":
-            (folder / name).unlink(missing_ok=True)
 
 
 def _progress(total: int, initial: int, quiet: bool):

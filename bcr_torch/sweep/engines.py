@@ -255,6 +255,9 @@ def _exit_when_orphaned(driver: int) -> None:
 def _worker_main(conn) -> None:
     """A local worker: run the cells the driver sends until it sends ``None`` or goes away."""
     os.setpgrp()  # the terminal's Ctrl-C goes to the driver only; it forwards one SIGINT
+    # The driver's stop arrives as SIGINT even where the driver itself inherited SIGINT as
+    # ignored (a background job): the worker must hear it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True).start()
@@ -464,6 +467,7 @@ def _portable_cell(runner, task: CellTask, files: dict[str, bytes]) -> CellOutco
     with tempfile.TemporaryDirectory(prefix=CELL_PREFIX) as tmp, FolderLock(tmp):
         folder = Path(tmp) / task.cell_id
         folder.mkdir()
+        (folder / LOCK_NAME).touch()  # the cell's folder, as on the driver (locks never travel)
         write_tree(folder, files)
         outcome = execute(runner, task, folder)
         outcome.files = read_tree(folder)

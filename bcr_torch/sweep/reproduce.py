@@ -123,9 +123,12 @@ def _run_parallel(units, workers: int, quiet: bool) -> list[dict]:
     if failure:
         raise failure[0]
     if ending is not None:
-        if stopped_at:
-            from bcr_torch.errors import Interrupted
+        import signal
 
-            raise Interrupted("; ".join(stopped_at))
-        raise KeyboardInterrupt
+        from bcr_torch.errors import Interrupted, Terminated
+
+        if stopped_at:
+            raise Interrupted("; ".join(stopped_at),
+                              signal.SIGTERM if ending == "terminated" else signal.SIGINT)
+        raise Terminated if ending == "terminated" else KeyboardInterrupt
     return results

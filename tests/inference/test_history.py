@@ -227,3 +227,13 @@ def test_a_particle_whose_m22_is_singular_gets_nan_features_not_an_error():
     assert torch.isnan(phi[1]).any() and torch.isfinite(phi[[0, 2]]).all()
     _, jac = model.feature_jacobian(theta)
     assert torch.isfinite(jac[[0, 2]]).all()
+
+
+def test_a_move_object_for_the_other_target_is_refused_at_construction():
+    model = direct_cost_observation_model(N, M, SIGMA)
+    args = (model, torch.zeros(10, dtype=torch.float64), torch.eye(10, dtype=torch.float64))
+    from bcr_torch.inference import ExactGaussianMH
+
+    with pytest.raises(InferenceInputError, match="HistoryMH"):
+        inf.make_filter("pf", *args, move=ExactGaussianMH())
+    assert isinstance(inf.make_filter("pf", *args, move=HistoryMH()).move, HistoryMH)

@@ -202,3 +202,8 @@ def test_seeds_outside_the_generator_range_are_rejected(seed):
 
     with pytest.raises(ConfigError, match="seed"):
         load_config("pointmass", [f"seed={seed}"])
+
+
+def test_overrides_given_as_an_iterator_are_all_applied():
+    cfg = load_config("pointmass", (o for o in ["runs=3", "steps=7"]))
+    assert (cfg.runs, cfg.steps) == (3, 7)

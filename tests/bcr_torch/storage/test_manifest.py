@@ -187,3 +187,66 @@ def test_an_empty_cache_variable_is_not_the_working_directory(monkeypatch, tmp_p
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     source = Path(__file__)
     assert cache_dir(source, "x").parent == tmp_path / "bcr-torch"
+
+
+def _arrays(path):
+    """A trace's arrays as bytes (the zip's own timestamps differ between two writes)."""
+    import numpy as np
+
+    with np.load(path) as data:
+        return {k: data[k].tobytes() for k in data.files}
+
+
+def _edit_trace(path, factor):
+    import numpy as np
+
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["cost"] = arrays["cost"] * factor
+    np.savez(path, **arrays)  # fresh CRCs: the trace verifies itself, only the manifest objects
+
+
+def test_a_trace_edited_with_numpy_is_recomputed_not_reused(finished, tmp_path):
+    """The rerun that the readers' refusal asks for must not reuse an edited trace."""
+    folder = _copy(finished, tmp_path / "copy")
+    _edit_trace(folder / "trace_ce.npz", 0.01)
+    assert "trace_ce.npz changed" in manifest_problem(folder)
+    with pytest.warns(UserWarning, match="recomputing it from its config"):
+        run_experiment(load_config("random-plants", TINY), folder, quiet=True)
+    assert manifest_problem(folder) is None
+    assert _arrays(folder / "trace_ce.npz") == _arrays(finished / "trace_ce.npz")
+
+
+def test_the_sweep_recomputes_an_edited_trace_whose_results_json_is_gone(tmp_path):
+    plan = plan_sweep("random-plants", [parse_grid("posterior.alpha=0.05")], parse_seeds("0"),
+                      TINY)
+    run_sweep(plan, tmp_path, quiet=True)
+    cell = tmp_path / "cells" / plan.cells[0].id
+    honest = _arrays(cell / "trace_bcr.npz")
+    _edit_trace(cell / "trace_bcr.npz", 0.5)
+    (cell / "results.json").unlink()
+    with pytest.warns(UserWarning, match="recomputed from its config"):
+        run_sweep(plan, tmp_path, quiet=True)
+    assert _arrays(cell / "trace_bcr.npz") == honest
+
+
+def test_a_seeded_ray_cell_folder_is_the_librarys(tmp_path):
+    """The Ray task's temporary cell folder, seeded with a cell's earlier files (locks never
+    travel), is accepted as --out (a retry or a resume used to be refused there)."""
+    from bcr_torch.sweep.cell import CellTask
+    from bcr_torch.sweep.engines import _portable_cell
+
+    def runner(config, folder):
+        return str(make_folder(folder))
+
+    outcome = _portable_cell(runner, CellTask("c0", {}, str(tmp_path)),
+                             {"config.json": b"{}", "trace_ce.npz": b"x"})
+    assert outcome.status == "done", outcome.error
+
+
+def test_temporaries_of_earlier_versions_are_still_cleaned(tmp_path):
+    (tmp_path / ".tmp-4242-results.json").write_text("an earlier version's leftover")
+    (tmp_path / ".tmp-notes").write_text("mine")
+    clean_temporaries(tmp_path)
+    assert not (tmp_path / ".tmp-4242-results.json").exists()
+    assert (tmp_path / ".tmp-notes").read_text() == "mine"
