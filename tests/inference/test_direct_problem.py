@@ -310,3 +310,30 @@ def test_direct_backend_matches_nuts(name):
     else:
         _, _, _, mode, _ = _importance_sampling_reference()
         _assert_gaussian_fit(name, f, ref_mean, ref_sd, nuts_ess, mode)
+
+
+def _print_errors() -> None:
+    """The numbers docs/inference.md quotes: ``python -m tests.inference.test_direct_problem``
+    prints each backend's worst and average error of the mean (reference sd) and its sd ratio
+    range against the importance-sampling reference of the tests above."""
+    ref_mean, ref_sd, ess, mode, _ = _importance_sampling_reference()
+    print(f"importance sampling: ESS {ess:.0f} of {IS_DRAWS}; "
+          f"|mode - mean| / sd at most {float(((mode - ref_mean) / ref_sd).abs().max()):.3f}")
+    model, theta_true, contexts, costs = direct_data()
+    prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
+    runs = [("pf", {"num_particles": PF_PARTICLES}), ("ngvi", {}), ("svi", {}),
+            ("ngvi", {"full_history": False}), ("ukf", {"preset": "unweighted"}),
+            ("ukf", {"preset": "cubature"}), ("ukf", {"preset": "standard"}),
+            ("ukf", {"preset": "unweighted", "iterations": 2})]
+    for name, options in runs:
+        f = run_backend(name, model, prior_mean, prior_cov, contexts, costs, **options)
+        z = ((f.mean - ref_mean) / ref_sd).abs()
+        ratio = f.covariance.diagonal().sqrt() / ref_sd
+        extra = f", ESS {float(f.effective_sample_size):.0f}" if name == "pf" else ""
+        print(f"{name:<5} {str(options):<45} mean error {float(z.max()):.3f} at worst, "
+              f"{float(z.mean()):.3f} on average; sd ratio {float(ratio.min()):.3f}-"
+              f"{float(ratio.max()):.3f}{extra}")
+
+
+if __name__ == "__main__":
+    _print_errors()
