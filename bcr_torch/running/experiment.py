@@ -304,6 +304,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,
         # results are being (re)written and nobody trusts them (bcr_torch/storage/manifest.py).
         # A folder whose files changed since their run wrote them is recomputed whole: its
         # traces are not reused (a trace edited with numpy still passes its own CRCs).
+        for key in cfg.controllers:  # refused before anything is removed or written
+            _no_trace_impostor(out / f"trace_{key}.npz")
         changed = manifest_changed(out)
         if changed:
             warnings.warn(f"{out} {changed}; recomputing it from its config", stacklevel=2)
@@ -389,9 +391,8 @@ def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet:
     simulated, resuming from its checkpoint folder where one is good (True)."""
     cfg, task = built.config, built.task
     trace_file = out / f"trace_{key}.npz" if out else None
-    if trace_file and (trace_file.is_dir() or trace_file.is_symlink()):
-        raise OutputError(f"{trace_file} is a folder or a link, not a trace file; remove it and "
-                          "run the same command again")
+    if trace_file:
+        _no_trace_impostor(trace_file)
     if trace_file and trace_file.exists():
         try:
             return load_trace(trace_file, cfg.steps, cfg.runs), False
@@ -411,6 +412,14 @@ def _controller_trace(built: BuiltExperiment, key: str, out: Path | None, quiet:
         save_trace(trace, trace_file)  # atomic: the trace is whole before the checkpoint goes
         CheckpointStore(checkpoint, Trace.STEP_FIELDS).clear()
     return trace, True
+
+
+def _no_trace_impostor(trace_file: Path) -> None:
+    """Refuse a trace name that is a folder or a link (a run must neither write through it nor
+    remove it)."""
+    if trace_file.is_dir() or trace_file.is_symlink():
+        raise OutputError(f"{trace_file} is a folder or a link, not a trace file; remove it and "
+                          "run the same command again")
 
 
 def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:

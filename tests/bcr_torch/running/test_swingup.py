@@ -192,7 +192,8 @@ def test_a_damaged_episodes_file_is_run_again_to_the_same_numbers(tmp_path, caps
     out = tmp_path / "run"
     argv = ["run", "pendulum-swingup", *TINY, "--controllers", "oracle,bcr", "--out", str(out)]
     assert main(argv) == 0
-    first, _ = _results(out)
+    first, before = _results(out)
+    (out / "bcr-manifest.json").unlink()  # the episodes' own read-back check (no manifest)
     path = out / "episodes_bcr.npz"
     data = bytearray(path.read_bytes())
     data[len(data) // 3] ^= 0xFF  # one flipped byte inside a stored array
@@ -203,7 +204,9 @@ def test_a_damaged_episodes_file_is_run_again_to_the_same_numbers(tmp_path, caps
         capsys.readouterr().err
     again, res = _results(out)
     assert again == first
-    assert res["wall_seconds_by_controller"]["oracle"] is None
+    # oracle's episodes were loaded: its time as recorded; bcr ran again
+    assert res["wall_seconds_by_controller"]["oracle"] == pytest.approx(
+        before["wall_seconds_by_controller"]["oracle"], rel=1e-12)
     assert res["wall_seconds_by_controller"]["bcr"] is not None
 
 

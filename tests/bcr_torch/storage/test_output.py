@@ -212,6 +212,10 @@ def test_a_truncated_trace_is_reported_and_recomputed_to_the_same_numbers(tmp_pa
     out = tmp_path / "r"
     assert main([*TINY, "--out", str(out)]) == 0
     expected = _results(out)
+    # Without the manifest (a folder whose run was killed before it ended, or written by an
+    # earlier version) the trace's own checks catch the damage; with it, the manifest does
+    # (storage/test_manifest.py).
+    (out / "bcr-manifest.json").unlink()
     trace = out / "trace_bcr.npz"
     trace.write_bytes(trace.read_bytes()[: trace.stat().st_size // 2])
     capsys.readouterr()
@@ -304,6 +308,7 @@ def test_a_flipped_byte_in_a_stored_trace_member_is_reported(tmp_path, capsys):
             "--quiet", "--out", str(out)]  # 72 kB per (steps, runs) record: large enough
     assert main(argv) == 0
     expected = _results(out)
+    (out / "bcr-manifest.json").unlink()  # the trace's own CRCs, as in the test above
     trace = out / "trace_bcr.npz"
     with zipfile.ZipFile(trace) as archive:
         info = next(i for i in archive.infolist() if i.compress_type == zipfile.ZIP_STORED

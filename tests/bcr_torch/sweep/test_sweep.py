@@ -333,7 +333,8 @@ def test_a_damaged_cell_result_is_rerun_not_trusted(local_sweep, tmp_path, damag
     else:
         broken["controllers"].pop("bcr")
         path.write_text(json.dumps(broken))
-    with pytest.warns(UserWarning, match="the cell is run again"):
+    # The manifest sees the change first: the cell is recomputed whole (the same numbers).
+    with pytest.warns(UserWarning, match="results.json changed.*recomputed from its config"):
         report = run_sweep(plan, out, LocalEngine(workers=1), quiet=True)
     assert report.ran == [cell.id] and not report.failed
     assert _results(path.parent) == good
@@ -492,6 +493,7 @@ def test_the_ray_driver_holds_each_cell_lock(tmp_path):
 
     ray = pytest.importorskip("ray")
     plan = _plan()
+    (tmp_path / ".bcr.lock").touch()  # the sweep folder of an earlier call (--out is ours)
     busy = tmp_path / "cells" / plan.cells[0].id
     busy.mkdir(parents=True)
     (busy / "results.json").write_text('{"written by": "the holder"}')

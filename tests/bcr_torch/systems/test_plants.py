@@ -230,7 +230,8 @@ def test_a_task_too_large_for_memory_is_refused_by_the_clis_estimate(monkeypatch
         with pytest.raises(resources.MemoryRefused, match=rf"num_runs = {runs} runs with n = 4 "
                                                           r"states .* GiB are available"):
             LQTask(point_mass(), eye4, eye2, num_runs=runs)
-    # The task's share of the CLI's estimate: one model and its Riccati solve per run.
-    need = resources.estimate_bytes(10**6, 4, models=1)
+    # The task's share of the CLI's estimate: one model and its Riccati solve per run, less
+    # the interpreter's base (already in use, so outside what is available).
+    need = resources.estimate_bytes(10**6, 4, models=1) - resources._BASE_BYTES
     assert resources.check_task_memory(10**6, 4, 2) == need < 16 * 2**30
     LQTask(point_mass(), eye4, eye2, num_runs=10**6)  # refused only where it cannot fit
