@@ -204,22 +204,15 @@ UKF_BOUNDS = {  # (worst mean error in sd, worst sd ratio): the measurements, ro
 }
 
 
-@pytest.mark.parametrize("options", list(UKF_BOUNDS), ids=lambda o: "-".join(
-    f"{k}={v}" for k, v in o))
-def test_ukf_error_is_bounded_and_explained(options):
-    """The UKF misses the Gaussian target; this asserts its measured bound and computes the
-    reason: the linearisation residual it adds as noise, summed over the updates, is of the
-    order of the cost noise itself early on, so the posterior is too wide and its mean lags,
-    while the exact posterior's best Gaussian (its Laplace fit, in ngvi above) is within
-    0.25 sd. A UKF whose residuals vanished would be the Kalman filter's update (exact)."""
-    ref_mean, ref_sd, _, _, _ = _importance_sampling_reference()
+def _ukf_with_residuals(options: dict):
+    """The UKF run over the data set, and the residual of each update's first linearisation
+    in units of sigma^2: sigma points of the prediction through the model, Var(h) -
+    Cov(h, theta) P^-1 Cov(theta, h), computed in numpy from the filter's public state."""
     model, theta_true, contexts, costs = direct_data()
     prior_mean, prior_cov = theta_true + 0.3, 0.1 * torch.eye(10, dtype=torch.float64)
-    f = inf.make_filter("ukf", model, prior_mean, prior_cov, **dict(options))
+    f = inf.make_filter("ukf", model, prior_mean, prior_cov, **options)
     inflation = []
     for t in range(STEPS):
-        # The residual of the first linearisation of update t: sigma points of the prediction
-        # through the model, Var(h) - Cov(h, theta) P^-1 Cov(theta, h), in units of sigma^2.
         points = f.sigma_points(f.mean, f.covariance)
         pred = model.predict(points, contexts[t])[:, 0].numpy()
         wm, wc = f._wm.numpy(), f._wc.numpy()
@@ -230,6 +223,19 @@ def test_ukf_error_is_bounded_and_explained(options):
         explained = float(p_xy @ np.linalg.solve(f.covariance.numpy(), p_xy))
         inflation.append((var_h - explained) / SIGMA**2)
         f.update(costs[t], contexts[t])
+    return f, inflation
+
+
+@pytest.mark.parametrize("options", list(UKF_BOUNDS), ids=lambda o: "-".join(
+    f"{k}={v}" for k, v in o))
+def test_ukf_error_is_bounded_and_explained(options):
+    """The UKF misses the Gaussian target; this asserts its measured bound and computes the
+    reason: the linearisation residual it adds as noise, summed over the updates, is of the
+    order of the cost noise itself early on, so the posterior is too wide and its mean lags,
+    while the exact posterior's best Gaussian (its Laplace fit, in ngvi above) is within
+    0.25 sd. A UKF whose residuals vanished would be the Kalman filter's update (exact)."""
+    ref_mean, ref_sd, _, _, _ = _importance_sampling_reference()
+    f, inflation = _ukf_with_residuals(dict(options))
     worst_mean, worst_sd = UKF_BOUNDS[options]
     z = ((f.mean - ref_mean) / ref_sd).abs()
     sd_ratio = f.covariance.diagonal().sqrt() / ref_sd
@@ -333,6 +339,12 @@ def _print_errors() -> None:
         print(f"{name:<5} {str(options):<45} mean error {float(z.max()):.3f} at worst, "
               f"{float(z.mean()):.3f} on average; sd ratio {float(ratio.min()):.3f}-"
               f"{float(ratio.max()):.3f}{extra}")
+
+
+    _, inflation = _ukf_with_residuals({"preset": "unweighted"})
+    print(f"ukf unweighted, linearisation residual / sigma^2: first update {inflation[0]:.0f}, "
+          f"first 10 on average {np.mean(inflation[:10]):.0f}, last 20 on average "
+          f"{np.mean(inflation[-20:]):.4f}")
 
 
 if __name__ == "__main__":
