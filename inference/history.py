@@ -104,6 +104,24 @@ class HistoryTarget:
         """phi `(B, D)` and d phi / d theta `(B, D, d)` at theta `(B, d)`."""
         return self.model.feature_jacobian(theta)
 
+    def gradient_and_curvature(self, theta: torch.Tensor):
+        """At power 1 and theta `(B, [S,] d)`: the gradient of the log posterior `(B, [S,] d)`,
+        ``J^T (b - A phi) + P0^-1 (m0 - theta)``, and the Gauss-Newton precision
+        ``P0^-1 + J^T A J`` `(B, [S,] d, d)` (J = d phi / d theta): the curvature of every
+        second-order step on this target (damped Gauss-Newton, the learning rule's)."""
+        d = theta.shape[-1]
+        phi, jac = self.jacobian(theta.reshape(-1, d))
+        phi, jac = phi.unflatten(0, theta.shape[:-1]), jac.unflatten(0, theta.shape[:-1])
+        a, b = self.history_a + self.lik_a, self.history_b + self.lik_b
+        prec, lin = self.prior_precision, self.prior_linear
+        if theta.dim() == lin.dim() + 1:  # draws per run: the run's matrices for each
+            a, b, prec, lin = a.unsqueeze(-3), b.unsqueeze(-2), prec.unsqueeze(-3), \
+                lin.unsqueeze(-2)
+        residual = b - (a @ phi.unsqueeze(-1)).squeeze(-1)  # d loglik / d phi
+        grad = (jac.transpose(-1, -2) @ residual.unsqueeze(-1)).squeeze(-1) + lin \
+            - (prec @ theta.unsqueeze(-1)).squeeze(-1)
+        return grad, prec + jac.transpose(-1, -2) @ a @ jac
+
     def log_density(self, theta: torch.Tensor, power) -> torch.Tensor:
         """log pi(theta) + const `(*b, [P])` for theta `(*b, [P,] d)`, power a float or `(*b,)`."""
         particles = theta.dim() == self.prior_linear.dim() + 1
@@ -133,8 +151,6 @@ def gauss_newton_map(target: HistoryTarget, start: torch.Tensor, max_steps: int,
     exact where the residuals vanish and positive definite always (written here: Pyro's
     optimisers are first order, and this is the filters' own second-order step).
     """
-    a = target.history_a + target.lik_a
-    b = target.history_b + target.lik_b
     theta = start.clone()
     ones = torch.ones(theta.shape[:-1], dtype=theta.dtype, device=theta.device)
 
@@ -142,12 +158,8 @@ def gauss_newton_map(target: HistoryTarget, start: torch.Tensor, max_steps: int,
         return target.log_density(x, ones)
 
     def curvature(x):
-        phi, jac = target.jacobian(x)
-        residual = b - (a @ phi.unsqueeze(-1)).squeeze(-1)  # d loglik / d phi
-        grad = (jac.transpose(-1, -2) @ residual.unsqueeze(-1)).squeeze(-1) \
-            + target.prior_linear - (target.prior_precision @ x.unsqueeze(-1)).squeeze(-1)
-        precision = symmetrize(target.prior_precision + jac.transpose(-1, -2) @ a @ jac)
-        return grad, precision
+        grad, precision = target.gradient_and_curvature(x)
+        return grad, symmetrize(precision)
 
     current = objective(theta)
     active = torch.isfinite(current)

@@ -184,22 +184,15 @@ class NaturalGradientFilter(GaussianFilter):
     def _history_natural_gradient(self, target, loc, precision):
         """``num_steps`` Bayesian-learning-rule steps on the full-history posterior (the
         expectations over antithetic draws of the current Gaussian)."""
-        a = target.history_a + target.lik_a
-        b = target.history_b + target.lik_b
         half, rho = self.num_samples // 2, self.step_size
         for _ in range(self.num_steps):
             tril = robust_cholesky(torch.cholesky_inverse(robust_cholesky(precision)))
             eps = torch.randn(loc.shape[0], half, loc.shape[-1], generator=self.generator,
                               dtype=self.dtype).to(self.device)
             theta = loc.unsqueeze(-2) + torch.cat([eps, -eps], -2) @ tril.transpose(-1, -2)
-            phi, jac = target.jacobian(theta.reshape(-1, loc.shape[-1]))
-            phi, jac = phi.unflatten(0, theta.shape[:2]), jac.unflatten(0, theta.shape[:2])
-            residual = b.unsqueeze(-2) - phi @ a.transpose(-1, -2)  # (B, S, D)
-            grad = ((jac.transpose(-1, -2) @ residual.unsqueeze(-1)).squeeze(-1)
-                    + target.prior_linear.unsqueeze(-2)
-                    - theta @ target.prior_precision.transpose(-1, -2)).mean(-2)
-            ggn = (jac.transpose(-1, -2) @ a.unsqueeze(-3) @ jac).mean(-3)
-            precision = symmetrize((1.0 - rho) * precision + rho * (target.prior_precision + ggn))
+            grad, curvature = target.gradient_and_curvature(theta)  # (B, S, d), (B, S, d, d)
+            grad, curvature = grad.mean(-2), curvature.mean(-3)
+            precision = symmetrize((1.0 - rho) * precision + rho * curvature)
             loc = loc + rho * torch.cholesky_solve(grad.unsqueeze(-1),
                                                    robust_cholesky(precision)).squeeze(-1)
         return loc, precision
