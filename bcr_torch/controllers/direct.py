@@ -13,9 +13,14 @@ from __future__ import annotations
 import torch
 
 from bcr_torch.control.riccati import solve_dare
+from bcr_torch.errors import InputError
 from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
-from bcr_torch.systems.observation_models import direct_cost_observation_model, gain_from_q_matrix
+from bcr_torch.systems.observation_models import (
+    direct_cost_observation_model,
+    gain_from_q_matrix,
+    whitened_prior,
+)
 
 
 class DirectBayesianControlRule(PosteriorController):
@@ -27,19 +32,39 @@ class DirectBayesianControlRule(PosteriorController):
         posterior: backend (the paper: UKF with unweighted means), prior over the
             unconstrained parameters (mean 0 is M = I) and drift.
         cost_noise_std: sigma of the cost likelihood.
+        whiten_steps: 0 keeps the prior on m itself and ``cost_noise_std`` as the
+            likelihood's sigma (the paper). ``T > 0`` whitens both after T steps (the
+            ill-conditioned case, M's entries of different orders), per run, from the
+            posterior the T steps gave: the scales ``d_j = sqrt(M_jj)`` of z's coordinates
+            at its mean (:meth:`~bcr_torch.systems.observation_models.DirectCostObservation.preconditioner`)
+            put the prior on ``m_w = m diag(d)^-1`` (``M_w`` of unit diagonal, m_w of order
+            1 in every direction), and the likelihood's sigma becomes the root mean square
+            of the T steps' Bellman residuals at that mean (at least ``cost_noise_std``):
+            with process noise the residual ``c - z^T M z + z'^T M z'`` of the true M is not
+            the cost's noise alone (its mean is ``tr(S Omega)``, its spread grows with the
+            state). The posterior is then rebuilt from the same T steps. Both follow z's
+            units and the cost's scale instead of being fixed at M = I and at a sigma set
+            by hand; the data are used twice (empirical Bayes).
     """
 
     key = "bcr"
 
-    def __init__(self, posterior: PosteriorSpec, cost_noise_std: float):
+    def __init__(self, posterior: PosteriorSpec, cost_noise_std: float, whiten_steps: int = 0):
+        if not isinstance(whiten_steps, int) or isinstance(whiten_steps, bool) \
+                or whiten_steps < 0:
+            raise InputError(f"whiten_steps: expected an int >= 0, got {whiten_steps!r}")
         self.posterior = posterior
         self.cost_noise_std = cost_noise_std
+        self.whiten_steps = whiten_steps
 
     def _start(self):
         n, m = self.task.state_dim, self.task.control_dim
         self.model = direct_cost_observation_model(n, m, self.cost_noise_std)
         self.filter = self.posterior.build(self.model, self.task.num_runs, self.task.dtype,
                                            self.generator)
+        self.scale = None  # (B, n+m) once whitened
+        self.residual_std = None  # (B,) once whitened
+        self.held = []  # the transitions before whitening, replayed under the new prior
 
     def act(self, x):
         theta = self.filter.sample(self.generator)
@@ -48,7 +73,57 @@ class DirectBayesianControlRule(PosteriorController):
         return feedback(self.gain, x), self.gain
 
     def observe(self, x, u, x_next, cost, alive):
-        self._learn(cost[:, None], torch.cat([x, u, x_next], dim=-1), alive)
+        observation, context = cost[:, None], torch.cat([x, u, x_next], dim=-1)
+        self._learn(observation, context, alive)
+        if self.whiten_steps and self.scale is None:
+            self.held.append((observation, context, alive))
+            if len(self.held) >= self.whiten_steps:
+                self._whiten()
+
+    def _whitened_filter(self, generator):
+        n, m = self.task.state_dim, self.task.control_dim
+        self.model = direct_cost_observation_model(n, m, self.residual_std)
+        d = self.model.param_dim
+        dtype = self.task.dtype
+        prior = whitened_prior(self.model.transform, self.scale,
+                               self.posterior.prior_mean_vector(d, dtype),
+                               self.posterior.prior_std_vector(d, dtype))
+        return self.posterior.build(self.model, self.task.num_runs, dtype, generator, prior)
+
+    def _whiten(self):
+        """The scales and the residual sigma from the posterior the held steps gave under
+        the spec's prior, then the posterior rebuilt from the same steps under the whitened
+        prior (an exact backend's posterior is the one it would have had with that prior
+        and sigma from the start)."""
+        mean = self.filter.mean
+        self.scale = self.model.preconditioner(mean)
+        squares = torch.zeros_like(mean[:, 0])
+        count = torch.zeros_like(squares)
+        for observation, context, alive in self.held:
+            residual = (observation - self.model.predict(mean, context))[:, 0]
+            live = alive & torch.isfinite(residual)
+            squares = squares + torch.where(live, residual.square(), 0.0)
+            count = count + live.to(count.dtype)
+        rms = (squares / count.clamp_min(1)).sqrt()
+        self.residual_std = torch.where(torch.isfinite(rms), rms, 0.0).clamp_min(
+            self.cost_noise_std)
+        self.filter = self._whitened_filter(self.generator)
+        self._inputs_checked = False
+        for observation, context, alive in self.held:
+            self._learn(observation, context, alive)
+        self.held = []
+
+    def _extra_state(self):
+        return {**super()._extra_state(), "scale": self.scale,
+                "residual_std": self.residual_std,
+                "held": [tuple(t.clone() for t in step) for step in self.held]}
+
+    def _load_extra_state(self, state):
+        self.scale, self.residual_std = state["scale"], state["residual_std"]
+        self.held = [tuple(t.clone() for t in step) for step in state["held"]]
+        if self.scale is not None:  # the filter's prior is the whitened one
+            self.filter = self._whitened_filter(None)
+        super()._load_extra_state(state)
 
 
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:

@@ -90,8 +90,13 @@ class PosteriorSpec:
         return std
 
     def build(self, model, batch: int, dtype: torch.dtype,
-              generator: torch.Generator | None = None) -> Filter:
+              generator: torch.Generator | None = None,
+              prior: tuple[torch.Tensor, torch.Tensor] | None = None) -> Filter:
         """The filter for ``batch`` runs of ``model`` (an ``inference.ObservationModel``).
+
+        ``prior``: (mean `(batch, d)`, covariance `(batch, d, d)`) in place of the spec's
+        ``N(prior_mean, diag(prior_std^2))``, for a prior derived from it (the direct case's
+        whitened prior).
 
         ``generator``: the controller's own stream. A stochastic backend (one with a ``seed``
         option: pf, svi, ngvi) draws its filter's seed from it, one draw whether or not
@@ -102,8 +107,11 @@ class PosteriorSpec:
         """
         options = self.backend_options()  # checks backend and drift first
         d = model.param_dim
-        mean = self.prior_mean_vector(d, dtype)
-        cov = torch.diag(self.prior_std_vector(d, dtype).square())
+        if prior is None:
+            mean = self.prior_mean_vector(d, dtype)
+            cov = torch.diag(self.prior_std_vector(d, dtype).square())
+        else:
+            mean, cov = prior
         omega = self.drift_std**2 * torch.eye(d, dtype=dtype)
         drift = {"robbins_monro": lambda: RobbinsMonroDrift(omega, self.alpha),
                  "random_walk": lambda: RandomWalkDrift(omega),

@@ -226,7 +226,8 @@ register_controller("direct", "pi", "Bradtke's Q-learning policy iteration (the 
 register_controller("direct", "bcr", "the Bayesian control rule on the Q-function's "
                     "Cholesky factor",
                     lambda cfg: DirectBayesianControlRule(cfg.posterior,
-                                                          cfg.task.cost_noise_std))
+                                                          cfg.task.cost_noise_std,
+                                                          cfg.bcr.whiten_steps))
 register_controller("direct", "oracle", "the LQR gain of the true plant (the reference)",
                     _oracle)
 

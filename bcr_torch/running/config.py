@@ -97,11 +97,14 @@ class TaskConfig:
 @dataclass
 class BCRConfig:
     """``bcr``; ``max_resamples`` and ``noise_floor`` also serve the other indirect learners.
-    ``temperature``: draws with the posterior covariance times T (1: the paper; 0: the mean)."""
+    ``temperature``: draws with the posterior covariance times T (1: the paper; 0: the mean).
+    ``whiten_steps`` (direct case): whiten the prior over m after that many steps (0: never;
+    :class:`~bcr_torch.controllers.direct.DirectBayesianControlRule`)."""
 
     max_resamples: int = 3
     noise_floor: float = 1e-6
     temperature: float | str = 1.0  # or "information"
+    whiten_steps: int = 0
 
 
 @dataclass
@@ -384,6 +387,7 @@ _RANGES = {
     "task.cost_noise_std": (0, True),
     "posterior.drift_std": (0, True),
     "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
+    "bcr.whiten_steps": (0, True),
     "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),
     "pi.exploration_std": (0, True), "pi.rls_init": (0, False),
     "pi.initial_cost_ratio": (0, True), "task.prime_steps": (0, True),

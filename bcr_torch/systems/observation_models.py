@@ -31,6 +31,7 @@ __all__ = [
     "pack_dynamics",
     "q_matrix",
     "unpack_dynamics",
+    "whitened_prior",
 ]
 
 
@@ -123,13 +124,19 @@ class DirectCostObservation(FunctionObservation):
         n, m: state and control sizes; transform: the :class:`CholeskyTransform` of size n+m.
     """
 
-    def __init__(self, n: int, m: int, sigma: float, positive: str = "exp"):
+    def __init__(self, n: int, m: int, sigma: float | torch.Tensor, positive: str = "exp"):
         _check_sizes(n, m)
-        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        if isinstance(sigma, torch.Tensor):  # one per run `(B,)`
+            if sigma.dim() != 1 or not bool((torch.isfinite(sigma) & (sigma > 0)).all()):
+                raise InputError(f"sigma: expected positive finite entries of shape (B,), "
+                                 f"got {sigma!r}")
+            noise = sigma.to(torch.float64).square()[:, None, None]
+        elif isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0:
+            noise = torch.full((1, 1), float(sigma) ** 2, dtype=torch.float64)
+        else:
             raise InputError(f"sigma: expected a positive number, got {sigma!r}")
         self.n, self.m = n, m
         self.transform = CholeskyTransform(n + m, positive)
-        noise = torch.full((1, 1), float(sigma) ** 2, dtype=torch.float64)
         super().__init__(
             self._predict_cost, noise, self.transform.dim, obs_dim=1, context_dim=2 * n + m
         )
@@ -216,9 +223,48 @@ class DirectCostObservation(FunctionObservation):
         return (precision[..., None, None] * psi.unsqueeze(-1) * psi.unsqueeze(-2),
                 precision[..., None] * psi * observation[..., :1])
 
+    # ------------------------------------------------------------------ whitening
+    def preconditioner(self, theta: torch.Tensor) -> torch.Tensor:
+        """Scales ``d`` `(*batch, k)` of z's coordinates for a posterior fitted to the data
+        (its mean theta `(*batch, dim)`): ``d_j = sqrt(M_jj)``, so that ``M_w = diag(d)^-1 M
+        diag(d)^-1`` has a unit diagonal there. d follows z's units and the cost's scale
+        (rescaling a coordinate by a rescales d_j by 1/a). The fit must come from the
+        nonlinear model: a least-squares fit in the features phi is not identified (any S
+        with M = blkdiag(Q, R) + [F G]^T S [F G] fits noise-free data exactly)."""
+        return self.transform.to_matrix(theta).diagonal(dim1=-2, dim2=-1).sqrt()
+
+
+def whitened_prior(transform: CholeskyTransform, scale: torch.Tensor, mean: torch.Tensor,
+                   std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prior over theta whose whitened factor ``m_w = m diag(scale)^-1`` has the
+    unconstrained parameters ``N(mean, diag(std^2))``.
+
+    ``M = diag(d) M_w diag(d)`` is ``m = m_w diag(d)``: column j of m is scaled by d_j, so
+    with the exp diagonal theta's diagonal entries shift by log d_j and its off-diagonal
+    entries scale by d_j: an affine map, so the prior stays Gaussian (and a Gauss-Newton or
+    particle fit of the exact posterior is unchanged but for the prior).
+
+    Args:
+        transform: the model's :class:`CholeskyTransform` (``positive="exp"``).
+        scale: d `(*batch, k)`, positive; mean, std: `(dim,)` in whitened coordinates.
+    Returns:
+        prior mean `(*batch, dim)` and covariance `(*batch, dim, dim)` over theta.
+    """
+    if transform.positive != "exp":
+        raise InputError(f"whitening needs the exp diagonal, got positive={transform.positive!r}")
+    if scale.shape[-1] != transform.k or not bool((scale > 0).all()):
+        raise InputError(f"scale: expected positive entries of shape (*batch, {transform.k}), "
+                         f"got shape {tuple(scale.shape)}")
+    column = scale[..., transform._cols]  # (*batch, dim): d_j of each entry's column
+    diag = transform._is_diag
+    prior_mean = torch.where(diag, mean + column.log(), mean * column)
+    prior_std = torch.where(diag, std.expand_as(column), std * column)
+    return prior_mean, torch.diag_embed(prior_std.square())
+
 
 def direct_cost_observation_model(
-    n: int, m: int, sigma: float, positive: str = "exp"
+    n: int, m: int, sigma: float | torch.Tensor, positive: str = "exp"
 ) -> DirectCostObservation:
-    """The direct (Q-function) cost model; sigma is the cost noise's standard deviation."""
+    """The direct (Q-function) cost model; sigma is the cost noise's standard deviation (a
+    number, or one per run `(B,)`)."""
     return DirectCostObservation(n, m, sigma, positive)

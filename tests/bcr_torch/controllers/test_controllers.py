@@ -1,6 +1,7 @@
 """Controllers on small problems: each learns what it should, fallbacks are counted."""
 
 import numpy as np
+import pytest
 import scipy.linalg
 import torch
 
@@ -129,3 +130,54 @@ def test_bcr_names_a_bad_max_resamples_or_noise_floor_at_construction():
             BayesianControlRule(PosteriorSpec(), noise_floor=bad)
     controller = BayesianControlRule(PosteriorSpec(), noise_floor=0, max_resamples=0)
     assert controller.noise_floor == 0.0 and controller.max_resamples == 0
+
+
+def _drive(controller, steps, data_seed, start_step=0):
+    """Closed loop on the mass-less particle by hand, with one data stream fixed by
+    ``data_seed`` and the step index (so a resumed controller sees the same data)."""
+    plant = massless_particle()
+    gains = []
+    for t in range(start_step, start_step + steps):
+        g = torch.Generator().manual_seed(data_seed * 100_000 + t)
+        x = torch.randn(4, 2, generator=g, dtype=F64)
+        u, gain = controller.act(x)
+        x_next = x @ plant.F.mT + u @ plant.G.mT + 0.1 * torch.randn(4, 2, generator=g,
+                                                                   dtype=F64)
+        cost = (x * x).sum(-1) + (u * u).sum(-1) + 0.3 * torch.randn(4, generator=g, dtype=F64)
+        controller.observe(x, u, x_next, cost, torch.ones(4, dtype=torch.bool))
+        gains.append(gain.clone())
+    return torch.stack(gains)
+
+
+def test_whitened_direct_bcr_rebuilds_its_prior_and_resumes_record_for_record():
+    """After ``whiten_steps`` steps the prior over theta is the whitened one for the scales
+    d = sqrt(diag M(posterior mean)), and a controller stopped before (its held steps in the
+    checkpoint) or after whitening continues with the same gains as one never stopped."""
+    task = massless_task(runs=4)
+    spec = PosteriorSpec(backend="ukf", drift="none", options={"preset": "cubature"})
+
+    def fresh():
+        controller = DirectBayesianControlRule(spec, 0.316, whiten_steps=20)
+        controller.start(task, torch.Generator().manual_seed(5))
+        return controller
+
+    straight = fresh()
+    reference = _drive(straight, 60, data_seed=1)
+    assert straight.scale.shape == (4, 4) and bool((straight.scale > 0).all())
+    assert straight.held == []
+    assert bool((straight.residual_std >= 0.316).all()) and straight.residual_std.shape == (4,)
+    plain = DirectBayesianControlRule(spec, 0.316)
+    plain.start(task, torch.Generator().manual_seed(5))
+    unwhitened = _drive(plain, 60, data_seed=1)
+    torch.testing.assert_close(unwhitened[:20], reference[:20], rtol=0, atol=0)
+    assert not torch.allclose(unwhitened[20:], reference[20:])  # the prior did change
+    for stop in (12, 35):
+        first = fresh()
+        head = _drive(first, stop, data_seed=1)
+        state = first.state_dict()
+        second = fresh()
+        second.load_state_dict(state)
+        tail = _drive(second, 60 - stop, data_seed=1, start_step=stop)
+        torch.testing.assert_close(torch.cat([head, tail]), reference, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="whiten_steps"):
+        DirectBayesianControlRule(spec, 0.316, whiten_steps=-1)

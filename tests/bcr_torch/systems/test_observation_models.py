@@ -18,6 +18,7 @@ from bcr_torch.systems.observation_models import (
     pack_dynamics,
     q_matrix,
     unpack_dynamics,
+    whitened_prior,
 )
 
 F64 = torch.float64
@@ -120,3 +121,88 @@ def test_a_singular_control_block_gives_nan_for_that_element_only():
     gain = gain_from_q_matrix(m, 1)
     assert torch.equal(gain[0], torch.tensor([[0.5], [-1.0]], dtype=torch.float64))
     assert bool(torch.isnan(gain[1]).all())
+
+
+def _point_mass_q_matrix():
+    """The paper's point mass (dt 0.01) and cost: its true M from scipy's DARE, numpy."""
+    dt = 0.01
+    F = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1.0]])
+    G = np.array([[0, 0], [dt, 0], [0, 0], [0, dt]])
+    Q, R = np.diag([1.0, 0.01, 1.0, 0.01]), 0.001 * np.eye(2)
+    X = scipy.linalg.solve_discrete_are(F, G, Q, R)
+    M = np.block([[Q + F.T @ X @ F, F.T @ X @ G], [G.T @ X @ F, R + G.T @ X @ G]])
+    return F, G, Q, R, M
+
+
+def test_least_squares_in_the_features_cannot_give_the_preconditioner():
+    """Why the preconditioner comes from a fit of the nonlinear model: noise-free point-mass
+    transitions are fitted exactly by M = blkdiag(Q, R) + [F G]^T S [F G] for any symmetric
+    S (here S = 0 and S = the true X), so the linear fit in phi = (M, S) is not identified;
+    the true M (scipy's DARE) is the one member with S = M's Schur complement."""
+    F, G, Q, R, M = _point_mass_q_matrix()
+    rng = np.random.default_rng(3)
+    x, u = rng.normal(size=(50, 4)), rng.normal(size=(50, 2))
+    z, x_next = np.concatenate([x, u], -1), x @ F.T + u @ G.T
+    cost = np.einsum("bi,ij,bj->b", x, Q, x) + np.einsum("bi,ij,bj->b", u, R, u)
+    model = direct_cost_observation_model(4, 2, 1.0)
+    psi = model.feature_regressor(torch.from_numpy(np.concatenate([z, x_next], -1))).numpy()
+    rows, cols = np.triu_indices(6)
+    rows_n, cols_n = np.triu_indices(4)
+    fg = np.hstack([F, G])
+    schur = M[:4, :4] - M[:4, 4:] @ np.linalg.solve(M[4:, 4:], M[4:, :4])
+    for S in (np.zeros((4, 4)), schur):
+        candidate = scipy.linalg.block_diag(Q, R) + fg.T @ S @ fg
+        phi = np.r_[candidate[rows, cols], S[rows_n, cols_n]]
+        np.testing.assert_allclose(psi @ phi, cost, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(scipy.linalg.block_diag(Q, R) + fg.T @ schur @ fg, M, rtol=1e-9,
+                               atol=1e-12)
+    theta = model.transform.from_factor(torch.from_numpy(np.linalg.cholesky(M).T.copy()))
+    np.testing.assert_allclose(model.preconditioner(theta).numpy(), np.sqrt(np.diag(M)),
+                               rtol=1e-12)
+
+
+def test_whitened_prior_is_the_law_of_m_w_times_the_scales():
+    """Brute force: theta_w ~ N(mean, diag(std^2)) mapped through m = m_w diag(d) and back
+    to theta gives exactly mean + std-scaled noise of :func:`whitened_prior`'s Gaussian."""
+    model = direct_cost_observation_model(2, 1, 1.0)
+    tr = model.transform
+    d = torch.tensor([[3.0, 0.01, 50.0], [1.0, 2.0, 0.5]], dtype=F64)
+    mean = torch.linspace(-0.5, 0.5, tr.dim, dtype=F64)
+    std = torch.linspace(0.5, 2.0, tr.dim, dtype=F64)
+    prior_mean, prior_cov = whitened_prior(tr, d, mean, std)
+    noise = torch.randn(2, tr.dim, generator=torch.Generator().manual_seed(0), dtype=F64)
+    theta_w = mean + std * noise
+    m = tr.to_factor(theta_w) @ torch.diag_embed(d)
+    mapped = tr.from_factor(m)
+    direct = prior_mean + prior_cov.diagonal(dim1=-2, dim2=-1).sqrt() * noise
+    torch.testing.assert_close(direct, mapped, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="scale"):
+        whitened_prior(tr, -d, mean, std)
+
+
+def test_bellman_residual_of_the_true_q_matrix_under_process_noise():
+    """Why the direct likelihood's sigma cannot be the cost's noise alone on a noisy plant:
+    with x' = F x + G u + xi, xi ~ N(0, W), the residual c - z^T M z + z'^T M z' of the TRUE
+    M is xi^T X xi + 2 (F x + G u)^T X xi: mean tr(X W) (closed form), variance
+    2 tr((X W)^2) + 4 mu^T X W X mu. Checked by Monte Carlo (seed 0, 200000 draws, 5 s.e.)
+    on the point mass with the noise of ``direct-pointmass`` (W = dt diag(0, 1/4, 0, 1/4))."""
+    F, G, Q, R, M = _point_mass_q_matrix()
+    X = M[:4, :4] - M[:4, 4:] @ np.linalg.solve(M[4:, 4:], M[4:, :4])
+    K = np.linalg.solve(M[4:, 4:], M[4:, :4])
+    W = 0.01 * np.diag([0, 0.25, 0, 0.25])
+    rng = np.random.default_rng(0)
+    draws = 200_000
+    x = np.tile([1.0, 0.0, 0.0, 0.0], (draws, 1))  # the start of a trial on the circle
+    u = -x @ K.T
+    mu = x @ F.T + u @ G.T
+    x_next = mu + rng.normal(size=(draws, 4)) * np.sqrt(np.diag(W))
+    cost = np.einsum("bi,ij,bj->b", x, Q, x) + np.einsum("bi,ij,bj->b", u, R, u)
+    model = direct_cost_observation_model(4, 2, 1.0)
+    theta = model.transform.from_factor(torch.from_numpy(np.linalg.cholesky(M).T.copy()))
+    ctx = torch.from_numpy(np.concatenate([x, u, x_next], -1))
+    residual = cost - model.predict(theta, ctx)[..., 0].numpy()
+    mean_ref = np.trace(X @ W)
+    var_ref = 2 * np.trace(X @ W @ X @ W) + 4 * mu[0] @ X @ W @ X @ mu[0]
+    assert abs(residual.mean() - mean_ref) < 5 * np.sqrt(var_ref / draws)
+    assert abs(residual.var() / var_ref - 1) < 5 * np.sqrt(2 / draws) * 3
+    assert np.sqrt(var_ref) > 100 * 0.001  # 100x the cost noise direct-pointmass adds
