@@ -13,9 +13,9 @@ from __future__ import annotations
 import torch
 
 from bcr_torch.control.riccati import solve_dare
-from bcr_torch.errors import InputError
 from bcr_torch.controllers.base import Controller, PosteriorController, feedback
 from bcr_torch.controllers.posterior import PosteriorSpec
+from bcr_torch.errors import InputError
 from bcr_torch.systems.observation_models import (
     direct_cost_observation_model,
     gain_from_q_matrix,
@@ -36,7 +36,7 @@ class DirectBayesianControlRule(PosteriorController):
             likelihood's sigma (the paper). ``T > 0`` whitens both after T steps (the
             ill-conditioned case, M's entries of different orders), per run, from the
             posterior the T steps gave: the scales ``d_j = sqrt(M_jj)`` of z's coordinates
-            at its mean (:meth:`~bcr_torch.systems.observation_models.DirectCostObservation.preconditioner`)
+            at its mean (``DirectCostObservation.preconditioner``)
             put the prior on ``m_w = m diag(d)^-1`` (``M_w`` of unit diagonal, m_w of order
             1 in every direction), and the likelihood's sigma becomes the root mean square
             of the T steps' Bellman residuals at that mean (at least ``cost_noise_std``):
