@@ -4,16 +4,11 @@ The control side: plants, the batched differentiable Riccati solver, controllers
 closed-loop simulator, metrics, the experiment runner, CLI and plots.
 """
 
-from pathlib import Path as _Path
-
-# The inference backends install as bcr_torch.inference (a wheel has them in the package); in a
-# checkout their folder sits beside bcr_torch/, as the layout keeps it, so the package also
-# looks there for subpackages. Nothing else in the checkout's top folder is a package of ours
-# but experiments/ (bcr_torch.experiments in a wheel, too).
-if not (_Path(__file__).parent / "inference").is_dir():
-    __path__.append(str(_Path(__file__).resolve().parent.parent))  # noqa: F821
-
-from bcr_torch.inference._lazy import lazy_exports  # noqa: E402
+# The inference backends and the experiment files sit in the checkout's top-level inference/ and
+# experiments/ folders and install as bcr_torch.inference and bcr_torch.experiments through
+# pyproject's package-dir mapping (an editable install maps them the same way): the package
+# has one root, and nothing else of the checkout is importable through it.
+from bcr_torch.support.lazy import lazy_exports
 
 # The public names, imported on first use (PEP 562): `import bcr_torch` and the command line
 # load only what they touch, not scipy.stats, Pyro and the rest behind every name at once.

@@ -12,6 +12,19 @@ class InputError(ValueError):
     """An argument has the wrong shape, value or property; the message names the argument."""
 
 
+class InferenceInputError(InputError):
+    """Bad input to a filter, model, drift or transform of :mod:`bcr_torch.inference`.
+
+    The message names the argument, the expected shape or property, and what was received.
+    A filter that raises this leaves its state exactly as it was before the call.
+    """
+
+
+class KernelUnavailable(RuntimeError):
+    """A compiled kernel was asked for (``BCR_*_BACKEND=cpp`` or ``kernel="cpp"``) and cannot be
+    built or loaded here; the message names the setting and why (one line)."""
+
+
 class SolverError(RuntimeError):
     """A solve failed for at least one batch element and the caller asked for ``throw=True``."""
 

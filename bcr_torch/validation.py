@@ -8,7 +8,7 @@ import torch
 from bcr_torch.errors import InputError
 
 # The one home of these checks and their wording; their error is an InputError.
-from bcr_torch.inference._checks import int_at_least, number_in  # noqa: F401 - re-exported
+from bcr_torch.support.checks import int_at_least, number_in  # noqa: F401 - re-exported
 
 # The dtypes the solves take (Cholesky, eigh and the Riccati kernels have no half precision).
 FLOAT_DTYPES = (torch.float32, torch.float64)

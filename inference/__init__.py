@@ -78,6 +78,6 @@ __all__ = [
     "systematic_resample",
 ]
 
-from ._lazy import lazy_exports  # noqa: E402
+from bcr_torch.support.lazy import lazy_exports  # noqa: E402
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -12,14 +12,14 @@
 * ``inference_kalman::gaussian_draw``: ``mean + cholesky(cov) z``, one draw per run
   (:meth:`inference.base.GaussianFilter.sample`).
 
-They are compiled on first use and cached by :mod:`inference._cpp_build`
+They are compiled on first use and cached by :mod:`bcr_torch.support.cpp_build`
 (``torch.utils.cpp_extension``, a C++ compiler and ninja; cache in ``$XDG_CACHE_HOME/bcr-torch``
 or ``~/.cache/bcr-torch``, ``BCR_TORCH_CACHE`` overrides).
 
 ``kron_step`` applies to float64 CPU filters with a KroneckerObservation, the other two to
 float64 CPU matrices without gradients; everything else (float32 included) runs the
 pure-torch path. Each filter takes ``kernel="auto" | "cpp" | "torch"`` (see
-:class:`~inference._cpp_build.CompiledKernel`); None (the default) takes the process default,
+:class:`~bcr_torch.support.cpp_build.CompiledKernel`); None (the default) takes the process default,
 ``BCR_KALMAN_BACKEND`` read once on first use (``auto`` when unset; the CLI checks it at start).
 When the torch path runs because of the variable or a failed build, one warning says so, once
 per process.
@@ -31,7 +31,8 @@ from pathlib import Path
 
 import torch
 
-from . import _cpp_build
+from bcr_torch.support import cpp_build as _cpp_build
+
 from .errors import InferenceInputError
 
 SOURCE = Path(__file__).parent / "csrc" / "kalman.cpp"

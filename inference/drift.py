@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import number_in
+from bcr_torch.support.checks import number_in
+
 from .errors import InferenceInputError
 
 __all__ = ["Drift", "RandomWalkDrift", "RobbinsMonroDrift"]

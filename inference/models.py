@@ -14,7 +14,8 @@ from collections.abc import Callable
 
 import torch
 
-from ._checks import int_at_least
+from bcr_torch.support.checks import int_at_least
+
 from ._linalg import is_positive_definite
 from .errors import InferenceInputError
 

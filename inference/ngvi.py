@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import generator_or_none, int_at_least, number_in, one_of
+from bcr_torch.support.checks import generator_or_none, int_at_least, number_in, one_of
+
 from ._linalg import robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError

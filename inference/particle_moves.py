@@ -19,8 +19,9 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import int_at_least, number_in
-from ._registry import Registry
+from bcr_torch.support.checks import int_at_least, number_in
+from bcr_torch.support.registry import Registry
+
 from ._workspace import Workspace
 from .errors import InferenceInputError
 

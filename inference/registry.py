@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ._registry import Registry
+from bcr_torch.support.registry import Registry
+
 from .base import Filter
 from .errors import InferenceInputError
 from .kalman import KalmanFilter

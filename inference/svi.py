@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import torch
 from torch.distributions import constraints
 
-from ._checks import int_at_least, number_in, one_of
+from bcr_torch.support.checks import int_at_least, number_in, one_of
+
 from ._linalg import robust_cholesky
 from .ngvi import NaturalGradientFilter, NGVIOptions
 

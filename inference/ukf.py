@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import int_at_least, number_in
+from bcr_torch.support.checks import int_at_least, number_in
+
 from ._linalg import batched_mv, robust_cholesky, symmetrize
 from .base import GaussianFilter
 from .errors import InferenceInputError

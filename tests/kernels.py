@@ -5,7 +5,8 @@ from __future__ import annotations
 import contextlib
 
 import pytest
-from bcr_torch.inference._cpp_build import CompiledKernel
+
+from bcr_torch.support.cpp_build import CompiledKernel
 
 
 @contextlib.contextmanager

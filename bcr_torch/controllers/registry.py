@@ -34,7 +34,7 @@ from bcr_torch.controllers.mpc import MPPISettings, SampledModelMPC
 from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.controllers.risk_optimism import RiskTemperedOptimism
 from bcr_torch.errors import ConfigError
-from bcr_torch.inference._registry import Registry
+from bcr_torch.support.registry import Registry
 
 # A loaded experiment config (``bcr_torch.running.config.ExperimentConfig``): controllers read its
 # tables by name and sit below the config, which checks keys against this registry.

@@ -69,7 +69,7 @@ class CompiledStep:
               kernel: str | None = None) -> CompiledStep | None:
         """The compiled step for ``controller`` on ``task``, or None where the reference path
         must run every step: the kernel is not chosen (``kernel``, see
-        :class:`~bcr_torch.inference._cpp_build.CompiledKernel`) or not built; the plant is not
+        :class:`~bcr_torch.support.cpp_build.CompiledKernel`) or not built; the plant is not
         one :class:`LinearGaussianPlant` throughout (a switch) or the task's class changes
         its stage cost; the controller is not ``bcr`` at a fixed temperature or ``ce``
         (:meth:`IndirectController.compiled_draw`: exactly those classes); a method of the

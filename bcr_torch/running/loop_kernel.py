@@ -8,7 +8,7 @@ kernel's (``inference/csrc/kalman_core.h``, included) and the compiled Riccati s
 (``bcr_torch::dare``, called through the dispatcher, so that kernel is loaded first).
 :mod:`bcr_torch.running.compiled_step` decides when it runs.
 
-Built and cached like the other kernels (:mod:`bcr_torch.inference._cpp_build`). The
+Built and cached like the other kernels (:mod:`bcr_torch.support.cpp_build`). The
 simulator takes ``kernel="auto" | "cpp" | "torch"``; None takes the process default,
 ``BCR_LOOP_BACKEND`` read once on first use (``auto`` when unset; the CLI checks it at start).
 """
@@ -19,7 +19,8 @@ from pathlib import Path
 
 from bcr_torch.control import riccati_kernel
 from bcr_torch.errors import InputError
-from bcr_torch.inference import _cpp_build, _kalman_kernel
+from bcr_torch.inference import _kalman_kernel
+from bcr_torch.support import cpp_build as _cpp_build
 
 SOURCE = Path(__file__).parent / "csrc" / "closed_loop.cpp"
 NAME = "bcr_torch_loop"

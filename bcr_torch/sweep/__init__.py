@@ -9,7 +9,7 @@ A cell is one (grid values, seed) pair run exactly as ``bcr run`` runs it, into
 (``docs/sweeps.md``).
 """
 
-from bcr_torch.inference._lazy import lazy_exports
+from bcr_torch.support.lazy import lazy_exports
 
 # Imported on first use: `bcr --help` and `bcr list` register the subcommand without loading
 # the engines or numpy.

@@ -15,7 +15,7 @@ import torch
 
 from bcr_torch.control.stabilizability import unstabilisable_modes
 from bcr_torch.errors import ConfigError, InputError
-from bcr_torch.inference._registry import Registry
+from bcr_torch.support.registry import Registry
 from bcr_torch.systems.catalogue import SYSTEMS, System
 from bcr_torch.systems.nonlinear import cartpole_dynamics, log_normal_plant, pendulum_dynamics
 from bcr_torch.systems.plants import (

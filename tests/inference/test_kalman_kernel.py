@@ -391,7 +391,7 @@ def test_the_kernel_cache_key_covers_flags_and_compiler(tmp_path, monkeypatch):
     """A library built with other flags or another compiler is never loaded as this one."""
     import os
 
-    from bcr_torch.inference import _cpp_build
+    from bcr_torch.support import cpp_build as _cpp_build
 
     source = tmp_path / "k.cpp"
     source.write_text("// a kernel\n")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 from bcr_torch.inference import BACKENDS, MOVES, InferenceInputError
-from bcr_torch.inference._registry import Registry
 
 from bcr_torch.controllers import CONTROLLERS
 from bcr_torch.errors import ConfigError
+from bcr_torch.support.registry import Registry
 from bcr_torch.systems.plant_types import PLANT_TYPES
 
 

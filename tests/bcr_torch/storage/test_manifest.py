@@ -181,7 +181,7 @@ def test_a_linked_cells_folder_of_a_sweep_is_refused(tmp_path):
 def test_an_empty_cache_variable_is_not_the_working_directory(monkeypatch, tmp_path):
     from pathlib import Path
 
-    from bcr_torch.inference._cpp_build import cache_dir
+    from bcr_torch.support.cpp_build import cache_dir
 
     monkeypatch.setenv("BCR_TORCH_CACHE", "")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))

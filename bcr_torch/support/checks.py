@@ -1,5 +1,5 @@
 """Checks of backend options, one home for all backends: each raises
-:class:`~inference.errors.InferenceInputError` naming the option, what was expected and what
+:class:`~bcr_torch.errors.InferenceInputError` naming the option, what was expected and what
 came (a bool is not an int, NaN is in no interval, a string is not a number)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 
 import torch
 
-from .errors import InferenceInputError
+from bcr_torch.errors import InferenceInputError
 
 
 def int_at_least(value, name: str, low: int) -> int:

@@ -6,8 +6,8 @@ use with ``torch.utils.cpp_extension`` (needs a C++ compiler and ninja) into a c
 by the torch and Python versions and a hash of the source; later processes load the cached
 library in milliseconds. Concurrent first builds in several processes are serialised by an
 ``flock`` on the cache folder (released by the kernel when a holder dies, so a killed build
-cannot leave a stale lock). Used by :mod:`inference._kalman_kernel` and
-:mod:`bcr_torch.control.riccati_kernel` (``inference`` never imports ``bcr_torch``).
+cannot leave a stale lock). Used by :mod:`bcr_torch.inference._kalman_kernel`,
+:mod:`bcr_torch.control.riccati_kernel` and :mod:`bcr_torch.running.loop_kernel`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from .errors import KernelUnavailable
+from bcr_torch.errors import KernelUnavailable
 
 __all__ = ["CHOICES", "CompiledKernel", "build_and_load", "cache_dir", "warn_once"]
 
