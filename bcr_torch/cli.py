@@ -109,9 +109,12 @@ def _overrides(args) -> list[str]:
             over.append(f"{name}={value}")
     if args.backend is not None:
         from bcr_torch.inference import BACKENDS
+        from bcr_torch.support.registry import did_you_mean
 
         if args.backend not in BACKENDS:
-            raise _UsageError(f"unknown backend {args.backend!r}; valid: {', '.join(BACKENDS)}")
+            raise _UsageError(f"unknown backend {args.backend!r}"
+                              f"{did_you_mean(args.backend, BACKENDS)}; valid: "
+                              f"{', '.join(BACKENDS)}")
         over.append(f'posterior.backend="{args.backend}"')
     if args.controllers is not None:
         from bcr_torch.controllers.registry import split_controller_list

@@ -12,6 +12,7 @@ import torch
 
 from bcr_torch.errors import InputError
 from bcr_torch.inference import BACKENDS, Filter, RandomWalkDrift, RobbinsMonroDrift, make_filter
+from bcr_torch.support.registry import did_you_mean
 
 DRIFTS = ("robbins_monro", "random_walk", "none")
 
@@ -56,7 +57,7 @@ class PosteriorSpec:
                                    ("drift", self.drift, DRIFTS)):
             if not isinstance(value, str) or value not in valid:  # a list is unhashable
                 raise InputError(f"posterior.{name} must be one of {', '.join(valid)}; "
-                                 f"got {value!r}")
+                                 f"got {value!r}{did_you_mean(value, valid)}")
 
     def backend_options(self) -> dict:
         """The options for ``backend``, checked against its constructor's parameters."""

@@ -28,6 +28,7 @@ from bcr_torch.controllers.registry import (
 )
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.running.streams import LARGEST_SEED
+from bcr_torch.support.registry import did_you_mean
 from bcr_torch.systems.plant_types import NONLINEAR, PLANT_TYPES, get_plant_type
 from bcr_torch.systems.tasks import START_KINDS
 
@@ -464,7 +465,8 @@ def _all_numbers_in(value, low: float, high: float) -> bool:
 
 def _one_of(name, value, options):
     if value not in options:
-        raise ConfigError(f"{name} must be one of {', '.join(options)}; got {value!r}")
+        raise ConfigError(f"{name} must be one of {', '.join(options)}; got {value!r}"
+                          f"{did_you_mean(value, options)}")
 
 
 def _get(obj, dotted):
@@ -501,7 +503,8 @@ def from_dict(cls, data: dict, prefix: str = ""):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown config key {prefix}{unknown[0]}; valid keys: "
+        raise ConfigError(f"unknown config key {prefix}{unknown[0]}"
+                          f"{did_you_mean(unknown[0], fields)}; valid keys: "
                           f"{', '.join(sorted(fields))}")
     kwargs = {}
     for key, value in data.items():
@@ -540,7 +543,8 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     if not path.suffix == ".toml":
         path = experiments_folder() / f"{name_or_path}.toml"
         if not path.is_file():
-            raise ConfigError(f"unknown experiment {name_or_path!r}; valid: "
+            raise ConfigError(f"unknown experiment {name_or_path!r}"
+                              f"{did_you_mean(name_or_path, list_experiments())}; valid: "
                               f"{', '.join(list_experiments())}")
     elif not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist or is not a file")

@@ -8,9 +8,10 @@ for code that treats it as the plain mapping it used to be.
 
 from __future__ import annotations
 
+import difflib
 from typing import Generic, TypeVar
 
-__all__ = ["Registry"]
+__all__ = ["Registry", "did_you_mean"]
 
 T = TypeVar("T")
 
@@ -38,11 +39,22 @@ class Registry(dict, Generic[T]):
         return entry
 
     def lookup(self, name: str) -> T:
-        """The entry ``name``, or the registry's error listing the valid names."""
-        if name not in self:
-            raise self.error(f"{self.what} must be one of {', '.join(self)}; got {name!r}")
+        """The entry ``name``, or the registry's error listing the valid names (and the
+        closest one for a misspelt name: ``did you mean 'ngvi'?``)."""
+        if not isinstance(name, str) or name not in self:
+            raise self.error(f"{self.what} must be one of {', '.join(self)}; got {name!r}"
+                             f"{did_you_mean(name, self)}")
         return self[name]
 
     def names(self) -> tuple[str, ...]:
         """The registered names, in registration order (``bcr list``'s order)."""
         return tuple(self)
+
+
+def did_you_mean(name, choices) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``choices`` to a misspelt ``name``
+    (difflib's ratio >= 0.6), else ``""``."""
+    if not isinstance(name, str):
+        return ""
+    close = difflib.get_close_matches(name, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""

@@ -89,13 +89,25 @@ class LinearGaussianPlant:
         G: `(*batch, n, m)` input matrix.
         noise_cov: `(*batch, n, n)` Omega_xi, symmetric PSD; may be singular (the point
             mass's is), in which case the noiseless directions are simulated exactly.
+        dt: the sampling time in seconds where one is known (:meth:`from_statespace` keeps
+            a discrete system's or the discretisation's), else None; only
+            :meth:`to_statespace` reads it.
+
+    Naming at the python-control boundary: its ``A, B`` are our ``F, G`` (``x+ = F x + G u``,
+    the paper's letters); its ``C = I, D = 0`` (the state is measured).
     """
 
     F: torch.Tensor
     G: torch.Tensor
     noise_cov: torch.Tensor
+    dt: float | None = None
 
     def __post_init__(self):
+        if self.dt is not None and not (isinstance(self.dt, (int, float))
+                                        and not isinstance(self.dt, bool)
+                                        and math.isfinite(self.dt) and self.dt > 0):
+            raise InputError(f"dt: expected a positive number of seconds or None, got "
+                             f"{self.dt!r}")
         for name in ("F", "G", "noise_cov"):  # numpy arrays and nested lists become float64
             object.__setattr__(self, name, as_tensor(getattr(self, name), name))
         check_matrix(self.F, "F", None, None, ("n", "n"))
@@ -138,12 +150,15 @@ class LinearGaussianPlant:
             A, B = zero_order_hold(A, B, dt)
         elif dt is not None and sys.dt is not True and not math.isclose(dt, sys.dt):
             raise InputError(f"dt = {dt} disagrees with the discrete sys.dt = {sys.dt}")
-        return cls(A, B, noise_cov)
+        elif sys.dt is not True:
+            dt = float(sys.dt)
+        return cls(A, B, noise_cov, dt=None if dt is None else float(dt))
 
-    def to_statespace(self, K=None, dt: float | bool = True):
+    def to_statespace(self, K=None, dt: float | bool | None = None):
         """A python-control ``StateSpace`` with C = I and D = 0 (the state is measured):
         ``x+ = F x + G u``, or with a gain ``K`` `(m, n)` the closed loop
-        ``x+ = (F - G K) x + G v``. ``dt``: its sampling time (True: discrete, unspecified).
+        ``x+ = (F - G K) x + G v``. ``dt``: its sampling time; None (the default) takes the
+        plant's own ``dt`` where it has one, else True (discrete, unspecified).
         Needs python-control (``pip install 'bcr-torch[control]'``) and one plant (no batch)."""
         try:
             import control
@@ -161,6 +176,8 @@ class LinearGaussianPlant:
                                  f"got {tuple(K.shape)}")
             F = F - G @ K
         n, m = self.state_dim, self.control_dim
+        if dt is None:
+            dt = True if self.dt is None else self.dt
         return control.ss(F, G, np.eye(n), np.zeros((n, m)), dt)
 
     @property
@@ -239,7 +256,7 @@ def point_mass(dt: float = 0.01, mass: float = 1.0, noise_scale: float = 0.25,
     F = torch.tensor([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]], dtype=dtype)
     G = torch.tensor([[0, 0], [dt / mass, 0], [0, 0], [0, dt / mass]], dtype=dtype)
     diag = torch.tensor([0, noise_scale, 0, noise_scale], dtype=dtype)
-    return LinearGaussianPlant(F, G, readings[noise_reading] * torch.diag(diag))
+    return LinearGaussianPlant(F, G, readings[noise_reading] * torch.diag(diag), dt=dt)
 
 
 def random_plants(batch_shape: tuple[int, ...] | torch.Size, state_dim: int, control_dim: int,

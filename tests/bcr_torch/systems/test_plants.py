@@ -129,6 +129,12 @@ def test_from_statespace_discretises_by_zero_order_hold_like_python_control():
     assert discrete.dt == dt
     again = LinearGaussianPlant.from_statespace(discrete, plant.noise_cov)
     assert torch.equal(again.F, plant.F) and torch.equal(again.G, plant.G)
+    # The sampling time survives both ways without being passed again.
+    assert plant.dt == dt and again.dt == dt
+    assert plant.to_statespace().dt == dt and again.to_statespace().dt == dt
+    assert LinearGaussianPlant(plant.F, plant.G, plant.noise_cov).to_statespace().dt is True
+    with pytest.raises(InputError, match="dt: expected a positive number"):
+        LinearGaussianPlant(plant.F, plant.G, plant.noise_cov, dt=-1.0)
     K = np.array([[1.0, 1.5]])
     closed = plant.to_statespace(K, dt=dt)
     np.testing.assert_allclose(closed.A, plant.F.numpy() - plant.G.numpy() @ K)

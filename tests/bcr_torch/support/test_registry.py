@@ -27,3 +27,24 @@ def test_every_family_is_one():
         assert isinstance(registry, Registry)
         with pytest.raises(error, match="must be one of"):
             registry.lookup("no-such-name")
+
+
+def test_a_misspelt_name_gets_the_closest_valid_one():
+    """difflib's closest match for a misspelling, in every registry's and config's error."""
+    from bcr_torch.controllers.posterior import PosteriorSpec
+    from bcr_torch.running.config import load_config
+
+    with pytest.raises(InferenceInputError, match=r"got 'nvgi' \(did you mean 'ngvi'\?\)"):
+        BACKENDS.lookup("nvgi")
+    with pytest.raises(ValueError, match=r"'robbins-monro' \(did you mean 'robbins_monro'\?\)"):
+        PosteriorSpec(drift="robbins-monro")
+    with pytest.raises(ConfigError, match=r"'direct-pointmas' \(did you mean 'direct-pointmass'"):
+        load_config("direct-pointmas")
+    with pytest.raises(ConfigError, match=r"posterior.bakend \(did you mean 'backend'\?\)"):
+        load_config("pointmass", ['posterior.bakend="kalman"'])
+    with pytest.raises(ConfigError, match=r"got 'bcrr' \(did you mean 'bcr'\?\)"):
+        load_config("pointmass", ['controllers=["bcrr"]'])
+    # Nothing close: no suggestion.
+    with pytest.raises(InferenceInputError) as error:
+        BACKENDS.lookup("zzzzzz")
+    assert "did you mean" not in str(error.value)
