@@ -53,25 +53,49 @@ RECOMMENDED: str | None = None
 class ControllerEntry:
     """``build(config) -> Controller``; ``description`` is one line for ``bcr list``;
     ``table``: the config table whose settings a label's parameters set (None: it takes
-    none)."""
+    none); ``name`` and ``color``: its legend name and matplotlib colour in every figure."""
 
     key: str
     description: str
     build: Callable[[ExperimentConfig], Controller]
     table: str | None = None
+    name: str = ""
+    color: str = ""
 
 
 # One registry of controllers per experiment kind (the keys a config's `controllers` takes).
 CONTROLLERS: dict[str, Registry[ControllerEntry]] = {
     kind: Registry("controllers", ConfigError) for kind in KINDS}
+# A key's legend name and colour, the same in every kind it serves (bcr is bcr everywhere).
+_STYLES: dict[str, tuple[str, str]] = {}
 
 
 def register_controller(kind: str, key: str, description: str,
                         build: Callable[[ExperimentConfig], Controller],
-                        table: str | None = None) -> None:
+                        table: str | None = None, name: str | None = None,
+                        color: str | None = None) -> None:
+    """Add controller ``key`` to ``kind``: its one registration. The first registration of a
+    key gives its legend ``name`` and ``color`` (distinct from every other key's); a later
+    one in another kind inherits them or must repeat them."""
     if kind not in CONTROLLERS:
         raise ConfigError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
-    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build, table))
+    style = _STYLES.get(key)
+    if style is None:
+        if not name or not color:
+            raise ConfigError(f"controller {key!r}: its first registration needs a name and "
+                              "a color for the figures")
+        taken = {c: k for k, (_, c) in _STYLES.items()}
+        if color in taken:
+            raise ConfigError(f"controller {key!r}: color {color!r} is {taken[color]!r}'s")
+        style = _STYLES[key] = (name, color)
+    elif (name or style[0], color or style[1]) != style:
+        raise ConfigError(f"controller {key!r} is already styled {style}")
+    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build, table, *style))
+
+
+def controller_style(key: str) -> tuple[str, str | None]:
+    """``(legend name, colour)`` of a registered key; an unknown one gets ``(key, None)``."""
+    return _STYLES.get(key, (key, None))
 
 
 def controller_keys(kind: str) -> tuple[str, ...]:
@@ -164,7 +188,9 @@ def build_controller(label: str, cfg: ExperimentConfig) -> Controller:
     """The controller ``label`` (a key, or a key with parameters) of ``cfg.kind``, configured
     from ``cfg`` (and the label's parameters)."""
     key, cfg = configured_for(label, cfg)
-    return CONTROLLERS[cfg.kind].lookup(key).build(cfg)
+    controller = CONTROLLERS[cfg.kind].lookup(key).build(cfg)
+    controller.key = key  # one class may serve several keys (ofu and ofu-anneal)
+    return controller
 
 
 def _oracle(cfg):
@@ -172,57 +198,67 @@ def _oracle(cfg):
 
 
 register_controller("indirect", "oracle", "the LQR gain of the true plant (the reference)",
-                    _oracle)
+                    _oracle,
+    name="oracle", color="black")
 register_controller(
     "indirect", "ce", "certainty equivalence: the gain of the posterior mean",
     lambda cfg: CertaintyEquivalent(cfg.posterior, cfg.bcr.noise_floor, cfg.ce.lazy,
-                                    cfg.ts.max_period))
+                                    cfg.ts.max_period),
+    name="certainty equivalent", color="tab:blue")
 register_controller(
     "indirect", "ce-explore", "CE plus input exploration, std sigma0 (1 + t/tau)^(-1/4)",
     lambda cfg: ExploringCertaintyEquivalent(cfg.posterior, cfg.explore.sigma0,
                                              cfg.explore.tau, cfg.bcr.noise_floor,
                                              cfg.ce.lazy, cfg.ts.max_period,
                                              cfg.explore.scale),
-    table="explore")
+    table="explore",
+    name="CE + exploration", color="tab:cyan")
 register_controller(
     "indirect", "ts", "lazy Thompson sampling: a new sample when det(precision) doubles",
     lambda cfg: ThompsonSampling(cfg.posterior, cfg.ts.max_period, cfg.bcr.noise_floor,
                                  cfg.bcr.max_resamples, cfg.ts.temperature),
-    table="ts")
+    table="ts",
+    name="lazy Thompson sampling", color="tab:purple")
 register_controller(
     "indirect", "bcr", "the Bayesian control rule: a new posterior sample every step",
     lambda cfg: BayesianControlRule(cfg.posterior, cfg.bcr.noise_floor, cfg.bcr.max_resamples,
                                     cfg.bcr.temperature),
-    table="bcr")
+    table="bcr",
+    name="Bayesian control rule", color="tab:red")
 register_controller(
     "indirect", "ofu", "optimism by sampling: the cheapest model in the credible ellipsoid",
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
                                    cfg.ts.max_period, cfg.bcr.noise_floor,
                                    cfg.ofu.temperature),
-    table="ofu")
+    table="ofu",
+    name="optimism by sampling", color="tab:orange")
 register_controller(
     "indirect", "ofu-anneal", "ofu at a temperature that decays with the information gathered "
     "(det Cov_t / det Cov_0)^(1/d)",
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
-                                   cfg.ts.max_period, cfg.bcr.noise_floor, "information"))
+                                   cfg.ts.max_period, cfg.bcr.noise_floor, "information"),
+    name="optimism, information-annealed", color="tab:brown")
 register_controller(
     "indirect", "ofu-auto", "optimism at the posterior probability that CE's gain is unstable, "
     "the model renewed every step",
     lambda cfg: RiskTemperedOptimism(cfg.posterior, cfg.ofu_auto.num_samples,
                                      cfg.ofu_auto.delta, cfg.ts.max_period,
                                      cfg.bcr.noise_floor),
-    table="ofu_auto")
+    table="ofu_auto",
+    name="optimism at CE's risk of instability", color="tab:olive")
 register_controller(
     "indirect", "bayes-lqr", "the gain minimising the posterior expected cost over N draws",
     lambda cfg: BayesLQR(cfg.posterior, cfg.bayes_lqr.num_samples, cfg.bayes_lqr.cap,
                          cfg.bayes_lqr.max_iter, cfg.bayes_lqr.lazy, cfg.ts.max_period,
                          cfg.bcr.noise_floor),
-    table="bayes_lqr")
+    table="bayes_lqr",
+    name="Bayes-optimal gain", color="tab:pink")
 
 register_controller("direct", "pi", "Bradtke's Q-learning policy iteration (the paper's "
                     "baseline)",
                     lambda cfg: PolicyIteration(cfg.pi.improve_every, cfg.pi.exploration_std,
-                                                cfg.pi.rls_init, cfg.pi.initial_cost_ratio))
+                                                cfg.pi.rls_init, cfg.pi.initial_cost_ratio),
+    name="policy iteration", color="tab:green")
 register_controller("direct", "bcr", "the Bayesian control rule on the Q-function's "
                     "Cholesky factor",
                     lambda cfg: DirectBayesianControlRule(cfg.posterior,
@@ -251,8 +287,11 @@ for _key, _text in (("oracle", "MPPI on the true parameters"),
                     ("ts", "MPPI on one posterior sample renewed on the lazy schedule"),
                     ("bayes-mpc", "MPPI on the mean cost over mpc.draws posterior samples")):
     register_controller("swingup", _key, _text,
-                        lambda cfg, key=_key: _sampled_model_mpc(key, cfg))
+                        lambda cfg, key=_key: _sampled_model_mpc(key, cfg),
+                        **({"name": "Bayes MPC (mean over draws)", "color": "goldenrod"}
+                           if _key == "bayes-mpc" else {}))
 register_controller(
     "swingup", "energy-oracle", "energy pumping (Astrom & Furuta 2000) and a saturated LQR catch "
     "on the true parameters: the swing-up reference",
-    lambda cfg: EnergySwingUp(cfg.plant.type))
+    lambda cfg: EnergySwingUp(cfg.plant.type),
+    name="energy pumping + LQR catch (true parameters)", color="tab:gray")

@@ -17,25 +17,21 @@ from bcr_torch.storage.output import atomic_path
 from bcr_torch.storage.trace import TraceBroken, load_trace
 from bcr_torch.systems.plant_types import get_plant_type
 
-COLORS = {"ce": "tab:blue", "ce-explore": "tab:cyan", "ts": "tab:purple", "bcr": "tab:red",
-          "ofu": "tab:orange", "ofu-anneal": "tab:brown", "ofu-auto": "tab:olive",
-          "bayes-lqr": "tab:pink", "pi": "tab:green", "oracle": "black"}
-LABELS = {"ce": "certainty equivalent", "ce-explore": "CE + exploration",
-          "ts": "lazy Thompson sampling", "bcr": "Bayesian control rule",
-          "ofu": "optimism by sampling", "ofu-anneal": "optimism, information-annealed",
-          "ofu-auto": "optimism at CE's risk of instability", "bayes-lqr": "Bayes-optimal gain",
-          "pi": "policy iteration", "oracle": "oracle"}
-
 
 def color_of(label: str) -> str | None:
-    """The colour of a controller label's key (``ce-explore(sigma0=0.3)``: ce-explore's)."""
-    return COLORS.get(label.split("(")[0])
+    """The colour of a controller label's key (``ce-explore(sigma0=0.3)``: ce-explore's), from
+    its registration (:func:`~bcr_torch.controllers.registry.register_controller`)."""
+    from bcr_torch.controllers.registry import controller_style
+
+    return controller_style(label.split("(")[0])[1]
 
 
 def name_of(label: str) -> str:
-    """A legend name: the key's long name, with the label's parameters after it."""
+    """A legend name: the key's registered name, with the label's parameters after it."""
+    from bcr_torch.controllers.registry import controller_style
+
     key, _, params = label.partition("(")
-    name = LABELS.get(key, key)
+    name = controller_style(key)[0]
     return f"{name} ({params}" if params else name
 
 
@@ -73,7 +69,7 @@ def plot_folder(folder: str | Path) -> list[Path]:
     optimal = task.optimal.K.numpy()
     written = []
     if cfg.kind == "indirect":
-        written += _indirect_panels(folder, cfg, traces, optimal)
+        written += _indirect_panels(folder, cfg, traces, optimal, task)
     elif cfg.kind == "direct":
         written += _direct_panels(folder, cfg, traces)
     else:
@@ -105,9 +101,10 @@ def figure_grid(*grid, figsize, **kwargs):
     return fig, fig.subplots(*grid, **kwargs)
 
 
-def _indirect_panels(folder, cfg, traces, optimal):
+def _indirect_panels(folder, cfg, traces, optimal, task):
     out = []
-    dt = get_plant_type(cfg.plant.type).time_step(cfg.plant)
+    plant_type = get_plant_type(cfg.plant.type)
+    dt = plant_type.time_step(cfg.plant)
     unit = "time [s]" if dt else "time step"
     dt = dt or 1.0
     bcr = traces.get("bcr")
@@ -119,8 +116,8 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.plot(t, mean, color="tab:red", label="posterior mean")
         ax.fill_between(t, mean - 2 * std, mean + 2 * std, color="tab:red", alpha=0.25,
                         label="+- 2 std")
-        if cfg.plant.type == "point_mass":  # F[0, 0] = 1; random plants differ per run
-            ax.axhline(1.0, color="black", lw=0.8, ls="--", label="true value")
+        true_f = task.plant.F.reshape(-1, *task.plant.F.shape[-2:])[0, 0, 0]  # run 0's
+        ax.axhline(float(true_f), color="black", lw=0.8, ls="--", label="true value")
         ax.set(xlabel=unit, ylabel="estimate of F[0, 0]",
                title=f"(a) estimate of F[0, 0], run 0, first {early} steps")
         ax.set_ylim(np.nanmin(mean[len(mean) // 20:]) - 0.5, np.nanmax(mean) + 0.5)
@@ -138,8 +135,9 @@ def _indirect_panels(folder, cfg, traces, optimal):
         ax.legend(fontsize=8)
         out.append(save_figure(fig, folder / "fig1b_sampled_gain.png"))
 
-        out.append(_trajectory_panels(folder, cfg, bcr, "bcr", "fig1cd_trajectories.png",
-                                      "(c, d)"))
+        if plant_type.planar:  # positions in a plane and speed profiles: the point mass's
+            out.append(_trajectory_panels(folder, cfg, bcr, "bcr", "fig1cd_trajectories.png",
+                                          "(c, d)"))
 
     fig, axes = figure_grid(1, 2, figsize=(10, 3.5))
     for key, tr in traces.items():
@@ -239,8 +237,9 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
     """Cumulative regret against t, log-log: median and a 90% band over the runs that did not
     diverge, per controller; against J* on linear plants and, if the oracle ran, against the
     oracle's cost on the same noise (paired, so far less noisy). None when neither exists.
-    Non-positive values have no log and are left out of the drawing (the oracle's regret
-    against J* wanders around zero)."""
+    The regret axis is symmetric-log (linear within ``linthresh`` of zero, log beyond):
+    a negative median (a controller cheaper than the oracle on this noise, or the oracle's
+    own regret against J*, which wanders around zero) is drawn, not dropped."""
     panels = []
     if optimal_cost is not None:
         panels.append((optimal_cost, None, "sum of (c_t - J*)"))
@@ -251,7 +250,7 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
         return None
     fig, axes = figure_grid(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
     for ax, (baseline, baseline_lost, what) in zip(axes[0], panels, strict=True):
-        drawn = False
+        scale = []
         for key, tr in traces.items():
             keep = ~tr["diverged"] if baseline_lost is None else ~tr["diverged"] & ~baseline_lost
             keep = keep & np.isfinite(baseline).all(axis=0)  # no J*: the reference failed
@@ -260,21 +259,20 @@ def _regret_figure(folder, cfg, traces, optimal_cost):
             curves = np.cumsum(tr["cost"] - baseline, axis=0)[:, keep]  # (T, runs kept)
             t = np.arange(1, len(curves) + 1)
             lo, med, hi = np.percentile(curves, [5, 50, 95], axis=1)
-            positive = med > 0
-            ax.plot(t[positive], med[positive], color=color_of(key),
-                    label=name_of(key))
-            ax.fill_between(t, np.where(lo > 0, lo, np.nan), np.where(hi > 0, hi, np.nan),
-                            color=color_of(key), alpha=0.15)
-            drawn = drawn or bool(positive.any())
+            ax.plot(t, med, color=color_of(key), label=name_of(key))
+            ax.fill_between(t, lo, hi, color=color_of(key), alpha=0.15)
+            scale.append(np.abs(med[np.isfinite(med)]))
         ax.set(xlabel="time step after priming", ylabel="cumulative regret",
                title=f"{cfg.name}: {what}\nmedian and 5-95% band over runs")
-        if drawn:  # a log axis needs at least one positive value
+        values = np.concatenate(scale) if scale else np.zeros(0)
+        if values.size and values.max() > 0:
             ax.set_xscale("log")
-            ax.set_yscale("log")
+            # linear within 1e-3 of the largest |median|: small values around zero stay visible
+            ax.set_yscale("symlog", linthresh=1e-3 * float(values.max()))
+            ax.axhline(0.0, color="0.6", lw=0.6)
             ax.legend(fontsize=8)
         else:
-            ax.text(0.5, 0.5, "no run with a positive regret to draw", ha="center",
-                    transform=ax.transAxes)
+            ax.text(0.5, 0.5, "no regret to draw", ha="center", transform=ax.transAxes)
     return save_figure(fig, folder / "regret.png")
 
 
@@ -304,7 +302,7 @@ def _swingup_figure(folder: Path, cfg: ExperimentConfig) -> Path:
         jumps = np.abs(np.diff(angle, axis=0, prepend=angle[:1])) > np.pi
         angle = np.where(jumps, np.nan, angle)  # no line across the wrap at +-pi
         for run in range(min(10, task.num_runs)):
-            ax.plot(time_s, angle[:, run], lw=0.8, color=COLORS.get(key, "tab:gray"),
+            ax.plot(time_s, angle[:, run], lw=0.8, color=color_of(key) or "tab:gray",
                     alpha=0.7)
             step = int(result.success_step[run])
             if step >= 0:

@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 from bcr_torch.errors import InputError
-from bcr_torch.running.plots import COLORS, LABELS, figure_grid, save_figure
+from bcr_torch.running.plots import color_of, figure_grid, name_of, save_figure
 
 __all__ = ["is_sweep_folder", "plot_sweep"]
 
@@ -94,8 +94,8 @@ def _panel(ax, summary: dict, metric: str, x_axis, fixed: dict) -> None:
         x = [p[0] for p in points if p[1]["mean"] is not None]
         mean = [p[1]["mean"] for p in points if p[1]["mean"] is not None]
         band = [(p[0], *p[1]["ci95"]) for p in points if p[1]["ci95"]]
-        color = COLORS.get(key)
-        ax.plot(x, mean, "o-", color=color, label=LABELS.get(key, key), ms=4)
+        color = color_of(key)
+        ax.plot(x, mean, "o-", color=color, label=name_of(key), ms=4)
         if band:
             ax.fill_between([b[0] for b in band], [b[1] for b in band], [b[2] for b in band],
                             color=color, alpha=0.2, lw=0)
