@@ -206,3 +206,33 @@ def test_bellman_residual_of_the_true_q_matrix_under_process_noise():
     assert abs(residual.mean() - mean_ref) < 5 * np.sqrt(var_ref / draws)
     assert abs(residual.var() / var_ref - 1) < 5 * np.sqrt(2 / draws) * 3
     assert np.sqrt(var_ref) > 100 * 0.001  # 100x the cost noise direct-pointmass adds
+
+
+def bellman_residual_on_oracle_trajectories(trials: int = 200, seed: int = 0):
+    """(mean, sd, sd over each trial's first 5 steps) of the true M's Bellman residual on
+    the point mass of ``direct-pointmass`` (noise reading "std"), under the LQR gain, from
+    starts on the unit circle, 100 steps a trial."""
+    F, G, Q, R, M = _point_mass_q_matrix()
+    K = np.linalg.solve(M[4:, 4:], M[4:, :4])
+    noise_std = np.sqrt(0.01 * np.array([0, 0.25, 0, 0.25]))
+    model = direct_cost_observation_model(4, 2, 1.0)
+    theta = model.transform.from_factor(torch.from_numpy(np.linalg.cholesky(M).T.copy()))
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0, 2 * np.pi, trials)
+    x = np.stack([np.cos(angle), 0 * angle, np.sin(angle), 0 * angle], -1)
+    residuals = []
+    for _ in range(100):
+        u = -x @ K.T
+        x_next = x @ F.T + u @ G.T + rng.normal(size=x.shape) * noise_std
+        cost = np.einsum("bi,ij,bj->b", x, Q, x) + np.einsum("bi,ij,bj->b", u, R, u)
+        ctx = torch.from_numpy(np.concatenate([x, u, x_next], -1))
+        residuals.append(cost - model.predict(theta, ctx)[..., 0].numpy())
+        x = x_next
+    r = np.stack(residuals)  # (100, trials)
+    return float(r.mean()), float(r.std()), float(r[:5].std())
+
+
+if __name__ == "__main__":
+    mean, sd, first = bellman_residual_on_oracle_trajectories()
+    print(f"direct-pointmass, true M, oracle trajectories: Bellman residual mean {mean:.5f}, "
+          f"sd {sd:.4f}, sd over each trial's first 5 steps {first:.3f} (cost noise 0.001)")
