@@ -29,3 +29,15 @@ def unstabilisable_modes(F, G, rtol: float = 1e-9) -> list[complex]:
         if np.linalg.svd(pencil, compute_uv=False)[-1] <= rtol * scale:
             bad.append(complex(lam))
     return bad
+
+
+def unstabilisable_message(name: str, F, G) -> str | None:
+    """The one-line refusal of a plant ``name`` that no controller can stabilise (naming its
+    unreachable unstable modes), or None for a stabilisable pair."""
+    modes = unstabilisable_modes(F, G)
+    if not modes:
+        return None
+    shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}" for m in modes)
+    return (f"plant ({name}): the mode(s) lambda = {shown} of F cannot be stabilised: "
+            "|lambda| >= 1 and [lambda I - F, G] loses rank, so no input reaches them and no "
+            "controller can keep this plant bounded")

@@ -6,6 +6,7 @@ sweep can ship it to another process.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -51,6 +52,14 @@ class PosteriorSpec:
     def __post_init__(self):
         # Checked here, not where the filter is built: a typo must fail before a run starts.
         self._check_names()
+        self.backend_options(check_values=True)
+        for name, value, low in (("drift_std", self.drift_std, ">= 0"),
+                                 ("alpha", self.alpha, "> 0")):
+            fits = isinstance(value, (int, float)) and not isinstance(value, bool) \
+                and math.isfinite(value) and (value >= 0 if low == ">= 0" else value > 0)
+            if not fits:
+                raise InputError(f"posterior.{name} must be a finite number {low}, got "
+                                 f"{value!r}")
 
     def _check_names(self) -> None:
         for name, value, valid in (("backend", self.backend, BACKENDS),
@@ -59,8 +68,9 @@ class PosteriorSpec:
                 raise InputError(f"posterior.{name} must be one of {', '.join(valid)}; "
                                  f"got {value!r}{did_you_mean(value, valid)}")
 
-    def backend_options(self) -> dict:
-        """The options for ``backend``, checked against its constructor's parameters."""
+    def backend_options(self, check_values: bool = False) -> dict:
+        """The options for ``backend``, checked against its constructor's parameters (with
+        ``check_values``, every table's values too, by the backend's own options class)."""
         self._check_names()  # fields may have been set after construction
         tables = self.options
         if not (tables and set(tables) <= set(BACKENDS)):
@@ -73,7 +83,13 @@ class PosteriorSpec:
             for name in options:
                 if name not in valid:
                     raise InputError(f"posterior.options: backend {backend!r} has no option "
-                                     f"{name!r}; valid: {', '.join(valid) or 'none'}")
+                                     f"{name!r}{did_you_mean(name, valid)}; valid: "
+                                     f"{', '.join(valid) or 'none'}")
+            if check_values:
+                try:
+                    BACKENDS[backend].Options(**options)  # its own checks name the option
+                except InputError as error:
+                    raise InputError(f"posterior.options.{backend}.{error}") from None
         return dict(tables.get(self.backend, {}))
 
     def prior_mean_vector(self, d: int, dtype: torch.dtype,

@@ -25,6 +25,7 @@ from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.runtime import flush_denormal, intra_op_threads
 from bcr_torch.running.streams import (  # noqa: F401 - the offsets' old home re-exports them
     CONTROLLER_ROLE,
+    LARGEST_SEED,
     PLANT_STREAM,
     PRIMING_STREAM,
     TASK_STREAM,
@@ -125,10 +126,26 @@ def simulate(task: LQTask, controller: Controller, steps: int, seed: int,
         held at the origin; the other runs are untouched.
     """
     steps = _check_steps(steps, checkpoint_every)
+    _check_arguments(task, controller, seed)
     loop_kernel.KERNEL.choice(kernel)  # a bad choice raises here, whatever the controller
     with intra_op_threads(threads), _progress_bar(progress, steps) as report:
         return _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every,
                          report, expected_cost, kernel, stream)
+
+
+def _check_arguments(task, controller, seed) -> None:
+    """The task, the controller (an instance, not its class) and the seed (the CLI's range),
+    each named when wrong."""
+    if not isinstance(task, LQTask):
+        raise InputError(f"task: expected an LQTask, got {type(task).__name__}")
+    if isinstance(controller, type):
+        raise InputError(f"controller: expected a Controller instance, got the class "
+                         f"{controller.__name__} (call it: {controller.__name__}(...))")
+    if not isinstance(controller, Controller):
+        raise InputError(f"controller: expected a Controller, got {type(controller).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= LARGEST_SEED:
+        raise InputError(f"seed: expected an int in [0, {LARGEST_SEED}] (the random streams "
+                         f"add offsets to it), got {seed!r}")
 
 
 def _simulate(task, controller, steps, seed, checkpoint_path, checkpoint_every, progress,

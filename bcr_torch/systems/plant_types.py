@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from bcr_torch.control.stabilizability import unstabilisable_modes
+from bcr_torch.control.stabilizability import unstabilisable_message
 from bcr_torch.errors import ConfigError, InputError
 from bcr_torch.support.registry import Registry
 from bcr_torch.systems.catalogue import SYSTEMS, System
@@ -139,13 +139,9 @@ def _check_linear(p: PlantConfig) -> None:
 
 def _check_stabilisable(name: str, F, G) -> None:
     """A fixed plant that no controller can stabilise is refused at load, naming the mode."""
-    modes = unstabilisable_modes(F, G)
-    if modes:
-        shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}"
-                          for m in modes)
-        raise ConfigError(f"plant ({name}): the mode(s) lambda = {shown} of F cannot be "
-                          "stabilised: |lambda| >= 1 and [lambda I - F, G] loses rank, so no "
-                          "input reaches them and no controller can keep this plant bounded")
+    message = unstabilisable_message(name, F, G)
+    if message:
+        raise ConfigError(message)
 
 
 def _noise_matrix(p: PlantConfig, n: int) -> torch.Tensor | None:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from bcr_torch.control.riccati import DareSolution, solve_dare
+from bcr_torch.control.stabilizability import unstabilisable_message
 from bcr_torch.errors import InputError
 from bcr_torch.memory import check_task_memory
 from bcr_torch.systems.plants import LinearGaussianPlant, Plant
@@ -101,6 +102,14 @@ class LQTask:
         if plant_batch not in ((), (1,), (self.num_runs,)):
             raise InputError(f"plant: expected a shared plant or a batch of num_runs = "
                              f"{self.num_runs} plants, got batch shape {plant_batch}")
+        if self.is_linear and plant_batch in ((), (1,)):
+            # One plant no controller can stabilise has no J* and no reference: refused here,
+            # as the CLI does. A batch of plants keeps its per-run flags (optimal.ok).
+            message = unstabilisable_message(
+                "LinearGaussianPlant", self.plant.F.reshape(n, n).detach().numpy(),
+                self.plant.G.reshape(n, m).detach().numpy())
+            if message:
+                raise InputError(message)
         for name in ("start_radius", "cost_noise_std", "divergence_bound", "reset_bound"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):  # False for NaN

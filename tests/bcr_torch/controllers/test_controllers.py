@@ -181,3 +181,18 @@ def test_whitened_direct_bcr_rebuilds_its_prior_and_resumes_record_for_record():
         torch.testing.assert_close(torch.cat([head, tail]), reference, rtol=0, atol=0)
     with pytest.raises(ValueError, match="whiten_steps"):
         DirectBayesianControlRule(spec, 0.316, whiten_steps=-1)
+
+
+def test_posterior_spec_checks_every_option_value_at_construction():
+    from bcr_torch.errors import InputError
+
+    with pytest.raises(InputError, match=r"has no option 'num_particle' \(did you mean "
+                                         r"'num_particles'\?\)"):
+        PosteriorSpec(backend="pf", options={"num_particle": 3})
+    with pytest.raises(InputError, match="posterior.options.pf.num_particles: expected an int"):
+        PosteriorSpec(backend="pf", options={"num_particles": -3})
+    with pytest.raises(InputError, match="posterior.options.ukf.preset"):
+        PosteriorSpec(options={"ukf": {"preset": "bogus"}})  # another backend's table too
+    for name, value in (("drift_std", -1.0), ("alpha", 0.0), ("alpha", float("nan"))):
+        with pytest.raises(InputError, match=f"posterior.{name} must be a finite number"):
+            PosteriorSpec(**{name: value})

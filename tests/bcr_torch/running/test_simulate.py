@@ -128,3 +128,43 @@ def test_noise_factor_is_computed_once():
     factor = plant.noise_factor
     assert plant.noise_factor is factor
     torch.testing.assert_close(factor @ factor.mT, plant.noise_cov)
+
+
+def test_simulate_names_a_bad_task_controller_or_seed():
+    import numpy as _np
+    import pytest as _pytest
+
+    from bcr_torch.controllers import Oracle
+    from bcr_torch.errors import InputError
+    from bcr_torch.systems.plants import massless_particle
+    from bcr_torch.systems.tasks import LQTask
+
+    task = LQTask(massless_particle(), _np.eye(2), _np.eye(2), num_runs=2)
+    with _pytest.raises(InputError, match=r"controller: .* the class Oracle \(call it"):
+        simulate(task, Oracle, 5, seed=0)
+    with _pytest.raises(InputError, match="controller: expected a Controller, got str"):
+        simulate(task, "bcr", 5, seed=0)
+    for seed in ("a", 1.5, True, -1, 2**63):
+        with _pytest.raises(InputError, match="seed: expected an int in"):
+            simulate(task, Oracle(), 5, seed=seed)
+    with _pytest.raises(InputError, match="task: expected an LQTask"):
+        simulate("task", Oracle(), 5, seed=0)
+
+
+def test_one_unstabilisable_plant_is_refused_at_the_task_a_batch_keeps_its_flags():
+    import numpy as _np
+    import pytest as _pytest
+
+    from bcr_torch.errors import InputError
+    from bcr_torch.systems.plants import LinearGaussianPlant
+    from bcr_torch.systems.tasks import LQTask
+
+    F = _np.array([[1.2, 0.0], [0.0, 0.5]])
+    G = _np.array([[0.0], [1.0]])
+    with _pytest.raises(InputError, match="lambda = 1.2 of F cannot be stabilised"):
+        LQTask(LinearGaussianPlant(F, G, _np.eye(2)), _np.eye(2), _np.eye(1), num_runs=3)
+    # A batch with one such plant: that run's reference fails, the other is kept.
+    batch = LinearGaussianPlant(_np.stack([F, 0.5 * _np.eye(2)]), _np.stack([G, G]),
+                                _np.eye(2))
+    task = LQTask(batch, _np.eye(2), _np.eye(1), num_runs=2)
+    assert task.optimal.ok.tolist() == [False, True]
