@@ -6,6 +6,12 @@ nonlinear plant type): ``reset(seed=s)`` draws the start and ``step(u)`` the noi
 :func:`~bcr_torch.running.simulate.simulate` with seed ``s`` draws them for that run, so the
 cost of a policy here is paired with the library's traces on the same seed (common random numbers).
 Gymnasium is an optional dependency (``pip install 'bcr-torch[gym]'``).
+
+Importing this module registers every named system of the suite's catalogue with Gymnasium,
+as Gymnasium's own packages do: ``gymnasium.make("bcr/Laplacian-v0")`` after ``import
+bcr_torch.envs``, or ``gymnasium.make("bcr_torch.envs:bcr/Laplacian-v0")`` without it
+(:data:`ENV_IDS` lists them; ``max_steps``, ``action_bound``, ``run`` and config
+``overrides`` pass through ``make``).
 """
 
 from __future__ import annotations
@@ -24,17 +30,20 @@ try:
     import gymnasium
     from gymnasium import spaces
 except ImportError as error:  # pragma: no cover - exercised only without the extra
-    raise ImportError("bcr_torch.running.envs needs Gymnasium: "
+    raise ImportError("bcr_torch.envs needs Gymnasium: "
                       "pip install 'bcr-torch[gym]'") from error
 
-__all__ = ["LQEnv"]
+__all__ = ["ENV_IDS", "LQEnv", "make_system_env", "register_envs"]
 
 
 class LQEnv(gymnasium.Env):
     """Run ``run`` of ``task`` as a Gymnasium environment.
 
-    Observation: the state x `(n,)` float64. Action: the input u `(m,)` float64 (unbounded,
-    as for the library's controllers). Reward: minus the stage cost ``x'Qx + u'Ru``.
+    Observation: the state x `(n,)` float64. Action: the input u `(m,)` float64, unbounded as
+    for the library's controllers, or in ``[-action_bound, action_bound]`` per entry (an
+    action outside is clipped to the box before it acts, as a saturating actuator; then the
+    pairing with the library's unbounded controllers holds only while no action is clipped).
+    Reward: minus the stage cost ``x'Qx + u'Ru``.
     ``terminated`` when the state leaves ``task.divergence_bound`` (the library flags such a run
     as diverged); ``truncated`` after ``max_steps`` steps. Trials of ``task.trial_length`` steps
     and restarts beyond ``task.reset_bound`` happen inside the episode, as in the simulator.
@@ -45,11 +54,13 @@ class LQEnv(gymnasium.Env):
             primed protocol's data belong to the library's learners).
         max_steps: episode length (the experiment's ``steps``).
         run: which run of the task's batch (its plant, for random plants, and its noise).
+        action_bound: None (unbounded) or a positive number, the box's half-width.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task: LQTask, max_steps: int, run: int = 0):
+    def __init__(self, task: LQTask, max_steps: int, run: int = 0,
+                 action_bound: float | None = None):
         if not isinstance(task, LQTask):
             raise InputError(f"task must be an LQTask, got {type(task).__name__}")
         if task.prime_steps:
@@ -59,10 +70,17 @@ class LQEnv(gymnasium.Env):
             raise InputError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < task.num_runs:
             raise InputError(f"run must be an integer in [0, {task.num_runs}), got {run!r}")
+        if action_bound is not None and not (
+                isinstance(action_bound, (int, float)) and not isinstance(action_bound, bool)
+                and math.isfinite(action_bound) and action_bound > 0):
+            raise InputError(f"action_bound: expected None or a positive number, got "
+                             f"{action_bound!r}")
         self.task, self.max_steps, self.run = task, max_steps, run
+        self.action_bound = None if action_bound is None else float(action_bound)
         n, m = task.state_dim, task.control_dim
+        bound = math.inf if action_bound is None else float(action_bound)
         self.observation_space = spaces.Box(-np.inf, np.inf, (n,), np.float64)
-        self.action_space = spaces.Box(-np.inf, np.inf, (m,), np.float64)
+        self.action_space = spaces.Box(-bound, bound, (m,), np.float64)
         self.J_star = float(task.optimal_cost[run]) if task.is_linear else None
         self._generator: torch.Generator | None = None
         self._x_all: torch.Tensor | None = None
@@ -78,7 +96,8 @@ class LQEnv(gymnasium.Env):
         return (K if K.dim() == 2 else K[self.run]).numpy().copy()
 
     @classmethod
-    def from_config(cls, name_or_path: str, overrides=(), run: int = 0) -> LQEnv:
+    def from_config(cls, name_or_path: str, overrides=(), run: int = 0,
+                    action_bound: float | None = None) -> LQEnv:
         """The environment of an experiment config (a name of ``bcr list`` or a .toml path)
         with ``key=value`` overrides as ``--set`` takes them; episodes of the config's steps."""
         from bcr_torch.controllers.registry import KINDS
@@ -91,7 +110,7 @@ class LQEnv(gymnasium.Env):
             raise ConfigError(f"{name_or_path!r} is an experiment of kind 'swingup' (episodes "
                               "from hanging, scored by success): not an LQ task, so not an "
                               f"LQEnv; LQEnv takes the kinds {kinds}")
-        return cls(build_task(cfg), cfg.steps, run)
+        return cls(build_task(cfg), cfg.steps, run, action_bound)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)
@@ -153,7 +172,59 @@ class LQEnv(gymnasium.Env):
             text = repr(action)
             raise InputError(f"action must be {m} finite numbers, got "
                              f"{text[:80] + ('...' if len(text) > 80 else '')}")
+        if self.action_bound is not None:
+            u = u.clamp(-self.action_bound, self.action_bound)
         return u
 
     def _observation(self) -> np.ndarray:
         return self._x_all[self.run].numpy().astype(np.float64, copy=True)
+
+
+def _env_id(system: str) -> str:
+    """``laplacian`` -> ``bcr/Laplacian-v0``, ``point-mass`` -> ``bcr/PointMass-v0``."""
+    words = {"uav": "UAV"}
+    name = "".join(words.get(part, part[:1].upper() + part[1:]) for part in system.split("-"))
+    return f"bcr/{name}-v0"
+
+
+def make_system_env(system: str, max_steps: int = 1000, run: int = 0,
+                    action_bound: float | None = None, overrides=(), **_render) -> LQEnv:
+    """The named system ``system`` of the catalogue (its plant, cost and task tables, as the
+    suite runs it) as an :class:`LQEnv` of ``max_steps`` steps, one run, unprimed; further
+    config ``overrides`` as ``--set`` takes them (e.g. ``["seed=3"]`` picks the task seed of
+    a system with random plants). Gymnasium's ``make`` calls this."""
+    from bcr_torch.running.config import config_from_data
+    from bcr_torch.running.experiment import build_task
+    from bcr_torch.systems.catalogue import get_system
+
+    entry = get_system(system)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise InputError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    data = {"name": _env_id(system), "description": entry.description, "kind": "indirect",
+            "plant": dict(entry.plant), "cost": dict(entry.cost),
+            "task": {**entry.task, "prime_steps": 0}, "controllers": ["oracle"]}
+    cfg = config_from_data(data, [f"runs={run + 1}", f"steps={max_steps}", "window=1",
+                                  *overrides])
+    return LQEnv(build_task(cfg), max_steps, run, action_bound)
+
+
+def _system_names() -> tuple[str, ...]:
+    from bcr_torch.systems.catalogue import SYSTEMS
+
+    return tuple(SYSTEMS)
+
+
+# id -> system name, for every named system (registered with Gymnasium at import).
+ENV_IDS: dict[str, str] = {_env_id(name): name for name in _system_names()}
+
+
+def register_envs() -> None:
+    """Register :data:`ENV_IDS` with Gymnasium (idempotent: an id already there is kept)."""
+    registry = gymnasium.envs.registration.registry
+    for env_id, system in ENV_IDS.items():
+        if env_id not in registry:
+            gymnasium.register(env_id, entry_point=make_system_env,
+                               kwargs={"system": system})
+
+
+register_envs()

@@ -9,9 +9,9 @@ import pytest
 gymnasium = pytest.importorskip("gymnasium")
 
 from bcr_torch.controllers import build_controller  # noqa: E402
+from bcr_torch.envs import LQEnv  # noqa: E402
 from bcr_torch.errors import InputError  # noqa: E402
 from bcr_torch.running.config import load_config  # noqa: E402
-from bcr_torch.running.envs import LQEnv  # noqa: E402
 from bcr_torch.running.experiment import build_task  # noqa: E402
 from bcr_torch.running.simulate import simulate  # noqa: E402
 
@@ -80,7 +80,7 @@ def test_the_docs_example_runs(capsys):
     import re
     from pathlib import Path
 
-    text = Path(__file__).resolve().parents[3].joinpath("docs", "benchmarks.md").read_text()
+    text = Path(__file__).resolve().parents[2].joinpath("docs", "benchmarks.md").read_text()
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1).replace("steps=1000",
                                                                            "steps=50")
     exec(compile(code, "docs/benchmarks.md", "exec"), {})
@@ -121,3 +121,47 @@ def test_a_swingup_experiment_is_named_as_not_an_lq_env():
         LQEnv.from_config("pendulum-swingup")
     with pytest.raises(ConfigError, match='overrides must be a list of "key=value" strings'):
         LQEnv.from_config("laplacian", overrides="t")
+
+
+@pytest.mark.parametrize("env_id", sorted(__import__("bcr_torch.envs").envs.ENV_IDS))
+def test_every_named_system_is_registered_with_gymnasium(env_id):
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make(env_id, max_steps=30)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape
+    steps = 0
+    while True:
+        _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape))
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == 30
+    with pytest.raises(InputError, match="the episode has ended"):
+        env.unwrapped.step(np.zeros(env.action_space.shape))
+
+
+def test_a_bounded_action_space_clips_the_input():
+    """With action_bound b the action space is the box [-b, b]^m and an action outside acts
+    as its clipped value: the same next state as the clipped action on the same seed."""
+    env = gymnasium.make("bcr/Laplacian-v0", max_steps=5, action_bound=0.5).unwrapped
+    assert env.action_space.low.tolist() == [-0.5] * 3
+    assert env.action_space.high.tolist() == [0.5] * 3
+    env.reset(seed=3)
+    wide = env.step(np.array([4.0, -4.0, 0.1]))
+    env.reset(seed=3)
+    clipped = env.step(np.array([0.5, -0.5, 0.1]))
+    np.testing.assert_array_equal(wide[0], clipped[0])
+    assert wide[1] == clipped[1]
+    with pytest.raises(InputError, match="action_bound: expected None or a positive number"):
+        gymnasium.make("bcr/Laplacian-v0", action_bound=-1.0)
+
+
+def test_make_by_module_path_and_the_registered_env_is_the_suites_system():
+    env = gymnasium.make("bcr_torch.envs:bcr/UAV-v0", max_steps=10).unwrapped
+    from bcr_torch.systems.catalogue import SYSTEMS
+
+    uav = SYSTEMS["uav"].matrices
+    np.testing.assert_array_equal(env.task.plant.F.numpy(), np.array(uav.F))
+    np.testing.assert_array_equal(env.task.plant.G.numpy(), np.array(uav.G))
