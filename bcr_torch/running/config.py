@@ -233,13 +233,22 @@ class ExperimentConfig:
     paper_table: str = ""
 
     def validate(self) -> ExperimentConfig:
+        """A checked copy of this config with its defaults filled in (every controller of
+        the kind, the window, one episode's trial length); this config is left as it is, so
+        a config compared with a saved one (resume) is the one that was loaded."""
         _one_of("kind", self.kind, KINDS)
-        if not self.controllers:
-            self.controllers = list(controller_keys(self.kind))
-        if self.window == 0 and isinstance(self.steps, int):
-            self.window = max(1, self.steps // 2)
-        if self.task.trial_length == 0 and isinstance(self.steps, int):
-            self.task.trial_length = max(1, self.steps)  # one episode: no reset inside it
+        cfg = copy.deepcopy(self)
+        if not cfg.controllers:
+            cfg.controllers = list(controller_keys(cfg.kind))
+        if cfg.window == 0 and isinstance(cfg.steps, int):
+            cfg.window = max(1, cfg.steps // 2)
+        if cfg.task.trial_length == 0 and isinstance(cfg.steps, int):
+            cfg.task.trial_length = max(1, cfg.steps)  # one episode: no reset inside it
+        cfg._check()
+        return cfg
+
+    def _check(self) -> None:
+        """Every field and every combination, naming the key (defaults already filled)."""
         plant_type = get_plant_type(self.plant.type)
         nonlinear_kind = self.kind in ("nonlinear", "swingup")
         if (plant_type.kind == NONLINEAR) != nonlinear_kind:
@@ -326,7 +335,6 @@ class ExperimentConfig:
                           for v in value))
             if not ok:
                 raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
-        return self
 
     def _check_controller_labels(self) -> None:
         """Every entry of ``controllers`` is a key of the kind, or a key with parameters of
@@ -585,7 +593,7 @@ def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:
         full = from_dict(ExperimentConfig, base)
         if full.window > 0:
             cfg.window = max(1, min(cfg.window, round(cfg.steps * full.window / full.steps)))
-    cfg.validate()
+    cfg = cfg.validate()
     _check_default_cost(cfg, data.get("cost"))
     return cfg
 

@@ -207,3 +207,19 @@ def test_seeds_outside_the_generator_range_are_rejected(seed):
 def test_overrides_given_as_an_iterator_are_all_applied():
     cfg = load_config("pointmass", (o for o in ["runs=3", "steps=7"]))
     assert (cfg.runs, cfg.steps) == (3, 7)
+
+
+def test_validate_returns_a_checked_copy_and_leaves_the_config_as_loaded():
+    import dataclasses as _dataclasses
+
+    from bcr_torch.running.config import ExperimentConfig, from_dict
+
+    raw = from_dict(ExperimentConfig, {"name": "x", "kind": "indirect", "steps": 40,
+                                       "plant": {"type": "laplacian"}, "cost": {"Q": 1.0,
+                                                                             "R": 1.0}})
+    before = _dataclasses.asdict(raw)
+    checked = raw.validate()
+    assert checked is not raw
+    assert _dataclasses.asdict(raw) == before  # nothing filled in on the original
+    assert raw.controllers == [] and raw.window == 0 and raw.task.trial_length == 0
+    assert checked.controllers and checked.window == 20 and checked.task.trial_length == 40
