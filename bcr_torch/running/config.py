@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import importlib.resources
 import math
 import tomllib
@@ -273,30 +274,7 @@ class ExperimentConfig:
             self.posterior.backend_options()
         except InputError as error:
             raise ConfigError(str(error)) from None
-        _check_numbers(self)
-        for name, (low, inclusive) in _RANGES.items():
-            value = _get(self, name)
-            if value != value:  # NaN passes every comparison
-                raise ConfigError(f"{name} must be a number, got nan")
-            if not -_LARGEST <= value <= _LARGEST:
-                raise ConfigError(f"{name} must be finite and at most {_LARGEST:g}, got {value}")
-            if value < low or (value == low and not inclusive):
-                bound = ">=" if inclusive else ">"
-                raise ConfigError(f"{name} must be {bound} {low}, got {value}")
-        std = self.posterior.prior_std
-        if isinstance(std, float) and not 0 < std <= _LARGEST:
-            raise ConfigError(f"posterior.prior_std must be > 0 and finite, got {std}")
-        if isinstance(std, list) and not _all_numbers_in(std, 0, _LARGEST):
-            raise ConfigError(f"posterior.prior_std must be a number > 0 or a list (or matrix) "
-                              f"of numbers > 0, got {std!r}")
-        for name in ("bcr.temperature", "ts.temperature", "ofu.temperature"):
-            value = _get(self, name)
-            if value != "information" and not (isinstance(value, float) and 0 <= value <= _LARGEST):
-                raise ConfigError(f"{name} must be a finite number >= 0 or \"information\", "
-                                  f"got {value!r}")
-        for name in ("ofu.delta", "ofu_auto.delta"):
-            if not 0 < _get(self, name) < 1:
-                raise ConfigError(f"{name} must be in (0, 1), got {_get(self, name)}")
+        self._check_values()
         if not self.task.reset_bound > 0:
             raise ConfigError(f"task.reset_bound must be > 0, got {self.task.reset_bound}")
         for name, value in (("cost.Q", self.cost.Q), ("cost.R", self.cost.R)):
@@ -327,7 +305,6 @@ class ExperimentConfig:
             raise ConfigError(f"window ({self.window}) must not exceed steps ({self.steps})")
         if self.kind == "swingup":
             self._check_swingup()
-        _one_of("explore.scale", self.explore.scale, EXPLORE_SCALES)
         self._check_controller_labels()
         for key, value in self.paper.items():
             ok = (isinstance(value, list) and len(value) == 2
@@ -335,6 +312,35 @@ class ExperimentConfig:
                           for v in value))
             if not ok:
                 raise ConfigError(f"paper.{key} must be [mean, sem], two numbers; got {value!r}")
+
+    def _check_values(self) -> None:
+        """Each value on its own: no NaN, numbers in their ranges, temperatures, deltas and
+        the controllers' choices (what a controller label's parameters can change)."""
+        _check_numbers(self)
+        for name, (low, inclusive) in _RANGES.items():
+            value = _get(self, name)
+            if value != value:  # NaN passes every comparison
+                raise ConfigError(f"{name} must be a number, got nan")
+            if not -_LARGEST <= value <= _LARGEST:
+                raise ConfigError(f"{name} must be finite and at most {_LARGEST:g}, got {value}")
+            if value < low or (value == low and not inclusive):
+                bound = ">=" if inclusive else ">"
+                raise ConfigError(f"{name} must be {bound} {low}, got {value}")
+        std = self.posterior.prior_std
+        if isinstance(std, float) and not 0 < std <= _LARGEST:
+            raise ConfigError(f"posterior.prior_std must be > 0 and finite, got {std}")
+        if isinstance(std, list) and not _all_numbers_in(std, 0, _LARGEST):
+            raise ConfigError(f"posterior.prior_std must be a number > 0 or a list (or matrix) "
+                              f"of numbers > 0, got {std!r}")
+        for name in ("bcr.temperature", "ts.temperature", "ofu.temperature"):
+            value = _get(self, name)
+            if value != "information" and not (isinstance(value, float) and 0 <= value <= _LARGEST):
+                raise ConfigError(f"{name} must be a finite number >= 0 or \"information\", "
+                                  f"got {value!r}")
+        for name in ("ofu.delta", "ofu_auto.delta"):
+            if not 0 < _get(self, name) < 1:
+                raise ConfigError(f"{name} must be in (0, 1), got {_get(self, name)}")
+        _one_of("explore.scale", self.explore.scale, EXPLORE_SCALES)
 
     def _check_controller_labels(self) -> None:
         """Every entry of ``controllers`` is a key of the kind, or a key with parameters of
@@ -344,11 +350,10 @@ class ExperimentConfig:
         for label in self.controllers:
             key, params = parse_controller_label(label)
             _one_of("controllers", key, controller_keys(self.kind))
-            if params:
+            if params:  # the label changes its table's values only: check those
                 _, configured = configured_for(label, self)
-                configured.controllers = [key]
                 try:
-                    configured.validate()
+                    configured._check_values()
                 except ConfigError as error:
                     raise ConfigError(f"controllers: {label!r}: {error}") from None
             labels.append(controller_label(key, **params))
@@ -536,17 +541,31 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set expects key=value, got {text!r}")
     key, raw = text.split("=", 1)
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
+        value = copy.deepcopy(_override_value(raw))  # a list is the caller's to change
     except RecursionError:
         raise ConfigError(f"--set {key.strip()}: the value nests too deeply") from None
     return key.strip().split("."), value
 
 
+@functools.lru_cache(maxsize=4096)
+def _override_value(raw: str):
+    """An override's value as TOML, or the bare string: parsed once per distinct text (a
+    sweep's or suite's cells repeat the same overrides)."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
 def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfig:
     """Load an experiment by name (``experiments/NAME.toml``) or path, apply ``key=value``
     overrides, validate."""
+    return config_from_data(load_config_data(name_or_path), overrides)
+
+
+def load_config_data(name_or_path: str) -> dict:
+    """An experiment's TOML tables as a dict (by name, ``experiments/NAME.toml``, or path),
+    read and parsed once: :func:`config_from_data` builds each variant from it."""
     path = Path(name_or_path)
     if not path.suffix == ".toml":
         path = experiments_folder() / f"{name_or_path}.toml"
@@ -568,7 +587,7 @@ def load_config(name_or_path: str, overrides: list[str] = ()) -> ExperimentConfi
     except OSError as error:
         raise ConfigError(f"cannot read config file {str(path)!r}: "
                           f"{error.strerror or error}") from None
-    return config_from_data(data, overrides)
+    return data
 
 
 def config_from_data(data: dict, overrides: list[str] = ()) -> ExperimentConfig:

@@ -66,11 +66,14 @@ class CellOutcome:
 def run_cell(config: dict, folder: Path) -> None:
     """The default cell runner: the experiment ``config`` into ``folder``, exactly as
     ``bcr run --out folder`` runs it (config.json, results.json, traces, resumable
-    checkpoints); figures are left to ``bcr plot`` on the cell folder."""
+    checkpoints); figures are left to ``bcr plot`` on the cell folder.
+
+    ``config`` is a plan cell's: a validated config's ``to_dict()`` (the planner validated
+    it, once); it is rebuilt here with its types checked, not validated again."""
     from bcr_torch.running.config import ExperimentConfig, from_dict
     from bcr_torch.running.experiment import run_experiment
 
-    run_experiment(from_dict(ExperimentConfig, config).validate(), folder, quiet=True)
+    run_experiment(from_dict(ExperimentConfig, config), folder, quiet=True)
 
 
 def execute(runner: Callable[[dict, Path], object], task: CellTask, folder: Path,

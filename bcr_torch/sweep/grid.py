@@ -17,7 +17,7 @@ import re
 from dataclasses import dataclass, field
 
 from bcr_torch.errors import ConfigError, InputError
-from bcr_torch.running.config import load_config, parse_override
+from bcr_torch.running.config import config_from_data, load_config_data, parse_override
 
 __all__ = ["Cell", "GridAxis", "SweepError", "SweepPlan", "parse_grid", "parse_seeds",
            "plan_sweep"]
@@ -211,20 +211,20 @@ def plan_sweep(experiment: str, axes: list[GridAxis], seeds: list[int] | None = 
         if key in fixed_keys:
             raise SweepError(f"--grid {key}: the key is also fixed (by --set, --runs, --steps or "
                              "--controllers); sweep it or fix it, not both")
-    base = _load(experiment, list(fixed), "the experiment")
-    for axis in axes:  # each value alone, so an error names the --grid entry at fault
-        for label, text in zip(axis.labels, axis.texts, strict=True):
-            _load(experiment, [*fixed, f"{axis.key}={text}"], f"--grid {axis.key}={label}")
-    seeds = [base.seed] if seeds is None else seeds
+    data = load_config_data(experiment)  # read and parsed once for every cell
+    seeds = [_base_seed(data, fixed)] if seeds is None else seeds
     if not seeds:
         raise SweepError(f"--seeds: no seeds; {SEEDS_USAGE}")
     cells = []
     for combo in itertools.product(*[list(zip(a.labels, a.texts, strict=True)) for a in axes]):
         settings = tuple((axis.key, label) for axis, (label, _) in zip(axes, combo, strict=True))
-        over = [*fixed, *(f"{a.key}={text}" for a, (_, text) in zip(axes, combo, strict=True))]
+        values = [f"{a.key}={text}" for a, (_, text) in zip(axes, combo, strict=True)]
         for seed in seeds:
             cid = cell_id(settings, seed)
-            cfg = _load(experiment, [*over, f"seed={seed}"], f"cell {cid}")
+            try:  # one validation per cell
+                cfg = config_from_data(data, [*fixed, *values, f"seed={seed}"])
+            except ConfigError as error:
+                raise _blame(data, fixed, axes, combo, cid, error) from None
             cells.append(Cell(cid, seed, settings, cfg.to_dict()))
     ids = [c.id for c in cells]
     if len(set(ids)) != len(ids):  # only if two labels sanitise and hash alike: never seen
@@ -232,10 +232,22 @@ def plan_sweep(experiment: str, axes: list[GridAxis], seeds: list[int] | None = 
     return SweepPlan(experiment, tuple(axes), tuple(seeds), tuple(fixed), tuple(cells))
 
 
-def _load(experiment: str, overrides: list[str], where: str):
+def _base_seed(data: dict, fixed) -> int:
+    """The experiment's own seed (with the fixed overrides), validated as ``bcr run`` would."""
+    return config_from_data(data, list(fixed)).seed
+
+
+def _blame(data, fixed, axes, combo, cid, error) -> Exception:
+    """The error of a cell that does not load, naming what is at fault: the experiment with
+    its fixed overrides, one --grid entry alone, or the combination (the cell). Runs only on
+    the failure path, so a good plan validates each cell once."""
     try:
-        return load_config(experiment, overrides)
-    except ConfigError as error:
-        if where == "the experiment":
-            raise
-        raise SweepError(f"{where}: {error}") from None
+        config_from_data(data, list(fixed))
+    except ConfigError as base_error:
+        return base_error  # the experiment itself (or a fixed override) is at fault
+    for axis, (label, text) in zip(axes, combo, strict=True):
+        try:
+            config_from_data(data, [*fixed, f"{axis.key}={text}"])
+        except ConfigError as entry_error:
+            return SweepError(f"--grid {axis.key}={label}: {entry_error}")
+    return SweepError(f"cell {cid}: {error}")

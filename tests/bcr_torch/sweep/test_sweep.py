@@ -711,3 +711,36 @@ def test_a_swingup_sweep_aggregates_success_and_episode_cost(tmp_path):
         assert float(row["episode_cost_mean"]) == entry["cost_mean"]
     summary = json.loads((out / "summary.json").read_text())
     assert "success_rate" in summary["metrics"] and "gain_error_mean" not in summary["metrics"]
+
+
+def test_a_plan_parses_the_experiment_once_and_validates_each_cell_once():
+    """3 grid values x 2 seeds: one read of the experiment's TOML (its overrides' distinct
+    values parsed once each), six validations; a bad grid value is still named."""
+    import tomllib
+    from unittest import mock
+
+    from bcr_torch.errors import ConfigError as _ConfigError
+    from bcr_torch.running import config as config_module
+    from bcr_torch.sweep.grid import GridAxis, plan_sweep
+    from bcr_torch.sweep.spec import SweepError as _SweepError
+
+    loads, validate = tomllib.loads, config_module.ExperimentConfig.validate
+    counts = {"files": 0, "validate": 0}
+
+    def counting_loads(text, *a, **k):
+        counts["files"] += not text.startswith("v = ")  # an override's value is "v = ..."
+        return loads(text, *a, **k)
+
+    def counting_validate(self):
+        counts["validate"] += 1
+        return validate(self)
+
+    axis = GridAxis("posterior.alpha", ("0.01", "0.05", "0.2"), ("0.01", "0.05", "0.2"))
+    with mock.patch("tomllib.loads", counting_loads), \
+            mock.patch.object(config_module.ExperimentConfig, "validate", counting_validate):
+        plan = plan_sweep("pointmass", [axis], seeds=[0, 1])
+    assert len(plan.cells) == 6
+    assert counts == {"files": 1, "validate": 6}
+    bad = GridAxis("posterior.alpha", ("0.05", "2"), ("0.05", "2"))
+    with pytest.raises((_SweepError, _ConfigError), match=r"--grid posterior.alpha=2: .*<= 1"):
+        plan_sweep("pointmass", [bad], seeds=[0])
