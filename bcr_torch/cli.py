@@ -339,20 +339,15 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= threads <= MAX_THREADS:
         parser.error(f"--threads / BCR_NUM_THREADS must be between 1 and {MAX_THREADS}, got "
                      f"{threads}")
-    import torch
+    from bcr_torch.running.kernels import load_defaults
+    from bcr_torch.running.runtime import intra_op_threads
 
-    from bcr_torch.control import riccati_kernel
-    from bcr_torch.inference import _kalman_kernel
-    from bcr_torch.running import loop_kernel
+    try:  # the kernels' process defaults, read once here rather than mid-run
+        load_defaults()
+    except ValueError as error:  # InputError, InferenceInputError
+        parser.error(str(error))
 
-    for kernel in (riccati_kernel.KERNEL, _kalman_kernel.KERNEL, loop_kernel.KERNEL):
-        try:  # the process defaults, read once here rather than mid-run
-            kernel.load_default()
-        except ValueError as error:  # InputError, InferenceInputError
-            parser.error(str(error))
-
-    torch.set_num_threads(threads)
-    with warnings.catch_warnings(), _terminate_as_interrupt():
+    with warnings.catch_warnings(), _terminate_as_interrupt(), intra_op_threads(threads):
         warnings.simplefilter("always", UserWarning)
         warnings.showwarning = _one_line_warning  # restored when the block ends
         try:

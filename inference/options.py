@@ -2,7 +2,7 @@
 
 A backend's options are a frozen dataclass whose fields are the option names, with their
 defaults and checks (``__post_init__``, raising
-:class:`~inference.errors.InferenceInputError` naming the option). A filter takes them as an
+:class:`~bcr_torch.errors.InferenceInputError` naming the option). A filter takes them as an
 object (``options=ParticleOptions(num_particles=500)``) or as keywords
 (``num_particles=500``); a keyword the backend does not declare is an error naming the option
 and the backend, never silently another backend's setting.

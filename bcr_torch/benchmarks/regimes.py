@@ -24,13 +24,13 @@ import time
 
 import numpy as np
 import torch
-from threadpoolctl import threadpool_info, threadpool_limits
 
 from bcr_torch.analysis.scoring import STATISTICS, as_scores, best_baseline, paired_ratio
 from bcr_torch.controllers import build_controller
 from bcr_torch.controllers.registry import REGIME_FREE
 from bcr_torch.running.config import load_config
 from bcr_torch.running.experiment import build_task
+from bcr_torch.running.runtime import intra_op_threads, thread_counts
 from bcr_torch.running.simulate import simulate
 from bcr_torch.suite.plan import EXPLORE_LEVELS, expand_controllers
 
@@ -99,10 +99,8 @@ def _print_regime(name: str, result: dict) -> dict:
 
 
 def main(quick: bool = False) -> None:
-    torch.set_num_threads(1)
-    with threadpool_limits(limits=1):
-        blas = sorted({(i["internal_api"], i["num_threads"]) for i in threadpool_info()})
-        print(f"threads: torch {torch.get_num_threads()}, BLAS {blas}")
+    with intra_op_threads(1, blas=True):  # restored afterwards: no global setting kept
+        print(f"threads: {thread_counts()}")
         summary = {}
         for name in PRIMED + UNPRIMED:
             summary[name] = _print_regime(name, run_regime(name, quick))

@@ -57,10 +57,7 @@ def pinned_threads():
     An unpinned BLAS on a loaded machine is many times slower than a pinned one and distorts
     any comparison; threadpoolctl is the maintained way to set it from Python.
     """
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from bcr_torch.running.runtime import intra_op_threads, thread_counts
 
-    torch_threads = torch.get_num_threads()
-    with threadpool_limits(limits=torch_threads):
-        blas = sorted({pool["num_threads"] for pool in threadpool_info()}) or [torch_threads]
-        yield (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
-               f"{','.join(map(str, blas))}, CPU: {cpu_description()}")
+    with intra_op_threads(torch.get_num_threads(), blas=True):
+        yield f"{thread_counts()}, CPU: {cpu_description()}"

@@ -25,6 +25,7 @@ from bcr_torch.controllers.base import Controller
 from bcr_torch.controllers.registry import build_controller
 from bcr_torch.errors import ConfigError, InputError, OutputError
 from bcr_torch.running.config import ExperimentConfig, config_from_json, config_to_json
+from bcr_torch.running.kernels import compiled_kernels, kernels_in_use
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.resources import check_memory
 from bcr_torch.running.simulate import TASK_STREAM, simulate
@@ -244,28 +245,6 @@ def versions() -> dict:
     # Pyro's version from its metadata: importing Pyro costs ~0.2 s, and a Kalman run needs none
     return {"python": platform.python_version(), "torch": torch.__version__,
             "pyro": importlib.metadata.version("pyro-ppl"), "numpy": np.__version__}
-
-
-def compiled_kernels() -> dict:
-    """``{"riccati": CompiledKernel, "kalman": ..., "loop": ...}``: the compiled kernels a
-    run's numbers depend on."""
-    from bcr_torch.control import riccati_kernel
-    from bcr_torch.inference import _kalman_kernel
-    from bcr_torch.running import loop_kernel
-
-    return {"riccati": riccati_kernel.KERNEL, "kalman": _kalman_kernel.KERNEL,
-            "loop": loop_kernel.KERNEL}
-
-
-def kernels_in_use() -> dict[str, str]:
-    """``{"riccati": "cpp" | "torch", "kalman": ..., "loop": ...}``: the path each compiled
-    kernel's process default takes. Recorded in ``config.json``: the paths agree only to
-    round-off, which a chaotic closed loop amplifies, so a run resumes only under the kernels
-    it started with."""
-    paths = {name: kernel.in_use() for name, kernel in compiled_kernels().items()}
-    if paths["riccati"] != "cpp" or paths["kalman"] != "cpp":
-        paths["loop"] = "torch"  # the closed-loop step runs only on their compiled arithmetic
-    return paths
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | Path | None = None,

@@ -10,7 +10,7 @@ import contextlib
 
 import torch
 
-__all__ = ["flush_denormal", "flush_denormal_enabled", "intra_op_threads"]
+__all__ = ["flush_denormal", "flush_denormal_enabled", "intra_op_threads", "thread_counts"]
 
 
 def flush_denormal_enabled() -> bool:
@@ -38,9 +38,11 @@ def flush_denormal(enabled: bool = True):
 
 
 @contextlib.contextmanager
-def intra_op_threads(threads: int | None):
-    """Run the block with ``threads`` torch intra-op threads (None: leave them), then restore
-    the caller's count.
+def intra_op_threads(threads: int | None, blas: bool = False):
+    """Run the block with ``threads`` torch intra-op threads (None: leave them), and with
+    ``blas`` numpy's and scipy's BLAS pools at the same count (threadpoolctl), then restore
+    the caller's counts. The one home of the project's thread settings: the closed loop, the
+    command line, a sweep's cells and the benchmarks all come here.
 
     Small-matrix work (4 x 4 solves, 24 x 24 covariances over a batch) gains nothing from
     more threads and loses a lot when they oversubscribe the cores: one thread is the fast
@@ -56,6 +58,22 @@ def intra_op_threads(threads: int | None):
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        yield
+        if blas:
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(limits=threads):
+                yield
+        else:
+            yield
     finally:
         torch.set_num_threads(before)
+
+
+def thread_counts() -> str:
+    """``"torch threads=T, numpy/scipy BLAS threads=B"``: what a benchmark prints."""
+    from threadpoolctl import threadpool_info
+
+    torch_threads = torch.get_num_threads()
+    blas = sorted({pool["num_threads"] for pool in threadpool_info()}) or [torch_threads]
+    return (f"torch threads={torch_threads}, numpy/scipy BLAS threads="
+            f"{','.join(map(str, blas))}")

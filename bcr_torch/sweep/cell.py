@@ -7,7 +7,6 @@ missing result becomes a :class:`CellOutcome`, so one bad cell never stops the o
 
 from __future__ import annotations
 
-import contextlib
 import time
 import traceback
 import warnings
@@ -107,20 +106,12 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}"
 
 
-@contextlib.contextmanager
 def _threads(threads: int):
     """Several cells share the cores: each uses ``threads`` torch and BLAS threads, one by
     default (more threads fighting for two cores are many times slower)."""
-    import torch
-    from threadpoolctl import threadpool_limits
+    from bcr_torch.running.runtime import intra_op_threads
 
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with threadpool_limits(limits=threads):
-            yield
-    finally:
-        torch.set_num_threads(previous)
+    return intra_op_threads(threads, blas=True)
 
 
 # Files that belong to whoever holds the folder at the moment, not to the cell's results.

@@ -213,7 +213,7 @@ def test_a_bad_kernel_choice_raises_for_every_controller():
 
 def test_the_loop_kernel_is_recorded_as_in_use_only_with_its_kernels():
     from bcr_torch.control import riccati_kernel
-    from bcr_torch.running.experiment import kernels_in_use
+    from bcr_torch.running.kernels import kernels_in_use
     from tests.kernels import switched_backend
 
     assert kernels_in_use()["loop"] == "cpp"

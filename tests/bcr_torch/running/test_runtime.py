@@ -74,3 +74,44 @@ def test_importing_and_plotting_leave_matplotlib_and_torch_defaults_alone(tmp_pa
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines()[-1].split() == ["svg", "torch.float32"]
     assert (tmp_path / "r" / "learning_curves.png").stat().st_size > 0
+
+
+def test_thread_settings_have_one_home():
+    """Only bcr_torch/running/runtime.py sets torch's or BLAS's thread counts; the CLI, the
+    sweep cells and the benchmarks go through its context manager."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3] / "bcr_torch"
+    setters = ("set_num_threads(", "threadpool_limits(")
+    offenders = sorted(str(p.relative_to(root)) for p in root.rglob("*.py")
+                       if p.name != "runtime.py" and any(s in p.read_text() for s in setters))
+    assert offenders == []
+
+
+def test_intra_op_threads_with_blas_restores_both_counts():
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from bcr_torch.running.runtime import intra_op_threads
+
+    before_torch = torch.get_num_threads()
+    before_blas = sorted(p["num_threads"] for p in threadpool_info())
+    with intra_op_threads(1, blas=True):
+        assert torch.get_num_threads() == 1
+        assert all(p["num_threads"] == 1 for p in threadpool_info())
+    assert torch.get_num_threads() == before_torch
+    assert sorted(p["num_threads"] for p in threadpool_info()) == before_blas
+
+
+def test_the_kernel_list_has_one_home():
+    """The CLI's defaults, config.json's record and the resume check read one list."""
+    from pathlib import Path
+
+    from bcr_torch.running.kernels import compiled_kernels, kernels_in_use
+
+    assert set(compiled_kernels()) == set(kernels_in_use()) == {"riccati", "kalman", "loop"}
+    root = Path(__file__).resolve().parents[3] / "bcr_torch"
+    listing = [str(p.relative_to(root)) for p in root.rglob("*.py")
+               if "riccati_kernel.KERNEL, _kalman_kernel.KERNEL" in p.read_text()
+               or '"riccati": riccati_kernel.KERNEL' in p.read_text()]
+    assert listing == ["running/kernels.py"]

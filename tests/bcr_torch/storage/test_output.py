@@ -118,7 +118,7 @@ def test_a_folder_of_another_config_is_refused_before_anything_is_written(tmp_pa
 def test_a_resume_under_another_kernel_is_refused_in_one_line(tmp_path, kernel, variable):
     """config.json records the kernel path of each compiled kernel; the same command under the
     other path (which agrees only to round-off) is refused, leaving the folder as it was."""
-    from bcr_torch.running.experiment import kernels_in_use
+    from bcr_torch.running.kernels import kernels_in_use
 
     if kernels_in_use()[kernel] != "cpp":
         pytest.skip("the compiled kernel is not built here")
@@ -137,7 +137,7 @@ def test_a_resume_under_another_kernel_is_refused_in_one_line(tmp_path, kernel, 
 def test_a_folder_recorded_before_a_kernel_existed_resumes_only_without_it(tmp_path, capsys):
     """A kernel that config.json does not name did not exist when the folder was written: its
     numbers came from the torch path, so a resume under the compiled one is refused."""
-    from bcr_torch.running.experiment import kernels_in_use
+    from bcr_torch.running.kernels import kernels_in_use
 
     if kernels_in_use()["loop"] != "cpp":
         pytest.skip("the compiled closed-loop kernel is not built here")
@@ -156,7 +156,7 @@ def test_a_run_no_controller_of_which_takes_the_loop_kernel_resumes_without_its_
     """An experiment whose controllers all take the Python path (here the UKF posterior)
     records the closed-loop kernel as unused, and a folder written before that kernel existed
     resumes under it: its path cannot change the numbers."""
-    from bcr_torch.running.experiment import kernels_in_use
+    from bcr_torch.running.kernels import kernels_in_use
 
     if kernels_in_use()["loop"] != "cpp":
         pytest.skip("the compiled closed-loop kernel is not built here")
