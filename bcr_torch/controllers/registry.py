@@ -34,7 +34,7 @@ from bcr_torch.controllers.mpc import MPPISettings, SampledModelMPC
 from bcr_torch.controllers.nonlinear import LinearizedLQR
 from bcr_torch.controllers.risk_optimism import RiskTemperedOptimism
 from bcr_torch.errors import ConfigError
-from bcr_torch.support.registry import Registry
+from bcr_torch.support.registry import Registry, did_you_mean
 
 # A loaded experiment config (``bcr_torch.running.config.ExperimentConfig``): controllers read its
 # tables by name and sit below the config, which checks keys against this registry.
@@ -53,7 +53,9 @@ RECOMMENDED: str | None = None
 class ControllerEntry:
     """``build(config) -> Controller``; ``description`` is one line for ``bcr list``;
     ``table``: the config table whose settings a label's parameters set (None: it takes
-    none); ``name`` and ``color``: its legend name and matplotlib colour in every figure."""
+    none); ``name`` and ``color``: its legend name and matplotlib colour in every figure;
+    ``models``: ``config -> (setting, count)``, the models per run it holds at once where
+    that is more than one (the memory estimate reads it)."""
 
     key: str
     description: str
@@ -61,6 +63,7 @@ class ControllerEntry:
     table: str | None = None
     name: str = ""
     color: str = ""
+    models: Callable[[ExperimentConfig], tuple[str, int]] | None = None
 
 
 # One registry of controllers per experiment kind (the keys a config's `controllers` takes).
@@ -73,10 +76,14 @@ _STYLES: dict[str, tuple[str, str]] = {}
 def register_controller(kind: str, key: str, description: str,
                         build: Callable[[ExperimentConfig], Controller],
                         table: str | None = None, name: str | None = None,
-                        color: str | None = None) -> None:
-    """Add controller ``key`` to ``kind``: its one registration. The first registration of a
-    key gives its legend ``name`` and ``color`` (distinct from every other key's); a later
-    one in another kind inherits them or must repeat them."""
+                        color: str | None = None,
+                        models: Callable[[ExperimentConfig], tuple[str, int]] | None = None
+                        ) -> None:
+    """Add controller ``key`` to ``kind``: its one registration (a new controller needs this
+    call and, for settings of its own, an options class registered as a table,
+    :func:`~bcr_torch.controllers.options.register_table`). The first registration of a key
+    gives its legend ``name`` and ``color`` (distinct from every other key's); a later one
+    in another kind inherits them or must repeat them."""
     if kind not in CONTROLLERS:
         raise ConfigError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
     style = _STYLES.get(key)
@@ -90,7 +97,12 @@ def register_controller(kind: str, key: str, description: str,
         style = _STYLES[key] = (name, color)
     elif (name or style[0], color or style[1]) != style:
         raise ConfigError(f"controller {key!r} is already styled {style}")
-    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build, table, *style))
+    if table is not None:
+        from bcr_torch.controllers.options import TABLES
+
+        TABLES.lookup(table)  # a label's parameters set a registered table
+    CONTROLLERS[kind].register(key, ControllerEntry(key, description, build, table, *style,
+                                                    models))
 
 
 def controller_style(key: str) -> tuple[str, str | None]:
@@ -170,17 +182,22 @@ def configured_for(label: str, cfg: ExperimentConfig) -> tuple[str, ExperimentCo
     cfg = copy.deepcopy(cfg)
     table = getattr(cfg, entry.table)
     names = [f.name for f in dataclasses.fields(table)]
+    changes = {}
     for name, value in params.items():
         if name not in names:
             raise ConfigError(f"controllers: {label!r}: [{entry.table}] has no setting "
-                              f"{name!r}; valid: {', '.join(names)}")
+                              f"{name!r}{did_you_mean(name, names)}; valid: {', '.join(names)}")
         current = getattr(table, name)
         if isinstance(current, bool):
             raise ConfigError(f"controllers: {label!r}: [{entry.table}] {name} is true/false; "
                               "set it in the config table, not in a label")
         if isinstance(current, int) and isinstance(value, float) and value.is_integer():
             value = int(value)  # a count (num_samples=64) stays an integer
-        setattr(table, name, value)
+        changes[name] = value
+    try:  # the table's own checks, as for a config's table
+        setattr(cfg, entry.table, dataclasses.replace(table, **changes))
+    except ConfigError as error:
+        raise ConfigError(f"controllers: {label!r}: {error}") from None
     return key, cfg
 
 
@@ -231,13 +248,15 @@ register_controller(
                                    cfg.ts.max_period, cfg.bcr.noise_floor,
                                    cfg.ofu.temperature),
     table="ofu",
-    name="optimism by sampling", color="tab:orange")
+    name="optimism by sampling", color="tab:orange",
+    models=lambda cfg: ("ofu.num_samples", int(cfg.ofu.num_samples)))
 register_controller(
     "indirect", "ofu-anneal", "ofu at a temperature that decays with the information gathered "
     "(det Cov_t / det Cov_0)^(1/d)",
     lambda cfg: OptimisticSampling(cfg.posterior, cfg.ofu.num_samples, cfg.ofu.delta,
                                    cfg.ts.max_period, cfg.bcr.noise_floor, "information"),
-    name="optimism, information-annealed", color="tab:brown")
+    name="optimism, information-annealed", color="tab:brown",
+    models=lambda cfg: ("ofu.num_samples", int(cfg.ofu.num_samples)))
 register_controller(
     "indirect", "ofu-auto", "optimism at the posterior probability that CE's gain is unstable, "
     "the model renewed every step",
@@ -245,14 +264,16 @@ register_controller(
                                      cfg.ofu_auto.delta, cfg.ts.max_period,
                                      cfg.bcr.noise_floor),
     table="ofu_auto",
-    name="optimism at CE's risk of instability", color="tab:olive")
+    name="optimism at CE's risk of instability", color="tab:olive",
+    models=lambda cfg: ("ofu_auto.num_samples", int(cfg.ofu_auto.num_samples)))
 register_controller(
     "indirect", "bayes-lqr", "the gain minimising the posterior expected cost over N draws",
     lambda cfg: BayesLQR(cfg.posterior, cfg.bayes_lqr.num_samples, cfg.bayes_lqr.cap,
                          cfg.bayes_lqr.max_iter, cfg.bayes_lqr.lazy, cfg.ts.max_period,
                          cfg.bcr.noise_floor),
     table="bayes_lqr",
-    name="Bayes-optimal gain", color="tab:pink")
+    name="Bayes-optimal gain", color="tab:pink",
+    models=lambda cfg: ("bayes_lqr.num_samples", int(cfg.bayes_lqr.num_samples)))
 
 register_controller("direct", "pi", "Bradtke's Q-learning policy iteration (the paper's "
                     "baseline)",

@@ -18,7 +18,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bcr_torch.controllers.indirect import EXPLORE_SCALES
+from bcr_torch.controllers.options import TABLES
 from bcr_torch.controllers.posterior import DRIFTS, PosteriorSpec
 from bcr_torch.controllers.registry import (
     KINDS,
@@ -97,86 +97,6 @@ class TaskConfig:
 
 
 @dataclass
-class BCRConfig:
-    """``bcr``; ``max_resamples`` and ``noise_floor`` also serve the other indirect learners.
-    ``temperature``: draws with the posterior covariance times T (1: the paper; 0: the mean).
-    ``whiten_steps`` (direct case): whiten the prior over m after that many steps (0: never;
-    :class:`~bcr_torch.controllers.direct.DirectBayesianControlRule`)."""
-
-    max_resamples: int = 3
-    noise_floor: float = 1e-6
-    temperature: float | str = 1.0  # or "information"
-    whiten_steps: int = 0
-
-
-@dataclass
-class CEConfig:
-    """``ce`` and ``ce-explore``: ``lazy`` renews the gain on the lazy schedule (``ts.max_period``)
-    instead of every step."""
-
-    lazy: bool = False
-
-
-@dataclass
-class ExploreConfig:
-    """``ce-explore``: exploration std ``sigma0 * (1 + t / tau)^(-1/4)``, times the process
-    noise's scale when ``scale = "noise"`` (the root of the mean eigenvalue of the noise
-    covariance, sqrt(tr W / n), per run), in the input's own units when ``"absolute"``;
-    sigma0 = 0.1 is the level of the literature's code (docs/regret.md)."""
-
-    sigma0: float = 0.1
-    tau: float = 1.0
-    scale: str = "noise"
-
-
-@dataclass
-class TSConfig:
-    """``ts`` (and ``ofu``, ``bayes-lqr``): the lazy schedule's longest period between new
-    models; ``temperature`` as for ``bcr``."""
-
-    max_period: int = 100
-    temperature: float | str = 1.0  # or "information"
-
-
-@dataclass
-class OFUConfig:
-    """``ofu``: models drawn per renewal, the credible ellipsoid's miss probability, and the
-    temperature of the draws."""
-
-    num_samples: int = 64
-    delta: float = 0.05
-    temperature: float | str = 1.0  # or "information"
-
-
-@dataclass
-class OFUAutoConfig:
-    """``ofu-auto``: posterior draws per renewal and the credible ellipsoid's miss probability
-    (its temperature comes from the posterior: no setting)."""
-
-    num_samples: int = 64
-    delta: float = 0.05
-
-
-@dataclass
-class BayesLQRConfig:
-    """``bayes-lqr``: posterior draws per renewal, the cost cap (a multiple of each draw's own
-    optimal cost), Gauss-Newton steps at most, and whether it renews lazily."""
-
-    num_samples: int = 64
-    cap: float = 10.0
-    max_iter: int = 20
-    lazy: bool = True
-
-
-@dataclass
-class PIConfig:
-    improve_every: int = 100
-    exploration_std: float = 0.2
-    rls_init: float = 100.0
-    initial_cost_ratio: float = 10.0  # stabilizing start: LQR gain for cost (I, r I); 0: L = 0
-
-
-@dataclass
 class SwingUpConfig:
     """Swing-up episodes (kind ``swingup``): every run starts hanging at rest and has
     ``steps`` steps; it succeeds if it is upright (``|wrap(angle)| <= angle_tol``,
@@ -194,18 +114,6 @@ class SwingUpConfig:
 
 
 @dataclass
-class MPCConfig:
-    """The swing-up controllers' MPPI planner, one setting for all of them (see
-    :class:`~bcr_torch.controllers.mpc.MPPISettings`)."""
-
-    samples: int = 128
-    horizon_s: float = 1.5
-    mppi_lambda: float = 0.1
-    noise_fraction: float = 2.0 / 3.0
-    draws: int = 8
-
-
-@dataclass
 class ExperimentConfig:
     name: str = "experiment"
     description: str = ""
@@ -220,16 +128,13 @@ class ExperimentConfig:
     cost: CostConfig = field(default_factory=CostConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     posterior: PosteriorSpec = field(default_factory=PosteriorSpec)
-    bcr: BCRConfig = field(default_factory=BCRConfig)
-    ce: CEConfig = field(default_factory=CEConfig)
-    explore: ExploreConfig = field(default_factory=ExploreConfig)
-    ts: TSConfig = field(default_factory=TSConfig)
-    ofu: OFUConfig = field(default_factory=OFUConfig)
-    ofu_auto: OFUAutoConfig = field(default_factory=OFUAutoConfig)
-    bayes_lqr: BayesLQRConfig = field(default_factory=BayesLQRConfig)
-    pi: PIConfig = field(default_factory=PIConfig)
+    # One field per registered controller table ([bcr], [ts], ...: controllers/options.py),
+    # so that a controller's table is declared once, with its checks, where it is registered.
+    for _table, _options in TABLES.items():
+        __annotations__[_table] = _options
+        vars()[_table] = field(default_factory=_options)
+    del _table, _options
     swingup: SwingUpConfig = field(default_factory=SwingUpConfig)
-    mpc: MPCConfig = field(default_factory=MPCConfig)
     paper: dict = field(default_factory=dict)  # {"ce": [mean, sem], ...}: the paper's numbers
     paper_table: str = ""
 
@@ -332,15 +237,6 @@ class ExperimentConfig:
         if isinstance(std, list) and not _all_numbers_in(std, 0, _LARGEST):
             raise ConfigError(f"posterior.prior_std must be a number > 0 or a list (or matrix) "
                               f"of numbers > 0, got {std!r}")
-        for name in ("bcr.temperature", "ts.temperature", "ofu.temperature"):
-            value = _get(self, name)
-            if value != "information" and not (isinstance(value, float) and 0 <= value <= _LARGEST):
-                raise ConfigError(f"{name} must be a finite number >= 0 or \"information\", "
-                                  f"got {value!r}")
-        for name in ("ofu.delta", "ofu_auto.delta"):
-            if not 0 < _get(self, name) < 1:
-                raise ConfigError(f"{name} must be in (0, 1), got {_get(self, name)}")
-        _one_of("explore.scale", self.explore.scale, EXPLORE_SCALES)
 
     def _check_controller_labels(self) -> None:
         """Every entry of ``controllers`` is a key of the kind, or a key with parameters of
@@ -350,12 +246,8 @@ class ExperimentConfig:
         for label in self.controllers:
             key, params = parse_controller_label(label)
             _one_of("controllers", key, controller_keys(self.kind))
-            if params:  # the label changes its table's values only: check those
-                _, configured = configured_for(label, self)
-                try:
-                    configured._check_values()
-                except ConfigError as error:
-                    raise ConfigError(f"controllers: {label!r}: {error}") from None
+            if params:  # the label's table checks its values as it is built (naming it)
+                configured_for(label, self)
             labels.append(controller_label(key, **params))
         if len(set(labels)) != len(labels):
             raise ConfigError(f"controllers must not repeat a controller, got "
@@ -400,21 +292,11 @@ _RANGES = {
     "task.trial_length": (1, True), "task.start_radius": (0, False),
     "task.cost_noise_std": (0, True),
     "posterior.drift_std": (0, True),
-    "posterior.alpha": (0, False), "bcr.max_resamples": (0, True),
-    "bcr.whiten_steps": (0, True),
-    "bcr.noise_floor": (0, True), "pi.improve_every": (1, True),
-    "pi.exploration_std": (0, True), "pi.rls_init": (0, False),
-    "pi.initial_cost_ratio": (0, True), "task.prime_steps": (0, True),
+    "posterior.alpha": (0, False), "task.prime_steps": (0, True),
     "task.prime_cost_scale": (0, False), "task.prime_excitation": (0, True),
     "task.switch_step": (0, True),
-    "explore.sigma0": (0, True), "explore.tau": (0, False), "ts.max_period": (1, True),
-    "ofu.num_samples": (1, True), "bayes_lqr.num_samples": (2, True),
-    "bayes_lqr.cap": (1, False), "bayes_lqr.max_iter": (0, True),
-    "ofu_auto.num_samples": (1, True),
     "swingup.hold_s": (0, False), "swingup.angle_tol": (0, False),
     "swingup.rate_tol": (0, False), "swingup.input_weight": (0, True),
-    "mpc.samples": (1, True), "mpc.horizon_s": (0, False), "mpc.mppi_lambda": (0, False),
-    "mpc.noise_fraction": (0, False), "mpc.draws": (1, True),
 }
 
 

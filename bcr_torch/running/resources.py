@@ -56,17 +56,14 @@ def _particles(cfg) -> int:
 def _models(cfg) -> tuple[str, int] | None:
     """The largest number of models per run a controller of ``cfg`` holds at once, with the
     option that sets it."""
-    from bcr_torch.controllers.registry import configured_for
+    from bcr_torch.controllers.registry import CONTROLLERS, configured_for
 
     sizes = []
     for label in cfg.controllers:  # a label's own settings (ofu(num_samples=8)) count
         key, own = configured_for(label, cfg)
-        if key in ("ofu", "ofu-anneal"):
-            sizes.append(("ofu.num_samples", int(own.ofu.num_samples)))
-        elif key == "ofu-auto":
-            sizes.append(("ofu_auto.num_samples", int(own.ofu_auto.num_samples)))
-        elif key == "bayes-lqr":
-            sizes.append(("bayes_lqr.num_samples", int(own.bayes_lqr.num_samples)))
+        models = CONTROLLERS[cfg.kind].lookup(key).models  # declared at its registration
+        if models is not None:
+            sizes.append(models(own))
     if cfg.kind == "swingup":  # the planner's candidates, times the draws of bayes-mpc
         draws = int(cfg.mpc.draws) if "bayes-mpc" in cfg.controllers else 1
         sizes.append(("mpc.samples x mpc.draws", int(cfg.mpc.samples) * draws))

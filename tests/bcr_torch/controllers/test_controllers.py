@@ -196,3 +196,52 @@ def test_posterior_spec_checks_every_option_value_at_construction():
     for name, value in (("drift_std", -1.0), ("alpha", 0.0), ("alpha", float("nan"))):
         with pytest.raises(InputError, match=f"posterior.{name} must be a finite number"):
             PosteriorSpec(**{name: value})
+
+
+NEW_CONTROLLER = """
+from dataclasses import dataclass
+from typing import ClassVar
+
+from bcr_torch.controllers.indirect import CertaintyEquivalent
+from bcr_torch.controllers.options import ControllerOptions, register_table
+from bcr_torch.controllers.registry import register_controller
+
+@register_table("mine")
+@dataclass(frozen=True)
+class MineOptions(ControllerOptions):
+    RANGES: ClassVar[dict] = {"num_samples": (1, True)}
+    num_samples: int = 4
+
+register_controller("indirect", "mine", "CE under another name",
+                    lambda cfg: CertaintyEquivalent(cfg.posterior), table="mine",
+                    name="mine", color="teal",
+                    models=lambda cfg: ("mine.num_samples", cfg.mine.num_samples))
+
+from bcr_torch.errors import ConfigError
+from bcr_torch.running.config import load_config
+from bcr_torch.running.plots import color_of
+from bcr_torch.running.resources import _models
+
+cfg = load_config("laplacian", ['controllers=["mine(num_samples=9)", "ce"]', "mine.num_samples=5"])
+assert cfg.mine.num_samples == 5
+assert _models(cfg) == ("mine.num_samples", 9), _models(cfg)
+assert color_of("mine") == "teal"
+try:
+    load_config("laplacian", ["mine.num_samples=0"])
+except ConfigError as error:
+    assert "mine.num_samples must be >= 1" in str(error), error
+else:
+    raise SystemExit("accepted mine.num_samples=0")
+print("ok")
+"""
+
+
+def test_a_new_controller_is_one_registration_and_its_options_class():
+    """In a fresh interpreter: the table and the registration alone make the controller's
+    TOML table, its label parameters, its checks, its colour and its memory size work."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", NEW_CONTROLLER], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stdout + done.stderr

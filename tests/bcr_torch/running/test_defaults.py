@@ -12,7 +12,6 @@ import inspect
 import pytest
 
 from bcr_torch.controllers.bayes_lqr import BayesLQR
-from bcr_torch.controllers.direct import PolicyIteration
 from bcr_torch.controllers.indirect import (
     BayesianControlRule,
     CertaintyEquivalent,
@@ -45,42 +44,51 @@ def test_the_task_table_has_lqtasks_defaults():
     assert table["x0"] == [] and api["x0"] is None  # both: no fixed start
 
 
-# (config table, its field -> the controller's parameter, the controllers it configures)
-TABLES = [
-    (config.BCRConfig, {"noise_floor": "noise_floor", "max_resamples": "max_resamples",
-                        "temperature": "temperature"}, [BayesianControlRule]),
-    (config.CEConfig, {"lazy": "lazy"}, [CertaintyEquivalent, ExploringCertaintyEquivalent]),
-    (config.ExploreConfig, {"sigma0": "sigma0", "tau": "tau", "scale": "scale"},
-     [ExploringCertaintyEquivalent]),
-    (config.TSConfig, {"max_period": "max_period", "temperature": "temperature"},
-     [ThompsonSampling]),
-    (config.OFUConfig, {"num_samples": "num_samples", "delta": "delta",
-                        "temperature": "temperature"}, [OptimisticSampling]),
-    (config.OFUAutoConfig, {"num_samples": "num_samples", "delta": "delta"},
-     [RiskTemperedOptimism]),
-    (config.BayesLQRConfig, {"num_samples": "num_samples", "cap": "cap",
-                             "max_iter": "max_iter", "lazy": "lazy"}, [BayesLQR]),
-    (config.PIConfig, {"improve_every": "improve_every", "exploration_std": "exploration_std",
-                       "rls_init": "rls_init", "initial_cost_ratio": "initial_cost_ratio"},
-     [PolicyIteration]),
-]
+class _Recorder:
+    """An experiment config that records which of its tables a controller's build reads."""
+
+    def __init__(self, cfg):
+        self._cfg, self.read = cfg, set()
+
+    def __getattr__(self, name):
+        self.read.add(name)
+        return getattr(self._cfg, name)
 
 
-@pytest.mark.parametrize("table, fields, controllers", TABLES,
-                         ids=[t[0].__name__ for t in TABLES])
-def test_each_controller_table_has_its_controllers_defaults(table, fields, controllers):
-    defaults = _config_defaults(table)
-    assert set(fields) <= set(defaults)
-    for controller in controllers:
-        api = _signature_defaults(controller)
-        for field, parameter in fields.items():
-            assert defaults[field] == api[parameter], (table.__name__, field, controller)
+_KIND_EXPERIMENTS = {"indirect": "laplacian", "direct": "direct-massless",
+                     "nonlinear": "pendulum", "swingup": "pendulum-swingup"}
+
+
+@pytest.mark.parametrize("kind", sorted(_KIND_EXPERIMENTS))
+def test_every_registered_controller_has_its_tables_defaults(kind):
+    """Derived from the registry, not listed: each controller is built from its kind's
+    config, the tables its build reads are recorded, and every table field that is also a
+    parameter of the controller's class has the same default on both sides."""
+    from bcr_torch.controllers.options import TABLES
+    from bcr_torch.controllers.registry import CONTROLLERS
+    from bcr_torch.running.config import load_config
+
+    cfg = load_config(_KIND_EXPERIMENTS[kind])
+    compared = 0
+    for key, entry in CONTROLLERS[kind].items():
+        recorder = _Recorder(cfg)
+        controller = entry.build(recorder)
+        api = _signature_defaults(type(controller))
+        for table in sorted(recorder.read & set(TABLES)):
+            defaults = _config_defaults(TABLES[table])
+            for name in set(defaults) & set(api):
+                assert defaults[name] == api[name], (kind, key, f"{table}.{name}")
+                compared += 1
+    if kind == "indirect":  # the learners' tables are read and compared
+        assert compared >= 20
 
 
 def test_the_shared_noise_floor_and_period_are_every_controllers():
     """bcr.noise_floor and ts.max_period configure every indirect learner."""
-    noise_floor = _config_defaults(config.BCRConfig)["noise_floor"]
-    period = _config_defaults(config.TSConfig)["max_period"]
+    from bcr_torch.controllers.options import BCROptions, TSOptions
+
+    noise_floor = _config_defaults(BCROptions)["noise_floor"]
+    period = _config_defaults(TSOptions)["max_period"]
     for controller in (CertaintyEquivalent, ExploringCertaintyEquivalent, ThompsonSampling,
                        OptimisticSampling, RiskTemperedOptimism, BayesLQR, BayesianControlRule):
         api = _signature_defaults(controller)
