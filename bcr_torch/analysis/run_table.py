@@ -22,14 +22,19 @@ from bcr_torch.errors import InputError
 if TYPE_CHECKING:
     from bcr_torch.storage.trace import Trace
 
-__all__ = ["RUN_COLUMNS", "load_runs", "read_runs_csv", "pool_runs", "run_columns", "run_scores",
-           "runs_table", "gain_error_ratio"]
+__all__ = ["RUN_COLUMNS", "SWINGUP_COLUMNS", "gain_error_ratio", "load_runs", "pool_runs",
+           "read_runs_csv", "run_columns", "run_scores", "runs_table", "swingup_runs_table"]
 
 RUN_COLUMNS = ("controller", "run", "regret", "regret_vs_oracle", "expected_regret",
                "gain_error", "cost", "max_state_norm", "diverged", "excluded")
 # The per-run numbers (empty where undefined); the last two columns are 0/1 flags.
 METRIC_COLUMNS = RUN_COLUMNS[2:-2]
-FLAG_COLUMNS = ("diverged", "excluded")
+# A swing-up folder's runs.csv: per run whether it swung up and stayed, when (seconds to the
+# step it was upright from; empty if never), the episode's total cost, and its failure flags.
+SWINGUP_COLUMNS = ("controller", "run", "success", "time_to_success", "total_cost",
+                   "diverged", "off_track")
+FLAG_COLUMNS = ("diverged", "excluded", "success", "off_track")
+_NUMBER_COLUMNS = (*METRIC_COLUMNS, "time_to_success", "total_cost")
 
 
 def run_columns(traces: dict[str, Trace], window: int, optimal_cost: torch.Tensor | None,
@@ -90,6 +95,25 @@ def runs_table(columns: dict[str, dict[str, np.ndarray]]) -> str:
     return buffer.getvalue()
 
 
+def swingup_runs_table(results: dict, dt: float) -> str:
+    """``runs.csv`` of a swing-up folder from ``{controller: SwingUpResult}`` and the plant's
+    step ``dt`` (:data:`SWINGUP_COLUMNS`)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(SWINGUP_COLUMNS)
+    for key, result in results.items():
+        success = result.success
+        total = result.cost.to(torch.float64).sum(0)
+        for run in range(success.numel()):
+            up = bool(success[run])
+            seconds = (int(result.success_step[run]) + 1) * dt if up else math.nan
+            cost = float(total[run])
+            writer.writerow([key, run, int(up), "" if math.isnan(seconds) else repr(seconds),
+                             repr(cost) if math.isfinite(cost) else "",
+                             int(result.diverged[run]), int(result.off_track[run])])
+    return buffer.getvalue()
+
+
 def _cell_settings(folder: Path) -> dict[str, dict[str, str]]:
     """Cell id -> its settings and seed, from a sweep or suite folder's ``sweep.json``."""
     import json
@@ -101,7 +125,9 @@ def _cell_settings(folder: Path) -> dict[str, dict[str, str]]:
 
 def load_runs(folder: str | Path):
     """The per-run table of a run folder (its ``runs.csv``), or of every finished cell of a
-    sweep or suite folder (with the cell's settings, seed and id as extra columns).
+    sweep or suite folder (with the cell's settings, seed and id as extra columns). A
+    swing-up folder's table has :data:`SWINGUP_COLUMNS` (success, time to success, total
+    cost) instead of the LQ ones.
 
     Returns:
         a ``pandas.DataFrame`` when pandas is installed (``pip install 'bcr-torch[pandas]'``),
@@ -188,7 +214,7 @@ def _read_rows(path: Path) -> list[dict]:
 def _typed(key: str, values: list) -> np.ndarray:
     if key in ("run", "seed", *FLAG_COLUMNS):
         return np.asarray([int(v) for v in values])
-    if key in METRIC_COLUMNS:
+    if key in _NUMBER_COLUMNS:
         return np.asarray([float(v) if v != "" else math.nan for v in values])
     return np.asarray([str(v) for v in values])
 

@@ -255,6 +255,10 @@ def run_swingup(built, out, quiet: bool, threads: int | None) -> dict:
                "paper_table": "", "wall_seconds": time.perf_counter() - started,
                "wall_seconds_by_controller": seconds}
     if out:
+        from bcr_torch.analysis.run_table import swingup_runs_table
+        from bcr_torch.storage.output import write_text
+
+        write_text(out / "runs.csv", swingup_runs_table(results, task.dt))
         write_json(out / "results.json", finite_or_none(summary))
     return summary
 

@@ -162,7 +162,7 @@ def pooled_ratios(out: Path, cell_ids: list[str], controllers: list[str]) -> dic
     """Paired bootstrap ratios of every pair of ``controllers`` (but the oracle) over the
     pooled (seed, run) of the cells' ``runs.csv``: ``{"metric", "pairs": {"a / b": {"mean":
     ..., "median": ...}}}`` on ``regret_vs_oracle`` where the cells have an oracle, else on
-    ``gain_error``; None where no cell has a runs.csv (a swing-up)."""
+    ``gain_error``; None where no cell has an LQ runs.csv (a swing-up's has other columns)."""
     paths = [Path(out) / "cells" / cid / "runs.csv" for cid in cell_ids]
     pooled = pool_runs([path for path in paths if path.is_file()])
     shown = [c for c in controllers if c in pooled and c != "oracle"]
@@ -173,6 +173,8 @@ def pooled_ratios(out: Path, cell_ids: list[str], controllers: list[str]) -> dic
     if len(sizes) != 1:
         return None  # the controllers ran on different cells: no pairing
     metric = "regret_vs_oracle" if "oracle" in pooled else "gain_error"
+    if any(metric not in c for c in columns.values()):
+        return None  # swing-up runs.csv files: success and episode cost, aggregated apart
     scores = {k: run_scores(c, metric) for k, c in columns.items()}
     pairs = {}
     for i, a in enumerate(shown):

@@ -236,3 +236,30 @@ def test_bad_swingup_settings_exit_2_in_one_line(setting, match, capsys):
     assert main(["run", "pendulum-swingup", *TINY, "--set", setting]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_load_runs_reads_a_swingup_folder(tmp_path):
+    """Per run: success, time to success (the results' median is its median over the runs
+    that succeeded), the episode's total cost; the manifest vouches for runs.csv."""
+    import numpy as _np
+
+    from bcr_torch.analysis.run_table import SWINGUP_COLUMNS, load_runs
+
+    out = tmp_path / "run"
+    assert main(["run", "pendulum-swingup", *TINY, "--out", str(out), "--quiet"]) == 0
+    table = load_runs(out)
+    columns = list(table.columns) if hasattr(table, "columns") else list(table)
+    assert columns == list(SWINGUP_COLUMNS)
+    summary, _ = _results(out)
+    controllers = _np.asarray(table["controller"])
+    for key, entry in summary.items():
+        mine = controllers == key
+        success = _np.asarray(table["success"])[mine]
+        assert success.mean() == pytest.approx(entry["success_rate"])
+        times = _np.asarray(table["time_to_success"])[mine]
+        assert _np.isnan(times[success == 0]).all()
+        if success.any():
+            assert _np.median(times[success == 1]) == pytest.approx(
+                entry["time_to_success_median"])
+    manifest = (out / "bcr-manifest.json").read_text()
+    assert "runs.csv" in manifest
