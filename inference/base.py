@@ -85,6 +85,73 @@ def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
         return False
 
 
+def _check_model_and_drift(model, drift) -> None:
+    """:class:`InferenceInputError` unless ``model`` is an ObservationModel and ``drift`` a
+    Drift or None."""
+    if not isinstance(model, ObservationModel):
+        raise InferenceInputError(
+            f"model: expected an inference.ObservationModel, got {type(model).__name__}"
+        )
+    if drift is not None and not isinstance(drift, Drift):
+        raise InferenceInputError(
+            f"drift: expected an inference Drift or None, got {type(drift).__name__}"
+        )
+
+
+def _checked_priors(model, prior_mean, prior_cov) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prior mean `(*b, d)` and covariance `(*b, d, d)` as tensors of the mean's dtype
+    and device, checked: shapes, a finite mean, a symmetric positive-definite covariance."""
+    d = model.param_dim
+    mean = _as_float_tensor(prior_mean, "prior_mean")
+    if mean.dim() < 1 or mean.shape[-1] != d:
+        raise InferenceInputError(
+            f"prior_mean: expected shape (d,) or (*batch, d) with d={d}, got {_shape(mean)}"
+        )
+    cov = _as_float_tensor(prior_cov, "prior_cov", mean.dtype).to(mean.device)
+    if cov.dim() < 2 or tuple(cov.shape[-2:]) != (d, d):
+        raise InferenceInputError(
+            f"prior_cov: expected shape (d, d) or (*batch, d, d) with d={d}, got {_shape(cov)}"
+        )
+    if not bool(torch.isfinite(mean).all()):
+        raise InferenceInputError("prior_mean: expected finite entries, got non-finite values")
+    if not is_positive_definite(cov):
+        raise InferenceInputError(
+            "prior_cov: expected a symmetric positive-definite matrix, got one that is not"
+        )
+    return mean, cov
+
+
+def _checked_batch_shape(model, mean, cov, batch_shape) -> torch.Size:
+    """The runs: ``batch_shape``, or the broadcast of the priors' batch dims where None;
+    checked against the priors' and the model's noise covariance's batch dims."""
+    try:
+        implied = torch.Size(np.broadcast_shapes(mean.shape[:-1], cov.shape[:-2]))
+    except ValueError as error:
+        raise InferenceInputError(
+            f"prior_mean/prior_cov: batch dims {tuple(mean.shape[:-1])} and "
+            f"{tuple(cov.shape[:-2])} do not broadcast"
+        ) from error
+    if batch_shape is None:
+        batch_shape = implied
+    batch_shape = torch.Size(batch_shape)
+    if any(size < 1 for size in batch_shape):
+        raise InferenceInputError(
+            f"batch_shape: expected sizes >= 1 (runs), got {tuple(batch_shape)}"
+        )
+    if not _broadcasts_to(implied, batch_shape):
+        raise InferenceInputError(
+            f"batch_shape: expected a shape the priors' batch dims {tuple(implied)} "
+            f"broadcast to, got {tuple(batch_shape)}"
+        )
+    noise_batch = model.noise_cov.shape[:-2]
+    if not _broadcasts_to(noise_batch, batch_shape):
+        raise InferenceInputError(
+            f"model.noise_cov: expected batch dims broadcastable to {tuple(batch_shape)}, "
+            f"got {tuple(noise_batch)}"
+        )
+    return batch_shape
+
+
 class Filter(ABC):
     """Batched Bayesian filter of a drifting parameter ``theta`` `(*batch, d)`.
 
@@ -127,56 +194,10 @@ class Filter(ABC):
         drift: Drift | None = None,
         batch_shape: torch.Size | tuple[int, ...] | None = None,
     ):
-        if not isinstance(model, ObservationModel):
-            raise InferenceInputError(
-                f"model: expected an inference.ObservationModel, got {type(model).__name__}"
-            )
-        if drift is not None and not isinstance(drift, Drift):
-            raise InferenceInputError(
-                f"drift: expected an inference Drift or None, got {type(drift).__name__}"
-            )
+        _check_model_and_drift(model, drift)
+        mean, cov = _checked_priors(model, prior_mean, prior_cov)
+        batch_shape = _checked_batch_shape(model, mean, cov, batch_shape)
         d = model.param_dim
-        mean = _as_float_tensor(prior_mean, "prior_mean")
-        if mean.dim() < 1 or mean.shape[-1] != d:
-            raise InferenceInputError(
-                f"prior_mean: expected shape (d,) or (*batch, d) with d={d}, got {_shape(mean)}"
-            )
-        cov = _as_float_tensor(prior_cov, "prior_cov", mean.dtype).to(mean.device)
-        if cov.dim() < 2 or tuple(cov.shape[-2:]) != (d, d):
-            raise InferenceInputError(
-                f"prior_cov: expected shape (d, d) or (*batch, d, d) with d={d}, got {_shape(cov)}"
-            )
-        if not bool(torch.isfinite(mean).all()):
-            raise InferenceInputError("prior_mean: expected finite entries, got non-finite values")
-        if not is_positive_definite(cov):
-            raise InferenceInputError(
-                "prior_cov: expected a symmetric positive-definite matrix, got one that is not"
-            )
-        try:
-            implied = torch.Size(np.broadcast_shapes(mean.shape[:-1], cov.shape[:-2]))
-        except ValueError as error:
-            raise InferenceInputError(
-                f"prior_mean/prior_cov: batch dims {tuple(mean.shape[:-1])} and "
-                f"{tuple(cov.shape[:-2])} do not broadcast"
-            ) from error
-        if batch_shape is None:
-            batch_shape = implied
-        batch_shape = torch.Size(batch_shape)
-        if any(size < 1 for size in batch_shape):
-            raise InferenceInputError(
-                f"batch_shape: expected sizes >= 1 (runs), got {tuple(batch_shape)}"
-            )
-        if not _broadcasts_to(implied, batch_shape):
-            raise InferenceInputError(
-                f"batch_shape: expected a shape the priors' batch dims {tuple(implied)} "
-                f"broadcast to, got {tuple(batch_shape)}"
-            )
-        noise_batch = model.noise_cov.shape[:-2]
-        if not _broadcasts_to(noise_batch, batch_shape):
-            raise InferenceInputError(
-                f"model.noise_cov: expected batch dims broadcastable to {tuple(batch_shape)}, "
-                f"got {tuple(noise_batch)}"
-            )
         self.model = model
         self.drift = drift
         self.dtype = mean.dtype
@@ -184,18 +205,24 @@ class Filter(ABC):
         self._batch_shape = batch_shape
         mean = mean.expand(*batch_shape, d).clone()
         cov = cov.expand(*batch_shape, d, d).clone()
-        drift_state = {}
-        if drift is not None:
-            drift_state = drift.initial_state(batch_shape, d, self.dtype, self.device)
-            omega = self._drift_covariance(drift_state)
-            if not _broadcasts_to(omega.shape[:-2], batch_shape):
-                raise InferenceInputError(
-                    f"drift covariance: expected batch dims broadcastable to "
-                    f"{tuple(batch_shape)}, got {tuple(omega.shape[:-2])}"
-                )
+        drift_state = self._initial_drift_state(batch_shape, d)
         self._state: State = {**self._initial_state(mean, cov), **drift_state}
         # Per run: did the last unmasked update produce finite numbers (else it was rejected).
         self.ok = torch.ones(batch_shape, dtype=torch.bool, device=self.device)
+
+    def _initial_drift_state(self, batch_shape: torch.Size, d: int) -> State:
+        """The drift's initial state (empty without a drift), its covariance's batch dims
+        checked against ``batch_shape``."""
+        if self.drift is None:
+            return {}
+        drift_state = self.drift.initial_state(batch_shape, d, self.dtype, self.device)
+        omega = self._drift_covariance(drift_state)
+        if not _broadcasts_to(omega.shape[:-2], batch_shape):
+            raise InferenceInputError(
+                f"drift covariance: expected batch dims broadcastable to "
+                f"{tuple(batch_shape)}, got {tuple(omega.shape[:-2])}"
+            )
+        return drift_state
 
     # ------------------------------------------------------------------ protocol
     @property

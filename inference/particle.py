@@ -1,5 +1,6 @@
-"""Batched particle filter: the locally optimal proposal, adaptive likelihood tempering,
-systematic resampling and rejuvenation moves (:mod:`inference.particle_moves`).
+"""Batched particle filter: the adapted proposals (:mod:`inference.particle_proposals`),
+adaptive likelihood tempering, systematic resampling and rejuvenation moves
+(:mod:`inference.particle_moves`).
 
 Hand-written because Pyro's ``SMCFilter`` keeps one weight vector (it cannot batch
 independent runs) and its systematic resampler can return index N in float32.
@@ -30,6 +31,13 @@ from .particle_moves import (
     LiuWest,
     Move,
 )
+from .particle_proposals import (
+    PROPOSALS,
+    LocallyOptimal,
+    Proposal,
+    _weighted_mean,
+    _weighted_moments,
+)
 
 __all__ = ["ParticleFilter", "ParticleOptions", "systematic_resample"]
 
@@ -54,29 +62,6 @@ def systematic_resample(weights: torch.Tensor, uniform: torch.Tensor) -> torch.T
     hist = torch.zeros(*weights.shape[:-1], num + 1, dtype=torch.int64, device=weights.device)
     hist.scatter_add_(-1, counts, torch.ones_like(counts))
     return torch.cumsum(hist[..., :num], dim=-1).clamp_(max=num - 1)
-
-
-def _weighted_mean(particles: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Mean `(*b, d)` of particles `(*b, P, d)` with weights `(*b, P)`."""
-    w = weights.to(particles.dtype)
-    return (w.unsqueeze(-2) @ particles).squeeze(-2)
-
-
-def _weighted_moments(
-    particles: torch.Tensor, weights: torch.Tensor, scratch: Workspace | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean `(*b, d)` and covariance `(*b, d, d)` of particles `(*b, P, d)`, weights `(*b, P)`;
-    ``scratch`` (CPU) holds the cloud-sized temporary."""
-    w = weights.to(particles.dtype)
-    mean = torch.einsum("...p,...pd->...d", w, particles)
-    # One pass and one cloud-sized temporary: sqrt(w) (x - mean), then its Gram matrix
-    # (a fresh 19 MB tensor per pass costs more in page faults than the pass itself).
-    out = None
-    if scratch is not None and particles.device.type == "cpu":
-        out = scratch.take("centred cloud", particles.shape, particles.dtype)
-    scaled = torch.sub(particles, mean.unsqueeze(-2), out=out).mul_(w.sqrt().unsqueeze(-1))
-    cov = scaled.transpose(-1, -2) @ scaled
-    return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
 @dataclass(frozen=True)
@@ -175,6 +160,10 @@ class ParticleFilter(Filter):
     models (no Pyro trace in the loop); a model that overrides ``observe`` (a non-Gaussian
     likelihood) goes through its Pyro trace.
 
+    The adapted steps are :class:`~inference.particle_proposals.Proposal` objects
+    (:data:`~inference.particle_proposals.PROPOSALS`): :attr:`proposal` is the resolved name,
+    ``_proposal`` the object that takes the step.
+
     Options: :class:`ParticleOptions`.
 
     Diagnostics (per run): :attr:`effective_sample_size`, :attr:`resample_count` (cumulative
@@ -191,11 +180,8 @@ class ParticleFilter(Filter):
 
     def __init__(self, model, prior_mean, prior_cov, drift=None, batch_shape=None, options=None,
                  *, kernel=None, **values):
-        from .models import LinearObservation, ObservationModel
-
         opts = self._take_options(options, values, kernel)
-        num_particles, ess_threshold, proposal = (opts.num_particles, opts.ess_threshold,
-                                                  opts.proposal)
+        num_particles, ess_threshold = opts.num_particles, opts.ess_threshold
         move, mh_steps, discount = opts.move, opts.mh_steps, opts.discount
         self.ess_floor = opts.ess_floor
         exact = has_quadratic_likelihood(model)
@@ -204,23 +190,9 @@ class ParticleFilter(Filter):
         self.history = uses_history(model, drift)
         self.move = _make_move(move, exact, mh_steps, discount, self.history)
         self.conditional_move = ConditionalRandomWalkMH(mh_steps)
-        optimal = isinstance(model, LinearObservation) and drift is not None
-        gaussian = type(model).observe is ObservationModel.observe
-        linearizable = gaussian and drift is not None
-        if proposal == "locally-optimal" and not optimal:
-            raise InferenceInputError(
-                "proposal: 'locally-optimal' needs a LinearObservation model and a drift "
-                "(without drift the proposal cannot move a particle); use 'bootstrap' or 'auto'"
-            )
-        if proposal == "linearized" and not linearizable:
-            raise InferenceInputError(
-                "proposal: 'linearized' needs a Gaussian-noise model (the default observe) and "
-                "a drift; use 'bootstrap' or 'auto'")
-        if proposal == "auto":
-            # The linearised proposal is opt-in: with a small drift its conditional MH barely
-            # moves and the cloud degenerates (docs/inference.md has the measurements).
-            proposal = "locally-optimal" if optimal else "bootstrap"
-        self.proposal = proposal
+        #: the resolved proposal's name (``"auto"`` resolved) and its strategy object.
+        self.proposal = _resolve_proposal(opts.proposal, model, drift)
+        self._proposal: Proposal = PROPOSALS[self.proposal]()
         from .drift import Drift
 
         # Only an adaptive drift (Robbins-Monro) needs the innovation of each step.
@@ -389,72 +361,25 @@ class ParticleFilter(Filter):
                 mean.squeeze(-1) if self._adaptive_drift else None)
 
     def _step(self, state, observation, context, drift_cov):
+        """The adapted step of :attr:`_proposal` for the runs it takes, the tempered
+        resample-move step for the others (every run under the bootstrap proposal)."""
         particles, log_weights = state["particles"], state["log_weights"]
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
         threshold = self.ess_threshold * num
-        target, exact_mean = None, None
-        if self.exact:
-            prior_a, prior_b, exact_mean = self._predicted_target_prior(state, drift_cov)
-            a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
-            target = GaussianTarget(prior_a, prior_b, a_t.expand(*batch, d, d),
-                                    b_t.expand(*batch, d))
-        elif self.history:
-            target = HistoryTarget.from_state(
-                self.model, state, *self.model.feature_log_likelihood(observation, context))
+        target, exact_mean = self._step_target(state, observation, context, drift_cov)
         remaining = torch.ones(batch, dtype=torch.float64, device=self.device)
         innovation_shift = None
-        if self.proposal in ("locally-optimal", "linearized"):
-            adapt = self._locally_optimal if self.proposal == "locally-optimal" \
-                else self._linearized
-            particles, log_weights, adapted, resampled, innovation_shift = adapt(
-                particles, log_weights, observation, context, drift_cov.expand(*batch, d, d),
+        if self._proposal.adapts:
+            particles, log_weights, adapted, resampled, innovation_shift = self._proposal(
+                self, particles, log_weights, observation, context, drift_cov.expand(*batch, d, d),
                 target, threshold, cloud_shift=exact_mean is None)
             remaining = torch.where(adapted, 0.0, remaining)
         else:
             resampled = torch.zeros(batch, dtype=torch.int64, device=self.device)
-        tempered = remaining > 0
-        stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
-        resamples = resampled
-        whole_batch = bool(tempered.all()) or not self._closed_form_likelihood()
-        if bool(tempered.any()) and whole_batch:
-            # Every run tempers, or the model has its own likelihood, which may hold per-run
-            # parameters that a sub-batch of runs would not match: the stages run over the
-            # whole batch, any adapted runs idle.
-            if drift_cov is not None:
-                tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
-                drifted = self._add_drift_noise(particles, tril, in_place=False)
-                particles = drifted if bool(tempered.all()) else torch.where(
-                    tempered[..., None, None], drifted, particles)
-            particles, log_weights, stages, extra = self._tempered_stages(
-                particles, log_weights, observation, context, target, threshold,
-                owned=particles is not state["particles"], remaining=remaining)
-            resamples = resamples + extra
-        elif bool(tempered.any()):
-            # Only the runs the adapted step left (often one or two late in a run) are
-            # tempered: the stages' passes over the cloud are made for them alone (the
-            # closed-form likelihood picks their noise factors by ``rows``).
-            rows = tempered.reshape(-1).nonzero().squeeze(-1)
-
-            def pick(x):  # the tempered runs of `(*batch, ...)`, flattened: `(rows, ...)`
-                return x.reshape(-1, *x.shape[len(batch):])[rows]
-
-            sub = pick(particles)  # a fresh copy, written in place below
-            if drift_cov is not None:
-                tril = robust_cholesky(pick(drift_cov.expand(*batch, d, d)), kernel=self.kernel)
-                sub = self._add_drift_noise(sub, tril, in_place=True)
-            sub_target = None if target is None else target.rows(rows, len(batch))
-            sub, sub_log_w, sub_stages, extra = self._tempered_stages(
-                sub, pick(log_weights), pick(observation), pick(context), sub_target,
-                threshold, owned=True, rows=rows)
-            owned = particles is not state["particles"]
-            flat = particles.reshape(-1, num, d)
-            particles = (flat.index_copy_ if owned else flat.index_copy)(0, rows, sub).reshape(
-                particles.shape)
-            log_weights = log_weights.reshape(-1, num).index_copy(0, rows, sub_log_w).reshape(
-                log_weights.shape)
-            stages = stages.reshape(-1).index_copy(0, rows, sub_stages).reshape(batch)
-            resamples = resamples + torch.zeros_like(stages).reshape(-1).index_copy(
-                0, rows, extra).reshape(batch)
+        particles, log_weights, stages, extra = self._temper_the_rest(
+            state["particles"], particles, log_weights, observation, context, drift_cov, target,
+            threshold, remaining)
+        resamples = resampled if extra is None else resampled + extra
         self._pending_stages = stages  # reported once the update is committed
         if self.tempering and self.max_stages > 1:
             # A run that needed every stage took an observation far outside what its cloud
@@ -469,6 +394,94 @@ class ParticleFilter(Filter):
         elif target is not None:
             new_state["stat_a"] = target.prior_precision + target.lik_precision
             new_state["stat_b"] = target.prior_linear + target.lik_linear
+        return new_state, self._mean_shift(state, new_state, exact_mean, innovation_shift)
+
+    def _step_target(self, state, observation, context, drift_cov):
+        """``(target, exact_mean)``: the exact tempered posterior of the step for the moves (a
+        :class:`GaussianTarget` where the likelihood is quadratic, a :class:`HistoryTarget`
+        for a static feature model, else None) and the exact predicted mean `(*b, d)` where an
+        adaptive drift needs it (:meth:`_predicted_target_prior`), else None."""
+        batch, d = state["particles"].shape[:-2], state["particles"].shape[-1]
+        if self.exact:
+            prior_a, prior_b, exact_mean = self._predicted_target_prior(state, drift_cov)
+            a_t, b_t = self.model.quadratic_log_likelihood(observation, context)
+            return GaussianTarget(prior_a, prior_b, a_t.expand(*batch, d, d),
+                                  b_t.expand(*batch, d)), exact_mean
+        if self.history:
+            return HistoryTarget.from_state(
+                self.model, state, *self.model.feature_log_likelihood(observation, context)), None
+        return None, None
+
+    def _temper_the_rest(self, original, particles, log_weights, observation, context,
+                         drift_cov, target, threshold, remaining):
+        """The tempered step for the runs with likelihood ``remaining`` `(*b,)` > 0 (those the
+        adapted step left, or all): drift, then :meth:`_tempered_stages`. ``original`` is the
+        state's cloud (never written in place; ``particles`` may be the step's own copy).
+
+        Returns ``(particles, log_weights, stages (*b,), resamples (*b,) or None)``."""
+        batch = particles.shape[:-2]
+        tempered = remaining > 0
+        stages = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        whole_batch = bool(tempered.all()) or not self._closed_form_likelihood()
+        if not bool(tempered.any()):
+            return particles, log_weights, stages, None
+        if whole_batch:
+            # Every run tempers, or the model has its own likelihood, which may hold per-run
+            # parameters that a sub-batch of runs would not match: the stages run over the
+            # whole batch, any adapted runs idle.
+            return self._temper_whole_batch(original, particles, log_weights, observation,
+                                            context, drift_cov, target, threshold, remaining)
+        return self._temper_runs(original, particles, log_weights, observation, context,
+                                 drift_cov, target, threshold, tempered, stages)
+
+    def _temper_whole_batch(self, original, particles, log_weights, observation, context,
+                            drift_cov, target, threshold, remaining):
+        """:meth:`_temper_the_rest` over the whole batch (the runs at ``remaining`` 0 idle)."""
+        batch, d = particles.shape[:-2], particles.shape[-1]
+        tempered = remaining > 0
+        if drift_cov is not None:
+            tril = robust_cholesky(drift_cov.expand(*batch, d, d), kernel=self.kernel)
+            drifted = self._add_drift_noise(particles, tril, in_place=False)
+            particles = drifted if bool(tempered.all()) else torch.where(
+                tempered[..., None, None], drifted, particles)
+        return self._tempered_stages(
+            particles, log_weights, observation, context, target, threshold,
+            owned=particles is not original, remaining=remaining)
+
+    def _temper_runs(self, original, particles, log_weights, observation, context, drift_cov,
+                     target, threshold, tempered, stages):
+        """:meth:`_temper_the_rest` for the runs ``tempered`` `(*b,)` alone, their results
+        copied back into the batch; ``stages`` `(*b,)` zeros."""
+        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+        # Only the runs the adapted step left (often one or two late in a run) are
+        # tempered: the stages' passes over the cloud are made for them alone (the
+        # closed-form likelihood picks their noise factors by ``rows``).
+        rows = tempered.reshape(-1).nonzero().squeeze(-1)
+
+        def pick(x):  # the tempered runs of `(*batch, ...)`, flattened: `(rows, ...)`
+            return x.reshape(-1, *x.shape[len(batch):])[rows]
+
+        sub = pick(particles)  # a fresh copy, written in place below
+        if drift_cov is not None:
+            tril = robust_cholesky(pick(drift_cov.expand(*batch, d, d)), kernel=self.kernel)
+            sub = self._add_drift_noise(sub, tril, in_place=True)
+        sub_target = None if target is None else target.rows(rows, len(batch))
+        sub, sub_log_w, sub_stages, extra = self._tempered_stages(
+            sub, pick(log_weights), pick(observation), pick(context), sub_target,
+            threshold, owned=True, rows=rows)
+        owned = particles is not original
+        flat = particles.reshape(-1, num, d)
+        particles = (flat.index_copy_ if owned else flat.index_copy)(0, rows, sub).reshape(
+            particles.shape)
+        log_weights = log_weights.reshape(-1, num).index_copy(0, rows, sub_log_w).reshape(
+            log_weights.shape)
+        stages = stages.reshape(-1).index_copy(0, rows, sub_stages).reshape(batch)
+        resamples = torch.zeros_like(stages).reshape(-1).index_copy(0, rows, extra).reshape(
+            batch)
+        return particles, log_weights, stages, resamples
+
+    def _mean_shift(self, state, new_state, exact_mean, innovation_shift):
+        """The adaptive drift's "K nu" `(*b, d)`, or None without an adaptive drift."""
         # The adaptive drift's "K nu". Where the exact statistics are carried (a quadratic
         # likelihood), the exact change of the posterior mean, K nu itself: the drift then
         # adapts as the Kalman filter's would, and the cloud's Monte Carlo error never feeds
@@ -476,17 +489,15 @@ class ParticleFilter(Filter):
         # observation where the proposal has a gain, else the change of the cloud's mean
         # (which also carries the Monte Carlo noise of the step).
         if not self._adaptive_drift:
-            shift = None  # nothing adapts on it: no pass over the cloud for it
-        elif exact_mean is not None:
+            return None  # nothing adapts on it: no pass over the cloud for it
+        if exact_mean is not None:
             tril = robust_cholesky(new_state["stat_a"], kernel=self.kernel)
-            shift = torch.cholesky_solve(new_state["stat_b"].unsqueeze(-1),
-                                         tril).squeeze(-1) - exact_mean
-        elif innovation_shift is not None:
-            shift = innovation_shift
-        else:
-            shift = (_weighted_mean(particles, log_weights.exp())
-                     - _weighted_mean(state["particles"], state["log_weights"].exp()))
-        return new_state, shift
+            return torch.cholesky_solve(new_state["stat_b"].unsqueeze(-1),
+                                        tril).squeeze(-1) - exact_mean
+        if innovation_shift is not None:
+            return innovation_shift
+        return (_weighted_mean(new_state["particles"], new_state["log_weights"].exp())
+                - _weighted_mean(state["particles"], state["log_weights"].exp()))
 
     def _tempered_stages(self, particles, log_weights, observation, context, target,
                          threshold, owned, rows=None, remaining=None):
@@ -525,171 +536,6 @@ class ParticleFilter(Filter):
                     particles, log_weights, resample, target, 1.0 - remaining, owned=owned)
                 owned = True
         return particles, log_weights, stages, resamples
-
-    def _locally_optimal(self, particles, log_weights, observation, context, drift_cov, target,
-                         threshold, cloud_shift=True):
-        """The fully adapted step: weights times ``p(y_t | theta_{t-1})``; where the ESS falls
-        below ``threshold`` systematic resampling by those weights; then every particle drawn
-        from ``p(theta_t | theta_{t-1}, y_t)``; after a resampling, :attr:`move` on the exact
-        posterior. Runs whose ESS would fall below ``ess_floor * threshold`` (an observation far
-        more informative than the drift, e.g. the first ones from a broad prior) are left to
-        the tempered step and come back unchanged.
-
-        Returns ``(particles (*b, P, d), log_weights (*b, P), adapted (*b,), resampled (*b,),
-        shift (*b, d))``, ``shift = K (y - H mean)`` the gain times the innovation of the
-        cloud's weighted mean (for every run: the Robbins-Monro drift adapts on it), or None
-        unless ``cloud_shift`` (the caller has the exact one).
-        """
-        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        h = self.model.matrix(context).to(self.dtype)  # (*b, k, d)
-        k = h.shape[-2]
-        r = self.model.noise_covariance(self.dtype, self.device)
-        h_omega = h @ drift_cov  # (*b, k, d)
-        # S = L L^T, (*b, k, k)
-        s_tril = robust_cholesky(h_omega @ h.transpose(-1, -2) + r, kernel=self.kernel)
-        gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T = S^-1 H Omega, (*b, k, d)
-        residual = observation.unsqueeze(-2) - particles @ h.transpose(-1, -2)  # (*b, P, k)
-        white = torch.linalg.solve_triangular(s_tril, residual.transpose(-1, -2), upper=False)
-        log_w = torch.log_softmax(log_weights - 0.5 * white.square().sum(-2).to(torch.float64),
-                                  dim=-1)
-        shift = None
-        if self._adaptive_drift and cloud_shift:
-            # The cloud's own Kalman gain and innovation: C = cov + Omega predicted from the
-            # cloud's moments, shift = C H^T (H C H^T + R)^-1 (y - H mean).
-            cloud_mean, cloud_cov = _weighted_moments(particles, log_weights.exp())
-            c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)  # (*b, d, k)
-            c_tril = robust_cholesky(h @ c_h + r, kernel=self.kernel)
-            cloud_innovation = observation - (h @ cloud_mean.unsqueeze(-1)).squeeze(-1)
-            shift = (c_h @ torch.cholesky_solve(cloud_innovation.unsqueeze(-1),
-                                                c_tril)).squeeze(-1)
-        ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
-        adapted = ess >= self.ess_floor * threshold
-        resample = adapted & (ess < threshold)
-        unchanged = particles  # the input cloud, before any resampling
-        if bool(resample.any()):
-            flat_index = self._ancestor_rows(log_w, resample)
-            particles = particles.reshape(-1, d).index_select(0, flat_index).reshape(
-                *batch, num, d)
-            log_w = torch.where(resample[..., None], -math.log(num), log_w)
-        omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
-        r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        # Each cloud-sized temporary costs a pass plus its page faults, more than the
-        # arithmetic: the drift is added in place where the cloud is already a fresh copy
-        # (resampled), and the gain's correction accumulates in place (baddbmm). The runs left
-        # to the tempered step get their particles back from ``unchanged`` at the end.
-        fresh = bool(resample.any())
-        perturbed = self._add_drift_noise(particles, omega_tril, in_place=fresh)
-        v = self._correlated_noise(r_tril, *batch, num, k)
-        innovation = observation.unsqueeze(-2) - perturbed @ h.transpose(-1, -2) - v
-        moved = perturbed.reshape(-1, num, d).baddbmm_(
-            innovation.reshape(-1, num, k), gain_t.expand(*batch, k, d).reshape(-1, k, d),
-        ).reshape(perturbed.shape)
-        if fresh and target is not None:
-            rows = resample.reshape(-1).nonzero().squeeze(-1)
-            every = bool(resample.all())
-            flat = moved.reshape(-1, num, d)
-            if every:
-                sub = flat
-            else:  # the move's input only (its result is copied back at once): a kept buffer
-                out = None if flat.device.type != "cpu" else self._scratch.take(
-                    "resampled runs", (len(rows), num, d), flat.dtype)
-                sub = torch.index_select(flat, 0, rows, out=out)
-            mean, cov = _weighted_moments(sub, torch.full(sub.shape[:-1], 1.0 / num,
-                                                          dtype=torch.float64), self._scratch)
-            power = torch.ones(rows.shape, dtype=torch.float64, device=self.device)
-            sub = self.move(sub, mean, robust_cholesky(cov, kernel=self.kernel),
-                            target.rows(rows, len(batch)), power, self.generator,
-                            **self._move_out(sub))
-            moved = (sub if every else flat.index_copy_(0, rows, sub)).reshape(moved.shape)
-        if not bool(adapted.all()):
-            # ``moved`` is this step's own tensor: the few runs left to the tempered step are
-            # copied back into it (a where over the whole cloud cost ~10 ms a late update).
-            rows = (~adapted).reshape(-1).nonzero().squeeze(-1)
-            flat = moved.reshape(-1, num, d)
-            flat.index_copy_(0, rows, unchanged.reshape(-1, num, d).index_select(0, rows))
-            log_w = torch.where(adapted[..., None], log_w, log_weights)
-        return moved, log_w, adapted, resample.to(torch.int64), shift
-
-    def _linearized(self, particles, log_weights, observation, context, drift_cov, target,
-                    threshold, cloud_shift=True):
-        """The adapted step for a nonlinear model: the locally optimal proposal of the model
-        linearised at the cloud's mean (``H`` its Jacobian there, one per run, so the proposal
-        covariance is shared), importance-corrected: ``w *= p(y | theta_t) p(theta_t |
-        theta_{t-1}) / q(theta_t | theta_{t-1})``. Where the ESS falls below ``threshold``:
-        systematic resampling and :class:`ConditionalRandomWalkMH` on each particle's new
-        value given its own previous one. Runs below ``ess_floor * threshold`` go to the
-        tempered step. Same returns as :meth:`_locally_optimal`."""
-        batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        weights = log_weights.exp()
-        cloud_mean, cloud_cov = _weighted_moments(particles, weights)
-        h = self.model.jacobian(cloud_mean, context).to(self.dtype)  # (*b, k, d)
-        k = h.shape[-2]
-        r = self.model.noise_covariance(self.dtype, self.device)
-        h_omega = h @ drift_cov
-        s_cov = h_omega @ h.transpose(-1, -2) + r
-        s_tril = robust_cholesky(s_cov, kernel=self.kernel)
-        gain_t = torch.cholesky_solve(h_omega, s_tril)  # K^T, (*b, k, d)
-        predicted = self.model.predict(particles, context)  # (*b, P, k)
-        omega_tril = robust_cholesky(drift_cov, kernel=self.kernel)
-        r_tril = self.model.noise_scale_tril(self.dtype, self.device)  # (k, k) or (*b, k, k)
-        omega = self._correlated_noise(omega_tril, *batch, num, d).to(self.dtype)
-        v = self._correlated_noise(r_tril, *batch, num, k).to(self.dtype)
-        centre = particles + (observation.unsqueeze(-2) - predicted) @ gain_t  # proposal means
-        moved = centre + omega - (omega @ h.transpose(-1, -2) + v) @ gain_t
-        sigma = drift_cov - gain_t.transpose(-1, -2) @ s_cov @ gain_t
-        sigma_tril = robust_cholesky(0.5 * (sigma + sigma.transpose(-1, -2)), kernel=self.kernel)
-
-        def white_sq(x, tril):  # |L^-1 x|^2 per particle, x (*b, P, d)
-            solved = torch.linalg.solve_triangular(tril, x.transpose(-1, -2), upper=False)
-            return solved.square().sum(-2).to(torch.float64)
-
-        log_ratio = (-0.5 * white_sq(moved - particles, omega_tril)
-                     + 0.5 * white_sq(moved - centre, sigma_tril))  # log p/q, up to constants
-        increment = self._log_likelihood(observation, moved, context) + log_ratio
-        # A particle whose weight is not a number (an overflow far out in the tails) gets none.
-        increment = torch.where(torch.isnan(increment), -math.inf, increment)
-        log_w = torch.log_softmax(log_weights + increment, dim=-1)
-        ess = 1.0 / torch.exp(torch.logsumexp(2.0 * log_w, dim=-1))
-        # Runs with no finite weight left (ess NaN) go to the tempered step.
-        adapted = (ess >= self.ess_floor * threshold) & torch.isfinite(moved).all(-1).all(-1)
-        resample = adapted & (ess < threshold)
-        if bool(resample.any()):
-            flat_index = self._ancestor_rows(log_w, resample)
-
-            def pick(x):
-                return x.reshape(-1, d).index_select(0, flat_index).reshape(*batch, num, d)
-
-            previous, chosen = pick(particles), pick(moved)
-            rows = resample.reshape(-1).nonzero().squeeze(-1)
-
-            def sub(x):
-                return x.reshape(-1, *x.shape[len(batch):])[rows]
-
-            new_mean, new_cov = _weighted_moments(moved, log_w.exp())
-            z_rows = sub(context)
-            y_rows = sub(observation)
-
-            def log_likelihood(theta):
-                return self._log_likelihood(y_rows, theta, z_rows, rows)
-
-            shifted = self.conditional_move(
-                sub(chosen), sub(previous), sub(omega_tril), log_likelihood,
-                robust_cholesky(sub(new_cov), kernel=self.kernel), self.generator)
-            moved = chosen.reshape(-1, num, d).index_copy(0, rows, shifted).reshape(
-                *batch, num, d)
-            log_w = torch.where(resample[..., None], -math.log(num), log_w)
-        shift = None
-        if self._adaptive_drift and cloud_shift:  # the RM innovation from the cloud, linearised
-            c_h = (cloud_cov + drift_cov) @ h.transpose(-1, -2)
-            c_tril = robust_cholesky(h @ c_h + r, kernel=self.kernel)
-            innovation = observation - (weights.to(self.dtype).unsqueeze(-2)
-                                        @ predicted).squeeze(-2)
-            shift = (c_h @ torch.cholesky_solve(innovation.unsqueeze(-1), c_tril)).squeeze(-1)
-        if bool(adapted.all()):  # the usual late update: no copies
-            return moved, log_w, adapted, resample.to(torch.int64), shift
-        particles = torch.where(adapted[..., None, None], moved, particles)
-        log_weights = torch.where(adapted[..., None], log_w, log_weights)
-        return particles, log_weights, adapted, resample.to(torch.int64), shift
 
     def _ancestor_rows(self, log_weights, resample):
         """Rows of the flattened cloud `(*b * P,)` after systematic resampling of the runs
@@ -756,7 +602,18 @@ class ParticleFilter(Filter):
         return temper(draws, self.mean, temperature)
 
 
-_PROPOSALS = ("auto", "locally-optimal", "linearized", "bootstrap")
+_PROPOSALS = ("auto", *PROPOSALS)  # "auto", "locally-optimal", "linearized", "bootstrap"
+
+
+def _resolve_proposal(name: str, model, drift) -> str:
+    """The proposal's name for the ``proposal`` option: ``"auto"`` resolved, a named one
+    checked against the model and drift (:meth:`Proposal.check`)."""
+    if name == "auto":
+        # The linearised proposal is opt-in: with a small drift its conditional MH barely
+        # moves and the cloud degenerates (docs/inference.md has the measurements).
+        return "locally-optimal" if LocallyOptimal.applies(model, drift) else "bootstrap"
+    PROPOSALS.lookup(name).check(model, drift)
+    return name
 
 
 def _make_move(move, exact: bool, mh_steps: int, discount: float, history: bool = False

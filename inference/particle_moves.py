@@ -111,15 +111,8 @@ class ExactGaussianMH(Move):
         return f"ExactGaussianMH(steps={self.steps})"
 
     def __call__(self, particles, mean, tril, target, power, generator, out=None):
-        prec, lin = target.at(power)
         batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
-        tril_t = tril.transpose(-1, -2)
-        whitened_prec = tril_t @ prec @ tril
-        excess = 0.5 * (whitened_prec + whitened_prec.transpose(-1, -2))
-        excess = excess - torch.eye(d, dtype=excess.dtype, device=excess.device)
-        grad = lin - (prec @ mean.unsqueeze(-1)).squeeze(-1)
-        grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
-        forms = torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
+        forms = _quadratic_forms(target, power, mean, tril)
 
         # The cloud-sized temporaries live in scratch buffers kept between calls (on the CPU):
         # a fresh one costs its page faults, more than its pass (inference/_workspace.py).
@@ -136,49 +129,44 @@ class ExactGaussianMH(Move):
             quad = torch.mul(product[..., :d], z, out=take("quad", z.shape, torch.float32))
             return (product[..., d] - 0.5 * quad.sum(-1)).to(torch.float64)
 
-        # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
-        # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
-        eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
-        inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
-        # (x - mean) L^-T as x L^-T - mean L^-T: one cloud-sized temporary, not two (each
-        # costs a pass plus its page faults, more than the arithmetic).
-        def flat(x, rows):  # (*b, rows, d) -> (prod(b), rows, d), broadcasting b
-            return x.expand(*batch, rows, x.shape[-1]).reshape(-1, rows, x.shape[-1])
-
+        current, wide = _whitened(particles, mean, tril, take)
+        current, moved = self._sweeps(current, log_ratio, generator, take, particles.device)
+        if wide is not None:  # the whitened float64 cloud is dead: its buffer takes L z's input
+            wide = wide.view(*batch, num, d).copy_(current)
+        else:
+            wide = current.to(particles.dtype)
+        # mean + L z: a kept buffer where the result goes to ``out`` (then it never leaves).
         runs = math.prod(batch)
-        shift = -(mean.unsqueeze(-2) @ inv_tril_t)  # (*b, 1, d)
-        wide = take("float64 cloud", (runs, num, d), particles.dtype)
-        current = torch.baddbmm(flat(shift, 1), flat(particles, num), flat(inv_tril_t, d),
-                                out=wide)
-        narrow = take("current", (*batch, num, d), torch.float32)
-        current = current.to(torch.float32).reshape(*batch, num, d) if narrow is None else \
-            narrow.copy_(current.reshape(*batch, num, d))
+        proposal = torch.baddbmm(_flat(mean.unsqueeze(-2), batch, 1), _flat(wide, batch, num),
+                                 _flat(tril.transpose(-1, -2), batch, d),
+                                 out=None if scratch is None or out is None else
+                                 take("proposal", (runs, num, d), particles.dtype))
+        proposal = proposal.reshape(*batch, num, d)
+        return torch.where(moved[..., None], proposal, particles,
+                           out=proposal if out is None else out)
+
+    def _sweeps(self, current, log_ratio, generator, take, device):
+        """:attr:`steps` independence MH sweeps on the whitened float32 cloud ``current``
+        `(*b, P, d)` (written in place), proposals ``z ~ N(0, I)``; ``log_ratio(z)`` `(*b, P)`.
+        Returns ``(current, moved (*b, P) bool)``: the particles accepted at least once."""
+        batch, (num, d) = current.shape[:-2], current.shape[-2:]
+        cpu = device.type == "cpu"
         current_log_ratio = log_ratio(current)
-        moved = torch.zeros(*batch, num, dtype=torch.bool, device=particles.device)
+        moved = torch.zeros(*batch, num, dtype=torch.bool, device=device)
         for _ in range(self.steps):
             if cpu:
                 noise = torch.randn((*batch, num, d), generator=generator, dtype=torch.float32,
                                     out=take("normals", (*batch, num, d), torch.float32))
             else:
                 noise = torch.randn(*batch, num, d, generator=generator, dtype=torch.float32)
-                noise = noise.to(particles.device)
+                noise = noise.to(device)
             proposal_log_ratio = log_ratio(noise)
             uniform = torch.rand(*batch, num, generator=generator, dtype=torch.float64)
-            accept = uniform.to(particles.device).log() < proposal_log_ratio - current_log_ratio
+            accept = uniform.to(device).log() < proposal_log_ratio - current_log_ratio
             torch.where(accept[..., None], noise, current, out=current)
             current_log_ratio = torch.where(accept, proposal_log_ratio, current_log_ratio)
             moved = moved | accept
-        if wide is not None:  # the whitened float64 cloud is dead: its buffer takes L z's input
-            wide = wide.view(*batch, num, d).copy_(current)
-        else:
-            wide = current.to(particles.dtype)
-        # mean + L z: a kept buffer where the result goes to ``out`` (then it never leaves).
-        proposal = torch.baddbmm(flat(mean.unsqueeze(-2), 1), flat(wide, num), flat(tril_t, d),
-                                 out=None if scratch is None or out is None else
-                                 take("proposal", (runs, num, d), particles.dtype))
-        proposal = proposal.reshape(*batch, num, d)
-        return torch.where(moved[..., None], proposal, particles,
-                           out=proposal if out is None else out)
+        return current, moved
 
     def _workspace(self) -> Workspace:
         """This move's scratch buffers (made on first use: a move built by an earlier version
@@ -187,6 +175,46 @@ class ExactGaussianMH(Move):
         if scratch is None:
             scratch = self._scratch = Workspace()
         return scratch
+
+
+def _flat(x: torch.Tensor, batch, rows: int) -> torch.Tensor:
+    """`(*b, rows, n)` -> `(prod(b), rows, n)`, broadcasting b to ``batch``."""
+    return x.expand(*batch, rows, x.shape[-1]).reshape(-1, rows, x.shape[-1])
+
+
+def _quadratic_forms(target, power, mean, tril) -> torch.Tensor:
+    """``[M - I, g]`` `(*b, d, d + 1)` float32 for :class:`ExactGaussianMH`: ``M = L^T A L``
+    and ``g = L^T (b - A mean)``, ``(A, b)`` the target at ``power``, L ``tril``."""
+    prec, lin = target.at(power)
+    d = mean.shape[-1]
+    tril_t = tril.transpose(-1, -2)
+    whitened_prec = tril_t @ prec @ tril
+    excess = 0.5 * (whitened_prec + whitened_prec.transpose(-1, -2))
+    excess = excess - torch.eye(d, dtype=excess.dtype, device=excess.device)
+    grad = lin - (prec @ mean.unsqueeze(-1)).squeeze(-1)
+    grad = tril_t @ grad.unsqueeze(-1)  # (*b, d, 1)
+    return torch.cat([excess, grad], dim=-1).to(torch.float32)  # one matmul for both
+
+
+def _whitened(particles, mean, tril, take):
+    """``(current, wide)``: the cloud whitened, ``L^-1 (theta - mean)`` `(*b, P, d)` in float32,
+    and the float64 buffer it was computed in (None off the CPU, where ``take`` gives none)."""
+    batch, (num, d) = particles.shape[:-2], particles.shape[-2:]
+    # Whiten with an explicit L^-T (one d x d triangular solve per run, then one batched
+    # matmul); solving for all P particles at once copies the cloud twice and is ~5x slower.
+    eye = torch.eye(d, dtype=tril.dtype, device=tril.device).expand_as(tril)
+    inv_tril_t = torch.linalg.solve_triangular(tril, eye, upper=False).transpose(-1, -2)
+    # (x - mean) L^-T as x L^-T - mean L^-T: one cloud-sized temporary, not two (each
+    # costs a pass plus its page faults, more than the arithmetic).
+    runs = math.prod(batch)
+    shift = -(mean.unsqueeze(-2) @ inv_tril_t)  # (*b, 1, d)
+    wide = take("float64 cloud", (runs, num, d), particles.dtype)
+    current = torch.baddbmm(_flat(shift, batch, 1), _flat(particles, batch, num),
+                            _flat(inv_tril_t, batch, d), out=wide)
+    narrow = take("current", (*batch, num, d), torch.float32)
+    current = current.to(torch.float32).reshape(*batch, num, d) if narrow is None else \
+        narrow.copy_(current.reshape(*batch, num, d))
+    return current, wide
 
 
 class LiuWest(Move):
