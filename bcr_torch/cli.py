@@ -7,7 +7,8 @@
     bcr plot DIR
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
-    bcr bench riccati|inference|svi-steps|loop|sweep|regimes|swingup|swingup-posterior|startup
+    bcr bench riccati|inference|svi-steps|loop|sweep|regimes|swingup|swingup-posterior|
+              startup|command|peers
         [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
@@ -37,6 +38,8 @@ BENCHMARKS = {
     "swingup": "bcr_torch.benchmarks.swingup",
     "swingup-posterior": "bcr_torch.benchmarks.swingup_posterior",
     "startup": "bcr_torch.benchmarks.startup",
+    "command": "bcr_torch.benchmarks.command",
+    "peers": "bcr_torch.benchmarks.peers",
 }
 
 
@@ -73,6 +76,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. --set posterior.alpha=0.1")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--figures", choices=("all", "summary", "none"), default="all",
+                     help="with --out: every figure (default), the learning curves and "
+                          "regret only, or none (draw them later with `bcr plot FOLDER`)")
 
     rep = sub.add_parser("reproduce", help="all paper experiments beside the paper's numbers")
     rep.add_argument("--quick", action="store_true", help="fewer runs and steps (minutes)")
@@ -302,10 +308,10 @@ def _run(args) -> int:
 
     cfg = load_config(args.experiment, _overrides(args))
     res = run_experiment(cfg, args.out, quiet=args.quiet, threads=None)
-    if args.out:
+    if args.out and args.figures != "none":
         from bcr_torch.running.plots import plot_folder
 
-        plot_folder(args.out)
+        plot_folder(args.out, args.figures)
     if res.get("kind") == "swingup":
         from bcr_torch.running.swingup import format_summary
 

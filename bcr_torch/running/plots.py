@@ -35,8 +35,19 @@ def name_of(label: str) -> str:
     return f"{name} ({params}" if params else name
 
 
-def plot_folder(folder: str | Path) -> list[Path]:
-    """Write the figures that the traces in ``folder`` support; return their paths."""
+FIGURE_SETS = ("all", "summary", "none")
+
+
+def plot_folder(folder: str | Path, figures: str = "all") -> list[Path]:
+    """Write the figures that the traces in ``folder`` support; return their paths.
+
+    ``figures``: ``"all"`` (every figure: the paper's panels, trajectories, learning curves,
+    regret), ``"summary"`` (the learning curves and the regret figure; a swing-up's angle
+    figure) or ``"none"`` (nothing; ``bcr plot`` draws them later from the same folder)."""
+    if figures not in FIGURE_SETS:
+        raise InputError(f"figures: expected one of {', '.join(FIGURE_SETS)}, got {figures!r}")
+    if figures == "none":
+        return []
     folder = Path(folder)
     config_file = folder / "config.json"
     if not config_file.exists():
@@ -68,7 +79,9 @@ def plot_folder(folder: str | Path) -> list[Path]:
     task = build_task(cfg)
     optimal = task.optimal.K.numpy()
     written = []
-    if cfg.kind == "indirect":
+    if figures == "summary":
+        pass  # the panels of the paper's figures and the trajectories are left out
+    elif cfg.kind == "indirect":
         written += _indirect_panels(folder, cfg, traces, optimal, task)
     elif cfg.kind == "direct":
         written += _direct_panels(folder, cfg, traces)

@@ -301,3 +301,23 @@ def test_an_unusable_kernel_cache_with_cpp_asked_is_one_line(tmp_path):
     assert done.returncode == 2, done.stderr
     assert done.stderr.startswith("bcr: error: BCR_RICCATI_BACKEND=cpp but the Riccati kernel")
     assert "Traceback" not in done.stderr and len(done.stderr.splitlines()) == 1
+
+
+def test_run_figures_flag_draws_all_the_summary_or_none(tmp_path):
+    from bcr_torch.cli import main
+
+    drawn = {}
+    for figures in ("all", "summary", "none"):
+        out = tmp_path / figures
+        assert main(["run", "pointmass", "--runs", "2", "--steps", "120", "--controllers",
+                     "bcr,oracle", "--quiet", "--figures", figures, "--out", str(out)]) == 0
+        drawn[figures] = sorted(p.name for p in out.glob("*.png"))
+    assert drawn["none"] == []
+    assert drawn["summary"] == ["learning_curves.png", "regret.png"]
+    assert set(drawn["summary"]) < set(drawn["all"])
+    assert "fig1a_parameter_estimate.png" in drawn["all"]
+    import pytest as _pytest
+
+    with _pytest.raises(SystemExit) as stop:
+        main(["run", "pointmass", "--figures", "some"])
+    assert stop.value.code == 2
