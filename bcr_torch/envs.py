@@ -209,9 +209,11 @@ def make_system_env(system: str, max_steps: int = 1000, run: int = 0,
 
 
 def _system_names() -> tuple[str, ...]:
-    from bcr_torch.systems.catalogue import SYSTEMS
+    """The state-feedback systems (an output-feedback one would hand its state to the
+    agent: LQEnv observes x)."""
+    from bcr_torch.systems.catalogue import SYSTEMS, output_feedback_systems
 
-    return tuple(SYSTEMS)
+    return tuple(name for name in SYSTEMS if name not in output_feedback_systems())
 
 
 # id -> system name, for every named system (registered with Gymnasium at import).

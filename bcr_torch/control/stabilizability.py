@@ -41,3 +41,17 @@ def unstabilisable_message(name: str, F, G) -> str | None:
     return (f"plant ({name}): the mode(s) lambda = {shown} of F cannot be stabilised: "
             "|lambda| >= 1 and [lambda I - F, G] loses rank, so no input reaches them and no "
             "controller can keep this plant bounded")
+
+
+def undetectable_message(F, C) -> str | None:
+    """The one-line refusal of an output-feedback plant whose (C, F) is not detectable (an
+    unstable mode of F that C does not see; by duality an unstabilisable (F^T, C^T)), or
+    None for a detectable pair."""
+    F, C = np.asarray(F, dtype=np.float64), np.asarray(C, dtype=np.float64)
+    modes = unstabilisable_modes(F.T, C.T)
+    if not modes:
+        return None
+    shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}" for m in modes)
+    return (f"C: the mode(s) lambda = {shown} of F are not detectable: |lambda| >= 1 and "
+            "[lambda I - F; C] loses rank, so no output shows them and no filter can track "
+            "the state")

@@ -138,6 +138,10 @@ def _check_arguments(task, controller, seed) -> None:
     each named when wrong."""
     if not isinstance(task, LQTask):
         raise InputError(f"task: expected an LQTask, got {type(task).__name__}")
+    if getattr(task.plant, "C", None) is not None:
+        raise InputError("task: its plant is output feedback (it has C): its controllers see "
+                         "y = C x + v, not x; run it with bcr_torch.running.output_feedback."
+                         "simulate_output_feedback")
     if isinstance(controller, type):
         raise InputError(f"controller: expected a Controller instance, got the class "
                          f"{controller.__name__} (call it: {controller.__name__}(...))")

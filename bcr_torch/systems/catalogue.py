@@ -12,6 +12,7 @@ Process noise is ``N(0, I)`` wherever the source does not say otherwise (Dean et
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from bcr_torch.errors import InputError
@@ -29,11 +30,19 @@ class MatrixSystem:
 
     Attributes:
         F: `(n, n)` rows; G: `(n, m)` rows; noise_cov: `(n, n)` rows (default I).
+        C: None (state feedback) or `(p, n)` rows: an output-feedback variant, ``y = C x + v``;
+        obs_noise_cov: `(p, p)` rows, the covariance of v (with C).
     """
 
     F: list
     G: list
     noise_cov: list | None = None
+    C: list | None = None
+    obs_noise_cov: list | None = None
+
+    @property
+    def output_feedback(self) -> bool:
+        return self.C is not None
 
     @property
     def state_dim(self) -> int:
@@ -129,6 +138,14 @@ MATRIX_SYSTEMS: dict[str, MatrixSystem] = {
         [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]),
     **{name: seeded_system(*spec) for name, spec in SEEDED_SYSTEMS.items()},
 }
+# Output-feedback variants (issue 37: adaptive LQG): the same plant, a part of its state seen
+# through unit-variance noise (V = I, the process noise's own scale on these systems).
+MATRIX_SYSTEMS["laplacian-partial"] = dataclasses.replace(
+    MATRIX_SYSTEMS["laplacian"], C=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+    obs_noise_cov=[[1.0, 0.0], [0.0, 1.0]])
+MATRIX_SYSTEMS["uav-positions"] = dataclasses.replace(
+    MATRIX_SYSTEMS["uav"], C=[[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+    obs_noise_cov=[[1.0, 0.0], [0.0, 1.0]])
 
 
 def _matrix_system(name: str, description: str, source: str, Q, R) -> System:
@@ -158,6 +175,13 @@ SYSTEMS: dict[str, System] = {s.name: s for s in [
                      f"{seed})", "constructed here: seeded_system(n, m, seed), Gaussian F at "
                      "spectral radius 1.01, Gaussian G / sqrt(n); Q = R = I", 1.0, 1.0)
       for name, (n, m, seed) in SEEDED_SYSTEMS.items()),
+    _matrix_system("laplacian-partial", "the Laplacian seeing its first two nodes through "
+                   "noise (output feedback)", DEAN + "; C picks nodes 1 and 2, V = I; Q = 1e-3 "
+                   "I, R = I", 1e-3, 1.0),
+    _matrix_system("uav-positions", "the UAV seeing its positions only, through noise "
+                   "(output feedback)", "the UAV of Lale et al. 2022; C picks the two "
+                   "positions, V = I; Q = diag(1, 0.1, 2, 0.2), R = I",
+                   _diag([1.0, 0.1, 2.0, 0.2]), 1.0),
     System("point-mass", "the paper's planar point mass (4 states, 2 inputs, dt 0.01)",
            "Braun & Ortega 2010, section 3.1 (experiments/pointmass.toml)",
            {"type": "point_mass", "dt": 0.01, "mass": 1.0, "noise_scale": 0.25,
@@ -171,6 +195,12 @@ SYSTEMS: dict[str, System] = {s.name: s for s in [
            task={"trial_length": 100, "start": "sphere", "start_radius": 1.0,
                  "reset_bound": 10.0}),
 ]}
+
+
+def output_feedback_systems() -> tuple[str, ...]:
+    """The named systems whose state is seen only through ``y = C x + v``."""
+    return tuple(name for name, system in SYSTEMS.items()
+                 if system.matrices is not None and system.matrices.output_feedback)
 
 
 def get_system(name: str) -> System:

@@ -175,8 +175,14 @@ def _system_type(system: System) -> PlantType:
         noise = _noise_matrix(p, matrices.state_dim)
         if noise is None:
             noise = torch.tensor(matrices.noise(), dtype=torch.float64)
+        output = {}
+        if matrices.output_feedback:
+            output = {"C": torch.tensor(matrices.C, dtype=torch.float64),
+                      "obs_noise_cov": torch.tensor(matrices.obs_noise_cov,
+                                                    dtype=torch.float64)}
         return LinearGaussianPlant(torch.tensor(matrices.F, dtype=torch.float64),
-                                   torch.tensor(matrices.G, dtype=torch.float64), noise)
+                                   torch.tensor(matrices.G, dtype=torch.float64), noise,
+                                   **output)
 
     return PlantType(system.name, LINEAR, f"{system.description} (a named system)", build,
                      check=check, dims=lambda p: (matrices.state_dim, matrices.control_dim))

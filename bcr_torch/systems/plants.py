@@ -92,6 +92,11 @@ class LinearGaussianPlant:
         dt: the sampling time in seconds where one is known (:meth:`from_statespace` keeps
             a discrete system's or the discretisation's), else None; only
             :meth:`to_statespace` reads it.
+        C: None (the state is measured: state feedback) or the observation matrix `(p, n)`
+            of an output-feedback plant, ``y = C x + v`` (known to the controllers).
+        obs_noise_cov: `(p, p)` the covariance V of v, symmetric positive definite (with
+            ``C`` only). One such plant must be detectable: no unstable mode of F that C
+            cannot see (no filter could track it).
 
     Naming at the python-control boundary: its ``A, B`` are our ``F, G`` (``x+ = F x + G u``,
     the paper's letters); its ``C = I, D = 0`` (the state is measured).
@@ -101,6 +106,8 @@ class LinearGaussianPlant:
     G: torch.Tensor
     noise_cov: torch.Tensor
     dt: float | None = None
+    C: torch.Tensor | None = None
+    obs_noise_cov: torch.Tensor | None = None
 
     def __post_init__(self):
         if self.dt is not None and not (isinstance(self.dt, (int, float))
@@ -125,6 +132,57 @@ class LinearGaussianPlant:
         for name in ("F", "G", "noise_cov"):
             check_finite(getattr(self, name), name)
         check_psd(self.noise_cov, "noise_cov", strict=False)
+        self._check_output()
+
+    def _check_output(self) -> None:
+        """``C`` and ``obs_noise_cov`` together, their shapes and dtype, V positive definite,
+        and one plant's (C, F) detectable; each failure names the argument."""
+        if self.C is None and self.obs_noise_cov is None:
+            return
+        if self.C is None or self.obs_noise_cov is None:
+            raise InputError("C and obs_noise_cov go together (an output-feedback plant needs "
+                             f"both); got {'C' if self.C is not None else 'obs_noise_cov'} "
+                             "alone")
+        n = self.state_dim
+        for name in ("C", "obs_noise_cov"):
+            object.__setattr__(self, name, as_tensor(getattr(self, name), name))
+        if self.C.dim() != 2 or self.C.shape[1] != n or self.C.shape[0] < 1:
+            raise InputError(f"C: expected shape (p, {n}) (p outputs of the n = {n} states), "
+                             f"got {tuple(self.C.shape)}")
+        p = self.C.shape[0]
+        if tuple(self.obs_noise_cov.shape) != (p, p):
+            raise InputError(f"obs_noise_cov: expected shape ({p}, {p}) for the {p} outputs "
+                             f"of C, got {tuple(self.obs_noise_cov.shape)}")
+        if self.C.dtype != self.F.dtype or self.obs_noise_cov.dtype != self.F.dtype:
+            raise InputError(f"C and obs_noise_cov must have F's dtype {self.F.dtype}")
+        for name in ("C", "obs_noise_cov"):
+            check_finite(getattr(self, name), name)
+        check_psd(self.obs_noise_cov, "obs_noise_cov", strict=True)
+        if self.F.dim() == 2:
+            from bcr_torch.control.stabilizability import undetectable_message
+
+            message = undetectable_message(self.F.detach().numpy(), self.C.detach().numpy())
+            if message:
+                raise InputError(message)
+
+    @property
+    def output_dim(self) -> int | None:
+        """p, the outputs of an output-feedback plant; None where the state is measured."""
+        return None if self.C is None else self.C.shape[0]
+
+    @functools.cached_property
+    def obs_noise_factor(self) -> torch.Tensor:
+        """`(p, p)` the lower Cholesky factor of ``obs_noise_cov``."""
+        if self.obs_noise_cov is None:
+            raise InputError("obs_noise_factor: this plant measures its state (no C)")
+        return torch.linalg.cholesky(self.obs_noise_cov)
+
+    def observe(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """``y = C x + v`` `(*batch, p)` for x `(*batch, n)`, v drawn from ``generator``."""
+        if self.C is None:
+            raise InputError("observe: this plant measures its state (no C)")
+        v = torch.randn(*x.shape[:-1], self.C.shape[0], generator=generator, dtype=x.dtype)
+        return x @ self.C.mT + v @ self.obs_noise_factor.mT
 
     @classmethod
     def from_statespace(cls, sys, noise_cov, dt: float | None = None) -> LinearGaussianPlant:

@@ -50,7 +50,8 @@ def test_not_controllable_is_stabilizable_but_not_controllable():
             assert abs(lam) < 1
 
 
-@pytest.mark.parametrize("system", [s for s in SYSTEMS if SYSTEMS[s].matrices is not None])
+@pytest.mark.parametrize("system", [s for s in SYSTEMS if SYSTEMS[s].matrices is not None
+                                    and not SYSTEMS[s].matrices.output_feedback])
 def test_optimal_cost_and_reference_match_scipy(system, tmp_path):
     """J* = tr(X Omega) with X from scipy's DARE; the run folder's reference block agrees."""
     import json
