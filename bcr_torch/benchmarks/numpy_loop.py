@@ -29,9 +29,9 @@ from bcr_torch.running.streams import stream_generator
 __all__ = ["numpy_loop"]
 
 
-def _stabilising_gain(F, G, Q, R):
-    """The LQR gain of the model (F, G) by scipy, or None where scipy fails or the gain does
-    not stabilise that model."""
+def stabilising_lqr(F, G, Q, R):
+    """``(K, X)``: the LQR gain and DARE root of the model (F, G) by scipy, or None where
+    scipy fails or the gain does not stabilise that model (the numpy references' one home)."""
     try:
         X = scipy.linalg.solve_discrete_are(F, G, Q, R)
     except (np.linalg.LinAlgError, ValueError):
@@ -39,7 +39,13 @@ def _stabilising_gain(F, G, Q, R):
     K = np.linalg.solve(R + G.T @ X @ G, G.T @ X @ F)
     if not (np.isfinite(K).all() and np.abs(np.linalg.eigvals(F - G @ K)).max() < 1):
         return None
-    return K
+    return K, X
+
+
+def _stabilising_gain(F, G, Q, R):
+    """The gain of :func:`stabilising_lqr`, or None."""
+    solved = stabilising_lqr(F, G, Q, R)
+    return None if solved is None else solved[0]
 
 
 def numpy_loop(cfg, controller: str, steps: int, seed: int = 0,

@@ -30,23 +30,12 @@ import math
 import time
 
 import numpy as np
-import scipy.linalg
+
+from bcr_torch.benchmarks.numpy_loop import stabilising_lqr
 
 CONTROLLERS = ("ce-explore", "ts", "bcr", "ofu")
 BATCHES = (1, 10, 50, 500)
 PRIME_STEPS, MAX_PERIOD, NUM_SAMPLES, DELTA, MAX_RESAMPLES = 100, 100, 64, 0.05, 3
-
-
-def _lqr(F, G, Q, R):
-    """``(K, X)`` of the model, or None where scipy fails or K does not stabilise it."""
-    try:
-        X = scipy.linalg.solve_discrete_are(F, G, Q, R)
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    K = np.linalg.solve(R + G.T @ X @ G, G.T @ X @ F)
-    if not (np.isfinite(K).all() and np.abs(np.linalg.eigvals(F - G @ K)).max() < 1):
-        return None
-    return K, X
 
 
 def _unpack(w, n):
@@ -82,7 +71,7 @@ class _Reference:
 
     def _sampled_gain(self):
         for _ in range(1 + MAX_RESAMPLES):
-            solved = _lqr(*_unpack(self._draw(), self.n), self.Q, self.R)
+            solved = stabilising_lqr(*_unpack(self._draw(), self.n), self.Q, self.R)
             if solved is not None:
                 return solved[0]
         return self.K
@@ -103,7 +92,7 @@ class _Reference:
             if z @ z > self.chi2:
                 continue  # outside the credible ellipsoid
             F, G = _unpack(self.mean + tril @ z, self.n)
-            solved = _lqr(F, G, self.Q, self.R)
+            solved = stabilising_lqr(F, G, self.Q, self.R)
             if solved is not None and np.trace(solved[1] @ self.W) < best_cost:
                 best, best_cost = solved[0], np.trace(solved[1] @ self.W)
         return self.K if best is None else best
@@ -111,7 +100,7 @@ class _Reference:
     def act(self, x, t):
         """u for state x at step t after priming."""
         if self.controller == "ce-explore":
-            solved = _lqr(*_unpack(self.mean, self.n), self.Q, self.R)
+            solved = stabilising_lqr(*_unpack(self.mean, self.n), self.Q, self.R)
             if solved is not None:
                 self.K = solved[0]
             std = 0.1 * (1.0 + t) ** -0.25
@@ -126,7 +115,7 @@ class _Reference:
 
     def run(self, steps):
         """Priming, the reset, then ``steps`` steps; the mean stage cost after priming."""
-        K0 = _lqr(self.F, self.G, 1e-3 * np.eye(self.n), np.eye(self.m))[0]
+        K0 = stabilising_lqr(self.F, self.G, 1e-3 * np.eye(self.n), np.eye(self.m))[0]
         x, total = np.zeros(self.n), 0.0
         for t in range(PRIME_STEPS + steps):
             if t < PRIME_STEPS:

@@ -31,27 +31,29 @@ def unstabilisable_modes(F, G, rtol: float = 1e-9) -> list[complex]:
     return bad
 
 
+def _modes_text(modes: list[complex]) -> str:
+    return ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}" for m in modes)
+
+
 def unstabilisable_message(name: str, F, G) -> str | None:
     """The one-line refusal of a plant ``name`` that no controller can stabilise (naming its
     unreachable unstable modes), or None for a stabilisable pair."""
     modes = unstabilisable_modes(F, G)
     if not modes:
         return None
-    shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}" for m in modes)
-    return (f"plant ({name}): the mode(s) lambda = {shown} of F cannot be stabilised: "
-            "|lambda| >= 1 and [lambda I - F, G] loses rank, so no input reaches them and no "
-            "controller can keep this plant bounded")
+    return (f"plant ({name}): the mode(s) lambda = {_modes_text(modes)} of F cannot be "
+            "stabilised: |lambda| >= 1 and [lambda I - F, G] loses rank, so no input reaches "
+            "them and no controller can keep this plant bounded")
 
 
 def undetectable_message(F, C) -> str | None:
     """The one-line refusal of an output-feedback plant whose (C, F) is not detectable (an
     unstable mode of F that C does not see; by duality an unstabilisable (F^T, C^T)), or
     None for a detectable pair."""
-    F, C = np.asarray(F, dtype=np.float64), np.asarray(C, dtype=np.float64)
-    modes = unstabilisable_modes(F.T, C.T)
+    modes = unstabilisable_modes(np.asarray(F, dtype=np.float64).T,
+                                 np.asarray(C, dtype=np.float64).T)
     if not modes:
         return None
-    shown = ", ".join(f"{m.real:.6g}" if abs(m.imag) < 1e-12 else f"{m:.6g}" for m in modes)
-    return (f"C: the mode(s) lambda = {shown} of F are not detectable: |lambda| >= 1 and "
-            "[lambda I - F; C] loses rank, so no output shows them and no filter can track "
-            "the state")
+    return (f"C: the mode(s) lambda = {_modes_text(modes)} of F are not detectable: |lambda| "
+            ">= 1 and [lambda I - F; C] loses rank, so no output shows them and no filter can "
+            "track the state")
