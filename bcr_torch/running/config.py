@@ -327,6 +327,14 @@ def config_from_json(data: dict) -> dict:
     return data
 
 
+def saved_config(data: dict) -> dict:
+    """A ``config.json``'s config as :meth:`ExperimentConfig.to_dict` writes it today: the
+    bounds read back from JSON and every setting added since it was written at its default
+    (a new setting defaults to the behaviour before it), so that a folder of an earlier
+    version resumes. Raises ConfigError for a key this version does not know."""
+    return from_dict(ExperimentConfig, config_from_json(data)).to_dict()
+
+
 def _check_numbers(obj, prefix: str = "") -> None:
     """NaN nowhere, inf only where :data:`_MAY_BE_INFINITE` allows it: every float of the
     config tree, nested lists (matrices) and the backends' option tables included."""

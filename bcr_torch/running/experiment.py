@@ -24,7 +24,7 @@ from bcr_torch.control.metrics import run_stats as _run_stats
 from bcr_torch.controllers.base import Controller
 from bcr_torch.controllers.registry import build_controller
 from bcr_torch.errors import ConfigError, InputError, OutputError
-from bcr_torch.running.config import ExperimentConfig, config_from_json, config_to_json
+from bcr_torch.running.config import ExperimentConfig, config_to_json, saved_config
 from bcr_torch.running.kernels import compiled_kernels, kernels_in_use
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.running.resources import check_memory
@@ -408,8 +408,8 @@ def _check_same_config(out: Path, cfg: ExperimentConfig) -> None:
     if not saved.exists() and not any(any(out.glob(pattern)) for pattern in ours):
         return  # a new folder (or one without bcr files)
     try:
-        same = config_from_json(json.loads(saved.read_text())["config"]) == cfg.to_dict()
-    except (OSError, ValueError, KeyError, TypeError):
+        same = saved_config(json.loads(saved.read_text())["config"]) == cfg.to_dict()
+    except (OSError, ValueError, KeyError, TypeError):  # ConfigError is a ValueError
         same = False
     if not same:
         raise ConfigError(f"{out} holds a run of a different (or unknown) config; use "

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bcr_torch.errors import Interrupted
-from bcr_torch.running.config import config_from_json
+from bcr_torch.running.config import saved_config
 from bcr_torch.running.progress import progress_bar
 from bcr_torch.storage.manifest import forget_results, manifest_changed, manifest_problem
 from bcr_torch.storage.output import FolderLock, make_folder, no_link, write_text
@@ -144,9 +144,9 @@ def _finished(folder: Path, config: dict) -> bool:
     if not saved.exists():
         return False
     try:
-        same = (config_from_json(json.loads(saved.read_text())["config"])
-                == json.loads(json.dumps(config)))
-    except (OSError, ValueError, KeyError):
+        same = (saved_config(json.loads(saved.read_text())["config"])
+                == saved_config(json.loads(json.dumps(config))))
+    except (OSError, ValueError, KeyError, TypeError):  # ConfigError is a ValueError
         same = False
     others = [p.name for p in folder.iterdir() if p.name != "config.json"]
     if not same and others:

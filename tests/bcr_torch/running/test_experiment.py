@@ -162,3 +162,26 @@ def test_a_swingup_horizon_that_cannot_fit_is_refused_before_the_planner_allocat
     cfg = load_config("cartpole-swingup", [f"mpc.horizon_s={horizon}"])
     with pytest.raises(MemoryRefused, match="mpc.horizon_s"):
         build_experiment(cfg)
+
+
+def test_a_folder_written_before_a_setting_existed_resumes(tmp_path):
+    """config.json without a setting added since (bcr.whiten_steps, at its default, the old
+    behaviour) is the same config; with that setting at another value it is not."""
+    import json as _json
+
+    from bcr_torch.errors import ConfigError
+    from bcr_torch.running.config import load_config
+    from bcr_torch.running.experiment import run_experiment
+
+    cfg = load_config("laplacian", ["runs=2", "steps=5", 'controllers=["oracle", "ce"]'])
+    run_experiment(cfg, tmp_path, quiet=True)
+    path = tmp_path / "config.json"
+    saved = _json.loads(path.read_text())
+    del saved["config"]["bcr"]["whiten_steps"]  # as an earlier version wrote it
+    path.write_text(_json.dumps(saved))
+    (tmp_path / "bcr-manifest.json").unlink()  # the manifest vouches for the edited file
+    run_experiment(cfg, tmp_path, quiet=True)  # resumes
+    other = load_config("laplacian", ["runs=2", "steps=5", 'controllers=["oracle", "ce"]',
+                                      "bcr.whiten_steps=3"])
+    with pytest.raises(ConfigError, match="different"):
+        run_experiment(other, tmp_path, quiet=True)
