@@ -202,7 +202,8 @@ def test_bad_input_is_named():
 if __name__ == "__main__":
     error, ratio, ess, rbpf = errors()
     print(f"RBPF ({PARTICLES} particles, {STEPS} outputs, d = {D}) against random-walk "
-          f"Metropolis (200 chains x 2000, acceptance {ess:.2f}): |mean - ref| / ref sd "
+          f"Metropolis (200 chains, 1000 tuning + 3000 iterations, acceptance {ess:.2f}): "
+          f"|mean - ref| / ref sd "
           f"worst {error.max():.3f}"
           f", average {error.mean():.3f}; sd ratio {ratio.min():.3f}-{ratio.max():.3f}; "
           f"{int(rbpf.resample_count[0])} resample-moves, last acceptance "
