@@ -8,7 +8,7 @@
     bcr sweep NAME|PATH.toml|SWEEP.toml [--grid KEY=V1,V2 ...] [--seeds 0-9] [--engine local|ray]
             [--workers N] [--address ADDR] [--retries K] --out DIR  (see docs/sweeps.md)
     bcr bench riccati|inference|svi-steps|loop|sweep|regimes|swingup|swingup-posterior|
-              startup|command|peers|lqg
+              startup|command|peers|lqg|plan
         [--quick]
 
 Every user error exits with code 2 and one line on stderr naming the problem, never a
@@ -41,6 +41,7 @@ BENCHMARKS = {
     "command": "bcr_torch.benchmarks.command",
     "peers": "bcr_torch.benchmarks.peers",
     "lqg": "bcr_torch.benchmarks.lqg",
+    "plan": "bcr_torch.benchmarks.plan",
 }
 
 
