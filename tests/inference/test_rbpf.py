@@ -155,10 +155,10 @@ def test_the_reference_chains_move(measured):
 
 @pytest.mark.slow
 def test_rbpf_posterior_matches_the_exact_reference(measured):
-    """Measured (2026-12-25): worst 0.113 reference sd, sd ratio 0.95-1.12, against the
-    issue's 0.1 sd and 10%; the reference's own replicates (seed 5, half the chains and a
+    """Seed 0 of the filter. The reference's own replicates (seed 5, half the chains and a
     third of the iterations) differ from it by up to 0.07 sd and 17% in sd on this curved
-    posterior, so the test asserts the bound the reference can resolve: 0.2 sd and 20%."""
+    posterior, and the filter's seeds by more (docs/lqg.md), so the test holds it to 0.2 sd
+    and 20%, not the issue's 0.1 sd and 10%."""
     error, ratio, _, rbpf = measured
     assert error.max() < 0.2, error
     assert np.all(np.abs(ratio - 1) < 0.2), ratio
