@@ -22,13 +22,9 @@ import torch
 
 
 def _system_task(name: str, runs: int):
-    from bcr_torch.running.config import load_config
-    from bcr_torch.running.experiment import build_task
+    from bcr_torch.running.output_feedback import system_task
 
-    cfg = load_config("laplacian", [f'plant.type="{name}"', "plant.F=[]", "plant.G=[]",
-                                    "plant.noise_cov=[]", f"runs={runs}",
-                                    "task.prime_steps=0", "task.prime_reset=false"])
-    return build_task(cfg)
+    return system_task(name, runs)
 
 
 def _scipy_j_star(F, G, C, W, V, Q, R) -> float:

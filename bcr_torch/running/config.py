@@ -64,6 +64,8 @@ class PlantConfig:
     G: list = field(default_factory=list)  # type "linear": (n, m) input matrix
     noise_cov: list = field(default_factory=list)  # type "linear": (n, n); empty: noise_std^2 I
     continuous: bool = False  # type "linear": F, G are x' = F x + G u, sampled every dt (ZOH)
+    C: list = field(default_factory=list)  # type "linear": (p, n), output feedback y = C x + v
+    obs_noise_cov: list = field(default_factory=list)  # type "linear", with C: (p, p) of v
 
 
 @dataclass
@@ -174,6 +176,13 @@ class ExperimentConfig:
                               f"then continuous-time); plant.type is {self.plant.type!r}")
         if plant_type.check is not None:
             plant_type.check(self.plant)
+        from bcr_torch.systems.catalogue import output_feedback_systems
+
+        if self.plant.C or self.plant.type in output_feedback_systems():
+            raise ConfigError(f"plant: an output-feedback plant (y = C x + v) does not run as "
+                              f"kind {self.kind!r}, whose controllers see the state; run it "
+                              "with bcr_torch.running.output_feedback.simulate_output_feedback "
+                              "or `bcr bench lqg` (docs/lqg.md)")
         _one_of("posterior.drift", self.posterior.drift, DRIFTS)
         try:
             self.posterior.backend_options()

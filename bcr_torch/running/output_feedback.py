@@ -24,7 +24,30 @@ from bcr_torch.errors import InputError
 from bcr_torch.running.streams import LARGEST_SEED, PLANT_STREAM, stream_generator
 from bcr_torch.systems.tasks import LQTask
 
-__all__ = ["OracleLQG", "OutputTrace", "lqg_reference", "simulate_output_feedback"]
+__all__ = ["OracleLQG", "OutputTrace", "lqg_reference", "simulate_output_feedback",
+           "system_task"]
+
+
+def system_task(name: str, runs: int) -> LQTask:
+    """The output-feedback named system ``name`` (``laplacian-partial``, ``uav-positions``)
+    as a task of ``runs`` runs: its plant, its cost, one episode per run from x = 0."""
+    from bcr_torch.running.config import PlantConfig
+    from bcr_torch.systems.catalogue import get_system, output_feedback_systems
+    from bcr_torch.systems.plant_types import get_plant_type
+
+    if name not in output_feedback_systems():
+        raise InputError(f"name: expected one of {', '.join(output_feedback_systems())}, got "
+                         f"{name!r}")
+    system = get_system(name)
+    plant = get_plant_type(name).build(PlantConfig(type=name), runs, torch.Generator())
+    n, m = plant.state_dim, plant.control_dim
+
+    def cost(value, size):
+        if isinstance(value, (int, float)):
+            return float(value) * torch.eye(size, dtype=torch.float64)
+        return torch.tensor(value, dtype=torch.float64)
+
+    return LQTask(plant, cost(system.cost["Q"], n), cost(system.cost["R"], m), num_runs=runs)
 
 
 def lqg_reference(task: LQTask):

@@ -132,9 +132,29 @@ def _linear_matrices(p: PlantConfig) -> tuple[torch.Tensor, torch.Tensor, torch.
     return F, G, noise
 
 
+def _output_matrices(p: PlantConfig, n: int) -> dict:
+    """``{"C", "obs_noise_cov"}`` of an output-feedback linear plant from ``plant.C`` and
+    ``plant.obs_noise_cov`` (both or neither), checked as the plant checks them."""
+    if not p.C and not p.obs_noise_cov:
+        return {}
+    if not p.C or not p.obs_noise_cov:
+        raise ConfigError("plant.C and plant.obs_noise_cov go together (an output-feedback "
+                          "plant needs both)")
+    C = config_matrix("plant.C", p.C, cols=n)
+    V = config_matrix("plant.obs_noise_cov", p.obs_noise_cov, rows=C.shape[0],
+                      cols=C.shape[0])
+    return {"C": C, "obs_noise_cov": V}
+
+
 def _check_linear(p: PlantConfig) -> None:
-    F, G, _ = _linear_matrices(p)
+    F, G, noise = _linear_matrices(p)
     _check_stabilisable(p.type, F, G)
+    output = _output_matrices(p, F.shape[0])
+    if output:
+        try:  # V positive definite, (C, F) detectable: the plant's own checks, by name
+            LinearGaussianPlant(F, G, noise, **output)
+        except InputError as error:
+            raise ConfigError(f"plant: {error}") from None
 
 
 def _check_stabilisable(name: str, F, G) -> None:
@@ -189,7 +209,8 @@ def _system_type(system: System) -> PlantType:
 
 
 def _build_linear(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:
-    return LinearGaussianPlant(*_linear_matrices(p))
+    F, G, noise = _linear_matrices(p)
+    return LinearGaussianPlant(F, G, noise, **_output_matrices(p, F.shape[0]))
 
 
 def _build_random(p: PlantConfig, runs: int, generator: torch.Generator) -> Plant:

@@ -66,18 +66,14 @@ def test_lqg_cost_matches_scipy_and_the_closed_loops_stationary_cost(name):
 def test_the_oracles_average_cost_is_j_star():
     """Seeded (seed 0), 300 runs x 2500 steps of the oracle on laplacian-partial from x = 0:
     the mean stage cost over steps 500-2500 within 4 standard errors (over runs) of J*."""
-    from bcr_torch.running.config import load_config
-    from bcr_torch.running.experiment import build_task
     from bcr_torch.running.output_feedback import (
         OracleLQG,
         lqg_reference,
         simulate_output_feedback,
+        system_task,
     )
 
-    cfg = load_config("laplacian", ["plant.type=\"laplacian-partial\"", "plant.F=[]",
-                                    "plant.G=[]", "plant.noise_cov=[]", "runs=300",
-                                    "task.prime_steps=0", "task.prime_reset=false"])
-    task = build_task(cfg)
+    task = system_task("laplacian-partial", 300)
     trace = simulate_output_feedback(task, OracleLQG(), 2500, seed=0)
     per_run = trace.cost[500:].mean(0).numpy()
     J = float(lqg_reference(task).cost[0])
@@ -109,3 +105,24 @@ def test_the_state_feedback_simulator_refuses_an_output_feedback_task():
     task = LQTask(plant, np.eye(2), np.eye(2), num_runs=2)
     with pytest.raises(InputError, match="output feedback .*simulate_output_feedback"):
         simulate(task, Oracle(), 5, seed=0)
+
+
+def test_toml_output_feedback_plants_are_checked_and_kept_out_of_state_feedback(tmp_path):
+    """[plant] C and obs_noise_cov of a linear plant: checked at load by the plant's checks,
+    and refused for a state-feedback kind (its controllers would see x)."""
+    from bcr_torch.errors import ConfigError
+    from bcr_torch.running.config import load_config
+
+    base = ['plant.type="linear"', "plant.F=[[1.2, 0.0], [0.0, 0.5]]", "plant.G=[[1.0], [0.0]]",
+            "plant.noise_cov=[[1.0, 0.0], [0.0, 1.0]]", "task.prime_steps=0"]
+    with pytest.raises(ConfigError, match="lambda = 1.2 of F are not detectable"):
+        load_config("laplacian", [*base, "plant.C=[[0.0, 1.0]]", "plant.obs_noise_cov=[[1.0]]"])
+    with pytest.raises(ConfigError, match="obs_noise_cov must be positive definite"):
+        load_config("laplacian", [*base, "plant.C=[[1.0, 1.0]]", "plant.obs_noise_cov=[[0.0]]"])
+    with pytest.raises(ConfigError, match="go together"):
+        load_config("laplacian", [*base, "plant.C=[[1.0, 1.0]]"])
+    with pytest.raises(ConfigError, match="output-feedback plant .* does not run as kind"):
+        load_config("laplacian", [*base, "plant.C=[[1.0, 1.0]]", "plant.obs_noise_cov=[[1.0]]"])
+    with pytest.raises(ConfigError, match="output-feedback plant"):
+        load_config("laplacian", ['plant.type="uav-positions"', "plant.F=[]", "plant.G=[]",
+                                  "plant.noise_cov=[]"])
