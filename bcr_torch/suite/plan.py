@@ -39,7 +39,7 @@ from bcr_torch.errors import ConfigError
 from bcr_torch.running.config import PlantConfig, config_from_data, experiments_folder, from_dict
 from bcr_torch.suite.regimes import REGIMES, SystemInfo
 from bcr_torch.sweep.grid import Cell, GridAxis, SweepError, SweepPlan, cell_id, parse_seeds
-from bcr_torch.systems.catalogue import SYSTEMS
+from bcr_torch.systems.catalogue import SYSTEMS, output_feedback_systems
 from bcr_torch.systems.plant_types import get_plant_type
 
 __all__ = ["SuiteSpec", "load_suite", "plan_suite", "suite_path"]
@@ -213,6 +213,11 @@ def plan_suite(spec: SuiteSpec) -> tuple[SweepPlan, list[dict]]:
     cells, skipped = [], []
     for system_name in spec.systems:
         system = SYSTEMS[system_name]
+        if system_name in output_feedback_systems():  # its controllers see y, not x
+            skipped += [{"system": system_name, "regime": regime_name,
+                         "reason": "an output-feedback system: the suite's controllers see "
+                                   "the state (docs/lqg.md)"} for regime_name in spec.regimes]
+            continue
         info = system_info(system_name)
         for regime_name in spec.regimes:
             overrides = REGIMES[regime_name].overrides(info, spec.steps)

@@ -258,6 +258,11 @@ def test_regime_overrides_are_valid_for_every_system():
     applied = {dict(c.settings)["regime"] for c in plan.cells}
     for row in skipped:
         assert isinstance(row["reason"], str) and row["reason"]
+    from bcr_torch.systems.catalogue import output_feedback_systems
+
+    for name in output_feedback_systems():  # skipped, with the reason, for every regime
+        assert sum(row["system"] == name and "output-feedback" in row["reason"]
+                   for row in skipped) == len(REGIMES)
     pairs = {(dict(c.settings)["system"], dict(c.settings)["regime"]) for c in plan.cells}
     assert len(pairs) + len(skipped) == len(SYSTEMS) * len(REGIMES)
     assert applied == set(REGIMES)  # every regime applies to some system
