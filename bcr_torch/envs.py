@@ -150,11 +150,13 @@ class LQEnv(gymnasium.Env):
         terminated = not norm < task.divergence_bound
         fresh = task.draw_starts(gen)
         self._t += 1
-        if self._t % task.trial_length == 0 or norm > task.reset_bound:
-            x_next = torch.where(torch.arange(B)[:, None] == r, task.starts_from(fresh), x_next)
-        self._x_all = x_next
         truncated = self._t >= self.max_steps and not terminated
         self._ended = terminated or truncated
+        # A trial's restart inside the episode; the step that ends the episode returns the
+        # state it reached (an agent bootstraps from it), not a fresh start.
+        if not self._ended and (self._t % task.trial_length == 0 or norm > task.reset_bound):
+            x_next = torch.where(torch.arange(B)[:, None] == r, task.starts_from(fresh), x_next)
+        self._x_all = x_next
         info = {"cost": cost, "t": self._t, "J_star": self.J_star}
         reward = -cost if math.isfinite(cost) else -math.inf
         return self._observation(), reward, terminated, truncated, info
@@ -188,7 +190,8 @@ def _env_id(system: str) -> str:
 
 
 def make_system_env(system: str, max_steps: int = 1000, run: int = 0,
-                    action_bound: float | None = None, overrides=(), **_render) -> LQEnv:
+                    action_bound: float | None = None, overrides=(),
+                    render_mode: str | None = None) -> LQEnv:
     """The named system ``system`` of the catalogue (its plant, cost and task tables, as the
     suite runs it) as an :class:`LQEnv` of ``max_steps`` steps, one run, unprimed; further
     config ``overrides`` as ``--set`` takes them (e.g. ``["seed=3"]`` picks the task seed of
@@ -198,6 +201,9 @@ def make_system_env(system: str, max_steps: int = 1000, run: int = 0,
     from bcr_torch.systems.catalogue import get_system
 
     entry = get_system(system)
+    if render_mode is not None:
+        raise InputError(f"render_mode: these environments draw nothing (None), got "
+                         f"{render_mode!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise InputError(f"max_steps must be an integer >= 1, got {max_steps!r}")
     data = {"name": _env_id(system), "description": entry.description, "kind": "indirect",

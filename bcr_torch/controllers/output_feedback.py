@@ -43,7 +43,11 @@ class _OutputController:
     key = ""
 
     def __init__(self, num_particles: int = 1000, prior_std: float = 1.0, mh_sweeps: int = 3):
-        self.num_particles, self.prior_std, self.mh_sweeps = num_particles, prior_std, mh_sweeps
+        from bcr_torch.support.checks import int_at_least, number_in
+
+        self.num_particles = int_at_least(num_particles, "num_particles", 2)
+        self.prior_std = number_in(prior_std, "prior_std", 0.0, 1e150)
+        self.mh_sweeps = int_at_least(mh_sweeps, "mh_sweeps", 0)
 
     def start(self, task, generator: torch.Generator) -> None:
         from bcr_torch.inference.rbpf import RaoBlackwellizedParticleFilter
@@ -144,7 +148,9 @@ class OutputThompsonSampling(_OwnFilter):
     def __init__(self, num_particles: int = 1000, prior_std: float = 1.0, mh_sweeps: int = 3,
                  max_period: int = 100):
         super().__init__(num_particles, prior_std, mh_sweeps)
-        self.max_period = max_period
+        from bcr_torch.support.checks import int_at_least
+
+        self.max_period = int_at_least(max_period, "max_period", 1)
 
     def start(self, task, generator):
         super().start(task, generator)

@@ -53,6 +53,16 @@ class PosteriorSpec:
         # Checked here, not where the filter is built: a typo must fail before a run starts.
         self._check_names()
         self.backend_options(check_values=True)
+        std, flat = self.prior_std, None
+        if isinstance(std, (int, float, list)) and not isinstance(std, bool):
+            try:
+                flat = torch.as_tensor(std, dtype=torch.float64).reshape(-1)
+            except (TypeError, ValueError, RuntimeError):  # ragged rows, words
+                flat = None
+        if flat is None or flat.numel() == 0 or not bool((torch.isfinite(flat)
+                                                           & (flat > 0)).all()):
+            raise InputError(f"posterior.prior_std must be > 0 and finite (a number, or a "
+                             f"list or matrix of such numbers), got {std!r}")
         for name, value, low in (("drift_std", self.drift_std, ">= 0"),
                                  ("alpha", self.alpha, "> 0")):
             fits = isinstance(value, (int, float)) and not isinstance(value, bool) \

@@ -109,6 +109,16 @@ def simulate_output_feedback(task: LQTask, controller, steps: int, seed: int,
     if not isinstance(task, LQTask) or getattr(task.plant, "C", None) is None:
         raise InputError("task: expected an LQTask whose plant has C and obs_noise_cov (an "
                          "output-feedback plant)")
+    from bcr_torch.controllers.base import Controller
+
+    if isinstance(controller, type):
+        raise InputError(f"controller: expected an instance, got the class "
+                         f"{controller.__name__} (call it: {controller.__name__}(...))")
+    if isinstance(controller, Controller) or not all(
+            callable(getattr(controller, name, None)) for name in ("start", "act", "observe")):
+        raise InputError(f"controller: expected an output-feedback controller (start, act(y), "
+                         f"observe(y, u, y_next): OracleLQG or bcr_torch.controllers."
+                         f"output_feedback), got {type(controller).__name__}")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise InputError(f"steps: expected an integer >= 1, got {steps!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= LARGEST_SEED:

@@ -165,3 +165,15 @@ def test_make_by_module_path_and_the_registered_env_is_the_suites_system():
     uav = SYSTEMS["uav"].matrices
     np.testing.assert_array_equal(env.task.plant.F.numpy(), np.array(uav.F))
     np.testing.assert_array_equal(env.task.plant.G.numpy(), np.array(uav.G))
+
+
+def test_the_step_that_ends_the_episode_returns_the_state_it_reached():
+    """The registered Laplacian's trial is the episode: its last step must not restart."""
+    env = gymnasium.make("bcr/Laplacian-v0", max_steps=5).unwrapped
+    env.reset(seed=0)
+    for _ in range(5):
+        obs, _, terminated, truncated, _ = env.step(np.full(3, 0.5))
+    assert truncated and not terminated
+    assert np.abs(obs).max() > 0  # the start is x = 0: a restart would show it
+    with pytest.raises(InputError, match="render_mode"):
+        gymnasium.make("bcr/Laplacian-v0", render_mode="human")

@@ -245,3 +245,12 @@ def test_a_new_controller_is_one_registration_and_its_options_class():
     done = subprocess.run([sys.executable, "-c", NEW_CONTROLLER], capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stdout + done.stderr
+
+
+def test_posterior_spec_checks_its_prior_std_at_construction():
+    from bcr_torch.errors import InputError
+
+    for value in (-1.0, float("nan"), 0.0, [1.0, -2.0], [], [[1.0, 2.0], [3.0]], "wide"):
+        with pytest.raises(InputError, match="posterior.prior_std must be > 0"):
+            PosteriorSpec(prior_std=value)
+    PosteriorSpec(prior_std=[[1.0, 2.0]])  # a matrix of positive entries is fine

@@ -70,3 +70,19 @@ def test_the_learning_controllers_run_and_stay_finite():
     for cls in (OutputBayesianControlRule, OutputCertaintyEquivalent, OutputThompsonSampling):
         trace = simulate_output_feedback(task, cls(num_particles=64), 60, seed=0)
         assert bool(torch.isfinite(trace.cost).all())
+
+
+def test_bad_arguments_are_named_at_construction_and_at_simulate():
+    from bcr_torch.controllers import Oracle
+    from bcr_torch.errors import InputError
+
+    for kwargs, name in ((dict(num_particles=0), "num_particles"), (dict(prior_std=-1.0),
+                         "prior_std"), (dict(prior_std=float("nan")), "prior_std"),
+                         (dict(mh_sweeps=-1), "mh_sweeps")):
+        with pytest.raises(ValueError, match=name):
+            OutputBayesianControlRule(**kwargs)
+    task = _task(runs=2)
+    with pytest.raises(InputError, match="the class OracleLQG"):
+        simulate_output_feedback(task, OracleLQG, 5, seed=0)
+    with pytest.raises(InputError, match="expected an output-feedback controller"):
+        simulate_output_feedback(task, Oracle(), 5, seed=0)
