@@ -61,8 +61,10 @@ class PosteriorSpec:
                 flat = None
         if flat is None or flat.numel() == 0 or not bool((torch.isfinite(flat)
                                                            & (flat > 0)).all()):
-            raise InputError(f"posterior.prior_std must be > 0 and finite (a number, or a "
-                             f"list or matrix of such numbers), got {std!r}")
+            if isinstance(std, (int, float)) and not isinstance(std, bool):
+                raise InputError(f"posterior.prior_std must be > 0 and finite, got {std!r}")
+            raise InputError(f"posterior.prior_std must be a number > 0 or a list (or matrix) "
+                             f"of numbers > 0, all finite; got {std!r}")
         for name, value, low in (("drift_std", self.drift_std, ">= 0"),
                                  ("alpha", self.alpha, "> 0")):
             fits = isinstance(value, (int, float)) and not isinstance(value, bool) \

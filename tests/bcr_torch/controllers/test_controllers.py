@@ -251,6 +251,6 @@ def test_posterior_spec_checks_its_prior_std_at_construction():
     from bcr_torch.errors import InputError
 
     for value in (-1.0, float("nan"), 0.0, [1.0, -2.0], [], [[1.0, 2.0], [3.0]], "wide"):
-        with pytest.raises(InputError, match="posterior.prior_std must be > 0"):
+        with pytest.raises(InputError, match="posterior.prior_std must be"):
             PosteriorSpec(prior_std=value)
     PosteriorSpec(prior_std=[[1.0, 2.0]])  # a matrix of positive entries is fine
